@@ -1,0 +1,26 @@
+"""The expected errors: what the command line reports as one line instead of a traceback."""
+
+from __future__ import annotations
+
+from navlearn.quantizer import SpecError
+from navlearn.world import WorldError
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be read or used (missing, empty, foreign, wrong phase...)."""
+
+
+class PolicyError(ValueError):
+    """A policy file (recording or .npy Q-table) that cannot be used."""
+
+
+EXPECTED: tuple[type[BaseException], ...] = (
+    WorldError,
+    SpecError,
+    RecordingError,
+    PolicyError,
+    FileExistsError,
+    FileNotFoundError,
+    IsADirectoryError,
+    PermissionError,
+)

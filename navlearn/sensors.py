@@ -1,0 +1,115 @@
+"""The robot's senses: a ring of 12 sonars and a forward camera (SPEC 1, paper 3.1).
+
+Both are pure functions of the robot pose and the world's circles, solved exactly rather
+than sampled: a test holds the sonar against a brute-force fan of pymunk segment queries.
+
+Geometry (ours): every sensor sits at the robot centre; a sonar reading is the distance
+from the robot's surface (centre distance minus the robot radius) to the nearest object
+surface inside the sensor's cone, clipped to [0, 3] m. The field has no walls, so an
+empty cone reads the maximum range. The sonar sees every object, target included; the
+camera sees only the target (it "cannot detect obstacles", paper 3.1), but obstacles
+occlude it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from navlearn.world import ROBOT_RADIUS, World
+
+N_SONAR = 12
+SONAR_SPACING = 2.0 * math.pi / N_SONAR  # radians between neighbouring sensors
+SONAR_HALF_CONE = math.radians(15.0)  # radians, half of the ~30 degree cone
+SONAR_MAX_RANGE = 3.0  # metres (300 cm)
+SONAR_ANGLES = np.arange(N_SONAR) * SONAR_SPACING  # radians, counter-clockwise from the heading
+
+CAMERA_HALF_FOV = math.radians(30.0)  # radians, half of the 60 degree horizontal view
+CAMERA_FOCAL = 1.0 / math.tan(CAMERA_HALF_FOV)  # normalised: the image spans g_x in [-1, 1]
+CAMERA_HALF_HEIGHT = 0.75  # normalised image half-height (4:3 image)
+TARGET_HEIGHT = 0.6  # metres, the target's physical height
+
+
+@dataclass(frozen=True)
+class SensorGeometry:
+    """The world's circles as arrays, prepared once per world for fast sensing."""
+
+    xs: np.ndarray  # (n,) metres, centres of target then obstacles
+    ys: np.ndarray
+    radii: np.ndarray
+    target: tuple[float, float, float]  # x, y, radius
+    obstacles: tuple[tuple[float, float, float], ...]
+
+    @classmethod
+    def of(cls, world: World) -> SensorGeometry:
+        circles = [world.target, *world.obstacles]
+        return cls(
+            np.array([c.x for c in circles]),
+            np.array([c.y for c in circles]),
+            np.array([c.radius for c in circles]),
+            (world.target.x, world.target.y, world.target.radius),
+            tuple((o.x, o.y, o.radius) for o in world.obstacles),
+        )
+
+
+def sonar(geom: SensorGeometry, x: float, y: float, heading: float) -> np.ndarray:
+    """The 12 sonar ranges (metres, float64) of a robot at (x, y) facing ``heading`` (rad).
+
+    Exact: the nearest point of a disc inside a cone is the disc's nearest point when its
+    bearing lies inside the cone, and otherwise lies on the cone edge nearest that bearing.
+    """
+    dx = geom.xs - x
+    dy = geom.ys - y
+    dist = np.hypot(dx, dy)  # (n,) centre distances
+    bearing = np.arctan2(dy, dx) - heading  # (n,) radians relative to the heading
+    # angle from each sensor axis to each object's bearing, wrapped to [0, pi]
+    off = np.abs((bearing[None, :] - SONAR_ANGLES[:, None] + math.pi) % (2 * math.pi) - math.pi)
+    r = geom.radii[None, :]
+    d = dist[None, :]
+    edge = off - SONAR_HALF_CONE  # angle from the nearer cone edge to the bearing
+    inside = edge <= 0.0
+    s = d * np.sin(np.where(inside, 0.0, edge))
+    disc = r * r - s * s
+    hit = inside | ((disc >= 0.0) & (edge < 0.5 * math.pi))
+    along = np.where(inside, d - r, d * np.cos(edge) - np.sqrt(np.maximum(disc, 0.0)))
+    ranges = np.where(hit, along, np.inf).min(axis=1) - ROBOT_RADIUS
+    return np.clip(ranges, 0.0, SONAR_MAX_RANGE)
+
+
+def camera(
+    geom: SensorGeometry, x: float, y: float, heading: float
+) -> tuple[bool, float, float, int]:
+    """The target as the camera sees it: (visible, g_x, g_h, side).
+
+    g_x is the target centre's horizontal image position, -1 (left edge) .. 1 (right edge);
+    g_h its image height as a fraction of the image height (pinhole model, clipped to 1).
+    ``side`` is the side the target lies on, +1 left, -1 right (0 dead ahead): when the
+    target is hidden, the side it was lost to. g_x and g_h are 0 when hidden.
+    """
+    tx, ty, _ = geom.target
+    dx, dy = tx - x, ty - y
+    rel = math.atan2(dy, dx) - heading
+    rel = (rel + math.pi) % (2 * math.pi) - math.pi  # radians, + is to the left
+    side = 1 if rel > 0 else (-1 if rel < 0 else 0)
+    if abs(rel) > CAMERA_HALF_FOV:
+        return False, 0.0, 0.0, side
+    for ox, oy, orad in geom.obstacles:
+        if _segment_hits_circle(x, y, tx, ty, ox, oy, orad):
+            return False, 0.0, 0.0, side
+    depth = math.hypot(dx, dy) * math.cos(rel)
+    g_x = -math.tan(rel) / math.tan(CAMERA_HALF_FOV)  # image x grows to the right
+    g_h = min(1.0, CAMERA_FOCAL * TARGET_HEIGHT / (2.0 * CAMERA_HALF_HEIGHT * depth))
+    return True, g_x, g_h, side
+
+
+def _segment_hits_circle(
+    x0: float, y0: float, x1: float, y1: float, cx: float, cy: float, r: float
+) -> bool:
+    """Whether the segment (x0, y0)-(x1, y1) passes within ``r`` of (cx, cy)."""
+    vx, vy = x1 - x0, y1 - y0
+    length2 = vx * vx + vy * vy
+    t = 0.0 if length2 == 0.0 else max(0.0, min(1.0, ((cx - x0) * vx + (cy - y0) * vy) / length2))
+    px, py = x0 + t * vx - cx, y0 + t * vy - cy
+    return px * px + py * py < r * r
