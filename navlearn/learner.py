@@ -1,0 +1,355 @@
+"""The learner: Q-learning in a world, greedy evaluation, and plain application of P.
+
+One loop, :func:`run_episode`, serves every phase; what differs is the :class:`Agent`'s
+rule for choosing actions and applying updates:
+
+| phase | action in a learnable state | elsewhere | Q-updates |
+|---|---|---|---|
+| learning | epsilon-greedy (EXPLORE / GREEDY) | - | every decision |
+| application | - | P (POLICY) | none |
+| relearning | epsilon-greedy | P (POLICY) | only from states in S_r or S_u |
+
+What SPEC 3 found to matter on this task is configurable here: the start curriculum
+("learning from easy missions"), holding an action until the state changes, and a
+decaying epsilon. ``docs/learning.md`` has the measurements behind the defaults.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from navlearn import messages as msg
+from navlearn.env import DEFAULT_DT, NavigationEnv
+from navlearn.qlearning import epsilon_greedy, greedy_action, td_update, to_array, to_rows
+from navlearn.quantizer import QuantizerSpec, default_spec
+from navlearn.robot import Outcome
+from navlearn.world import World, load_world
+from navlearn.wrappers import HoldAction
+
+EVAL_SEED = 20240601  # the fixed seed of the evaluation starts (SPEC 3)
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    """Everything that shapes learning; stored whole in every recording."""
+
+    alpha: float = 0.25
+    """learning rate (paper: 0.25)"""
+    gamma: float = 0.9
+    """discount per decision (paper: 0.9)"""
+    epsilon_start: float = 0.3
+    """exploration probability at the first trial"""
+    epsilon_end: float = 0.02
+    """exploration probability after ``epsilon_decay_trials``"""
+    epsilon_decay_trials: int = 10_000
+    """trials over which epsilon falls linearly (0: constant epsilon_start)"""
+    curriculum_trials: int = 3_000
+    """trials over which the start moves from near the target back to the start region (0: off)"""
+    curriculum_start: float = 0.1
+    """fraction of the start region's distance from the target at the first trial"""
+    hold: bool = True
+    """hold each action until the discrete state changes"""
+    max_hold: float = 3.0
+    """seconds an action may be held at most"""
+    dt: float = DEFAULT_DT
+    """seconds per sensing period"""
+    eval_every: int = 500
+    """trials between greedy evaluations"""
+    eval_trials: int = 500
+    """trials per greedy evaluation (SPEC 3: 500)"""
+    eval_seed: int = EVAL_SEED
+    """seed of the fixed evaluation starts"""
+
+    def epsilon(self, trial: int) -> float:
+        if self.epsilon_decay_trials <= 0:
+            return self.epsilon_start
+        f = min(1.0, trial / self.epsilon_decay_trials)
+        return self.epsilon_start + (self.epsilon_end - self.epsilon_start) * f
+
+    def curriculum(self, trial: int) -> float:
+        """How far back toward the start region trial ``trial`` starts (1 = the region itself)."""
+        if self.curriculum_trials <= 0:
+            return 1.0
+        f = min(1.0, trial / self.curriculum_trials)
+        return self.curriculum_start + (1.0 - self.curriculum_start) * f
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def make_env(world: World, spec: QuantizerSpec, config: LearnConfig) -> Any:
+    """The environment stack a learner acts on: state observations, held actions."""
+    env = NavigationEnv(world, observation="state", quantizer=spec, dt=config.dt)
+    return HoldAction(env, config.max_hold) if config.hold else env
+
+
+@dataclass
+class Agent:
+    """Chooses actions and applies updates; the three phases are three settings of it."""
+
+    q: list[list[float]]
+    visits: list[list[int]]
+    config: LearnConfig
+    rng: np.random.Generator
+    policy: list[int] | None = None  # the fixed P, for POLICY actions
+    learnable: set[int] = field(default_factory=set)  # with a policy: S_r | S_u
+    epsilon: float = 0.0
+    updates: int = 0
+
+    def act(self, s: int) -> tuple[int, int, bool]:
+        """(action, mode, learned) in state ``s``."""
+        if self.policy is not None and s not in self.learnable:
+            return self.policy[s], msg.MODE_POLICY, False
+        a, explored = epsilon_greedy(self.q[s], self.epsilon, self.rng)
+        return a, (msg.MODE_EXPLORE if explored else msg.MODE_GREEDY), True
+
+
+@dataclass
+class EpisodeResult:
+    outcome: Outcome
+    decisions: int
+    states: list[int] = field(default_factory=list)
+
+
+def run_episode(
+    env: Any,
+    agent: Agent,
+    pose: tuple[float, float, float],
+    seed: int = 0,
+    recorder: Any = None,
+) -> EpisodeResult:
+    """One trial from ``pose``: act, record (when a recorder wraps ``env``), update."""
+    s, _ = env.reset(seed=seed, options={"pose": pose})
+    cfg = agent.config
+    alpha, gamma = cfg.alpha, cfg.gamma
+    q, visits, act = agent.q, agent.visits, agent.act
+    note = recorder.note if recorder is not None else None
+    states = [s]
+    n = 0
+    while True:
+        a, mode, learned = act(s)
+        if note is not None:
+            note(mode, learned)
+        s2, r, terminated, truncated, info = env.step(a)
+        if learned:
+            td_update(q, s, a, r, s2, terminated, alpha, gamma)
+            agent.updates += 1
+        visits[s][a] += 1
+        n += 1
+        states.append(s2)
+        if terminated or truncated:
+            return EpisodeResult(info["outcome"], n, states)
+        s = s2
+
+
+def evaluate(
+    policy: Iterable[int] | np.ndarray,
+    world: World,
+    spec: QuantizerSpec | None = None,
+    config: LearnConfig | None = None,
+    trials: int | None = None,
+    seed: int | None = None,
+) -> dict[str, Any]:
+    """Success rate of a fixed policy over the evaluation starts (greedy, no learning)."""
+    config = config or LearnConfig()
+    spec = spec or default_spec()
+    n = config.eval_trials if trials is None else trials
+    starts = world.sample_starts(config.eval_seed if seed is None else seed, n)
+    env = make_env(world, spec, config)
+    p = [int(a) for a in policy]
+    counts = {o.name: 0 for o in Outcome if o != Outcome.NONE}
+    for pose in starts:
+        s, _ = env.reset(options={"pose": pose})
+        while True:
+            s, _, terminated, truncated, info = env.step(p[s])
+            if terminated or truncated:
+                counts[info["outcome"].name] += 1
+                break
+    return {"success_rate": counts["REACHED"] / n if n else 0.0, "trials": n, "outcomes": counts}
+
+
+def curriculum_pose(
+    world: World, frac: float, rng: np.random.Generator
+) -> tuple[float, float, float]:
+    """A start pose ``frac`` of the way from the target back to a start-region draw."""
+    for _ in range(1000):
+        x, y, h = world.sample_start(rng)
+        tx, ty = world.target.x, world.target.y
+        px, py = tx + frac * (x - tx), ty + frac * (y - ty)
+        if world.pose_is_free(px, py):
+            return px, py, h
+    raise RuntimeError(f"world {world.name}: no free start pose at curriculum fraction {frac}")
+
+
+@dataclass
+class TrainResult:
+    q: np.ndarray
+    visits: np.ndarray
+    trials: int
+    greedy_success_rate: float
+    curve: list[dict[str, Any]]  # [{"trials": t, "success_rate": r}, ...]
+    outcomes: dict[str, int]  # of the training episodes
+    wall_time: float
+    decisions: int
+    updates: int
+    interrupted: bool = False
+
+    @property
+    def policy(self) -> np.ndarray:
+        return np.argmax(self.q, axis=1)
+
+
+Progress = Callable[[int, float | None], None]
+
+
+def train(
+    world: World | str,
+    *,
+    spec: QuantizerSpec | None = None,
+    config: LearnConfig | None = None,
+    seed: int = 0,
+    trials: int = 20_000,
+    until: float | None = None,
+    q_init: np.ndarray | None = None,
+    visits_init: np.ndarray | None = None,
+    env_wrap: Callable[[Any], Any] | None = None,
+    progress: Progress | None = None,
+) -> TrainResult:
+    """Q-learning in ``world`` for at most ``trials`` trials, evaluating every K trials.
+
+    With ``until`` it stops at the first evaluation whose success rate reaches it.
+    ``env_wrap`` wraps the learner's env (the recorder); a KeyboardInterrupt ends the
+    run early with what was learned so far (``interrupted``).
+    """
+    world = load_world(world) if isinstance(world, str) else world
+    spec = spec or default_spec()
+    config = config or LearnConfig()
+    # one seeding block: every random draw of the run comes from these generators
+    seq = np.random.SeedSequence(seed)
+    start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
+
+    n_states = spec.n_states
+    q = to_rows(q_init) if q_init is not None else [[0.0] * 9 for _ in range(n_states)]
+    visits = (
+        np.asarray(visits_init).tolist()
+        if visits_init is not None
+        else [[0] * 9 for _ in range(n_states)]
+    )
+    agent = Agent(q, visits, config, explore_rng)
+    env = make_env(world, spec, config)
+    outer = env_wrap(env) if env_wrap else env
+    recorder = outer if env_wrap else None
+    outcomes = {o.name: 0 for o in Outcome if o != Outcome.NONE}
+    curve: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    decisions = 0
+    done = 0
+    rate = math.nan
+    interrupted = False
+    try:
+        for trial in range(trials):
+            agent.epsilon = config.epsilon(trial)
+            pose = curriculum_pose(world, config.curriculum(trial), start_rng)
+            res = run_episode(outer, agent, pose, int(seed_rng.integers(2**63)), recorder)
+            outcomes[res.outcome.name] += 1
+            decisions += res.decisions
+            done = trial + 1
+            if done % config.eval_every == 0 or done == trials:
+                ev = evaluate(
+                    [greedy_action(row) for row in q], world, spec, config, config.eval_trials
+                )
+                rate = ev["success_rate"]
+                curve.append({"trials": done, "success_rate": rate})
+                if progress:
+                    progress(done, rate)
+                if until is not None and rate >= until:
+                    break
+            elif progress and done % 50 == 0:
+                progress(done, None)
+    except KeyboardInterrupt:
+        interrupted = True
+    return TrainResult(
+        to_array(q),
+        np.array(visits, dtype=np.int64),
+        done,
+        rate,
+        curve,
+        outcomes,
+        time.perf_counter() - t0,
+        decisions,
+        agent.updates,
+        interrupted,
+    )
+
+
+def apply_policy(
+    world: World | str,
+    policy: np.ndarray,
+    *,
+    spec: QuantizerSpec | None = None,
+    config: LearnConfig | None = None,
+    seed: int = 0,
+    trials: int = 500,
+    q: np.ndarray | None = None,
+    visits_init: np.ndarray | None = None,
+    env_wrap: Callable[[Any], Any] | None = None,
+    progress: Progress | None = None,
+    on_episode: Callable[[EpisodeResult], bool] | None = None,
+) -> dict[str, Any]:
+    """Apply a fixed policy P for ``trials`` trials from start-region draws (no learning).
+
+    ``on_episode`` sees every finished episode and may stop the run by returning True
+    (the change monitor does).
+    """
+    world = load_world(world) if isinstance(world, str) else world
+    spec = spec or default_spec()
+    config = config or LearnConfig()
+    seq = np.random.SeedSequence(seed)
+    start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
+    n_states = spec.n_states
+    visits = (
+        np.asarray(visits_init).tolist()
+        if visits_init is not None
+        else [[0] * 9 for _ in range(n_states)]
+    )
+    qrows = to_rows(q) if q is not None else [[0.0] * 9 for _ in range(n_states)]
+    agent = Agent(
+        qrows, visits, config, explore_rng, policy=[int(a) for a in policy], learnable=set()
+    )
+    env = make_env(world, spec, config)
+    outer = env_wrap(env) if env_wrap else env
+    recorder = outer if env_wrap else None
+    outcomes = {o.name: 0 for o in Outcome if o != Outcome.NONE}
+    t0 = time.perf_counter()
+    done = decisions = 0
+    interrupted = False
+    try:
+        for _ in range(trials):
+            pose = world.sample_start(start_rng)
+            while not world.pose_is_free(pose[0], pose[1]):
+                pose = world.sample_start(start_rng)
+            res = run_episode(outer, agent, pose, int(seed_rng.integers(2**63)), recorder)
+            outcomes[res.outcome.name] += 1
+            done += 1
+            decisions += res.decisions
+            if progress and done % 20 == 0:
+                progress(done, outcomes["REACHED"] / done)
+            if on_episode is not None and on_episode(res):
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+    return {
+        "trials": done,
+        "success_rate": outcomes["REACHED"] / done if done else 0.0,
+        "outcomes": outcomes,
+        "visits": np.array(visits, dtype=np.int64),
+        "wall_time": time.perf_counter() - t0,
+        "decisions": decisions,
+        "interrupted": interrupted,
+    }

@@ -1,0 +1,50 @@
+"""Shared fixtures and helpers for the navlearn test suite."""
+
+from __future__ import annotations
+
+import os
+
+os.environ["RERUN_ANALYTICS"] = "0"  # never phone home from a test run
+
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from navlearn.world import BUILTIN_WORLDS, Circle, StartRegion, World, load_world  # noqa: E402
+
+
+def make_crowded_world(seed: int = 7, n: int = 30, size: float = 6.0) -> World:
+    """A field packed with ``n`` non-overlapping circles of mixed radii (target first)."""
+    rng = np.random.default_rng(seed)
+    circles: list[Circle] = []
+    while len(circles) < n + 1:
+        r = float(rng.uniform(0.1, 0.45))
+        x, y = (float(v) for v in rng.uniform(r, size - r, 2))
+        if all(np.hypot(x - c.x, y - c.y) >= r + c.radius + 0.05 for c in circles):
+            circles.append(Circle(x, y, r))
+    start = StartRegion((0.0, size), (0.0, size), (0.0, 360.0))
+    return World("crowded", size, size, circles[0], tuple(circles[1:]), start)
+
+
+@pytest.fixture(scope="session")
+def crowded_world() -> World:
+    """A 6 x 6 m field with 30 obstacles of radius 0.1-0.45 m and a target, all apart."""
+    return make_crowded_world()
+
+
+@pytest.fixture(scope="session")
+def builtin_worlds() -> dict[str, World]:
+    return {name: load_world(name) for name in BUILTIN_WORLDS}
+
+
+@pytest.fixture
+def write_toml(tmp_path: Path):
+    """Write a world file into the test's temporary directory and return its path."""
+
+    def write(text: str, name: str = "world.toml") -> Path:
+        path = tmp_path / name
+        path.write_text(text, encoding="utf-8")
+        return path
+
+    return write
