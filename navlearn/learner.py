@@ -131,21 +131,33 @@ def run_episode(
     q, visits, act = agent.q, agent.visits, agent.act
     note = recorder.note if recorder is not None else None
     states = [s]
+    # an interrupted episode leaves no trace in Q or N: its decisions are not recorded either
+    undo: list[tuple[int, int, float]] = []  # (s, a, Q(s, a) before the update)
+    taken: list[tuple[int, int]] = []
     n = 0
-    while True:
-        a, mode, learned = act(s)
-        if note is not None:
-            note(mode, learned)
-        s2, r, terminated, truncated, info = env.step(a)
-        if learned:
-            td_update(q, s, a, r, s2, terminated, alpha, gamma)
-            agent.updates += 1
-        visits[s][a] += 1
-        n += 1
-        states.append(s2)
-        if terminated or truncated:
-            return EpisodeResult(info["outcome"], n, states)
-        s = s2
+    try:
+        while True:
+            a, mode, learned = act(s)
+            if note is not None:
+                note(mode, learned)
+            s2, r, terminated, truncated, info = env.step(a)
+            if learned:
+                undo.append((s, a, q[s][a]))
+                td_update(q, s, a, r, s2, terminated, alpha, gamma)
+            visits[s][a] += 1
+            taken.append((s, a))
+            n += 1
+            states.append(s2)
+            if terminated or truncated:
+                agent.updates += len(undo)
+                return EpisodeResult(info["outcome"], n, states)
+            s = s2
+    except BaseException:
+        for s_, a_, old in reversed(undo):
+            q[s_][a_] = old
+        for s_, a_ in taken:
+            visits[s_][a_] -= 1
+        raise
 
 
 def evaluate(
@@ -220,12 +232,14 @@ def train(
     visits_init: np.ndarray | None = None,
     env_wrap: Callable[[Any], Any] | None = None,
     progress: Progress | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> TrainResult:
     """Q-learning in ``world`` for at most ``trials`` trials, evaluating every K trials.
 
     With ``until`` it stops at the first evaluation whose success rate reaches it.
-    ``env_wrap`` wraps the learner's env (the recorder); a KeyboardInterrupt ends the
-    run early with what was learned so far (``interrupted``).
+    ``env_wrap`` wraps the learner's env (the recorder). ``should_stop`` is asked after
+    every trial (a signal handler sets it); it, or a KeyboardInterrupt, ends the run
+    early with what was learned in the complete trials (``interrupted``).
     """
     world = load_world(world) if isinstance(world, str) else world
     spec = spec or default_spec()
@@ -254,6 +268,9 @@ def train(
     interrupted = False
     try:
         for trial in range(trials):
+            if should_stop is not None and should_stop():
+                interrupted = True
+                break
             agent.epsilon = config.epsilon(trial)
             pose = curriculum_pose(world, config.curriculum(trial), start_rng)
             res = run_episode(outer, agent, pose, int(seed_rng.integers(2**63)), recorder)
@@ -301,6 +318,7 @@ def apply_policy(
     env_wrap: Callable[[Any], Any] | None = None,
     progress: Progress | None = None,
     on_episode: Callable[[EpisodeResult], bool] | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> dict[str, Any]:
     """Apply a fixed policy P for ``trials`` trials from start-region draws (no learning).
 
@@ -331,6 +349,9 @@ def apply_policy(
     interrupted = False
     try:
         for _ in range(trials):
+            if should_stop is not None and should_stop():
+                interrupted = True
+                break
             pose = world.sample_start(start_rng)
             while not world.pose_is_free(pose[0], pose[1]):
                 pose = world.sample_start(start_rng)

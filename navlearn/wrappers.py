@@ -34,7 +34,7 @@ class HoldAction(gym.Wrapper):
         s0 = self._state
         total = 0.0
         step = self.env.step
-        for k in range(1, self.max_ticks + 1):
+        for k in range(1, self.max_ticks + 1):  # noqa: B007 - k is the tick count
             obs, reward, terminated, truncated, info = step(action)
             total += reward
             if terminated or truncated or info["state"] != s0:

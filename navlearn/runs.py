@@ -1,0 +1,330 @@
+"""Recorded run phases: learning (``train``) and application (``run``) in one world.
+
+Each function opens one recording (SPEC 5: one file = one phase in one world), runs the
+learner with the :class:`navlearn.recording.Recorder` wrapped around its environment,
+and closes the file with the final Q-table, visit counts and the result, also when the
+run was stopped early (a signal handler's ``should_stop``).
+"""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from navlearn import __version__
+from navlearn.errors import PolicyError, RecordingError
+from navlearn.learner import LearnConfig, Progress, apply_policy, train
+from navlearn.qlearning import greedy_policy, new_q, new_visits
+from navlearn.quantizer import QuantizerSpec, default_spec
+from navlearn.recording import Recorder, sha256_file
+from navlearn.world import World, load_world
+
+
+@dataclass
+class Policy:
+    """A policy P and where it came from: Q, visits, the spec, lineage."""
+
+    q: np.ndarray
+    visits: np.ndarray
+    spec: QuantizerSpec
+    source: Path
+    sha256: str
+    metadata: dict[str, Any]  # the source recording's metadata ({} for a .npy)
+    result: dict[str, Any]  # the source recording's result ({} for a .npy or a cut-off file)
+
+    @property
+    def success_rate(self) -> float | None:
+        """The rate P reached where it was made (RS_p for the next world), if known."""
+        for key in ("final_success_rate", "greedy_success_rate"):
+            if self.result.get(key) is not None:
+                return float(self.result[key])
+        return None
+
+    @property
+    def actions(self) -> np.ndarray:
+        return greedy_policy(self.q)
+
+
+def load_policy(path: str | Path) -> Policy:
+    """A policy from a recording (its ``q_final.npy``, or rebuilt if the file was cut off)
+    or from a ``.npy`` Q-table of shape (states, 9)."""
+    p = Path(path)
+    if not p.exists():
+        raise PolicyError(f"{p}: no such policy file")
+    if p.suffix == ".npy":
+        try:
+            q = np.load(p, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise PolicyError(f"{p}: not a NumPy .npy Q-table ({exc})") from None
+        if q.ndim != 2 or q.shape[1] != 9 or not np.issubdtype(q.dtype, np.floating):
+            raise PolicyError(
+                f"{p}: a Q-table must be a float array of shape (states, 9), got {q.dtype} {q.shape}"
+            )
+        spec = default_spec()
+        if q.shape[0] != spec.n_states:
+            raise PolicyError(
+                f"{p}: {q.shape[0]} states, but the default state space has {spec.n_states}"
+            )
+        return Policy(q.astype(np.float64), new_visits(q.shape[0]), spec, p, sha256_file(p), {}, {})
+    from navlearn.replay import open_recording
+
+    try:
+        rec = open_recording(p)
+    except RecordingError as exc:
+        raise PolicyError(f"unusable policy: {exc}") from None
+    spec = rec.spec()
+    q = rec.attachment("q_final.npy")
+    visits = rec.attachment("visits_final.npy")
+    if q is None:  # cut off before it was closed: rebuild from what it holds
+        from navlearn.rebuild import rebuild_faithful
+
+        rb = rebuild_faithful([p])
+        q, visits = rb.q, rb.visits
+    if visits is None:
+        visits = new_visits(spec.n_states)
+    if q.shape != (spec.n_states, 9):
+        raise PolicyError(f"{p}: q_final.npy has shape {q.shape}, expected ({spec.n_states}, 9)")
+    return Policy(q, visits, spec, p, sha256_file(p), rec.metadata, rec.result)
+
+
+def run_metadata(
+    phase: str,
+    world: World,
+    seed: int,
+    config: LearnConfig,
+    spec: QuantizerSpec,
+    parent: Policy | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """The ``navlearn`` metadata record of a recording (SPEC 5)."""
+    meta: dict[str, Any] = {
+        "version": __version__,
+        "phase": phase,
+        "world": world.name,
+        "world_data": world.to_dict(),
+        "seed": seed,
+        "alpha": config.alpha,
+        "gamma": config.gamma,
+        "epsilon": {
+            "start": config.epsilon_start,
+            "end": config.epsilon_end,
+            "decay_trials": config.epsilon_decay_trials,
+        },
+        "quantizer": spec.to_dict(),
+        "config": config.to_dict(),
+    }
+    if parent is not None:
+        meta["parent"] = parent.source.name
+        meta["parent_sha256"] = parent.sha256
+        lineage = list(parent.metadata.get("lineage", []))
+        if parent.metadata:
+            lineage.append(
+                {
+                    "file": parent.source.name,
+                    "sha256": parent.sha256,
+                    "phase": parent.metadata.get("phase"),
+                    "world": parent.metadata.get("world"),
+                    **{
+                        k: parent.metadata[k]
+                        for k in ("rs_p", "rs_c", "rs_d")
+                        if k in parent.metadata
+                    },
+                }
+            )
+        meta["lineage"] = lineage
+    meta.update({k: v for k, v in extra.items() if v is not None})
+    return meta
+
+
+class StopFlag:
+    """Set by SIGINT or SIGTERM; the run loops stop after the trial in progress."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.signal: int | None = None
+
+    def __call__(self) -> bool:
+        return self.requested
+
+
+@contextmanager
+def graceful_stop() -> Iterator[StopFlag]:
+    """Turn the first SIGINT/SIGTERM into a request to stop; a second SIGINT aborts."""
+    flag = StopFlag()
+
+    def handler(signum: int, frame: Any) -> None:
+        if flag.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        flag.requested = True
+        flag.signal = signum
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield flag
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _recorder_factory(out: Path, meta: dict[str, Any], q0: np.ndarray, v0: np.ndarray, force: bool):
+    holder: list[Recorder] = []
+
+    def wrap(env: Any) -> Recorder:
+        rec = Recorder(
+            env,
+            out,
+            metadata=meta,
+            attachments={"q_initial.npy": q0, "visits_initial.npy": v0},
+            force=force,
+        )
+        holder.append(rec)
+        return rec
+
+    return wrap, holder
+
+
+def check_output(out: str | Path, force: bool) -> Path:
+    """The output path, refusing to overwrite an existing recording without ``force``."""
+    p = Path(out)
+    if p.exists() and not force:
+        raise FileExistsError(f"{p} exists (use --force to overwrite)")
+    if p.exists() and p.is_dir():
+        raise IsADirectoryError(f"{p} is a directory")
+    return p
+
+
+def record_training(
+    world: str | World,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    trials: int = 20_000,
+    until: float | None = None,
+    config: LearnConfig | None = None,
+    spec: QuantizerSpec | None = None,
+    init: str | Path | None = None,
+    force: bool = False,
+    progress: Progress | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
+    """Learn in a world, recording every episode to ``out``; the run's summary."""
+    w = load_world(world) if isinstance(world, str | Path) else world
+    out = check_output(out, force)
+    config = config or LearnConfig()
+    parent = load_policy(init) if init else None
+    spec = parent.spec if parent else (spec or default_spec())
+    q0 = parent.q if parent else new_q(spec.n_states)
+    v0 = parent.visits if parent else new_visits(spec.n_states)
+    meta = run_metadata("learning", w, seed, config, spec, parent, trials=trials, until=until)
+    wrap, holder = _recorder_factory(out, meta, q0, v0, force)
+    res = train(
+        w,
+        spec=spec,
+        config=config,
+        seed=seed,
+        trials=trials,
+        until=until,
+        q_init=q0,
+        visits_init=v0,
+        env_wrap=wrap,
+        progress=progress,
+        should_stop=should_stop,
+    )
+    rec = holder[0]
+    reached = res.outcomes["REACHED"]
+    summary = {
+        "output": str(out),
+        "phase": "learning",
+        "world": w.name,
+        "seed": seed,
+        "trials": res.trials,
+        "episodes": rec.episodes_written,
+        "decisions": rec.decisions_written,
+        "success_rate": reached / res.trials if res.trials else 0.0,
+        "greedy_success_rate": None
+        if np.isnan(res.greedy_success_rate)
+        else res.greedy_success_rate,
+        "curve": res.curve,
+        "outcomes": res.outcomes,
+        "wall_time": res.wall_time,
+        "interrupted": res.interrupted,
+    }
+    rec.finish(
+        attachments={"q_final.npy": res.q, "visits_final.npy": res.visits},
+        result={k: v for k, v in summary.items() if k != "output"},
+    )
+    return summary
+
+
+def record_application(
+    world: str | World,
+    policy: str | Path | Policy,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    trials: int = 500,
+    config: LearnConfig | None = None,
+    force: bool = False,
+    progress: Progress | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    on_episode: Callable[[Any], bool] | None = None,
+    extra_meta: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Apply a fixed policy P (greedy, no learning) in a world, recorded as POLICY actions."""
+    w = load_world(world) if isinstance(world, str | Path) else world
+    out = check_output(out, force)
+    config = config or LearnConfig()
+    pol = policy if isinstance(policy, Policy) else load_policy(policy)
+    rs_p = pol.success_rate
+    meta = run_metadata(
+        "application",
+        w,
+        seed,
+        config,
+        pol.spec,
+        pol,
+        trials=trials,
+        rs_p=rs_p,
+        **(extra_meta or {}),
+    )
+    wrap, holder = _recorder_factory(out, meta, pol.q, pol.visits, force)
+    res = apply_policy(
+        w,
+        pol.actions,
+        spec=pol.spec,
+        config=config,
+        seed=seed,
+        trials=trials,
+        q=pol.q,
+        visits_init=pol.visits,
+        env_wrap=wrap,
+        progress=progress,
+        on_episode=on_episode,
+        should_stop=should_stop,
+    )
+    rec = holder[0]
+    summary = {
+        "output": str(out),
+        "phase": "application",
+        "world": w.name,
+        "seed": seed,
+        "policy": str(pol.source),
+        "trials": res["trials"],
+        "episodes": rec.episodes_written,
+        "decisions": rec.decisions_written,
+        "success_rate": res["success_rate"],
+        "outcomes": res["outcomes"],
+        "wall_time": res["wall_time"],
+        "interrupted": res["interrupted"],
+    }
+    rec.finish(
+        attachments={"q_final.npy": pol.q, "visits_final.npy": res["visits"]},
+        result={k: v for k, v in summary.items() if k != "output"},
+    )
+    return summary
