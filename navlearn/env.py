@@ -49,7 +49,7 @@ from gymnasium import spaces
 
 from navlearn.quantizer import Quantizer, QuantizerSpec, default_spec
 from navlearn.robot import N_ACTIONS, Outcome, Robot
-from navlearn.sensors import N_SONAR, SONAR_MAX_RANGE, SensorGeometry, camera, sonar
+from navlearn.sensors import N_SONAR, SONAR_MAX_RANGE, SensorGeometry, camera, sonar_ranges
 from navlearn.world import World, load_world
 
 DEFAULT_DT = 0.2  # seconds per sensing period (SPEC 1)
@@ -115,7 +115,7 @@ class NavigationEnv(gym.Env):
     def sense(self) -> Reading:
         """Read the sonar ring and the camera at the robot's current pose."""
         x, y, h = self.robot.pose
-        ranges = tuple(sonar(self._geom, x, y, h).tolist())
+        ranges = tuple(sonar_ranges(self._geom, x, y, h))
         vis, g_x, g_h, side = camera(self._geom, x, y, h)
         state = self.quantizer.index(ranges, vis, g_x, g_h, side)
         return Reading(self._steps * self.dt, (x, y, h), ranges, vis, g_x, g_h, side, state)

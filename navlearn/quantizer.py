@@ -212,7 +212,7 @@ def default_spec() -> QuantizerSpec:
             FeatureBins("g_x", (-1.0 / 3.0, 1.0 / 3.0)),
             FeatureBins("g_h", DEFAULT_G_H_EDGES),
             FeatureBins("theta_min", uniform_edges("theta_min", 12)),
-            FeatureBins("d_min", tuple(0.2 * k for k in range(1, 15))),
+            FeatureBins("d_min", tuple(k / 5 for k in range(1, 15))),  # 20 cm bins
         ),
         max_states=3060,
         name="paper",

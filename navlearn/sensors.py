@@ -42,6 +42,11 @@ class SensorGeometry:
     target: tuple[float, float, float]  # x, y, radius
     obstacles: tuple[tuple[float, float, float], ...]
 
+    @property
+    def circles(self) -> tuple[tuple[float, float, float], ...]:
+        """Target then obstacles, as (x, y, radius)."""
+        return (self.target, *self.obstacles)
+
     @classmethod
     def of(cls, world: World) -> SensorGeometry:
         circles = [world.target, *world.obstacles]
@@ -54,28 +59,49 @@ class SensorGeometry:
         )
 
 
-def sonar(geom: SensorGeometry, x: float, y: float, heading: float) -> np.ndarray:
-    """The 12 sonar ranges (metres, float64) of a robot at (x, y) facing ``heading`` (rad).
+def sonar_ranges(geom: SensorGeometry, x: float, y: float, heading: float) -> list[float]:
+    """The 12 sonar ranges (metres) of a robot at (x, y) facing ``heading`` (rad).
 
     Exact: the nearest point of a disc inside a cone is the disc's nearest point when its
     bearing lies inside the cone, and otherwise lies on the cone edge nearest that bearing.
+    Only the sensors whose cone can reach a disc are visited; plain ``math`` on a few
+    circles is about 5x faster here than NumPy on (12, n) arrays.
     """
-    dx = geom.xs - x
-    dy = geom.ys - y
-    dist = np.hypot(dx, dy)  # (n,) centre distances
-    bearing = np.arctan2(dy, dx) - heading  # (n,) radians relative to the heading
-    # angle from each sensor axis to each object's bearing, wrapped to [0, pi]
-    off = np.abs((bearing[None, :] - SONAR_ANGLES[:, None] + math.pi) % (2 * math.pi) - math.pi)
-    r = geom.radii[None, :]
-    d = dist[None, :]
-    edge = off - SONAR_HALF_CONE  # angle from the nearer cone edge to the bearing
-    inside = edge <= 0.0
-    s = d * np.sin(np.where(inside, 0.0, edge))
-    disc = r * r - s * s
-    hit = inside | ((disc >= 0.0) & (edge < 0.5 * math.pi))
-    along = np.where(inside, d - r, d * np.cos(edge) - np.sqrt(np.maximum(disc, 0.0)))
-    ranges = np.where(hit, along, np.inf).min(axis=1) - ROBOT_RADIUS
-    return np.clip(ranges, 0.0, SONAR_MAX_RANGE)
+    reach_max = SONAR_MAX_RANGE + ROBOT_RADIUS  # centre distance of a maximum reading
+    near = [reach_max] * N_SONAR  # nearest surface per sensor, from the robot centre
+    sp = SONAR_SPACING
+    for cx, cy, r in geom.circles:
+        dx, dy = cx - x, cy - y
+        d = math.hypot(dx, dy)
+        if d - r >= reach_max:
+            continue
+        if d <= r:  # the robot's centre inside an object: every cone touches it
+            return [0.0] * N_SONAR
+        bearing = math.atan2(dy, dx) - heading
+        reach = math.asin(r / d) + SONAR_HALF_CONE
+        for j in range(math.ceil((bearing - reach) / sp), math.floor((bearing + reach) / sp) + 1):
+            edge = abs(bearing - j * sp) - SONAR_HALF_CONE  # nearer cone edge to the bearing
+            if edge <= 0.0:
+                dist = d - r
+            else:
+                s = d * math.sin(edge)
+                disc = r * r - s * s
+                if disc < 0.0:
+                    continue
+                dist = d * math.cos(edge) - math.sqrt(disc)
+            i = j % N_SONAR
+            if dist < near[i]:
+                near[i] = dist
+    out = []
+    for v in near:
+        v -= ROBOT_RADIUS
+        out.append(0.0 if v < 0.0 else (SONAR_MAX_RANGE if v > SONAR_MAX_RANGE else v))
+    return out
+
+
+def sonar(geom: SensorGeometry, x: float, y: float, heading: float) -> np.ndarray:
+    """:func:`sonar_ranges` as a float64 array."""
+    return np.array(sonar_ranges(geom, x, y, heading))
 
 
 def camera(

@@ -6,6 +6,7 @@ import os
 
 os.environ["RERUN_ANALYTICS"] = "0"  # never phone home from a test run
 
+from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -39,7 +40,7 @@ def builtin_worlds() -> dict[str, World]:
 
 
 @pytest.fixture
-def write_toml(tmp_path: Path):
+def write_toml(tmp_path: Path) -> Callable[..., Path]:
     """Write a world file into the test's temporary directory and return its path."""
 
     def write(text: str, name: str = "world.toml") -> Path:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -32,7 +33,7 @@ def test_constants_are_spec_1() -> None:
     assert env.dt == SPEC_DT and env.world.time_limit == 60.0
 
 
-def _make(**kwargs) -> NavigationEnv:
+def _make(**kwargs: Any) -> NavigationEnv:
     env = gym.make(navlearn.ENV_ID, **kwargs)
     assert isinstance(env.unwrapped, NavigationEnv)
     return env.unwrapped
@@ -110,7 +111,7 @@ def test_raw_observation_is_the_reading() -> None:
     assert r.state == env.quantizer.index(r.sonar, vis, g_x, g_h, side) == info["state"]
 
 
-def _run(env: gym.Env, seed: int, actions: np.ndarray) -> tuple[list, int]:
+def _run(env: gym.Env, seed: int, actions: np.ndarray) -> tuple[list[Any], int]:
     """Observations of every step (resetting at episode ends) and the number of resets."""
     obs, _ = env.reset(seed=seed)
     trace, resets = [obs], 0
@@ -124,7 +125,7 @@ def _run(env: gym.Env, seed: int, actions: np.ndarray) -> tuple[list, int]:
     return trace, resets
 
 
-def _same(a: object, b: object) -> bool:
+def _same(a: Any, b: Any) -> bool:
     if isinstance(a, dict):
         return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     if isinstance(a, tuple):
@@ -178,7 +179,12 @@ def test_random_starts_are_in_the_start_region() -> None:
         assert math.radians(s.heading[0]) - 1e-12 <= h <= math.radians(s.heading[1]) + 1e-12
 
 
-def _drive(env: NavigationEnv, pose: tuple[float, float, float], action: int, limit: int = 400):
+Pose = tuple[float, float, float]
+
+
+def _drive(
+    env: NavigationEnv, pose: Pose, action: int, limit: int = 400
+) -> list[tuple[Pose, tuple[Any, ...]]]:
     """Step ``action`` from ``pose`` until the episode ends; every step's (pose, result)."""
     env.reset(options={"pose": pose})
     steps = []

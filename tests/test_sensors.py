@@ -156,7 +156,9 @@ def test_sonar_directions_and_clipping() -> None:
 # --- camera -------------------------------------------------------------------------
 
 
-def _camera_world(target: tuple[float, float], obstacles: tuple[tuple[float, float], ...] = ()):
+def _camera_world(
+    target: tuple[float, float], obstacles: tuple[tuple[float, float], ...] = ()
+) -> SensorGeometry:
     return SensorGeometry.of(
         World(
             "cam",
@@ -169,7 +171,9 @@ def _camera_world(target: tuple[float, float], obstacles: tuple[tuple[float, flo
     )
 
 
-def _target_at(bearing_deg: float, dist: float, x: float = 10.0, y: float = 10.0, h: float = 0.3):
+def _target_at(
+    bearing_deg: float, dist: float, x: float = 10.0, y: float = 10.0, h: float = 0.3
+) -> tuple[tuple[float, float], tuple[float, float, float]]:
     """A target ``dist`` m from (x, y) at ``bearing_deg`` counter-clockwise of heading h."""
     a = h + math.radians(bearing_deg)
     return (x + dist * math.cos(a), y + dist * math.sin(a)), (x, y, h)
