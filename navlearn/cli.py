@@ -377,5 +377,368 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
     _emit(summary, as_json, lines)
 
 
+@main.command("rebuild")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path())
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="The Q-table to write (.npy).",
+)
+@click.option(
+    "--offline",
+    is_flag=True,
+    help="Batch off-policy Q-learning over the recorded experience instead of replay.",
+)
+@click.option(
+    "--alpha",
+    type=click.FloatRange(0, 1, min_open=True),
+    default=None,
+    help="Batch mode: learning rate (default: the recording's).",
+)
+@click.option(
+    "--gamma",
+    type=click.FloatRange(0, 1),
+    default=None,
+    help="Batch mode: discount (default: the recording's).",
+)
+@click.option(
+    "--tol",
+    type=click.FloatRange(min=0, min_open=True),
+    default=1e-9,
+    show_default=True,
+    help="Batch mode: stop when a sweep changes no value by more than this.",
+)
+@click.option(
+    "--spec",
+    "spec_path",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="Batch mode: a quantiser spec (JSON) to re-quantise the raw sensors with.",
+)
+@click.option(
+    "--evaluate",
+    "eval_world",
+    default=None,
+    help="Batch mode: compare the greedy policies on this world's evaluation starts.",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@friendly
+def rebuild_cmd(
+    recordings: tuple[str, ...],
+    output: str,
+    offline: bool,
+    alpha: float | None,
+    gamma: float | None,
+    tol: float,
+    spec_path: str | None,
+    eval_world: str | None,
+    force: bool,
+    as_json: bool,
+) -> None:
+    """Rebuild the Q-table from recordings alone (faithful replay, or --offline batch)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from navlearn.errors import RecordingError
+    from navlearn.rebuild import rebuild_faithful
+
+    out = Path(output)
+    if out.exists() and not force:
+        raise UserError(f"{out} exists (use --force to overwrite)")
+    if not offline:
+        if spec_path or alpha is not None or gamma is not None:
+            raise UserError("--spec, --alpha and --gamma go with --offline")
+        r = rebuild_faithful(list(recordings))
+        np.save(out, r.q, allow_pickle=False)
+        summary = {
+            "output": str(out),
+            "mode": "faithful",
+            "decisions": r.decisions,
+            "updates": r.updates,
+            "episodes": r.episodes,
+            "matches": r.matches,
+            "files": r.files,
+            "truncated": r.truncated,
+        }
+        bad = [f for f in r.files if f["matches"] is False]
+        _emit(
+            summary,
+            as_json,
+            [
+                f"replayed {r.updates} learned transitions of {r.decisions} decisions "
+                f"({r.episodes} episodes) from {len(recordings)} recording(s)",
+                *[
+                    f"  {f['file']}: "
+                    + (
+                        "no q_final.npy (cut off): nothing to check against"
+                        if f["matches"] is None
+                        else (
+                            "equals q_final.npy"
+                            if f["matches"]
+                            else f"DIFFERS from q_final.npy (max error {f['max_error']:.3g}, "
+                            f"first divergence {f.get('first_divergence')})"
+                        )
+                    )
+                    for f in r.files
+                ],
+                f"  wrote {out}",
+            ],
+        )
+        if bad:
+            raise RecordingError(
+                f"{bad[0]['file']}: rebuilt Q differs from q_final.npy, first at "
+                f"{bad[0].get('first_divergence')}"
+            )
+        return
+    from navlearn.quantizer import QuantizerSpec
+    from navlearn.rebuild import rebuild_offline
+
+    spec = QuantizerSpec.from_json(Path(spec_path).read_text()) if spec_path else None
+    r = rebuild_offline(
+        list(recordings), alpha=alpha, gamma=gamma, tol=tol, spec=spec, evaluate_world=eval_world
+    )
+    np.save(out, r["q"], allow_pickle=False)
+    r = {k: v for k, v in r.items() if k != "q"}
+    r["output"] = str(out)
+    lines = [
+        f"batch Q-learning over {r['transitions']} recorded transitions: {r['sweeps']} sweeps, "
+        f"last change {r['last_change']:.3g}" + ("" if r["converged"] else " (not converged)"),
+        f"  state space  {r['spec']} ({r['states']} states)",
+    ]
+    if "comparison" in r:
+        c = r["comparison"]
+        lines.append(
+            f"  greedy success on {c['world']}: offline {c['offline']:.1%}, "
+            f"online {_rate(c.get('online'))}"
+        )
+    lines.append(f"  wrote {out}")
+    _emit(r, as_json, lines)
+
+
+@main.command("states")
+@click.argument("recording", type=click.Path())
+@click.option(
+    "--k",
+    type=click.IntRange(min=1),
+    default=3,
+    show_default=True,
+    help="Decisions before each collision whose states count.",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@friendly
+def states_cmd(recording: str, k: int, as_json: bool) -> None:
+    """The collision-adjacent states S_r (with counts) and the never-experienced states S_u."""
+    from navlearn.adaptation import collision_states, unexperienced_states
+    from navlearn.quantizer import Quantizer
+    from navlearn.replay import open_recording
+
+    rec = open_recording(recording)
+    eps = list(rec.episodes())
+    s_r = collision_states(eps, k)
+    visits = rec.attachment("visits_final.npy")
+    if visits is None:
+        import numpy as np
+
+        visits = np.array(rec.attachment("visits_initial.npy"), dtype=np.int64)
+        for e in eps:
+            np.add.at(visits, (e.states, e.actions), 1)
+    s_u = unexperienced_states(visits)
+    qz = Quantizer(rec.spec())
+    summary = {
+        "file": str(rec.path),
+        "k": k,
+        "episodes": len(eps),
+        "collisions": sum(e.outcome == "COLLIDED" for e in eps),
+        "s_r": [{"state": s, "count": c, "bins": qz.decode(s)} for s, c in s_r.most_common()],
+        "s_u": s_u.tolist(),
+        "n_s_r": len(s_r),
+        "n_s_u": int(len(s_u)),
+        "n_states": qz.n_states,
+        "truncated": rec.truncated,
+    }
+    lines = [
+        f"{rec.path}: {summary['collisions']} collisions in {len(eps)} episodes"
+        + (" (cut off)" if rec.truncated else ""),
+        f"  S_r: {len(s_r)} states within {k} decisions of a collision",
+    ]
+    for s, c in s_r.most_common(20):
+        lines.append(f"    {s:>5} x{c:<4} {qz.decode(s)}")
+    if len(s_r) > 20:
+        lines.append(f"    ... {len(s_r) - 20} more (--json lists all)")
+    lines.append(f"  S_u: {len(s_u)} of {qz.n_states} states never experienced")
+    _emit(summary, as_json, lines)
+
+
+@main.command("relearn")
+@click.argument("recording", type=click.Path())
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="The relearning recording to write (.mcap).",
+)
+@click.option(
+    "--beta",
+    type=click.FloatRange(0, 1),
+    default=0.5,
+    show_default=True,
+    help="Adaptability rate: RS_d = RS_c + beta (RS_p - RS_c).",
+)
+@click.option(
+    "--k",
+    type=click.IntRange(min=1),
+    default=3,
+    show_default=True,
+    help="Decisions before a collision whose states join S_r.",
+)
+@click.option("--max-trials", type=click.IntRange(min=1), default=5000, show_default=True)
+@click.option("--world", default=None, help="Relearn in this world (default: the recording's).")
+@click.option(
+    "--rs-prev",
+    type=click.FloatRange(0, 1),
+    default=None,
+    help="RS_p, when the lineage does not hold it.",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing recording.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@friendly
+def relearn_cmd(
+    recording: str,
+    output: str,
+    beta: float,
+    k: int,
+    max_trials: int,
+    world: str | None,
+    rs_prev: float | None,
+    force: bool,
+    seed: int,
+    as_json: bool,
+    quiet: bool,
+) -> None:
+    """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
+    from navlearn.relearning import NothingToRelearn, relearn
+    from navlearn.runs import graceful_stop
+
+    bar = ProgressBar(max_trials, "relearn", quiet)
+    try:
+        with graceful_stop() as flag:
+            s = relearn(
+                recording,
+                output,
+                beta=beta,
+                k=k,
+                max_trials=max_trials,
+                world=world,
+                rs_prev=rs_prev,
+                seed=seed,
+                force=force,
+                progress=bar,
+                should_stop=flag,
+            )
+    except NothingToRelearn as exc:
+        bar.close()
+        _emit({"nothing_to_relearn": True, "reason": str(exc)}, as_json, [f"navlearn: {exc}"])
+        return
+    finally:
+        bar.close()
+    _stopped_note(s, flag)
+    _emit(
+        s,
+        as_json,
+        [
+            f"relearned in {s['world']} from {s['source']}",
+            f"  RS_p {s['rs_p']:.1%}  RS_c {s['rs_c']:.1%}  RS_d {s['rs_d']:.1%} (beta {beta})",
+            f"  |S_r| {s['s_r_initial']} -> {s['s_r']}   |S_u| {s['s_u']}",
+            f"  trials {s['trials']}, final greedy success rate {_rate(s['final_success_rate'])}"
+            + ("" if s["reached_rs_d"] else "  (RS_d not reached within the budget)"),
+            f"  wrote {s['output']}",
+        ],
+    )
+    if s["interrupted"]:
+        sys.exit(130)
+
+
+@main.command("adapt")
+@click.option(
+    "--worlds",
+    default="E1,E2,E3,E4,E5",
+    show_default=True,
+    help="The sequence of worlds, comma-separated.",
+)
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="The run folder (resumed if it exists).",
+)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--beta", type=click.FloatRange(0, 1), default=0.5, show_default=True)
+@click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True)
+@click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
+@click.option("--eval-trials", type=click.IntRange(min=1), default=500, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress messages.")
+@friendly
+def adapt_cmd(
+    worlds: str,
+    output: str,
+    seed: int,
+    beta: float,
+    learn_trials: int,
+    relearn_trials: int,
+    eval_trials: int,
+    as_json: bool,
+    quiet: bool,
+) -> None:
+    """The whole algorithm over a sequence of worlds; writes Table 2 into the run folder."""
+    from navlearn.learner import LearnConfig
+    from navlearn.runs import graceful_stop
+    from navlearn.sequence import AdaptConfig, adapt, table_markdown
+    from navlearn.world import load_world
+
+    names = [w.strip() for w in worlds.split(",") if w.strip()]
+    for w in names:
+        load_world(w)  # unknown worlds fail before any work
+    cfg = AdaptConfig(
+        beta=beta, learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials
+    )
+    log = None if quiet else (lambda msg: click.echo(msg, err=True))
+    with graceful_stop() as flag:
+        table = adapt(
+            names,
+            output,
+            seed=seed,
+            config=cfg,
+            learn_config=LearnConfig(eval_trials=eval_trials),
+            log=log,
+            should_stop=flag,
+        )
+    if flag.requested:
+        click.echo(f"navlearn: stopped; run the same command again to resume {output}", err=True)
+    _emit(table, as_json, [table_markdown(table), f"wrote {output}/table2.md and table2.json"])
+    if flag.requested:
+        sys.exit(130)
+
+
+@main.command("table")
+@click.argument("run_dir", type=click.Path())
+@click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
+@friendly
+def table_cmd(run_dir: str, as_json: bool) -> None:
+    """Rebuild Table 2 from the recordings of an adapt run folder alone."""
+    from navlearn.sequence import table_from_recordings, table_markdown
+
+    t = table_from_recordings(run_dir)
+    _emit(t, as_json, [table_markdown(t).rstrip()])
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -47,7 +47,7 @@ class LearnConfig:
     """exploration probability at the first trial"""
     epsilon_end: float = 0.02
     """exploration probability after ``epsilon_decay_trials``"""
-    epsilon_decay_trials: int = 10_000
+    epsilon_decay_trials: int = 4_000
     """trials over which epsilon falls linearly (0: constant epsilon_start)"""
     curriculum_trials: int = 3_000
     """trials over which the start moves from near the target back to the start region (0: off)"""
@@ -114,7 +114,7 @@ class Agent:
 class EpisodeResult:
     outcome: Outcome
     decisions: int
-    states: list[int] = field(default_factory=list)
+    states: list[int] = field(default_factory=list)  # the state of each decision
 
 
 def run_episode(
@@ -130,7 +130,7 @@ def run_episode(
     alpha, gamma = cfg.alpha, cfg.gamma
     q, visits, act = agent.q, agent.visits, agent.act
     note = recorder.note if recorder is not None else None
-    states = [s]
+    states: list[int] = []  # the state of each decision
     # an interrupted episode leaves no trace in Q or N: its decisions are not recorded either
     undo: list[tuple[int, int, float]] = []  # (s, a, Q(s, a) before the update)
     taken: list[tuple[int, int]] = []
@@ -138,6 +138,7 @@ def run_episode(
     try:
         while True:
             a, mode, learned = act(s)
+            states.append(s)
             if note is not None:
                 note(mode, learned)
             s2, r, terminated, truncated, info = env.step(a)
@@ -147,7 +148,6 @@ def run_episode(
             visits[s][a] += 1
             taken.append((s, a))
             n += 1
-            states.append(s2)
             if terminated or truncated:
                 agent.updates += len(undo)
                 return EpisodeResult(info["outcome"], n, states)
@@ -319,8 +319,12 @@ def apply_policy(
     progress: Progress | None = None,
     on_episode: Callable[[EpisodeResult], bool] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    eval_starts: bool = False,
 ) -> dict[str, Any]:
     """Apply a fixed policy P for ``trials`` trials from start-region draws (no learning).
+
+    With ``eval_starts`` the starts are the fixed evaluation starts (``config.eval_seed``),
+    so the recorded success rate is the evaluation's.
 
     ``on_episode`` sees every finished episode and may stop the run by returning True
     (the change monitor does).
@@ -347,14 +351,18 @@ def apply_policy(
     t0 = time.perf_counter()
     done = decisions = 0
     interrupted = False
+    fixed = world.sample_starts(config.eval_seed, trials) if eval_starts else None
     try:
-        for _ in range(trials):
+        for i in range(trials):
             if should_stop is not None and should_stop():
                 interrupted = True
                 break
-            pose = world.sample_start(start_rng)
-            while not world.pose_is_free(pose[0], pose[1]):
+            if fixed is not None:
+                pose = fixed[i]
+            else:
                 pose = world.sample_start(start_rng)
+                while not world.pose_is_free(pose[0], pose[1]):
+                    pose = world.sample_start(start_rng)
             res = run_episode(outer, agent, pose, int(seed_rng.integers(2**63)), recorder)
             outcomes[res.outcome.name] += 1
             done += 1

@@ -102,3 +102,127 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
     out.q = to_array(q_rows)
     out.visits = np.array(visits, dtype=np.int64)
     return out
+
+
+def _transitions(paths: Sequence[str | Path], spec: Any = None) -> tuple[list[tuple], Any, dict]:
+    """All recorded decisions as (s, a, r, s', terminal), states re-quantised under ``spec``."""
+    from navlearn.quantizer import Quantizer
+    from navlearn.sensors import SensorGeometry, camera, sonar_ranges
+    from navlearn.world import world_from_dict
+
+    out: list[tuple] = []
+    first_meta: dict = {}
+    base_spec = None
+    for path in paths:
+        rec = open_recording(path)
+        if not first_meta:
+            first_meta = rec.metadata
+            base_spec = rec.spec()
+        if spec is None:
+            for ep in rec.episodes():
+                term = ep.terminals.tolist()
+                out.extend(
+                    zip(ep.states.tolist(), ep.actions.tolist(), ep.rewards.tolist(),
+                        ep.next_states.tolist(), term, strict=True)
+                )  # fmt: skip
+            continue
+        qz = Quantizer(spec)
+        wd = rec.world_data()
+        if not wd:
+            raise RecordingError(f"{rec.path}: no world in its metadata: cannot re-quantise")
+        geom = SensorGeometry.of(world_from_dict(wd, str(rec.path)))
+        for ep in rec.episodes(sensors=True):
+            if ep.steps == 0:
+                continue
+            cam = ep.camera
+            states = [
+                qz.index(
+                    ep.sonar[i].tolist(), bool(cam[i, 0]), cam[i, 1], cam[i, 2], int(cam[i, 3])
+                )
+                for i in range(ep.steps)
+            ]
+            x, y, h = ep.end_pose  # the final reading is a function of the final pose
+            vis, gx, gh, side = camera(geom, x, y, h)
+            states.append(qz.index(sonar_ranges(geom, x, y, h), vis, gx, gh, side))
+            term = ep.terminals.tolist()
+            acts, rews = ep.actions.tolist(), ep.rewards.tolist()
+            out.extend(
+                (states[i], acts[i], rews[i], states[i + 1], term[i]) for i in range(ep.steps)
+            )
+    return out, (spec or base_spec), first_meta
+
+
+def rebuild_offline(
+    paths: Sequence[str | Path],
+    *,
+    alpha: float | None = None,
+    gamma: float | None = None,
+    tol: float = 1e-9,
+    max_sweeps: int = 100_000,
+    spec: Any = None,
+    evaluate_world: str | None = None,
+) -> dict[str, Any]:
+    """Batch off-policy Q-learning: sweep the recorded experience from Q = 0 until no value
+    changes by more than ``tol`` (or ``max_sweeps``).
+
+    With ``spec``, states are re-quantised from the raw sensor channels, so another state
+    space can be tried on old data without simulating again. With ``evaluate_world``, the
+    greedy policies of the batch Q and of the recording's online ``q_final`` are compared
+    on the same evaluation starts.
+    """
+    trans, use_spec, meta = _transitions(paths, spec)
+    if not trans:
+        raise RecordingError("the recordings hold no complete episode")
+    a_ = float(alpha if alpha is not None else meta.get("alpha", 0.25))
+    g_ = float(gamma if gamma is not None else meta.get("gamma", 0.9))
+    n = use_spec.n_states
+    arr = np.array(trans, dtype=np.float64)
+    s_, a_i = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64)
+    r_, s2_, term = arr[:, 2], arr[:, 3].astype(np.int64), arr[:, 4].astype(bool)
+    sa = s_ * 9 + a_i
+    counts = np.bincount(sa, minlength=n * 9)
+    seen = counts > 0
+    q = np.zeros(n * 9)
+    sweeps = 0
+    change = float("inf")
+    # A synchronous sweep applies the update rule with the mean target of each (s, a)
+    # over its recorded transitions: batch Q-learning on the empirical model, which
+    # contracts by (1 - alpha (1 - gamma)) a sweep and so converges to any tolerance.
+    while sweeps < max_sweeps and change > tol:
+        v = q.reshape(n, 9).max(axis=1)
+        target = r_ + np.where(term, 0.0, g_ * v[s2_])
+        mean = np.bincount(sa, weights=target, minlength=n * 9)[seen] / counts[seen]
+        new = (1.0 - a_) * q[seen] + a_ * mean
+        change = float(np.max(np.abs(new - q[seen])))
+        q[seen] = new
+        sweeps += 1
+    q = q.reshape(n, 9)
+    out: dict[str, Any] = {
+        "q": q,
+        "mode": "offline",
+        "transitions": len(trans),
+        "sweeps": sweeps,
+        "last_change": change,
+        "converged": change <= tol,
+        "alpha": a_,
+        "gamma": g_,
+        "spec": use_spec.label,
+        "states": n,
+    }
+    if evaluate_world:
+        from navlearn.learner import evaluate
+        from navlearn.qlearning import greedy_policy
+        from navlearn.world import load_world
+
+        w = load_world(evaluate_world)
+        off = evaluate(greedy_policy(out["q"]), w, use_spec)
+        comp: dict[str, Any] = {
+            "world": w.name,
+            "offline": off["success_rate"],
+            "trials": off["trials"],
+        }
+        online = open_recording(paths[-1]).attachment("q_final.npy")
+        if online is not None and online.shape == (n, 9) and spec is None:
+            comp["online"] = evaluate(greedy_policy(online), w, use_spec)["success_rate"]
+        out["comparison"] = comp
+    return out

@@ -172,7 +172,14 @@ def graceful_stop() -> Iterator[StopFlag]:
             signal.signal(s, h)
 
 
-def _recorder_factory(out: Path, meta: dict[str, Any], q0: np.ndarray, v0: np.ndarray, force: bool):
+def recorder_factory(
+    out: Path,
+    meta: dict[str, Any],
+    q0: np.ndarray,
+    v0: np.ndarray,
+    force: bool,
+    extra: dict[str, np.ndarray] | None = None,
+):
     holder: list[Recorder] = []
 
     def wrap(env: Any) -> Recorder:
@@ -180,7 +187,7 @@ def _recorder_factory(out: Path, meta: dict[str, Any], q0: np.ndarray, v0: np.nd
             env,
             out,
             metadata=meta,
-            attachments={"q_initial.npy": q0, "visits_initial.npy": v0},
+            attachments={"q_initial.npy": q0, "visits_initial.npy": v0, **(extra or {})},
             force=force,
         )
         holder.append(rec)
@@ -222,7 +229,7 @@ def record_training(
     q0 = parent.q if parent else new_q(spec.n_states)
     v0 = parent.visits if parent else new_visits(spec.n_states)
     meta = run_metadata("learning", w, seed, config, spec, parent, trials=trials, until=until)
-    wrap, holder = _recorder_factory(out, meta, q0, v0, force)
+    wrap, holder = recorder_factory(out, meta, q0, v0, force)
     res = train(
         w,
         spec=spec,
@@ -273,10 +280,24 @@ def record_application(
     force: bool = False,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
-    on_episode: Callable[[Any], bool] | None = None,
+    monitor: Any = None,
+    min_trials: int = 0,
+    eval_starts: bool = False,
     extra_meta: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Apply a fixed policy P (greedy, no learning) in a world, recorded as POLICY actions."""
+    """Apply a fixed policy P (greedy, no learning) in a world, recorded as POLICY actions.
+
+    With a ``monitor`` (:class:`navlearn.adaptation.ChangeMonitor`) the run stops once it
+    has declared a change and at least ``min_trials`` trials were run (so that RS_c is
+    measured on enough trials). ``eval_starts`` uses the fixed evaluation starts.
+    """
+    on_episode = None
+    if monitor is not None:
+        from navlearn.robot import Outcome
+
+        def on_episode(res: Any) -> bool:
+            return monitor.update(res.outcome == Outcome.REACHED) and monitor.trials >= min_trials
+
     w = load_world(world) if isinstance(world, str | Path) else world
     out = check_output(out, force)
     config = config or LearnConfig()
@@ -293,7 +314,7 @@ def record_application(
         rs_p=rs_p,
         **(extra_meta or {}),
     )
-    wrap, holder = _recorder_factory(out, meta, pol.q, pol.visits, force)
+    wrap, holder = recorder_factory(out, meta, pol.q, pol.visits, force)
     res = apply_policy(
         w,
         pol.actions,
@@ -307,6 +328,7 @@ def record_application(
         progress=progress,
         on_episode=on_episode,
         should_stop=should_stop,
+        eval_starts=eval_starts,
     )
     rec = holder[0]
     summary = {
@@ -323,6 +345,9 @@ def record_application(
         "wall_time": res["wall_time"],
         "interrupted": res["interrupted"],
     }
+    if monitor is not None:
+        summary["change_detected"] = monitor.changed
+        summary["detected_at"] = monitor.alarm_at
     rec.finish(
         attachments={"q_final.npy": pol.q, "visits_final.npy": res["visits"]},
         result={k: v for k, v in summary.items() if k != "output"},

@@ -1,0 +1,212 @@
+"""The adaptation step from a recording: ``navlearn relearn`` (paper section 4, SPEC 4 steps 4-6).
+
+From a recording of policy P applied in a world: RS_c from its episodes, RS_p from its
+lineage, RS_d by equation (2), S_r from its collisions, S_u from its visit counts. Then
+relearn in the simulator: Q-learning's action selection only in S_r and S_u, P's action
+elsewhere, Q-updates only from transitions that start in S_r or S_u; evaluate; while the
+rate is below RS_d, widen S_r with the states around the new collisions and go on. The
+whole relearning is recorded (phase ``relearning``), lineage included.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from navlearn.adaptation import collision_states, desired_rate, unexperienced_states
+from navlearn.errors import RecordingError
+from navlearn.learner import Agent, LearnConfig, Progress, evaluate, make_env, run_episode
+from navlearn.qlearning import greedy_action, to_array, to_rows
+from navlearn.replay import open_recording
+from navlearn.runs import check_output, load_policy, recorder_factory, run_metadata
+from navlearn.world import World, load_world, world_from_dict
+
+# exploration inside S_r and S_u while relearning (ours; docs/adaptation.md)
+RELEARN_CONFIG = LearnConfig(
+    epsilon_start=0.3, epsilon_end=0.05, epsilon_decay_trials=2000, curriculum_trials=0
+)
+
+
+class NothingToRelearn(Exception):
+    """The recording holds no collision: S_r is empty."""
+
+
+def relearn_inputs(
+    path: str | Path, k: int = 3, rs_prev: float | None = None, beta: float = 0.5
+) -> dict[str, Any]:
+    """RS_p, RS_c, RS_d, S_r and S_u from an application recording alone."""
+    rec = open_recording(path)
+    if rec.phase != "application":
+        raise RecordingError(
+            f"{rec.path}: a {rec.phase or 'unknown'}-phase recording; relearn needs a recording "
+            "of a fixed policy applied in a world (navlearn run)"
+        )
+    episodes = list(rec.episodes())
+    if not episodes:
+        raise RecordingError(f"{rec.path}: holds no complete episode")
+    reached = sum(e.reached for e in episodes)
+    rs_c = reached / len(episodes)
+    rs_p = rs_prev if rs_prev is not None else rec.metadata.get("rs_p")
+    if rs_p is None:
+        raise RecordingError(f"{rec.path}: RS_p is not in its lineage; pass --rs-prev")
+    s_r = collision_states(episodes, k)
+    visits = rec.attachment("visits_final.npy")
+    if visits is None:  # cut off: the initial visits plus what the episodes show
+        visits = rec.attachment("visits_initial.npy")
+        visits = np.array(visits, dtype=np.int64)
+        for e in episodes:
+            np.add.at(visits, (e.states, e.actions), 1)
+    return {
+        "recording": rec,
+        "episodes": len(episodes),
+        "rs_p": float(rs_p),
+        "rs_c": rs_c,
+        "rs_d": desired_rate(float(rs_p), rs_c, beta),
+        "s_r": s_r,
+        "s_u": unexperienced_states(visits),
+        "visits": visits,
+        "truncated": rec.truncated,
+    }
+
+
+def relearn(
+    source: str | Path,
+    out: str | Path,
+    *,
+    beta: float = 0.5,
+    k: int = 3,
+    max_trials: int = 5000,
+    batch: int = 250,
+    world: str | World | None = None,
+    rs_prev: float | None = None,
+    seed: int = 0,
+    config: LearnConfig | None = None,
+    widen_on: tuple[str, ...] = ("COLLIDED", "TIMEOUT"),
+    force: bool = False,
+    progress: Progress | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
+    """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``.
+
+    ``widen_on``: the outcomes whose last ``k`` states widen S_r between evaluations.
+    Time-outs are there by default: a loop between a relearned state and a state of P's
+    keeps the stale values of P's state attractive until that state is relearned too
+    (docs/adaptation.md).
+    """
+    out = check_output(out, force)
+    inp = relearn_inputs(source, k, rs_prev, beta)
+    rec = inp["recording"]
+    s_r: set[int] = set(inp["s_r"])
+    if not s_r:
+        raise NothingToRelearn(
+            f"{rec.path}: no collision in {inp['episodes']} episodes: nothing to relearn"
+        )
+    if world is None:
+        wd = rec.world_data()
+        w = world_from_dict(wd, str(rec.path)) if wd else load_world(rec.world)
+    else:
+        w = load_world(world) if isinstance(world, str | Path) else world
+    pol = load_policy(source)
+    spec = pol.spec
+    config = config or replace(RELEARN_CONFIG, eval_trials=LearnConfig().eval_trials)
+    s_u = set(int(s) for s in inp["s_u"])
+    meta = run_metadata(
+        "relearning", w, seed, config, spec, pol,
+        beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
+        max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
+    )  # fmt: skip
+    q0 = pol.q
+    v0 = inp["visits"]
+    # S_u at the start travels with the file from the first byte on
+    wrap, holder = recorder_factory(
+        out, meta, q0, v0, force, {"unexperienced_states.npy": np.array(sorted(s_u), np.int64)}
+    )
+    seq = np.random.SeedSequence(seed)
+    start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
+    q = to_rows(q0)
+    visits = np.asarray(v0).tolist()
+    learnable = s_r | s_u
+    agent = Agent(
+        q, visits, config, explore_rng, policy=[int(a) for a in pol.actions], learnable=learnable
+    )
+    env = wrap(make_env(w, spec, config))
+    recorder = holder[0]
+    t0 = time.perf_counter()
+    trials = 0
+    rate = float("nan")
+    curve: list[dict[str, Any]] = []
+    outcomes = {"REACHED": 0, "COLLIDED": 0, "TIMEOUT": 0, "OUT_OF_FIELD": 0}
+    widenings = 0
+    interrupted = False
+    try:
+        while trials < max_trials:
+            batch_eps = []
+            for _ in range(min(batch, max_trials - trials)):
+                if should_stop is not None and should_stop():
+                    interrupted = True
+                    break
+                agent.epsilon = config.epsilon(trials)
+                pose = w.sample_start(start_rng)
+                while not w.pose_is_free(pose[0], pose[1]):
+                    pose = w.sample_start(start_rng)
+                res = run_episode(env, agent, pose, int(seed_rng.integers(2**63)), recorder)
+                outcomes[res.outcome.name] += 1
+                trials += 1
+                batch_eps.append(res)
+            if interrupted:
+                break
+            ev = evaluate([greedy_action(row) for row in q], w, spec, config)
+            rate = ev["success_rate"]
+            curve.append({"trials": trials, "success_rate": rate, "s_r": len(s_r)})
+            if progress:
+                progress(trials, rate)
+            if rate >= inp["rs_d"]:
+                break
+            # widen S_r with the states around the new collisions (SPEC 4 step 6)
+            new = set(collision_states(batch_eps, k, widen_on)) - s_r
+            if new:
+                s_r |= new
+                learnable |= new
+                widenings += 1
+    except KeyboardInterrupt:
+        interrupted = True
+    q_final = to_array(q)
+    summary = {
+        "output": str(out),
+        "phase": "relearning",
+        "world": w.name,
+        "source": str(rec.path),
+        "rs_p": inp["rs_p"],
+        "rs_c": inp["rs_c"],
+        "rs_d": inp["rs_d"],
+        "beta": beta,
+        "k": k,
+        "s_r_initial": len(inp["s_r"]),
+        "s_r": len(s_r),
+        "s_u": len(s_u),
+        "trials": trials,
+        "episodes": recorder.episodes_written,
+        "success_rate": outcomes["REACHED"] / trials if trials else 0.0,
+        "final_success_rate": None if rate != rate else rate,
+        "reached_rs_d": bool(rate == rate and rate >= inp["rs_d"]),
+        "widenings": widenings,
+        "curve": curve,
+        "outcomes": outcomes,
+        "wall_time": time.perf_counter() - t0,
+        "interrupted": interrupted,
+        "source_truncated": inp["truncated"],
+    }
+    recorder.finish(
+        attachments={
+            "q_final.npy": q_final,
+            "visits_final.npy": np.array(visits, dtype=np.int64),
+            "relearn_states.npy": np.array(sorted(s_r), dtype=np.int64),
+        },
+        result={k_: v for k_, v in summary.items() if k_ != "output"},
+    )
+    return summary

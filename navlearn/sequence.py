@@ -1,0 +1,288 @@
+"""The whole algorithm over a sequence of worlds, and Table 2 (paper sections 4 and 5).
+
+``adapt``: learn in the first world; in each next world apply P under the change
+monitor, and on a detected change relearn (``navlearn.relearning``). Every phase is its
+own recording in the run folder; at the end every P_i is applied to every world on the
+evaluation starts (recorded too) and Table 2 is written. ``table`` rebuilds Table 2 from
+the recordings alone. A phase whose recording is already complete is not run again, so
+an interrupted sequence resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from navlearn.adaptation import ChangeMonitor
+from navlearn.errors import RecordingError
+from navlearn.learner import LearnConfig
+from navlearn.relearning import NothingToRelearn, relearn
+from navlearn.replay import open_recording
+from navlearn.runs import load_policy, record_application, record_training
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """The settings of one ``adapt`` run."""
+
+    rs: float = 0.9
+    """success rate that ends learning in the first world (paper: RS)"""
+    learn_trials: int = 20_000
+    """trial budget of learning in the first world"""
+    apply_trials: int = 400
+    """trials P is applied in a new world at most, under the monitor"""
+    min_apply: int = 200
+    """trials applied at least, so that RS_c is measured on enough trials"""
+    beta: float = 0.5
+    """adaptability rate (paper: 0.5)"""
+    k: int = 3
+    """decisions before a collision whose states join S_r"""
+    relearn_trials: int = 5_000
+    """trial budget of one relearning"""
+    eval_trials: int = 500
+    """trials of every evaluation of P_i on E_j"""
+
+
+def _complete(path: Path) -> dict[str, Any] | None:
+    """The result of a finished recording at ``path``, or None if it must be (re)made."""
+    if not path.exists():
+        return None
+    try:
+        rec = open_recording(path)
+    except RecordingError:
+        return None
+    if rec.truncated or not rec.result or rec.result.get("interrupted"):
+        return None
+    return rec.result
+
+
+Log = Callable[[str], None]
+
+
+def adapt(
+    worlds: list[str],
+    out_dir: str | Path,
+    *,
+    seed: int = 0,
+    config: AdaptConfig | None = None,
+    learn_config: LearnConfig | None = None,
+    log: Log | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
+    """Run the adaptation algorithm over ``worlds``; Table 2 as a dict (also written)."""
+    if len(worlds) < 1:
+        raise ValueError("adapt needs at least one world")
+    cfg = config or AdaptConfig()
+    lcfg = learn_config or LearnConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    say = log or (lambda _msg: None)
+    steps: list[dict[str, Any]] = []
+
+    def stopped() -> bool:
+        return bool(should_stop and should_stop())
+
+    # 1-2: learn in the first world until RS or the budget
+    first = out / f"01_learn_{worlds[0]}.mcap"
+    res = _complete(first)
+    if res is None:
+        say(f"learning in {worlds[0]} until {cfg.rs:.0%} ...")
+        res = record_training(
+            worlds[0],
+            first,
+            seed=seed,
+            trials=cfg.learn_trials,
+            until=cfg.rs,
+            config=lcfg,
+            force=True,
+            should_stop=should_stop,
+        )
+    say(
+        f"P1 from {worlds[0]}: greedy {res['greedy_success_rate']:.1%} after {res['trials']} trials"
+    )
+    policies = [
+        {
+            "label": "P1",
+            "file": first.name,
+            "world": worlds[0],
+            "s_r": None,
+            "trials": res["trials"],
+            "rate": res["greedy_success_rate"],
+        }
+    ]
+    current = first
+    n = 2
+    for i, w in enumerate(worlds[1:], start=2):
+        if stopped():
+            break
+        # 3: apply P under the monitor
+        app = out / f"{n:02d}_apply_P{i - 1}_{w}.mcap"
+        n += 1
+        res = _complete(app)
+        if res is None:
+            pol = load_policy(current)
+            mon = ChangeMonitor(pol.success_rate or cfg.rs)
+            say(f"applying P{i - 1} in {w} under the change monitor ...")
+            res = record_application(
+                w,
+                pol,
+                app,
+                seed=seed + i,
+                trials=cfg.apply_trials,
+                config=lcfg,
+                force=True,
+                monitor=mon,
+                min_trials=cfg.min_apply,
+                should_stop=should_stop,
+            )
+        step: dict[str, Any] = {
+            "world": w,
+            "apply": app.name,
+            "rs_c": res["success_rate"],
+            "change_detected": res.get("change_detected"),
+            "detected_at": res.get("detected_at"),
+        }
+        if stopped():
+            break
+        # 4-6: relearn around the collisions
+        rel = out / f"{n:02d}_relearn_{w}.mcap"
+        n += 1
+        if not res.get("change_detected"):
+            say(f"no change detected in {w}: P{i - 1} carries over as P{i}")
+            step.update(relearn=None, s_r=0)
+        else:
+            rres = _complete(rel)
+            if rres is None:
+                say(f"change detected in {w} after {res['detected_at']} trials; relearning ...")
+                try:
+                    rres = relearn(
+                        app,
+                        rel,
+                        beta=cfg.beta,
+                        k=cfg.k,
+                        max_trials=cfg.relearn_trials,
+                        seed=seed + 100 + i,
+                        force=True,
+                        should_stop=should_stop,
+                    )
+                except NothingToRelearn:
+                    rres = None
+            if rres is None:
+                step.update(relearn=None, s_r=0)
+            else:
+                current = rel
+                step.update(
+                    relearn=rel.name,
+                    s_r=rres["s_r"],
+                    s_r_initial=rres["s_r_initial"],
+                    rs_p=rres["rs_p"],
+                    rs_d=rres["rs_d"],
+                    trials=rres["trials"],
+                    final=rres["final_success_rate"],
+                    reached_rs_d=rres["reached_rs_d"],
+                )
+                say(
+                    f"P{i}: RS_p {rres['rs_p']:.1%} RS_c {rres['rs_c']:.1%} RS_d {rres['rs_d']:.1%}"
+                    f" -> {rres['final_success_rate']:.1%} in {rres['trials']} trials,"
+                    f" |S_r| {rres['s_r']}"
+                )
+        steps.append(step)
+        policies.append(
+            {
+                "label": f"P{i}",
+                "file": current.name,
+                "world": w,
+                "s_r": step.get("s_r"),
+                "trials": step.get("trials"),
+                "rate": step.get("final"),
+            }
+        )
+    # Table 2: every P_i on every E_j, on the evaluation starts, recorded
+    for p in policies:
+        for w in worlds:
+            if stopped():
+                break
+            ev = out / f"eval_{p['label']}_{w}.mcap"
+            if _complete(ev) is None:
+                record_application(
+                    w,
+                    out / p["file"],
+                    ev,
+                    trials=cfg.eval_trials,
+                    config=lcfg,
+                    force=True,
+                    eval_starts=True,
+                    extra_meta={
+                        "purpose": "evaluation",
+                        "policy_label": p["label"],
+                        "policy_file": p["file"],
+                    },
+                )
+    table = table_from_recordings(out)
+    table["steps"] = steps
+    table["seed"] = seed
+    write_table(table, out)
+    return table
+
+
+def table_from_recordings(run_dir: str | Path) -> dict[str, Any]:
+    """Table 2 from a run folder's recordings alone: success of each P_i on each E_j."""
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise RecordingError(f"{d}: not a run folder")
+    cells: dict[tuple[str, str], float] = {}
+    s_r: dict[str, int | None] = {}
+    worlds: list[str] = []
+    for path in sorted(d.glob("eval_*.mcap")):
+        rec = open_recording(path)
+        label = rec.metadata.get("policy_label")
+        if rec.metadata.get("purpose") != "evaluation" or not label:
+            continue
+        eps = list(rec.episodes())
+        if not eps:
+            continue
+        cells[(label, rec.world)] = sum(e.reached for e in eps) / len(eps)
+        if rec.world not in worlds:
+            worlds.append(rec.world)
+    for path in sorted(d.glob("*_relearn_*.mcap")):
+        rec = open_recording(path)
+        states = rec.attachment("relearn_states.npy")
+        label = None
+        # the policy a relearning makes is named after its position in the sequence
+        for p in sorted(d.glob("eval_*.mcap")):
+            r = open_recording(p)
+            if r.metadata.get("policy_file") == path.name:
+                label = r.metadata.get("policy_label")
+                break
+        if label and states is not None:
+            s_r[label] = int(len(states))
+    if not cells:
+        raise RecordingError(f"{d}: no evaluation recordings (eval_*.mcap) found")
+    labels = sorted({p for p, _ in cells}, key=lambda s: int(s[1:]))
+    order = sorted(worlds, key=lambda w: (len(w), w))
+    return {
+        "policies": labels,
+        "worlds": order,
+        "success": [[cells.get((p, w)) for w in order] for p in labels],
+        "s_r": [s_r.get(p) for p in labels],
+    }
+
+
+def write_table(table: dict[str, Any], out_dir: Path) -> None:
+    """table2.json and table2.md in ``out_dir``."""
+    (out_dir / "table2.json").write_text(json.dumps(table, indent=1))
+    (out_dir / "table2.md").write_text(table_markdown(table))
+
+
+def table_markdown(table: dict[str, Any]) -> str:
+    """Table 2 as Markdown, success rates in percent."""
+    head = "| policy | # of s in S_r | " + " | ".join(table["worlds"]) + " |"
+    sep = "|---|---:|" + "---:|" * len(table["worlds"])
+    rows = [head, sep]
+    for p, srow, nsr in zip(table["policies"], table["success"], table["s_r"], strict=True):
+        cells = " | ".join("-" if v is None else f"{100 * v:.1f}" for v in srow)
+        rows.append(f"| {p} | {'-' if nsr is None else nsr} | {cells} |")
+    return "\n".join(rows) + "\n"
