@@ -140,6 +140,11 @@ def _jsonable(x: Any) -> Any:
     return str(x)
 
 
+def _interrupt_code(flag: Any) -> int:
+    """128 + the signal that stopped the run (130 for Ctrl-C, 143 for SIGTERM)."""
+    return 128 + (getattr(flag, "signal", None) or 2)
+
+
 def _rate(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.1%}"
 
@@ -260,7 +265,7 @@ def train_cmd(
         ],
     )
     if s["interrupted"]:
-        sys.exit(130)
+        sys.exit(_interrupt_code(flag))
 
 
 @main.command("run")
@@ -315,7 +320,7 @@ def run_cmd(
         ],
     )
     if s["interrupted"]:
-        sys.exit(130)
+        sys.exit(_interrupt_code(flag))
 
 
 @main.command("inspect")
@@ -662,7 +667,7 @@ def relearn_cmd(
         ],
     )
     if s["interrupted"]:
-        sys.exit(130)
+        sys.exit(_interrupt_code(flag))
 
 
 @main.command("adapt")
@@ -725,7 +730,7 @@ def adapt_cmd(
         click.echo(f"navlearn: stopped; run the same command again to resume {output}", err=True)
     _emit(table, as_json, [table_markdown(table), f"wrote {output}/table2.md and table2.json"])
     if flag.requested:
-        sys.exit(130)
+        sys.exit(_interrupt_code(flag))
 
 
 @main.command("table")
@@ -738,6 +743,51 @@ def table_cmd(run_dir: str, as_json: bool) -> None:
 
     t = table_from_recordings(run_dir)
     _emit(t, as_json, [table_markdown(t).rstrip()])
+
+
+@main.command("demo")
+@click.option(
+    "-o",
+    "--output",
+    default="recordings",
+    show_default=True,
+    type=click.Path(file_okay=False),
+    help="Folder for the demo's files.",
+)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object at the end.")
+@friendly
+def demo_cmd(output: str, seed: int, quiet: bool, as_json: bool) -> None:
+    """The whole loop on the built-in worlds: learn, apply, relearn, view, plot."""
+    from navlearn.demo import run_demo
+    from navlearn.runs import graceful_stop
+
+    bars: list[ProgressBar] = []
+
+    def progress(label: str, total: int) -> ProgressBar:
+        bar = ProgressBar(total, label, quiet)
+        bars.append(bar)
+        return bar
+
+    def say(msg: str) -> None:
+        for b in bars:
+            b.close()
+        click.echo(msg, err=as_json)
+
+    with graceful_stop() as flag:
+        r = run_demo(output, seed=seed, say=say, should_stop=flag, progress=progress)
+    for b in bars:
+        b.close()
+    if as_json:
+        click.echo(json.dumps(r, default=_jsonable))
+        return
+    click.echo(f"done in {r['wall_time']:.0f} s. Wrote:")
+    for f in r["files"]:
+        click.echo(f"  {f}")
+    rrds = [f for f in r["files"] if f.endswith(".rrd")]
+    click.echo("Open the runs with:  rerun " + "  (or)  rerun ".join(rrds))
+    click.echo("Look inside a recording with:  navlearn inspect " + r["files"][1])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -134,6 +134,7 @@ def run_episode(
     # an interrupted episode leaves no trace in Q or N: its decisions are not recorded either
     undo: list[tuple[int, int, float]] = []  # (s, a, Q(s, a) before the update)
     taken: list[tuple[int, int]] = []
+    committed = recorder.episodes_written if recorder is not None else -1
     n = 0
     try:
         while True:
@@ -153,6 +154,9 @@ def run_episode(
                 return EpisodeResult(info["outcome"], n, states)
             s = s2
     except BaseException:
+        if recorder is not None and recorder.episodes_written > committed:
+            agent.updates += len(undo)  # the recorder already holds this episode: keep it
+            raise
         for s_, a_, old in reversed(undo):
             q[s_][a_] = old
         for s_, a_ in taken:

@@ -308,10 +308,11 @@ class Recorder(gym.Wrapper):
             w.add_message(channel, t, data, t)
         w.flush()
         w.add_message(self._ch[m.TOPIC_EPISODE], t1, msg.SerializeToString(), t1)
-        self._buffer.clear()
-        self._flush()
+        # from here the episode is part of the file: an interrupt must not undo it in Q
         self.episodes_written += 1
         self.decisions_written += self._step
+        self._buffer.clear()
+        self._flush()
 
     def _flush(self) -> None:
         self._writer.flush()

@@ -37,7 +37,11 @@ class NothingToRelearn(Exception):
 
 
 def relearn_inputs(
-    path: str | Path, k: int = 3, rs_prev: float | None = None, beta: float = 0.5
+    path: str | Path,
+    k: int = 3,
+    rs_prev: float | None = None,
+    beta: float = 0.5,
+    outcomes: tuple[str, ...] = ("COLLIDED",),
 ) -> dict[str, Any]:
     """RS_p, RS_c, RS_d, S_r and S_u from an application recording alone."""
     rec = open_recording(path)
@@ -54,7 +58,7 @@ def relearn_inputs(
     rs_p = rs_prev if rs_prev is not None else rec.metadata.get("rs_p")
     if rs_p is None:
         raise RecordingError(f"{rec.path}: RS_p is not in its lineage; pass --rs-prev")
-    s_r = collision_states(episodes, k)
+    s_r = collision_states(episodes, k, outcomes)
     visits = rec.attachment("visits_final.npy")
     if visits is None:  # cut off: the initial visits plus what the episodes show
         visits = rec.attachment("visits_initial.npy")
@@ -86,20 +90,20 @@ def relearn(
     rs_prev: float | None = None,
     seed: int = 0,
     config: LearnConfig | None = None,
-    widen_on: tuple[str, ...] = ("COLLIDED", "TIMEOUT"),
+    widen_on: tuple[str, ...] = ("COLLIDED",),
+    s_r_from: tuple[str, ...] = ("COLLIDED",),
     force: bool = False,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``.
 
-    ``widen_on``: the outcomes whose last ``k`` states widen S_r between evaluations.
-    Time-outs are there by default: a loop between a relearned state and a state of P's
-    keeps the stale values of P's state attractive until that state is relearned too
-    (docs/adaptation.md).
+    ``widen_on``: the outcomes whose last ``k`` states widen S_r between evaluations
+    (collisions, as in the paper; adding time-outs was measured to make things worse,
+    docs/design.md).
     """
     out = check_output(out, force)
-    inp = relearn_inputs(source, k, rs_prev, beta)
+    inp = relearn_inputs(source, k, rs_prev, beta, s_r_from)
     rec = inp["recording"]
     s_r: set[int] = set(inp["s_r"])
     if not s_r:

@@ -303,54 +303,59 @@ def _walk(path: Path, want_chunk, want_messages: bool) -> Iterator[tuple[str, An
         if f.read(8) != MAGIC:
             yield "truncated", None
             return
-        saw_footer = False
+        complete = False
         while True:
-            head = f.read(9)
-            if len(head) < 9:
+            try:
+                items, done = _next_record(f, size, channels, want_chunk, want_messages)
+            except (struct.error, UnicodeDecodeError, ValueError, OverflowError, MemoryError):
+                break  # a damaged record: everything from here on is lost
+            yield from items
+            if done is not None:
+                complete = done
                 break
-            op, length = _REC.unpack(head)
-            if op == OP_CHUNK:
-                meta = f.read(28)
-                if len(meta) < 28:
-                    break
-                t0, t1, usize, crc = _CHUNK_HEAD.unpack(meta)
-                if not want_messages or not want_chunk((t0, t1)):
-                    if f.tell() + length - 28 > size:
-                        break
-                    f.seek(length - 28, 1)
-                    continue
-                rest = f.read(length - 28)
-                if len(rest) < length - 28:
-                    break
-                clen = _U32.unpack_from(rest, 0)[0]
-                compression = rest[4 : 4 + clen].decode()
-                (rlen,) = _U64.unpack_from(rest, 4 + clen)
-                raw = rest[12 + clen : 12 + clen + rlen]
-                data = _decompress(compression, raw, usize)
-                if data is None or (crc and zlib.crc32(data) != crc):
-                    break  # a damaged chunk: treat as the cut
-                yield from _chunk_messages(data, channels)
-                continue
-            body = f.read(length)
-            if len(body) < length:
-                break
-            if op == OP_CHANNEL:
-                _register_channel(body, channels)
-            elif op == OP_MESSAGE and want_messages:
-                cid, _seq, t, _pt = _MSG.unpack_from(body, 0)
-                if cid in channels:
-                    yield "message", (channels[cid], t, body[22:])
-            elif op == OP_METADATA:
-                yield "metadata", _parse_metadata(body)
-            elif op == OP_ATTACHMENT:
-                yield "attachment", _parse_attachment(body)
-            elif op == OP_DATA_END:
-                pass
-            elif op == OP_FOOTER:
-                saw_footer = True
-                break
-        if not saw_footer:
+        if not complete:
             yield "truncated", None
+
+
+def _next_record(
+    f: Any, size: int, channels: dict[int, str], want_chunk: Any, want_messages: bool
+) -> tuple[list[tuple[str, Any]], bool | None]:
+    """Read one record: what it yields, and None to go on, True at an intact end of
+    file (footer and closing magic), False at a cut."""
+    head = f.read(9)
+    if len(head) < 9:
+        return [], False
+    op, length = _REC.unpack(head)
+    if f.tell() + length > size:
+        return [], False
+    if op == OP_CHUNK:
+        t0, t1, usize, crc = _CHUNK_HEAD.unpack(f.read(28))
+        if not want_messages or not want_chunk((t0, t1)):
+            f.seek(length - 28, 1)
+            return [], None
+        rest = f.read(length - 28)
+        clen = _U32.unpack_from(rest, 0)[0]
+        compression = rest[4 : 4 + clen].decode()
+        (rlen,) = _U64.unpack_from(rest, 4 + clen)
+        raw = rest[12 + clen : 12 + clen + rlen]
+        data = _decompress(compression, raw, usize)
+        if data is None or (crc and zlib.crc32(data) != crc):
+            return [], False  # a damaged chunk: treat as the cut
+        return list(_chunk_messages(data, channels)), None
+    body = f.read(length)
+    if op == OP_CHANNEL:
+        _register_channel(body, channels)
+    elif op == OP_MESSAGE and want_messages:
+        cid, _seq, t, _pt = _MSG.unpack_from(body, 0)
+        if cid in channels:
+            return [("message", (channels[cid], t, body[22:]))], None
+    elif op == OP_METADATA:
+        return [("metadata", _parse_metadata(body))], None
+    elif op == OP_ATTACHMENT:
+        return [("attachment", _parse_attachment(body))], None
+    elif op == OP_FOOTER:
+        return [], f.read(8) == MAGIC
+    return [], None
 
 
 def _decompress(compression: str, raw: bytes, usize: int) -> bytes | None:

@@ -60,8 +60,12 @@ def load_policy(path: str | Path) -> Policy:
     if p.suffix == ".npy":
         try:
             q = np.load(p, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise PolicyError(f"{p}: not a NumPy .npy Q-table ({exc})") from None
+        except Exception as exc:  # noqa: BLE001 - np.load raises many kinds on bad bytes
+            raise PolicyError(
+                f"{p}: not a NumPy .npy Q-table ({type(exc).__name__}: {exc})"
+            ) from None
+        if not isinstance(q, np.ndarray):
+            raise PolicyError(f"{p}: an .npz archive, not a .npy Q-table")
         if q.ndim != 2 or q.shape[1] != 9 or not np.issubdtype(q.dtype, np.floating):
             raise PolicyError(
                 f"{p}: a Q-table must be a float array of shape (states, 9), got {q.dtype} {q.shape}"
@@ -118,6 +122,7 @@ def run_metadata(
         },
         "quantizer": spec.to_dict(),
         "config": config.to_dict(),
+        "beta": extra.pop("beta", None),  # the adaptability rate; relearning only
     }
     if parent is not None:
         meta["parent"] = parent.source.name

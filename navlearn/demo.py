@@ -1,0 +1,93 @@
+"""The one-command demo: the user's whole loop on the built-in worlds, in a few minutes.
+
+Learn in E1 (recorded), apply the policy P1 in E2 (recorded), relearn from that
+recording (recorded), apply the new P2 in E2, then write rerun files and PNG figures.
+Everything lands in one folder (``recordings/`` by default) under ``demo_*`` names, which
+the demo overwrites on every run.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from navlearn.learner import LearnConfig
+from navlearn.relearning import relearn
+from navlearn.runs import record_application, record_training
+
+
+def run_demo(
+    out_dir: str | Path = "recordings",
+    *,
+    seed: int = 0,
+    learn_trials: int = 8000,
+    apply_trials: int = 300,
+    relearn_trials: int = 3000,
+    say: Callable[[str], None] = print,
+    should_stop: Callable[[], bool] | None = None,
+    progress: Callable[[str], Any] | None = None,
+) -> dict[str, Any]:
+    """Run the demo; what it wrote, and the figures of each step."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    files: dict[str, Path] = {
+        "learn": out / "demo_1_learn_E1.mcap",
+        "apply": out / "demo_2_apply_P1_E2.mcap",
+        "relearn": out / "demo_3_relearn_E2.mcap",
+        "check": out / "demo_4_apply_P2_E2.mcap",
+    }
+    cfg = LearnConfig(eval_every=500, eval_trials=300)
+    say(f"1/5 learning in E1 until a 90 % greedy success rate (at most {learn_trials} trials) ...")
+    learn = record_training(
+        "E1", files["learn"], seed=seed, trials=learn_trials, until=0.9, config=cfg, force=True,
+        progress=progress("train E1", learn_trials) if progress else None, should_stop=should_stop,
+    )  # fmt: skip
+    say(f"    P1: {learn['greedy_success_rate']:.1%} after {learn['trials']} trials "
+        f"({learn['wall_time']:.0f} s)")  # fmt: skip
+    say(f"2/5 applying P1 in E2 for {apply_trials} trials ...")
+    app = record_application(
+        "E2", files["learn"], files["apply"], seed=seed + 1, trials=apply_trials, force=True,
+        should_stop=should_stop,
+    )  # fmt: skip
+    say(f"    P1 in E2: {app['success_rate']:.1%} (RS_c)")
+    say("3/5 navlearn relearn: relearning around the collisions of P1 in E2 ...")
+    rel = relearn(
+        files["apply"], files["relearn"], seed=seed + 2, max_trials=relearn_trials, force=True,
+        progress=progress("relearn E2", relearn_trials) if progress else None,
+        should_stop=should_stop,
+    )  # fmt: skip
+    say(f"    RS_p {rel['rs_p']:.1%}, RS_c {rel['rs_c']:.1%}, RS_d {rel['rs_d']:.1%}; "
+        f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; P2: {rel['final_success_rate']:.1%} "
+        f"after {rel['trials']} trials")  # fmt: skip
+    say("4/5 applying P2 in E2 ...")
+    chk = record_application(
+        "E2", files["relearn"], files["check"], seed=seed + 1, trials=apply_trials, force=True,
+        should_stop=should_stop,
+    )  # fmt: skip
+    say(f"    P2 in E2: {chk['success_rate']:.1%}")
+    say("5/5 writing rerun files and figures ...")
+    from navlearn import plots
+    from navlearn.viewer import view
+
+    rrd_runs = out / "demo_P1_vs_P2_in_E2.rrd"
+    rrd_learn = out / "demo_learning_E1.rrd"
+    view([files["apply"], files["check"]], save=rrd_runs, spawn=False)
+    view([files["learn"]], save=rrd_learn, spawn=False, stride=1)
+    traj = out / "demo_trajectories.png"
+    plots.plot_trajectories([files["apply"], files["check"]], traj)
+    curve = out / "demo_learning_curves.png"
+    plots.plot_learning_curves(
+        {"learning in E1 (P1)": learn["curve"], "relearning in E2 (P2)": rel["curve"]}, curve
+    )
+    wrote = [*files.values(), rrd_runs, rrd_learn, traj, curve]
+    return {
+        "files": [str(p) for p in wrote],
+        "p1_e1": learn["greedy_success_rate"],
+        "p1_e2": app["success_rate"],
+        "p2_e2": chk["success_rate"],
+        "relearn": {k: rel[k] for k in ("rs_p", "rs_c", "rs_d", "s_r", "s_u", "trials")},
+        "wall_time": time.perf_counter() - t0,
+    }

@@ -1,0 +1,514 @@
+"""The train / run / inspect commands as users meet them (SPEC 6): what they print agrees
+with what they wrote, a stopped run (SIGINT, SIGTERM) still closes a valid recording, a
+killed one (SIGKILL) leaves a salvageable one, and bad input is one line on stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
+
+from navlearn.errors import RecordingError
+from navlearn.learner import LearnConfig, evaluate
+from navlearn.rebuild import rebuild_faithful
+from navlearn.replay import open_recording
+from navlearn.world import load_world
+
+ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
+CLI = [sys.executable, "-m", "navlearn.cli"]
+BUDGET = ["--trials", "40", "--eval-every", "20", "--eval-trials", "20"]
+OUTCOMES = ("REACHED", "COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
+
+
+def navlearn(*args: object, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*CLI, *map(str, args)], capture_output=True, text=True, timeout=timeout, env=ENV
+    )
+
+
+def one_line_error(p: subprocess.CompletedProcess) -> str:
+    """The command failed with one line on stderr and no traceback; that line."""
+    assert p.returncode != 0, p.stdout
+    assert "Traceback" not in p.stderr + p.stdout, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert lines[0].startswith("navlearn: error: "), lines[0]
+    return lines[0]
+
+
+def cli(*args: object):
+    """Run the command line in this process (click's runner): faster than a subprocess,
+    and an exception that escapes the command is kept, not printed."""
+    from click.testing import CliRunner
+
+    from navlearn.cli import main
+
+    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
+
+
+def cli_one_line_error(result) -> str:
+    """In-process twin of one_line_error: no escaped exception, one line on stderr."""
+    assert result.exit_code != 0, result.stdout
+    assert isinstance(result.exception, SystemExit), repr(result.exception)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("navlearn: error: "), lines[0]
+    return lines[0]
+
+
+def reference_replay(q0, transitions, alpha: float, gamma: float) -> np.ndarray:
+    """Q <- (1-a) Q + a (r + g max Q(s')), no bootstrap from a terminal state."""
+    q = np.array(q0, dtype=np.float64, copy=True)
+    for s, a, r, s2, terminated in transitions:
+        target = r if terminated else r + gamma * float(np.max(q[s2]))
+        q[s, a] = (1.0 - alpha) * q[s, a] + alpha * target
+    return q
+
+
+def stream_salvage(path: Path) -> tuple[int, list]:
+    """With mcap's StreamReader alone: the /episode messages read before the file ends (or
+    breaks off), and the learned transitions of those complete episodes, in log order."""
+    factory = DecoderFactory()
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    decoders = {}
+    decisions: dict[tuple[int, int], dict] = {}
+    complete: set[int] = set()
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                    decoders[rec.id] = factory.decoder_for("protobuf", schemas[rec.schema_id])
+                elif isinstance(rec, Message):
+                    topic = channels[rec.channel_id].topic
+                    if topic not in ("/state", "/action", "/reward", "/episode"):
+                        continue
+                    m = decoders[rec.channel_id](rec.data)
+                    if topic == "/episode":
+                        complete.add(m.index)
+                        continue
+                    d = decisions.setdefault((m.episode, m.step), {})
+                    if topic == "/state":
+                        d["s"] = m.index
+                    elif topic == "/action":
+                        d["a"] = m.index
+                    else:
+                        d.update(t=rec.log_time, r=m.reward, s2=m.next_state, term=m.terminated)
+                        d["learned"] = m.learned
+        except Exception:  # noqa: BLE001 - the cut: mcap raises at the broken end
+            pass
+    rows = sorted(
+        (d for (ep, _step), d in decisions.items() if ep in complete and "t" in d),
+        key=lambda d: d["t"],
+    )
+    return len(complete), [
+        (d["s"], d["a"], d["r"], d["s2"], d["term"]) for d in rows if d["learned"]
+    ]
+
+
+# -- train / run / inspect agree -----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    out = d / "p1.mcap"
+    p = navlearn("train", "-w", "E1", *BUDGET, "--seed", 2, "-o", out, "--json")
+    assert p.returncode == 0, p.stderr
+    assert "Traceback" not in p.stderr
+    return out, json.loads(p.stdout)
+
+
+def test_train_json_matches_the_recording(trained):
+    out, s = trained
+    assert s["output"] == str(out)
+    assert (s["phase"], s["world"], s["seed"], s["trials"]) == ("learning", "E1", 2, 40)
+    assert s["interrupted"] is False
+    assert [c["trials"] for c in s["curve"]] == [20, 40]
+    assert s["greedy_success_rate"] == s["curve"][-1]["success_rate"]
+    p = navlearn("inspect", out, "--json")
+    assert p.returncode == 0, p.stderr
+    ins = json.loads(p.stdout)
+    assert ins["truncated"] is False
+    for k in ("phase", "world", "seed", "episodes", "decisions", "outcomes"):
+        assert ins[k] == s[k], k
+    assert ins["success_rate"] == pytest.approx(s["success_rate"], abs=1e-12)
+    assert sum(ins["outcomes"].values()) == 40
+    assert ins["outcomes"]["REACHED"] / 40 == pytest.approx(s["success_rate"])
+    assert ins["channels"]["/state"] == s["decisions"] and ins["channels"]["/episode"] == 40
+    assert set(ins["attachments"]) >= {
+        "q_initial.npy",
+        "q_final.npy",
+        "visits_initial.npy",
+        "visits_final.npy",
+    }
+    assert ins["states"] == 3060
+    assert ins["result"]["trials"] == 40
+    # the human form says the same
+    p = navlearn("inspect", out)
+    assert p.returncode == 0 and "learning in E1" in p.stdout and "CUT OFF" not in p.stdout
+
+
+def test_printed_greedy_rate_is_that_of_the_saved_q_table(trained):
+    out, s = trained
+    rec = open_recording(out)
+    q = rec.attachment("q_final.npy")
+    policy = [int(np.flatnonzero(row == row.max())[0]) for row in q]
+    config = LearnConfig(**rec.metadata["config"])  # as recorded: eval starts, dt, hold
+    assert config.eval_trials == 20
+    ev = evaluate(policy, load_world("E1"), rec.spec(), config)
+    assert ev["trials"] == 20
+    assert ev["success_rate"] == s["greedy_success_rate"]
+
+
+def test_run_json_matches_the_recording(trained, tmp_path):
+    out, _ = trained
+    run = tmp_path / "p1_e2.mcap"
+    p = navlearn(
+        "run", "-w", "E2", "--policy", out, "--trials", 8, "--seed", 4, "-o", run, "--json"
+    )
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert (s["phase"], s["world"], s["trials"], s["interrupted"]) == (
+        "application",
+        "E2",
+        8,
+        False,
+    )
+    rec = open_recording(run)
+    eps = list(rec.episodes())
+    assert len(eps) == 8 == s["episodes"]
+    assert sum(e.steps for e in eps) == s["decisions"]
+    assert s["success_rate"] == pytest.approx(sum(e.reached for e in eps) / 8, abs=1e-12)
+    assert {k: s["outcomes"][k] for k in OUTCOMES} == {
+        k: sum(e.outcome == k for e in eps) for k in OUTCOMES
+    }
+    assert rec.metadata["phase"] == "application" and rec.world == "E2"
+    assert rec.metadata["parent"] == out.name
+    assert all(e.world == "E2" for e in eps)
+    # a .npy Q-table is a policy too
+    npy = tmp_path / "q.npy"
+    np.save(npy, open_recording(out).attachment("q_final.npy"))
+    run2 = tmp_path / "from_npy.mcap"
+    p = navlearn(
+        "run", "-w", "E2", "--policy", npy, "--trials", 8, "--seed", 4, "-o", run2, "--json"
+    )
+    assert p.returncode == 0, p.stderr
+    s2 = json.loads(p.stdout)
+    # the same Q-table on the same starts: the same episodes
+    assert s2["outcomes"] == s["outcomes"] and s2["decisions"] == s["decisions"]
+    assert [e.actions.tolist() for e in open_recording(run2).episodes()] == [
+        e.actions.tolist() for e in eps
+    ]
+
+
+def test_train_from_a_policy_and_until(trained, tmp_path):
+    out, _ = trained
+    child = tmp_path / "p1b.mcap"
+    p = navlearn(
+        "train", "-w", "E1", *BUDGET, "--until", 0.0, "--init", out, "-o", child, "--json", "-q"
+    )
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["trials"] == 20  # --until 0: the first evaluation is good enough
+    rec = open_recording(child)
+    parent = open_recording(out)
+    assert np.array_equal(rec.attachment("q_initial.npy"), parent.attachment("q_final.npy"))
+    assert np.array_equal(
+        rec.attachment("visits_initial.npy"), parent.attachment("visits_final.npy")
+    )
+    assert rec.metadata["parent"] == out.name
+    assert rebuild_faithful([out, child]).matches is True
+
+
+def _train_interrupted_at(monkeypatch, tmp_path, method: str, when) -> tuple[Path, dict]:
+    """A short learning run in this process in which ``Recorder.<method>`` raises
+    KeyboardInterrupt, as a second Ctrl-C does (``graceful_stop``), once ``when(rec)``."""
+    from navlearn.recording import Recorder
+    from navlearn.runs import record_training
+
+    orig = getattr(Recorder, method)
+
+    def interrupted(self, *args, **kwargs):
+        if when(self):
+            raise KeyboardInterrupt
+        return orig(self, *args, **kwargs)
+
+    monkeypatch.setattr(Recorder, method, interrupted)
+    out = tmp_path / "ki.mcap"
+    cfg = LearnConfig(eval_every=20, eval_trials=20)
+    s = record_training("E1", out, seed=0, trials=40, config=cfg)
+    monkeypatch.undo()
+    assert s["interrupted"] is True
+    return out, s
+
+
+def test_a_second_ctrl_c_mid_episode_leaves_no_trace(monkeypatch, tmp_path):
+    # after 30 episodes (Q is no longer all zero near the target), five decisions into one
+    out, s = _train_interrupted_at(
+        monkeypatch, tmp_path, "step", lambda r: r.episodes_written >= 30 and r._step == 5
+    )
+    assert 30 <= s["episodes"] == s["trials"] < 40
+    rec = open_recording(out)
+    assert len(list(rec.episodes())) == s["episodes"] and not rec.truncated
+    rb = rebuild_faithful([out])
+    assert rb.matches is True  # the interrupted episode's updates were undone
+    assert np.array_equal(rb.visits, rec.attachment("visits_final.npy"))
+
+
+def test_a_second_ctrl_c_while_an_episode_is_written(monkeypatch, tmp_path):
+    out, s = _train_interrupted_at(
+        monkeypatch, tmp_path, "_flush", lambda r: r.episodes_written == 2
+    )
+    rec = open_recording(out)
+    assert len(list(rec.episodes())) == s["episodes"]
+    assert rebuild_faithful([out]).matches is True
+
+
+# -- 6. interruption -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def stopped(tmp_path_factory):
+    """Three long learning runs, started together; after ~2 s and some episodes, one gets
+    SIGINT, one SIGTERM and one SIGKILL."""
+    d = tmp_path_factory.mktemp("stop")
+    sigs = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
+    procs = {}
+    t0 = time.monotonic()
+    for sig in sigs:
+        out = d / f"{sig.name}.mcap"
+        cmd = [*CLI, "train", "--trials", "1000000", "--eval-every", "1000000"]
+        cmd += ["--seed", str(int(sig)), "-o", str(out), "--json", "-q"]
+        procs[sig] = (out, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV))  # fmt: skip
+    results = {}
+    try:
+        for sig in sigs:
+            out, p = procs[sig]
+            deadline = time.monotonic() + 60
+            while True:  # some complete episodes on disk, and at least 2 s of running
+                assert p.poll() is None, p.communicate()
+                n = 0
+                if out.exists():
+                    try:
+                        n = sum(1 for _ in open_recording(out).episodes())
+                    except RecordingError:
+                        n = 0
+                if n >= 5 and time.monotonic() - t0 >= 2.0:
+                    break
+                assert time.monotonic() < deadline, "no episodes written in 60 s"
+                time.sleep(0.05)
+            p.send_signal(sig)
+        for sig in sigs:
+            out, p = procs[sig]
+            stdout, stderr = p.communicate(timeout=60)
+            results[sig] = (out, p.returncode, stdout, stderr)
+    finally:
+        for _out, p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return results
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_stopped_run_closes_its_recording(stopped, sig):
+    out, rc, stdout, stderr = stopped[sig]
+    assert rc == 128 + sig  # cli.py: an interrupted run exits 128 + the signal
+    assert "Traceback" not in stderr
+    assert "stopped early" in stderr
+    s = json.loads(stdout)
+    assert s["interrupted"] is True
+    assert 0 < s["trials"] < 1_000_000
+    # a whole MCAP file: the seeking reader finds its footer and summary
+    with open(out, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None
+        names = {a.name for a in reader.iter_attachments()}
+        n_episodes = sum(1 for _ in reader.iter_messages(topics=["/episode"]))
+    assert {"q_final.npy", "visits_final.npy"} <= names
+    assert n_episodes == s["episodes"] == s["trials"]
+    rec = open_recording(out)
+    assert rec.truncated is False
+    assert rec.result["interrupted"] is True
+    rb = rebuild_faithful([out])
+    assert rb.matches is True
+    assert rb.episodes == n_episodes
+    # the same, replayed here from the plain messages
+    n, transitions = stream_salvage(out)
+    assert n == n_episodes
+    q = reference_replay(rec.attachment("q_initial.npy"), transitions, 0.25, 0.9)
+    assert np.max(np.abs(q - rec.attachment("q_final.npy"))) <= 1e-12
+    visits = rec.attachment("visits_final.npy")
+    assert visits.sum() == s["decisions"] == rb.decisions
+
+
+def test_a_killed_run_leaves_a_salvageable_recording(stopped, tmp_path):
+    out, rc, _stdout, stderr = stopped[signal.SIGKILL]
+    assert rc == -signal.SIGKILL
+    rec = open_recording(out)
+    eps = list(rec.episodes())
+    assert rec.truncated is True
+    assert len(eps) >= 5
+    assert [e.index for e in eps] == list(range(len(eps)))
+    assert rec.attachment("q_final.npy") is None
+    rb = rebuild_faithful([out])
+    assert rb.matches is None and rb.truncated
+    assert rb.episodes == len(eps)
+    # the episodes a plain streaming reader finds before the break are those, and
+    # replaying their learned transitions gives the rebuilt Q-table
+    n, transitions = stream_salvage(out)
+    assert n == len(eps)
+    q = reference_replay(rec.attachment("q_initial.npy"), transitions, 0.25, 0.9)
+    assert np.max(np.abs(q - rb.q)) <= 1e-12
+    assert q.any()
+    # the tools say it was cut off, and it still serves as a policy
+    p = navlearn("inspect", out, "--json")
+    assert p.returncode == 0, p.stderr
+    ins = json.loads(p.stdout)
+    assert ins["truncated"] is True and ins["episodes"] == len(eps)
+    run = tmp_path / "from_killed.mcap"
+    p = navlearn("run", "-w", "E1", "--policy", out, "--trials", 2, "-o", run, "-q")
+    assert p.returncode == 0, p.stderr
+    assert np.array_equal(open_recording(run).attachment("q_initial.npy"), rb.q)
+
+
+# -- 7. bad input -----------------------------------------------------------------------------------
+
+
+def test_existing_output_is_refused_without_force(trained, tmp_path):
+    src, _ = trained
+    out = tmp_path / "taken.mcap"
+    out.write_bytes(src.read_bytes())
+    before = out.read_bytes()
+    msg = one_line_error(navlearn("train", *BUDGET, "-o", out, "--seed", 7))
+    assert "exists" in msg and "--force" in msg
+    assert out.read_bytes() == before
+    msg = one_line_error(navlearn("run", "-w", "E1", "--policy", src, "--trials", 2, "-o", out))
+    assert "exists" in msg
+    assert out.read_bytes() == before
+    p = navlearn("train", *BUDGET, "-o", out, "--seed", 7, "--force", "--json")
+    assert p.returncode == 0, p.stderr
+    assert out.read_bytes() != before
+    assert open_recording(out).metadata["seed"] == 7
+
+
+def _bad_policies(d: Path) -> dict[str, Path]:
+    rng = np.random.default_rng(0)
+    files = {}
+
+    def npy(name: str, arr: np.ndarray) -> None:
+        files[name] = d / name
+        np.save(files[name], arr)
+
+    npy("few_states.npy", np.zeros((10, 9)))
+    npy("eight_actions.npy", np.zeros((3060, 8)))
+    npy("integers.npy", np.zeros((3060, 9), np.int64))
+    npy("three_d.npy", np.zeros((3060, 9, 1)))
+    for name in ("random.npy", "random.mcap", "random_bytes"):
+        files[name] = d / name
+        files[name].write_bytes(rng.bytes(5000))
+    files["half.npy"] = d / "half.npy"
+    np.save(files["half.npy"], np.zeros((3060, 9)))
+    files["half.npy"].write_bytes(files["half.npy"].read_bytes()[:1000])
+    files["foreign.mcap"] = d / "foreign.mcap"
+    from mcap.writer import Writer
+
+    with open(files["foreign.mcap"], "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(name="x", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/x", message_encoding="json", schema_id=sid)
+        w.add_message(cid, log_time=1, data=b"{}", publish_time=1)
+        w.finish()
+    files["empty.npy"] = d / "empty.npy"
+    files["empty.npy"].write_bytes(b"")
+    files["npz_inside.npy"] = d / "npz_inside.npy"
+    with open(files["npz_inside.npy"], "wb") as f:
+        np.savez(f, q=np.zeros((3060, 9)))
+    files["missing.mcap"] = d / "missing.mcap"
+    files["a_directory"] = d
+    return files
+
+
+BAD_POLICY_CASES = [
+    "few_states.npy",
+    "eight_actions.npy",
+    "integers.npy",
+    "three_d.npy",
+    "random.npy",
+    "random.mcap",
+    "random_bytes",
+    "half.npy",
+    "foreign.mcap",
+    "missing.mcap",
+    "a_directory",
+    "empty.npy",
+    "npz_inside.npy",
+]
+
+
+@pytest.mark.parametrize("name", BAD_POLICY_CASES)
+def test_a_bad_policy_is_one_line(tmp_path, name):
+    files = _bad_policies(tmp_path)
+    out = tmp_path / "out.mcap"
+    msg = cli_one_line_error(cli("run", "-w", "E1", "--policy", files[name], "-o", out, "-q"))
+    assert files[name].name in msg
+    assert not out.exists()  # no half-made recording is left behind
+    if name in ("few_states.npy", "random.mcap", "missing.mcap"):
+        msg = cli_one_line_error(cli("train", *BUDGET, "--init", files[name], "-o", out, "-q"))
+        assert files[name].name in msg
+        assert not out.exists()
+
+
+def test_a_bad_policy_is_one_line_in_a_real_process(tmp_path):
+    files = _bad_policies(tmp_path)
+    out = tmp_path / "out.mcap"
+    for name in ("random.mcap", "eight_actions.npy"):
+        msg = one_line_error(navlearn("run", "-w", "E1", "--policy", files[name], "-o", out))
+        assert name in msg
+    assert not out.exists()
+
+
+def test_unknown_world_is_one_line(trained, tmp_path):
+    src, _ = trained
+    out = tmp_path / "out.mcap"
+    msg = one_line_error(navlearn("train", "-w", "Atlantis", *BUDGET, "-o", out))
+    assert "Atlantis" in msg
+    msg = cli_one_line_error(cli("run", "-w", "Atlantis", "--policy", src, "-o", out))
+    assert "Atlantis" in msg
+    msg = cli_one_line_error(cli("train", "-w", tmp_path / "nowhere.toml", *BUDGET, "-o", out))
+    assert "nowhere.toml" in msg
+    assert not out.exists()
+
+
+def test_a_bad_flag_is_an_error_without_traceback(tmp_path):
+    out = tmp_path / "out.mcap"
+    for args in (
+        ["train", "--trials", "0", "-o", out],
+        ["train", "--trials", "many", "-o", out],
+        ["train", "--no-such-flag", "-o", out],
+        ["run", "-w", "E1", "-o", out],  # --policy is required
+        ["train", "-o", tmp_path],  # the output is a directory
+    ):
+        r = cli(*args)
+        assert r.exit_code == 2, (args, r.stderr)
+        assert isinstance(r.exception, SystemExit)
+        assert sum(line.startswith("Error:") for line in r.stderr.splitlines()) == 1
+    assert not out.exists()

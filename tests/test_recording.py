@@ -1,0 +1,719 @@
+"""The recording contract (SPEC 5), checked from the file alone with the plain ``mcap``
+reader and ``mcap-protobuf-support``: topics and schemas, one message per decision,
+enums, clocks, metadata, attachments, the Q-table replay invariant, the success rates the
+commands print, determinism, the Recorder wrapper on its own, and ``rerun mcap convert``.
+
+Nothing here uses navlearn's reader: the point is that an outside tool with only the
+file can check it.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["RERUN_ANALYTICS"] = "0"  # rerun runs below: keep its analytics off
+
+import hashlib  # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from collections import Counter, defaultdict  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from mcap.reader import make_reader  # noqa: E402
+from mcap.records import Channel, Message  # noqa: E402
+from mcap.stream_reader import StreamReader  # noqa: E402
+from mcap_protobuf.decoder import DecoderFactory  # noqa: E402
+
+SPEC_TOPICS = {
+    "/sensor/sonar": "foxglove.LaserScan",
+    "/sensor/camera": "navlearn.Camera",
+    "/robot/pose": "foxglove.FrameTransform",
+    "/state": "navlearn.State",
+    "/action": "navlearn.Action",
+    "/reward": "navlearn.Reward",
+    "/episode": "navlearn.Episode",
+    "/world": "foxglove.SceneUpdate",
+}
+PER_DECISION = ["/sensor/sonar", "/sensor/camera", "/robot/pose", "/state", "/action", "/reward"]
+MODES = ("POLICY", "GREEDY", "EXPLORE")
+OUTCOMES = ("REACHED", "COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
+ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
+BUDGET = ["--trials", "40", "--eval-every", "20", "--eval-trials", "20"]
+
+
+# -- helpers: a plain-mcap view of a recording ---------------------------------------------
+
+
+def navlearn(*args: object, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run the navlearn command line in a fresh interpreter."""
+    return subprocess.run(
+        [sys.executable, "-m", "navlearn.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=ENV,
+    )
+
+
+def enum_name(msg, field: str, allowed: tuple[str, ...]) -> str:
+    """The SPEC name of an enum field's value (a common prefix such as MODE_ is allowed)."""
+    name = msg.DESCRIPTOR.fields_by_name[field].enum_type.values_by_number[getattr(msg, field)].name
+    for s in allowed:
+        if name == s or name.endswith("_" + s):
+            return s
+    raise AssertionError(f"{field}={name!r} is none of {allowed}")
+
+
+class Plain:
+    """Everything in a recording, read with mcap's SeekingReader and protobuf decoder."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            self.header = reader.get_header()
+            self.summary = reader.get_summary()
+            # (topic, schema name, log_time, data, decoded), in file order
+            self.messages = [
+                (ch.topic, sch.name, msg.log_time, msg.data, dec)
+                for sch, ch, msg, dec in reader.iter_decoded_messages(log_time_order=False)
+            ]
+            self.metadata = {}
+            for md in reader.iter_metadata():
+                assert md.name not in self.metadata, f"two metadata records named {md.name}"
+                self.metadata[md.name] = dict(md.metadata)
+            self.attachments = {}
+            for a in reader.iter_attachments():
+                self.attachments[a.name] = a  # the last of a name wins
+
+    def npy(self, name: str) -> np.ndarray:
+        return np.load(io.BytesIO(self.attachments[name].data), allow_pickle=False)
+
+    def topic(self, topic: str) -> list:
+        return [(t, d) for tp, _s, t, _raw, d in self.messages if tp == topic]
+
+    def decisions(self) -> dict[tuple[int, int], dict]:
+        """(episode, step) -> the decision's fields, joined across topics."""
+        out: dict[tuple[int, int], dict] = defaultdict(dict)
+        by_time: dict[int, tuple[int, int]] = {}
+        for t, s in self.topic("/state"):
+            key = (s.episode, s.step)
+            assert "state" not in out[key], f"two /state messages for {key}"
+            out[key].update(state=s.index, t0=t)
+            by_time[t] = key
+        for t, a in self.topic("/action"):
+            d = out[(a.episode, a.step)]
+            assert d.get("t0") == t, "an /action is not at its /state's log time"
+            d.update(action=a.index, mode=enum_name(a, "mode", MODES))
+        for t, r in self.topic("/reward"):
+            out[(r.episode, r.step)].update(
+                t1=t,
+                reward=r.reward,
+                next_state=r.next_state,
+                terminated=r.terminated,
+                truncated=r.truncated,
+                learned=r.learned,
+                ticks=r.ticks,
+            )
+        for t, c in self.topic("/sensor/camera"):
+            out[(c.episode, c.step)].update(camera=(c.visible, c.g_x, c.g_h, c.side), tc=t)
+        for t, scan in self.topic("/sensor/sonar"):
+            out[by_time[t]]["scan"] = scan
+        for t, tf in self.topic("/robot/pose"):
+            out[by_time[t]]["tf"] = tf
+        return dict(out)
+
+    def episodes(self) -> list:
+        return [e for _t, e in self.topic("/episode")]
+
+    def learned_transitions(self) -> list[tuple[int, int, float, int, bool]]:
+        """(s, a, r, s', terminated) of every learned decision, in log order of /reward."""
+        d = self.decisions()
+        rows = sorted(d.values(), key=lambda x: x["t1"])
+        return [
+            (x["state"], x["action"], x["reward"], x["next_state"], x["terminated"])
+            for x in rows
+            if x["learned"]
+        ]
+
+
+def reference_replay(q0: np.ndarray, transitions, alpha: float, gamma: float) -> np.ndarray:
+    """The paper's rule, written out here: Q <- (1-a) Q + a (r + g max Q(s')), no bootstrap
+    from a terminal state."""
+    q = np.array(q0, dtype=np.float64, copy=True)
+    for s, a, r, s2, terminated in transitions:
+        target = r if terminated else r + gamma * float(np.max(q[s2]))
+        q[s, a] = (1.0 - alpha) * q[s, a] + alpha * target
+    return q
+
+
+def file_order_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    """(topic, log_time, data) of every message in the order of the bytes of the file."""
+    channels: dict[int, str] = {}
+    out = []
+    with open(path, "rb") as f:
+        for rec in StreamReader(f).records:
+            if isinstance(rec, Channel):
+                channels[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                out.append((channels[rec.channel_id], rec.log_time, rec.data))
+    return out
+
+
+def greedy(row: np.ndarray) -> int:
+    """argmax with ties to the lowest action index (SPEC 3)."""
+    return int(np.flatnonzero(row == row.max())[0])
+
+
+# -- fixtures ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """One learning run (seed 3), the same seed again, another seed, all at once; then an
+    application run of the first one's policy."""
+    d = tmp_path_factory.mktemp("rec")
+    procs = {}
+    for name, seed in (("train", 3), ("again", 3), ("other", 4)):
+        out = d / f"{name}.mcap"
+        procs[name] = (
+            out,
+            subprocess.Popen(
+                [sys.executable, "-m", "navlearn.cli", "train", *BUDGET]
+                + ["--seed", str(seed), "-o", str(out), "--json", "-q"],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                env=ENV,
+            ),
+        )
+    result = {}
+    for name, (out, p) in procs.items():
+        stdout, stderr = p.communicate(timeout=120)
+        assert p.returncode == 0, stderr
+        result[name] = (out, json.loads(stdout))
+    run_out = d / "run.mcap"
+    p = navlearn(
+        "run", "-w", "E1", "--policy", result["train"][0], "--trials", 15, "-o", run_out, "--json"
+    )
+    assert p.returncode == 0, p.stderr
+    result["run"] = (run_out, json.loads(p.stdout))
+    return result
+
+
+@pytest.fixture(scope="module")
+def train(runs):
+    path, summary = runs["train"]
+    return Plain(path), summary
+
+
+@pytest.fixture(scope="module")
+def run(runs):
+    path, summary = runs["run"]
+    return Plain(path), summary
+
+
+# -- 1. round trip with the plain reader -----------------------------------------------------
+
+
+def test_every_spec_topic_with_its_schema(train):
+    plain, _ = train
+    assert plain.header.profile == "navlearn"
+    chans = {c.topic: c for c in plain.summary.channels.values()}
+    assert set(SPEC_TOPICS) <= set(chans)
+    for topic, schema in SPEC_TOPICS.items():
+        ch = chans[topic]
+        assert ch.message_encoding == "protobuf"
+        sch = plain.summary.schemas[ch.schema_id]
+        assert (sch.name, sch.encoding) == (schema, "protobuf")
+        assert sch.data, f"{topic}: no embedded schema"
+    # decoded from the embedded descriptors, every message has the declared type
+    for topic, schema_name, _t, _raw, dec in plain.messages:
+        assert dec.DESCRIPTOR.full_name == SPEC_TOPICS[topic] == schema_name
+
+
+def test_one_message_per_decision(train):
+    plain, summary = train
+    counts = Counter(tp for tp, *_ in plain.messages)
+    episodes = plain.episodes()
+    n_decisions = sum(e.steps for e in episodes)
+    assert n_decisions == summary["decisions"] > 0
+    assert counts["/episode"] == len(episodes) == summary["episodes"] == summary["trials"] == 40
+    for topic in PER_DECISION:
+        assert counts[topic] == n_decisions, topic
+    assert counts["/world"] == 1
+    # the summary statistics agree with what is in the chunks
+    stats = plain.summary.statistics
+    by_id = {c.id: c.topic for c in plain.summary.channels.values()}
+    assert {by_id[k]: v for k, v in stats.channel_message_counts.items()} == dict(counts)
+    # every (episode, step) has one message on each per-decision topic, steps 0..n-1
+    dec = plain.decisions()
+    assert len(dec) == n_decisions
+    for e in episodes:
+        for step in range(e.steps):
+            d = dec[(e.index, step)]
+            assert {"state", "action", "t1", "camera", "scan", "tf"} <= set(d)
+        assert (e.index, e.steps) not in dec
+
+
+def test_laserscan_twelve_ranges_in_metres(train):
+    plain, _ = train
+    scans = [s for _t, s in plain.topic("/sensor/sonar")]
+    all_ranges = np.array([list(s.ranges) for s in scans])
+    assert all_ranges.shape == (len(scans), 12)
+    assert all(s.frame_id == "robot" for s in scans)
+    # metres: the sonar's 0-300 cm is 0-3 m; near the target and the walls some are short
+    assert all_ranges.min() >= 0.0 and all_ranges.max() <= 3.0 + 1e-6
+    assert all_ranges.max() > 1.0, "ranges look like they are not in metres"
+    assert (all_ranges < 1.0).any()
+    s = scans[0]
+    # 12 sensors every 30 degrees
+    assert math.isclose((s.end_angle - s.start_angle) / 11, math.radians(30), rel_tol=1e-9)
+    # the scan's timestamp is its log time
+    for t, scan in plain.topic("/sensor/sonar"):
+        assert scan.timestamp.ToNanoseconds() == t
+
+
+def test_pose_is_world_to_robot_rotation_about_z(train):
+    plain, _ = train
+    dec = plain.decisions()
+    for e in plain.episodes():
+        first = dec[(e.index, 0)]["tf"]
+        # the first decision's pose is the episode's start pose
+        assert math.isclose(first.translation.x, e.start_x, abs_tol=1e-12)
+        assert math.isclose(first.translation.y, e.start_y, abs_tol=1e-12)
+        heading = 2 * math.atan2(first.rotation.z, first.rotation.w)
+        assert abs(math.remainder(heading - e.start_heading, 2 * math.pi)) < 1e-9
+    for t, tf in plain.topic("/robot/pose"):
+        assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "robot")
+        assert tf.rotation.x == 0.0 and tf.rotation.y == 0.0  # about z only
+        assert math.isclose(tf.rotation.z**2 + tf.rotation.w**2, 1.0, rel_tol=1e-12)
+        assert 0.0 <= tf.translation.x <= 6.0 and 0.0 <= tf.translation.y <= 6.0
+        assert tf.timestamp.ToNanoseconds() == t
+
+
+def test_camera_fields(train):
+    plain, _ = train
+    cams = [c for _t, c in plain.topic("/sensor/camera")]
+    assert any(c.visible for c in cams)  # training starts near the target
+    assert not all(c.visible for c in cams)  # and turns away from it
+    for c in cams:
+        assert -1.0 <= c.g_x <= 1.0 and 0.0 <= c.g_h <= 1.0
+
+
+def test_enums_decode_with_spec_names(train, run):
+    plain, _ = train
+    # the schema in the file declares the SPEC names
+    _t, a = plain.topic("/action")[0]
+    _t, e = plain.topic("/episode")[0]
+    declared_modes = {
+        enum_name_of(v.name, MODES)
+        for v in a.DESCRIPTOR.fields_by_name["mode"].enum_type.values
+        if v.number
+    }
+    declared_outcomes = {
+        enum_name_of(v.name, OUTCOMES)
+        for v in e.DESCRIPTOR.fields_by_name["outcome"].enum_type.values
+        if v.number
+    }
+    assert declared_modes == set(MODES)
+    assert declared_outcomes == set(OUTCOMES)
+    # and the values used decode to them: learning explores and acts greedily,
+    # application only follows the policy
+    train_modes = Counter(enum_name(a, "mode", MODES) for _t, a in plain.topic("/action"))
+    assert set(train_modes) == {"GREEDY", "EXPLORE"}
+    run_modes = Counter(enum_name(a, "mode", MODES) for _t, a in run[0].topic("/action"))
+    assert set(run_modes) == {"POLICY"}
+    for p in (plain, run[0]):
+        for e in p.episodes():
+            enum_name(e, "outcome", OUTCOMES)  # raises on an unknown value
+
+
+def enum_name_of(name: str, allowed: tuple[str, ...]) -> str | None:
+    for s in allowed:
+        if name == s or name.endswith("_" + s):
+            return s
+    return None
+
+
+def test_episode_outcome_agrees_with_its_last_decision(train, run):
+    for plain in (train[0], run[0]):
+        dec = plain.decisions()
+        for e in plain.episodes():
+            last = dec[(e.index, e.steps - 1)]
+            outcome = enum_name(e, "outcome", OUTCOMES)
+            rewards = [dec[(e.index, i)]["reward"] for i in range(e.steps)]
+            assert rewards[:-1] == [0.0] * (e.steps - 1)
+            assert last["reward"] == (1.0 if outcome == "REACHED" else 0.0)
+            assert last["terminated"] == (outcome in ("REACHED", "COLLIDED", "OUT_OF_FIELD"))
+            assert last["truncated"] == (outcome == "TIMEOUT")
+            assert (e.terminated, e.truncated) == (last["terminated"], last["truncated"])
+            assert not any(
+                dec[(e.index, i)]["terminated"] or dec[(e.index, i)]["truncated"]
+                for i in range(e.steps - 1)
+            )
+            # the decision chain: each next_state is the next decision's state
+            for i in range(e.steps - 1):
+                assert dec[(e.index, i)]["next_state"] == dec[(e.index, i + 1)]["state"]
+            assert e.final_state == last["next_state"]
+            # the episode's columns are the decisions
+            assert list(e.states) == [dec[(e.index, i)]["state"] for i in range(e.steps)]
+            assert list(e.actions) == [dec[(e.index, i)]["action"] for i in range(e.steps)]
+            assert list(e.learned) == [dec[(e.index, i)]["learned"] for i in range(e.steps)]
+            assert list(e.rewards) == rewards
+            assert e.ticks == sum(dec[(e.index, i)]["ticks"] for i in range(e.steps))
+            assert math.isclose(e.duration, 0.2 * e.ticks, abs_tol=1e-9)
+            assert e.world == "E1"
+
+
+def test_log_time_is_simulation_time(train):
+    plain, _ = train
+    msgs = file_order_messages(plain.path)
+    times = [t for _tp, t, _d in msgs]
+    assert all(a <= b for a, b in zip(times, times[1:], strict=False)), "log_time goes back"
+    per_topic = defaultdict(list)
+    for tp, t, _d in msgs:
+        per_topic[tp].append(t)
+    for tp, ts in per_topic.items():
+        assert all(a < b for a, b in zip(ts, ts[1:], strict=False)), f"{tp}: not increasing"
+    # a decision lasts its ticks of 0.2 s; an episode its duration
+    dec = plain.decisions()
+    for d in dec.values():
+        assert abs((d["t1"] - d["t0"]) - d["ticks"] * 200_000_000) <= 2
+        assert d["tc"] == d["t0"]
+    for t, e in plain.topic("/episode"):
+        t_first = dec[(e.index, 0)]["t0"]
+        assert t == dec[(e.index, e.steps - 1)]["t1"]
+        assert abs((t - t_first) - round(e.duration * 1e9)) <= 2
+    # the file-order messages are the ones the seeking reader decodes
+    assert [(tp, t, d) for tp, _s, t, d, _x in plain.messages] == msgs
+
+
+def test_world_scene(train):
+    from navlearn.world import load_world
+
+    plain, _ = train
+    [(t, scene)] = plain.topic("/world")
+    assert t == 0
+    world = load_world("E1")
+    ents = {e.id: e for e in scene.entities}
+    assert "field" in ents and "target" in ents
+    obstacles = [e for k, e in ents.items() if k.startswith("obstacle")]
+    assert len(obstacles) == len(world.obstacles)
+    cyl = ents["target"].cylinders[0]
+    assert (cyl.pose.position.x, cyl.pose.position.y) == (world.target.x, world.target.y)
+    assert math.isclose(cyl.size.x, 2 * world.target.radius)
+    got = sorted(
+        (e.cylinders[0].pose.position.x, e.cylinders[0].pose.position.y) for e in obstacles
+    )
+    assert got == sorted((o.x, o.y) for o in world.obstacles)
+
+
+def test_metadata_record(train, run):
+    from navlearn.quantizer import QuantizerSpec
+
+    for plain, phase, seed in ((train[0], "learning", 3), (run[0], "application", 0)):
+        meta = plain.metadata["navlearn"]
+        for key in ("version", "phase", "world", "seed", "alpha", "gamma", "epsilon", "quantizer"):
+            assert key in meta, key
+            assert isinstance(meta[key], str)
+        assert meta["phase"] == phase
+        assert meta["world"] == "E1"
+        assert meta["version"]
+        assert json.loads(meta["seed"]) == seed
+        assert json.loads(meta["alpha"]) == 0.25  # the paper's
+        assert json.loads(meta["gamma"]) == 0.9
+        assert isinstance(json.loads(meta["epsilon"]), dict | float)
+        spec = QuantizerSpec.from_dict(json.loads(meta["quantizer"]))
+        assert spec.n_states == 3060
+    # lineage: the application run names its parent and its SHA-256
+    meta = run[0].metadata["navlearn"]
+    parent = train[0].path
+    assert meta["parent"] == parent.name
+    assert meta["parent_sha256"] == hashlib.sha256(parent.read_bytes()).hexdigest()
+
+
+def test_metadata_has_beta(train):
+    assert "beta" in train[0].metadata["navlearn"]
+
+
+def test_attachments_load_without_pickle(train):
+    plain, summary = train
+    names = set(plain.attachments)
+    assert {"q_initial.npy", "q_final.npy", "visits_initial.npy", "visits_final.npy"} <= names
+    for a in plain.attachments.values():
+        assert a.media_type == "application/x-npy"
+    q0, q1 = plain.npy("q_initial.npy"), plain.npy("q_final.npy")
+    v0, v1 = plain.npy("visits_initial.npy"), plain.npy("visits_final.npy")
+    assert q0.shape == q1.shape == v0.shape == v1.shape == (3060, 9)
+    assert q0.dtype == q1.dtype == np.float64
+    assert np.issubdtype(v0.dtype, np.integer)
+    assert not q0.any() and not v0.any()  # the paper's Q = 0, nothing visited
+    assert q1.any(), "nothing was learned: the replay test below would be vacuous"
+    # the visit counts are the recorded (state, action) pairs
+    counts = np.zeros((3060, 9), np.int64)
+    for d in plain.decisions().values():
+        counts[d["state"], d["action"]] += 1
+    assert np.array_equal(v1 - v0, counts)
+    assert counts.sum() == summary["decisions"]
+
+
+# -- 2. SPEC 5 invariants, checked independently -----------------------------------------------
+
+
+def test_replaying_learned_transitions_gives_q_final(train):
+    plain, _ = train
+    meta = plain.metadata["navlearn"]
+    alpha, gamma = json.loads(meta["alpha"]), json.loads(meta["gamma"])
+    transitions = plain.learned_transitions()
+    dec = plain.decisions()
+    assert len(transitions) == len(dec)  # learning learns from every decision
+    assert any(t[4] for t in transitions) and not all(t[4] for t in transitions)
+    q = reference_replay(plain.npy("q_initial.npy"), transitions, alpha, gamma)
+    q_final = plain.npy("q_final.npy")
+    assert np.max(np.abs(q - q_final)) <= 1e-12
+    # the check has teeth: leaving out the first rewarded update does not give q_final
+    first = next(i for i, t in enumerate(transitions) if t[2] == 1.0)
+    short = transitions[:first] + transitions[first + 1 :]
+    q_short = reference_replay(plain.npy("q_initial.npy"), short, alpha, gamma)
+    assert np.max(np.abs(q_short - q_final)) > 1e-12
+
+
+def test_printed_success_rate_is_the_episode_outcomes(train, run):
+    for plain, summary in (train, run):
+        outcomes = Counter(enum_name(e, "outcome", OUTCOMES) for e in plain.episodes())
+        n = sum(outcomes.values())
+        assert n == summary["trials"]
+        assert summary["success_rate"] == pytest.approx(outcomes["REACHED"] / n, abs=1e-12)
+        assert {k: summary["outcomes"].get(k, 0) for k in OUTCOMES} == {
+            k: outcomes.get(k, 0) for k in OUTCOMES
+        }
+    # the 40-trial run starts near the target (the curriculum): it does reach it
+    assert train[1]["success_rate"] > 0
+
+
+def _assert_policy_run(plain: Plain) -> None:
+    q0 = plain.npy("q_initial.npy")
+    dec = plain.decisions()
+    assert dec
+    for d in dec.values():
+        assert d["mode"] == "POLICY"
+        assert d["action"] == greedy(q0[d["state"]])
+        assert not d["learned"]
+    assert plain.learned_transitions() == []
+    assert np.array_equal(plain.npy("q_final.npy"), q0)
+    v0, v1 = plain.npy("visits_initial.npy"), plain.npy("visits_final.npy")
+    assert (v1 - v0).sum() == len(dec)
+
+
+def test_run_recording_follows_the_policy(train, run):
+    plain, summary = run
+    assert summary["phase"] == "application"
+    _assert_policy_run(plain)
+    # the policy is the learning run's final Q-table
+    assert np.array_equal(plain.npy("q_initial.npy"), train[0].npy("q_final.npy"))
+
+
+def test_run_from_npy_breaks_ties_to_the_lowest_action(tmp_path):
+    # a Q-table full of ties, so the lowest-index rule decides most actions
+    rng = np.random.default_rng(11)
+    q = rng.integers(0, 3, size=(3060, 9)).astype(np.float64)
+    q[:, 0] = -1.0  # action 0 never wins: a plain argmax over a zero row would pick it
+    policy = tmp_path / "ties.npy"
+    np.save(policy, q)
+    out = tmp_path / "ties_run.mcap"
+    p = navlearn("run", "-w", "E1", "--policy", policy, "--trials", 6, "-o", out, "--json")
+    assert p.returncode == 0, p.stderr
+    plain = Plain(out)
+    assert np.array_equal(plain.npy("q_initial.npy"), q)
+    _assert_policy_run(plain)
+    ties = sum((q[d["state"]] == q[d["state"]].max()).sum() > 1 for d in plain.decisions().values())
+    assert ties > 0
+    meta = plain.metadata["navlearn"]
+    assert meta["parent_sha256"] == hashlib.sha256(policy.read_bytes()).hexdigest()
+
+
+# -- 4. determinism ----------------------------------------------------------------------------
+
+
+def test_same_seed_same_recording(runs):
+    a, b, c = (runs[k][0] for k in ("train", "again", "other"))
+    ma, mb, mc = (file_order_messages(p) for p in (a, b, c))
+    assert len(ma) > 100
+    assert ma == mb
+    assert ma != mc
+    pa, pb, pc = Plain(a), Plain(b), Plain(c)
+    for name in ("q_initial.npy", "q_final.npy", "visits_initial.npy", "visits_final.npy"):
+        assert pa.attachments[name].data == pb.attachments[name].data
+    assert pa.attachments["q_final.npy"].data != pc.attachments["q_final.npy"].data
+    assert pa.metadata["navlearn"] == pb.metadata["navlearn"]
+    assert pa.metadata["navlearn"]["seed"] != pc.metadata["navlearn"]["seed"]
+    # the result differs only in its wall-clock field
+    ra, rb = dict(pa.metadata["navlearn.result"]), dict(pb.metadata["navlearn.result"])
+    ra.pop("wall_time", None)
+    rb.pop("wall_time", None)
+    assert ra == rb
+
+
+# -- 8. the Recorder wraps any agent -----------------------------------------------------------
+
+
+def test_recorder_wraps_a_plain_random_agent(tmp_path):
+    from navlearn.env import NavigationEnv
+    from navlearn.messages import MODE_EXPLORE, MODE_GREEDY, MODE_POLICY
+    from navlearn.recording import Recorder
+    from navlearn.replay import open_recording
+    from navlearn.wrappers import HoldAction
+
+    path = tmp_path / "random.mcap"
+    env = Recorder(
+        HoldAction(NavigationEnv("E1", observation="state")),
+        path,
+        metadata={"phase": "random-walk", "world": "E1", "seed": 5},
+    )
+    rng = np.random.default_rng(5)
+    expected = []  # per complete episode: its decisions as the agent saw them
+    names = {MODE_POLICY: "POLICY", MODE_GREEDY: "GREEDY", MODE_EXPLORE: "EXPLORE"}
+    for episode in range(5):
+        obs, info = env.reset(seed=100 + episode)
+        rows = []
+        reading = info["reading"]
+        while True:
+            a = int(rng.integers(9))
+            mode = int(rng.choice([MODE_POLICY, MODE_GREEDY, MODE_EXPLORE]))
+            learned = bool(rng.integers(2))
+            env.note(mode, learned)
+            obs2, r, terminated, truncated, info = env.step(a)
+            rows.append(
+                dict(
+                    state=obs,
+                    action=a,
+                    mode=names[mode],
+                    learned=learned,
+                    reward=r,
+                    next_state=obs2,
+                    pose=reading.pose,
+                    sonar=reading.sonar,
+                    camera=(reading.visible, reading.g_x, reading.g_h, reading.side),
+                    terminated=terminated,
+                    truncated=truncated,
+                )
+            )
+            obs, reading = obs2, info["reading"]
+            if episode == 2 and len(rows) == 3:
+                break  # abandoned: a reset in mid-episode; it must leave no trace
+            if terminated or truncated:
+                break
+        if episode != 2:
+            expected.append((100 + episode, info["outcome"].name, rows))
+    env.close()
+
+    # the plain reader sees the agent's decisions, with its modes and learned flags
+    plain = Plain(path)
+    assert plain.metadata["navlearn"]["phase"] == "random-walk"
+    assert plain.metadata["navlearn"]["version"]
+    dec = plain.decisions()
+    episodes = plain.episodes()
+    assert len(episodes) == len(expected) == 4
+    assert len(dec) == sum(len(rows) for *_x, rows in expected)
+    for e, (seed, outcome, rows) in zip(episodes, expected, strict=True):
+        assert e.seed == seed
+        assert enum_name(e, "outcome", OUTCOMES) == outcome
+        assert e.steps == len(rows)
+        for i, row in enumerate(rows):
+            d = dec[(e.index, i)]
+            for key in ("state", "action", "mode", "learned", "reward", "next_state"):
+                assert d[key] == row[key], (e.index, i, key)
+            assert (d["terminated"], d["truncated"]) == (row["terminated"], row["truncated"])
+            assert list(d["scan"].ranges) == list(np.float32(row["sonar"]).astype(float))
+            tf = d["tf"]
+            x, y, h = row["pose"]
+            assert (tf.translation.x, tf.translation.y) == (x, y)
+            assert math.isclose(tf.rotation.z, math.sin(h / 2), abs_tol=1e-15)
+            assert math.isclose(tf.rotation.w, math.cos(h / 2), abs_tol=1e-15)
+            assert d["camera"] == row["camera"]
+    # both modes and both learned values occurred, so the comparison above means something
+    assert {d["mode"] for d in dec.values()} == set(MODES)
+    assert {d["learned"] for d in dec.values()} == {True, False}
+    # clocks stay monotone across the abandoned episode
+    msgs = file_order_messages(path)
+    per_topic = defaultdict(list)
+    for tp, t, _d in msgs:
+        per_topic[tp].append(t)
+    for tp, ts in per_topic.items():
+        assert all(a < b for a, b in zip(ts, ts[1:], strict=False)), tp
+
+    # navlearn's reader reads it too, although no learner made it
+    rec = open_recording(path)
+    assert not rec.truncated
+    got = list(rec.episodes(sensors=True))
+    assert [len(e.states) for e in got] == [len(rows) for *_x, rows in expected]
+    for e, (_seed, outcome, rows) in zip(got, expected, strict=True):
+        assert e.outcome == outcome
+        assert e.learned.tolist() == [r["learned"] for r in rows]
+        assert e.states.tolist() == [r["state"] for r in rows]
+        assert e.next_states.tolist() == [r["next_state"] for r in rows]
+        assert np.allclose(e.pose, [r["pose"] for r in rows], atol=1e-12)
+
+
+def test_recorder_refuses_to_overwrite(tmp_path):
+    from navlearn.env import NavigationEnv
+    from navlearn.recording import Recorder
+
+    path = tmp_path / "taken.mcap"
+    path.write_bytes(b"keep me")
+    with pytest.raises(FileExistsError):
+        Recorder(NavigationEnv("E1", observation="state"), path, metadata={"phase": "x"})
+    assert path.read_bytes() == b"keep me"
+    rec = Recorder(
+        NavigationEnv("E1", observation="state"), path, metadata={"phase": "x"}, force=True
+    )
+    rec.close()
+    assert Plain(path).metadata["navlearn"]["phase"] == "x"
+
+
+# -- 9. rerun reads it ---------------------------------------------------------------------------
+
+
+def _rerun_cli() -> str | None:
+    exe = Path(sys.executable).with_name("rerun")
+    return str(exe) if exe.exists() else shutil.which("rerun")
+
+
+def test_rerun_converts_a_recording(train, tmp_path):
+    rerun = _rerun_cli()
+    if rerun is None:
+        pytest.skip("the rerun command line is not installed")
+    rr_chunk = pytest.importorskip("rerun.chunk")
+    plain, summary = train
+    rrd = tmp_path / "train.rrd"
+    try:
+        p = subprocess.run(
+            [rerun, "mcap", "convert", str(plain.path), "-o", str(rrd)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=ENV,
+            stdin=subprocess.DEVNULL,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.skip("rerun mcap convert did not finish in 120 s (needs a viewer or network?)")
+    assert p.returncode == 0, p.stderr
+    assert "Traceback" not in p.stderr and "panicked" not in p.stderr
+    assert rrd.stat().st_size > 0
+    reader = rr_chunk.RrdReader(rrd)
+    assert reader.recordings()
+    rows: Counter = Counter()
+    for chunk in reader.stream().to_chunks():
+        rows[chunk.entity_path] += chunk.num_rows
+    for topic in SPEC_TOPICS:
+        assert topic in rows, f"{topic} not in the .rrd: {sorted(rows)}"
+    # every decision made it (plus rerun's own per-channel rows)
+    for topic in ("/state", "/sensor/sonar", "/robot/pose"):
+        assert rows[topic] >= summary["decisions"]
