@@ -58,14 +58,15 @@ class ChangeMonitor:
     Each trial adds the log-likelihood ratio of its outcome under a dropped rate
     ``p1 = rs_p - drop`` against ``p0 = rs_p``; the statistic never goes below 0, and a
     change is declared when it reaches ``threshold``. With RS_p = 0.9, drop 0.2 and
-    threshold 5, a fall to 60 % is declared after about 15 trials on average, while an
-    unchanged world drifts the statistic down by about 0.1 per trial
-    (``docs/adaptation.md`` has the measured delay and false-alarm rate).
+    threshold 10, a fall to 60 % is declared after about 35 trials on average (95 % within
+    60), and an unchanged world raises within 1,000 trials in about 0.6 % of runs; a
+    threshold of 5 halves the delay but raised in 39 % of unchanged runs
+    (``docs/adaptation-measurements.md``).
     """
 
     rs_p: float
     drop: float = 0.2
-    threshold: float = 5.0
+    threshold: float = 10.0
     statistic: float = 0.0
     trials: int = 0
     alarm_at: int | None = None

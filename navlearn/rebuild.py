@@ -64,6 +64,7 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
             )
         assert visits is not None
         touched: dict[tuple[int, int], tuple[int, int]] = {}  # (s, a) -> first (episode, step)
+        last_touch: dict[tuple[int, int], tuple[int, int]] = {}  # (s, a) -> last (episode, step)
         upd = 0
         for ep in rec.episodes():
             s_l = ep.states.tolist()
@@ -81,6 +82,7 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
                     upd += 1
                     if (s, a) not in touched:
                         touched[(s, a)] = (ep.index, i)
+                    last_touch[(s, a)] = (ep.index, i)
             out.decisions += ep.steps
             out.episodes += 1
         out.updates += upd
@@ -93,11 +95,16 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
             err = np.abs(qf - to_array(q_rows))
             info.update(matches=bool(err.max() <= tolerance), max_error=float(err.max()))
             if not info["matches"]:
+                # Only the end tables are known, so the divergence lies between the first
+                # update of any wrong entry and the earliest last update of one.
                 bad = {tuple(map(int, x)) for x in np.argwhere(err > tolerance)}
-                first = min((touched[k] for k in bad if k in touched), default=None)
+                firsts = [touched[k] for k in bad if k in touched]
+                lasts = [last_touch[k] for k in bad if k in last_touch]
                 info["first_divergence"] = (
-                    {"episode": first[0], "step": first[1]} if first else "an entry never updated"
-                )
+                    {"episode": min(firsts)[0], "step": min(firsts)[1],
+                     "at_latest": {"episode": min(lasts)[0], "step": min(lasts)[1]}}
+                    if firsts else "an entry never updated"
+                )  # fmt: skip
         out.files.append(info)
     out.q = to_array(q_rows)
     out.visits = np.array(visits, dtype=np.int64)

@@ -32,6 +32,19 @@ RELEARN_CONFIG = LearnConfig(
 )
 
 
+def relearn_config(base: LearnConfig | None = None, eval_trials: int | None = None) -> LearnConfig:
+    """RELEARN_CONFIG's exploration with ``base``'s sensing, holding and evaluation."""
+    b = base or LearnConfig()
+    return replace(
+        RELEARN_CONFIG,
+        hold=b.hold,
+        max_hold=b.max_hold,
+        dt=b.dt,
+        eval_seed=b.eval_seed,
+        eval_trials=eval_trials if eval_trials is not None else b.eval_trials,
+    )
+
+
 class NothingToRelearn(Exception):
     """The recording holds no collision: S_r is empty."""
 
@@ -117,7 +130,7 @@ def relearn(
         w = load_world(world) if isinstance(world, str | Path) else world
     pol = load_policy(source)
     spec = pol.spec
-    config = config or replace(RELEARN_CONFIG, eval_trials=LearnConfig().eval_trials)
+    config = config or relearn_config()
     s_u = set(int(s) for s in inp["s_u"])
     meta = run_metadata(
         "relearning", w, seed, config, spec, pol,

@@ -19,7 +19,7 @@ from typing import Any
 from navlearn.adaptation import ChangeMonitor
 from navlearn.errors import RecordingError
 from navlearn.learner import LearnConfig
-from navlearn.relearning import NothingToRelearn, relearn
+from navlearn.relearning import NothingToRelearn, relearn, relearn_config
 from navlearn.replay import open_recording
 from navlearn.runs import load_policy, record_application, record_training
 
@@ -124,7 +124,7 @@ def adapt(
         res = _complete(app)
         if res is None:
             pol = load_policy(current)
-            mon = ChangeMonitor(pol.success_rate or cfg.rs)
+            mon = ChangeMonitor(cfg.rs if pol.success_rate is None else pol.success_rate)
             say(f"applying P{i - 1} in {w} under the change monitor ...")
             res = record_application(
                 w,
@@ -167,6 +167,7 @@ def adapt(
                         seed=seed + 100 + i,
                         force=True,
                         should_stop=should_stop,
+                        config=relearn_config(lcfg, cfg.eval_trials),
                     )
                 except NothingToRelearn:
                     rres = None

@@ -1,0 +1,447 @@
+"""Rebuilding Q-tables from recordings alone (SPEC 5 invariant, issue 4): the faithful
+replay of every phase, lineages in order, a tampered recording, the offline batch mode
+(a Bellman fixed point of the recorded experience, also under another quantiser) and
+``navlearn rebuild`` / ``navlearn states`` as users meet them.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections import Counter, defaultdict
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, IndexType, Writer
+
+from navlearn import messages as m
+from navlearn.adaptation import collision_states
+from navlearn.cli import main
+from navlearn.errors import RecordingError
+from navlearn.learner import LearnConfig
+from navlearn.quantizer import auto_spec
+from navlearn.rebuild import rebuild_faithful, rebuild_offline
+from navlearn.relearning import RELEARN_CONFIG, relearn
+from navlearn.replay import open_recording
+from navlearn.runs import record_application, record_training
+
+CFG = LearnConfig(eval_every=20, eval_trials=20)
+TRAIN = ["--trials", 40, "--eval-every", 20, "--eval-trials", 20, "--quiet"]
+
+
+def cli(*args: object):
+    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
+
+
+def ok(result):
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(
+        result.exception
+    )
+    assert result.exit_code == 0, result.output + result.stderr
+    return result
+
+
+def one_line_error(result) -> str:
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(
+        result.exception
+    )
+    assert "Traceback" not in result.output + result.stderr
+    assert result.exit_code != 0, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("navlearn: error: "), lines[0]
+    return lines[0]
+
+
+def attachments(path: Path) -> dict[str, np.ndarray]:
+    with open(path, "rb") as f:
+        return {
+            a.name: np.load(io.BytesIO(a.data), allow_pickle=False)
+            for a in make_reader(f).iter_attachments()
+        }
+
+
+def copy_recording(src: Path, dst: Path, edit_episode=None, edit_attachment=None) -> None:
+    """Copy a recording record by record with the plain mcap library, keeping navlearn's
+    layout (each /episode message alone in its own chunk), optionally editing the
+    /episode messages (a parsed messages.Episode, changed in place) or an attachment."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        w = Writer(
+            g,
+            chunk_size=1 << 22,
+            compression=CompressionType.ZSTD,
+            index_types=IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA,
+        )
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        topics: dict[int, str] = {}
+        for rec in StreamReader(f).records:
+            if isinstance(rec, Header):
+                w.start(profile=rec.profile, library=rec.library)
+            elif isinstance(rec, Schema) and rec.id not in schemas:
+                schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.id not in channels:
+                channels[rec.id] = w.register_channel(
+                    rec.topic, rec.message_encoding, schemas.get(rec.schema_id, 0), rec.metadata
+                )
+                topics[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                topic, data = topics[rec.channel_id], rec.data
+                alone = topic in (m.TOPIC_EPISODE, m.TOPIC_WORLD)
+                if topic == m.TOPIC_EPISODE and edit_episode is not None:
+                    e = m.Episode.FromString(data)
+                    edit_episode(e)
+                    data = e.SerializeToString()
+                if alone:
+                    w.flush()
+                w.add_message(
+                    channels[rec.channel_id], rec.log_time, data, rec.publish_time, rec.sequence
+                )
+                if alone:
+                    w.flush()
+            elif isinstance(rec, Attachment):
+                data = rec.data
+                if edit_attachment is not None:
+                    data = edit_attachment(rec.name, data)
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, data)
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, rec.metadata)
+        w.finish()
+
+
+def npy(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, a, allow_pickle=False)
+    return buf.getvalue()
+
+
+def reference_replay(q0, episodes, alpha=0.25, gamma=0.9, rewards=None):
+    """Q from q0 through every learned decision (own implementation of the update rule);
+    also the (episode, step) of each learned update per (s, a)."""
+    q = np.array(q0, dtype=np.float64, copy=True)
+    when: dict[tuple[int, int], list[tuple[int, int]]] = defaultdict(list)
+    for e in episodes:
+        for i in range(e.steps):
+            if not e.learned[i]:
+                continue
+            s, a, s2 = int(e.states[i]), int(e.actions[i]), int(e.next_states[i])
+            r = float(e.rewards[i]) if rewards is None else rewards.get((e.index, i), e.rewards[i])
+            terminal = e.terminated and i == e.steps - 1
+            q[s, a] = (1 - alpha) * q[s, a] + alpha * (r if terminal else r + gamma * q[s2].max())
+            when[(s, a)].append((e.index, i))
+    return q, when
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    """A learning, an application and a relearning recording of one lineage, and a second
+    learning run that continues the first (``train --init``)."""
+    d = tmp_path_factory.mktemp("rebuild")
+    train, app, rel, second = (d / n for n in ("t1.mcap", "a.mcap", "r.mcap", "t2.mcap"))
+    record_training("E1", train, seed=0, trials=40, config=CFG)
+    for seed in range(1, 20):
+        a = record_application("E2", train, app, seed=seed, trials=30, force=True)
+        if a["outcomes"]["COLLIDED"]:
+            break
+    assert a["outcomes"]["COLLIDED"], "no collision of P1 in E2"
+    relearn(app, rel, max_trials=40, batch=20, config=replace(RELEARN_CONFIG, eval_trials=20))
+    ok(cli("train", "--world", "E1", "--init", train, "-o", second, "--seed", 5, *TRAIN))
+    return {"learning": train, "application": app, "relearning": rel, "second": second, "dir": d}
+
+
+# -- faithful replay -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("phase", ["learning", "application", "relearning"])
+def test_faithful_rebuild_equals_q_final(runs, phase):
+    path = runs[phase]
+    rec = open_recording(path)
+    assert rec.phase == phase
+    att = attachments(path)
+    r = rebuild_faithful([path])
+    assert r.matches is True
+    assert np.max(np.abs(r.q - att["q_final.npy"])) <= 1e-12
+    assert r.files[0]["max_error"] <= 1e-12
+    eps = list(rec.episodes())
+    ref, _ = reference_replay(att["q_initial.npy"], eps)
+    assert np.max(np.abs(ref - att["q_final.npy"])) <= 1e-12
+    n_learned = sum(int(e.learned.sum()) for e in eps)
+    assert r.updates == n_learned
+    assert r.episodes == len(eps) and r.decisions == sum(e.steps for e in eps)
+    if phase == "application":
+        assert n_learned == 0
+        assert np.array_equal(att["q_final.npy"], att["q_initial.npy"])
+    else:
+        assert n_learned > 0 and not np.array_equal(att["q_final.npy"], att["q_initial.npy"])
+    assert np.array_equal(r.visits, att["visits_final.npy"])
+
+
+def test_a_lineage_replays_in_order(runs):
+    first, second = runs["learning"], runs["second"]
+    a1, a2 = attachments(first), attachments(second)
+    assert np.array_equal(a2["q_initial.npy"], a1["q_final.npy"])  # --init took P1
+    r = rebuild_faithful([first, second])
+    assert r.matches is True and [f["matches"] for f in r.files] == [True, True]
+    assert np.max(np.abs(r.q - a2["q_final.npy"])) <= 1e-12
+    assert np.array_equal(r.visits, a2["visits_final.npy"])
+    assert r.episodes == len(list(open_recording(first).episodes())) + len(
+        list(open_recording(second).episodes())
+    )
+    # the whole adaptation lineage too: learn E1 -> apply E2 -> relearn E2
+    chain = [runs["learning"], runs["application"], runs["relearning"]]
+    r = rebuild_faithful(chain)
+    assert r.matches is True
+    assert np.max(np.abs(r.q - attachments(runs["relearning"])["q_final.npy"])) <= 1e-12
+
+
+def test_a_lineage_in_the_wrong_order_raises(runs):
+    with pytest.raises(RecordingError, match="lineage"):
+        rebuild_faithful([runs["second"], runs["learning"]])
+    with pytest.raises(RecordingError, match="lineage"):
+        rebuild_faithful([runs["relearning"], runs["application"]])
+    line = one_line_error(
+        cli("rebuild", runs["second"], runs["learning"], "-o", runs["dir"] / "wrong.npy")
+    )
+    assert "lineage" in line
+
+
+def test_rebuild_without_recordings_raises():
+    with pytest.raises(RecordingError):
+        rebuild_faithful([])
+
+
+def test_a_plain_copy_still_matches(runs, tmp_path):
+    """The copying helper itself keeps the recording intact (so the tampering below is
+    what the rebuild reports, not the copy)."""
+    dst = tmp_path / "copy.mcap"
+    copy_recording(runs["learning"], dst)
+    r = rebuild_faithful([dst])
+    assert r.matches is True
+    assert r.episodes == len(list(open_recording(runs["learning"]).episodes()))
+
+
+def _tamper_reward(at: tuple[int, int], delta: float = 0.5):
+    def edit(e) -> None:
+        if e.index == at[0]:
+            e.rewards[at[1]] += delta
+
+    return edit
+
+
+def test_a_tampered_reward_is_a_mismatch_at_the_first_divergence(runs, tmp_path):
+    """A learned reward changed in the first learned decision: nothing before it, so the
+    first divergence is that decision; `navlearn rebuild` exits non-zero naming it."""
+    src = runs["learning"]
+    eps = list(open_recording(src).episodes())
+    at = next((e.index, i) for e in eps for i in range(e.steps) if e.learned[i])
+    bad = tmp_path / "tampered.mcap"
+    copy_recording(src, bad, edit_episode=_tamper_reward(at))
+    q0, qf = attachments(src)["q_initial.npy"], attachments(src)["q_final.npy"]
+    e0 = next(e for e in eps if e.index == at[0])
+    s, a = int(e0.states[at[1]]), int(e0.actions[at[1]])
+    ref, _ = reference_replay(q0, eps, rewards={at: float(e0.rewards[at[1]]) + 0.5})
+    assert abs(ref[s, a] - qf[s, a]) > 1e-9  # the change reaches the final table
+    r = rebuild_faithful([bad])
+    assert r.matches is False
+    div = r.files[0]["first_divergence"]
+    assert (div["episode"], div["step"]) == at
+    assert r.files[0]["max_error"] == pytest.approx(np.max(np.abs(ref - qf)), rel=1e-9)
+    out = tmp_path / "q.npy"
+    res = cli("rebuild", bad, "-o", out)
+    line = one_line_error(res)
+    assert "differs" in line.lower()
+    assert f"'episode': {at[0]}" in line and f"'step': {at[1]}" in line
+    assert "DIFFERS" in res.stdout
+
+
+def test_a_tampered_reward_later_on_is_reported_no_later_than_it_happened(runs, tmp_path):
+    """A learned reward changed in a late episode: the replay before it is exact, so the
+    reported first divergence is never after the changed decision, and it names a
+    decision whose (s, a) ends up wrong."""
+    src = runs["learning"]
+    eps = list(open_recording(src).episodes())
+    late = [(e.index, i) for e in eps[len(eps) // 2 :] for i in range(e.steps) if e.learned[i]]
+    at = late[len(late) // 2]
+    bad = tmp_path / "tampered_late.mcap"
+    copy_recording(src, bad, edit_episode=_tamper_reward(at, 1.0))
+    att = attachments(src)
+    e0 = next(e for e in eps if e.index == at[0])
+    ref, when = reference_replay(
+        att["q_initial.npy"], eps, rewards={at: float(e0.rewards[at[1]]) + 1.0}
+    )
+    wrong = {tuple(x) for x in np.argwhere(np.abs(ref - att["q_final.npy"]) > 1e-12)}
+    assert wrong
+    r = rebuild_faithful([bad])
+    assert r.matches is False
+    fd = r.files[0]["first_divergence"]
+    where = (fd["episode"], fd["step"])
+    assert where <= at
+    assert any(where in when[sa] for sa in wrong)
+
+
+def test_a_tampered_q_final_is_a_mismatch(runs, tmp_path):
+    src = runs["learning"]
+    q = attachments(src)["q_final.npy"]
+    never = [int(s) for s in np.flatnonzero(attachments(src)["visits_final.npy"].sum(1) == 0)]
+    bad = tmp_path / "bad_final.mcap"
+
+    def edit(name: str, data: bytes) -> bytes:
+        if name != "q_final.npy":
+            return data
+        p = q.copy()
+        p[never[0], 4] += 0.125  # an entry no transition ever updated
+        return npy(p)
+
+    copy_recording(src, bad, edit_attachment=edit)
+    r = rebuild_faithful([bad])
+    assert r.matches is False
+    assert r.files[0]["max_error"] == pytest.approx(0.125)
+    assert r.files[0]["first_divergence"] == "an entry never updated"
+    line = one_line_error(cli("rebuild", bad, "-o", tmp_path / "q.npy"))
+    assert "never updated" in line
+
+
+def test_rebuild_cli_writes_the_q_table(runs, tmp_path):
+    out = tmp_path / "q.npy"
+    r = ok(cli("rebuild", runs["relearning"], "-o", out, "--json"))
+    j = json.loads(r.stdout)
+    assert j["matches"] is True and j["mode"] == "faithful"
+    q = np.load(out, allow_pickle=False)
+    assert np.max(np.abs(q - attachments(runs["relearning"])["q_final.npy"])) <= 1e-12
+    one_line_error(cli("rebuild", runs["relearning"], "-o", out))  # exists, no --force
+    ok(cli("rebuild", runs["learning"], "-o", out, "--force"))
+    assert np.max(np.abs(np.load(out) - attachments(runs["learning"])["q_final.npy"])) <= 1e-12
+
+
+# -- offline batch mode ------------------------------------------------------------------------
+
+
+def empirical_bellman(q: np.ndarray, transitions, gamma: float) -> dict:
+    """For each recorded (s, a): the mean of r + gamma max Q(s') (0 past a terminal)."""
+    sums: dict[tuple[int, int], list[float]] = defaultdict(lambda: [0.0, 0])
+    for s, a, r, s2, term in transitions:
+        t = r if term else r + gamma * float(q[s2].max())
+        sums[(s, a)][0] += t
+        sums[(s, a)][1] += 1
+    return {k: v[0] / v[1] for k, v in sums.items()}
+
+
+def recorded_transitions(path: Path):
+    out = []
+    for e in open_recording(path).episodes():
+        for i in range(e.steps):
+            out.append(
+                (
+                    int(e.states[i]),
+                    int(e.actions[i]),
+                    float(e.rewards[i]),
+                    int(e.next_states[i]),
+                    bool(e.terminated and i == e.steps - 1),
+                )
+            )
+    return out
+
+
+@pytest.mark.parametrize("tol", [1e-6, 1e-9])
+def test_offline_converges_to_the_bellman_fixed_point(runs, tol):
+    paths = [runs["learning"], runs["second"]]
+    r = rebuild_offline(paths, tol=tol)
+    assert r["converged"] is True and r["last_change"] <= tol
+    assert r["sweeps"] > 1
+    trans = [t for p in paths for t in recorded_transitions(p)]
+    assert r["transitions"] == len(trans)
+    assert any(t[2] > 0 for t in trans), "no reward in the experience: the test is vacuous"
+    q = r["q"]
+    assert q.shape == (open_recording(paths[0]).spec().n_states, 9)
+    target = empirical_bellman(q, trans, 0.9)
+    # a sweep moves Q(s,a) by alpha (T Q - Q), so a last change <= tol means |T Q - Q| <=
+    # tol / alpha; the fixed point itself is then within that / (1 - gamma)
+    resid = max(abs(q[s, a] - v) for (s, a), v in target.items())
+    assert resid <= tol / 0.25 * (1 + 1e-6) + 1e-15
+    seen = np.zeros(q.shape, dtype=bool)
+    for s, a in target:
+        seen[s, a] = True
+    assert np.all(q[~seen] == 0.0)
+    assert q.max() > 0
+    # the batch Q is a function of the experience, not of its order
+    rev = rebuild_offline(paths[::-1], tol=tol)
+    assert np.max(np.abs(rev["q"] - q)) <= 2 * tol / 0.25 / (1 - 0.9)
+
+
+def test_offline_with_the_recordings_own_spec_re_quantises_to_the_same_states(runs):
+    """Re-quantising the raw sensor channels with the spec the recording was made with
+    gives back the recorded states, so the batch Q is the same."""
+    path = runs["learning"]
+    plain = rebuild_offline([path])
+    again = rebuild_offline([path], spec=open_recording(path).spec())
+    assert again["transitions"] == plain["transitions"]
+    assert np.array_equal(again["q"], plain["q"])
+
+
+def test_offline_with_another_quantiser(runs, tmp_path):
+    spec = auto_spec(["g_x", "theta_min"])
+    assert spec.n_states != open_recording(runs["learning"]).spec().n_states
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(spec.to_json())
+    out = tmp_path / "q_other.npy"
+    r = ok(cli("rebuild", runs["learning"], "-o", out, "--offline", "--spec", spec_file, "--json"))
+    j = json.loads(r.stdout)
+    assert j["states"] == spec.n_states
+    assert j["converged"] is True
+    q = np.load(out, allow_pickle=False)
+    assert q.shape == (spec.n_states, 9)
+    api = rebuild_offline([runs["learning"]], spec=spec)
+    assert np.array_equal(api["q"], q)
+    assert api["transitions"] == len(recorded_transitions(runs["learning"]))
+    assert q.max() > 0
+
+
+def test_offline_flags_belong_to_offline(runs, tmp_path):
+    line = one_line_error(
+        cli("rebuild", runs["learning"], "-o", tmp_path / "q.npy", "--alpha", "0.5")
+    )
+    assert "--offline" in line
+
+
+# -- navlearn states ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_states_lists_s_r_and_s_u(runs, k):
+    path = runs["application"]
+    r = ok(cli("states", path, "--k", k, "--json"))
+    j = json.loads(r.stdout)
+    eps = list(open_recording(path).episodes())
+    expected = collision_states(eps, k)
+    assert expected
+    assert {x["state"]: x["count"] for x in j["s_r"]} == dict(expected)
+    assert j["n_s_r"] == len(expected)
+    assert j["collisions"] == sum(e.outcome == "COLLIDED" for e in eps) > 0
+    visits = attachments(path)["visits_final.npy"]
+    never = np.flatnonzero(visits.sum(axis=1) == 0)
+    assert j["s_u"] == never.tolist() and j["n_s_u"] == len(never)
+    visited = {int(s) for e in eps for s in e.states}
+    assert not visited & set(j["s_u"])
+    assert j["n_states"] == visits.shape[0]
+    counts = [x["count"] for x in j["s_r"]]
+    assert counts == sorted(counts, reverse=True)
+    text = ok(cli("states", path, "--k", k)).stdout
+    assert f"S_r: {len(expected)} states" in text
+    assert f"S_u: {len(never)} of {visits.shape[0]}" in text
+
+
+def test_states_counts_agree_with_the_plain_outcomes(runs):
+    """The counts are per collision: no state counts more often than there were
+    collisions, and the k-window states sum to at most k per collision."""
+    r = ok(cli("states", runs["application"], "--json"))
+    j = json.loads(r.stdout)
+    total = sum(x["count"] for x in j["s_r"])
+    assert max(x["count"] for x in j["s_r"]) <= j["collisions"]
+    assert j["collisions"] <= total <= 3 * j["collisions"]
+    assert Counter(type(x["state"]) for x in j["s_r"]) == Counter({int: len(j["s_r"])})

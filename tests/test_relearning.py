@@ -1,0 +1,370 @@
+"""The adaptation step from a recording (SPEC 4 steps 4-6, SPEC 5 invariants): a small
+lineage P1 learned in E1, applied in E2, relearned around its collisions. What an
+outside checker sees in the relearning recording (read here with the plain ``mcap``
+library, not navlearn's reader) must hold by construction, and ``navlearn relearn`` is
+honest about recordings it cannot use.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from mcap_protobuf.decoder import DecoderFactory
+
+from navlearn.adaptation import collision_states, desired_rate
+from navlearn.cli import main
+from navlearn.learner import LearnConfig
+from navlearn.rebuild import rebuild_faithful
+from navlearn.relearning import RELEARN_CONFIG, NothingToRelearn, relearn
+from navlearn.replay import open_recording
+from navlearn.runs import record_application, record_training
+from navlearn.world import load_world
+
+CFG = LearnConfig(eval_every=20, eval_trials=20)
+REL_CFG = replace(RELEARN_CONFIG, eval_trials=20)
+ALPHA, GAMMA = CFG.alpha, CFG.gamma
+
+
+# -- reading recordings the way an outside checker does -------------------------------------
+
+
+def enum_name(msg, field: str) -> str:
+    """An enum field's value name without a common prefix (MODE_POLICY -> POLICY)."""
+    name = msg.DESCRIPTOR.fields_by_name[field].enum_type.values_by_number[getattr(msg, field)].name
+    return name.split("_", 1)[1] if name.startswith(("MODE_", "OUTCOME_")) else name
+
+
+def plain_attachments(path: Path) -> dict[str, np.ndarray]:
+    with open(path, "rb") as f:
+        return {
+            a.name: np.load(io.BytesIO(a.data), allow_pickle=False)
+            for a in make_reader(f).iter_attachments()
+        }
+
+
+def plain_metadata(path: Path) -> dict[str, dict]:
+    with open(path, "rb") as f:
+        return {
+            m.name: {k: _json(v) for k, v in m.metadata.items()}
+            for m in make_reader(f).iter_metadata()
+        }
+
+
+def _json(v: str):
+    try:
+        return json.loads(v)
+    except json.JSONDecodeError:
+        return v
+
+
+def plain_decisions(path: Path) -> tuple[list[dict], list[dict]]:
+    """(decisions, episodes) from the per-decision topics and /episode: each decision
+    with episode, step, state, action, mode, reward, next_state, terminated, learned."""
+    dec: dict[tuple[int, int], dict] = defaultdict(dict)
+    episodes = []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _s, ch, _m, d in reader.iter_decoded_messages(log_time_order=False):
+            if ch.topic == "/state":
+                dec[(d.episode, d.step)].update(episode=d.episode, step=d.step, state=d.index)
+            elif ch.topic == "/action":
+                dec[(d.episode, d.step)].update(action=d.index, mode=enum_name(d, "mode"))
+            elif ch.topic == "/reward":
+                dec[(d.episode, d.step)].update(
+                    reward=d.reward,
+                    next_state=d.next_state,
+                    terminated=d.terminated,
+                    learned=d.learned,
+                )
+            elif ch.topic == "/episode":
+                episodes.append({"index": d.index, "outcome": enum_name(d, "outcome")})
+    order = sorted(dec)
+    return [dec[k] for k in order], episodes
+
+
+def policy_of(q: np.ndarray) -> np.ndarray:
+    """P(s) = argmax Q(s, .), lowest index on ties, computed without np.argmax."""
+    return np.array([int(np.flatnonzero(row == row.max())[0]) for row in q])
+
+
+def reference_replay(q0: np.ndarray, decisions: list[dict]) -> np.ndarray:
+    q = np.array(q0, dtype=np.float64, copy=True)
+    for d in decisions:
+        if d["learned"]:
+            s, a, s2 = d["state"], d["action"], d["next_state"]
+            target = d["reward"] if d["terminated"] else d["reward"] + GAMMA * float(q[s2].max())
+            q[s, a] = (1 - ALPHA) * q[s, a] + ALPHA * target
+    return q
+
+
+def cli(*args: object):
+    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
+
+
+def no_traceback(result) -> None:
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(
+        result.exception
+    )
+    assert "Traceback" not in result.output + result.stderr
+
+
+def one_line_error(result) -> str:
+    no_traceback(result)
+    assert result.exit_code != 0, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("navlearn: error: "), lines[0]
+    return lines[0]
+
+
+# -- the lineage: train in E1 -> apply P in E2 -> relearn -----------------------------------
+
+
+@pytest.fixture(scope="module")
+def lineage(tmp_path_factory) -> dict:
+    d = tmp_path_factory.mktemp("lineage")
+    train, app, rel = d / "p1_e1.mcap", d / "p1_e2.mcap", d / "p2_e2.mcap"
+    ts = record_training("E1", train, seed=0, trials=40, config=CFG)
+    for seed in range(1, 20):  # a P that collides in E2, so that S_r is not empty
+        a = record_application("E2", train, app, seed=seed, trials=30, force=True)
+        if a["outcomes"]["COLLIDED"] >= 2:
+            break
+    assert a["outcomes"]["COLLIDED"] >= 2, "no seed gave collisions of P1 in E2"
+    rs = relearn(app, rel, max_trials=40, batch=20, config=REL_CFG, seed=2)
+    dec, eps = plain_decisions(rel)
+    return {
+        "dir": d,
+        "train": train,
+        "app": app,
+        "rel": rel,
+        "train_summary": ts,
+        "app_summary": a,
+        "summary": rs,
+        "att": plain_attachments(rel),
+        "meta": plain_metadata(rel)["navlearn"],
+        "decisions": dec,
+        "episodes": eps,
+    }
+
+
+def test_the_relearning_recording_has_what_spec_5_lists(lineage):
+    att, meta = lineage["att"], lineage["meta"]
+    for name in (
+        "q_initial.npy",
+        "q_final.npy",
+        "visits_initial.npy",
+        "visits_final.npy",
+        "relearn_states.npy",
+        "unexperienced_states.npy",
+    ):
+        assert name in att, name
+    assert meta["phase"] == "relearning"
+    assert meta["world"] == "E2"
+    for k in ("rs_p", "rs_c", "rs_d", "beta", "alpha", "gamma", "quantizer", "version"):
+        assert k in meta, k
+    assert len(lineage["episodes"]) == lineage["summary"]["episodes"] == 40
+    assert np.issubdtype(att["relearn_states.npy"].dtype, np.integer)
+    assert np.issubdtype(att["unexperienced_states.npy"].dtype, np.integer)
+
+
+def test_q_is_untouched_outside_s_r_and_s_u(lineage):
+    att = lineage["att"]
+    q0, q1 = att["q_initial.npy"], att["q_final.npy"]
+    allowed = np.zeros(len(q0), dtype=bool)
+    allowed[att["relearn_states.npy"]] = True
+    allowed[att["unexperienced_states.npy"]] = True
+    assert np.array_equal(q1[~allowed], q0[~allowed])
+    assert not np.array_equal(q1, q0), "relearning changed nothing: the test is vacuous"
+    assert (~allowed).sum() > 0
+
+
+def test_policy_actions_are_ps_and_learning_only_in_s_r_and_s_u(lineage):
+    att, dec = lineage["att"], lineage["decisions"]
+    p = policy_of(att["q_initial.npy"])
+    s_r = set(att["relearn_states.npy"].tolist())
+    s_u = set(att["unexperienced_states.npy"].tolist())
+    modes = {d["mode"] for d in dec}
+    assert "POLICY" in modes and modes & {"EXPLORE", "GREEDY"}, modes
+    for d in dec:
+        if d["mode"] == "POLICY":
+            assert d["action"] == p[d["state"]], d
+            assert not d["learned"], d
+        else:
+            assert d["mode"] in ("EXPLORE", "GREEDY"), d
+        if d["learned"]:
+            assert d["state"] in s_r | s_u, d
+        if d["state"] not in s_r | s_u:
+            assert d["mode"] == "POLICY", d
+    assert any(d["learned"] for d in dec)
+
+
+def test_s_r_and_s_u_come_from_the_source_recording(lineage):
+    att, app = lineage["att"], lineage["app"]
+    src = plain_attachments(app)
+    s_u = np.flatnonzero(src["visits_final.npy"].sum(axis=1) == 0)
+    assert att["unexperienced_states.npy"].tolist() == s_u.tolist()
+    eps = list(open_recording(app).episodes())
+    s_r0 = set(collision_states(eps, k=3))
+    assert s_r0, "no collision in the source: the test is vacuous"
+    assert s_r0 <= set(att["relearn_states.npy"].tolist())
+    assert lineage["summary"]["s_r_initial"] == len(s_r0)
+    assert lineage["summary"]["s_r"] == len(att["relearn_states.npy"])
+    # the states of S_r at the start and of S_u always learn, from the first trial on
+    for d in lineage["decisions"]:
+        if d["state"] in s_r0 or d["state"] in set(s_u.tolist()):
+            assert d["learned"] and d["mode"] != "POLICY", d
+
+
+def test_rates_in_the_metadata(lineage):
+    meta, app = lineage["meta"], lineage["app"]
+    _dec, src_eps = plain_decisions(app)
+    rs_c = sum(e["outcome"] == "REACHED" for e in src_eps) / len(src_eps)
+    assert meta["rs_c"] == pytest.approx(rs_c, abs=1e-12)
+    assert meta["rs_p"] == pytest.approx(lineage["train_summary"]["greedy_success_rate"])
+    assert meta["rs_p"] == pytest.approx(plain_metadata(app)["navlearn"]["rs_p"])
+    assert meta["beta"] == 0.5
+    assert meta["rs_d"] == pytest.approx(
+        meta["rs_c"] + meta["beta"] * (meta["rs_p"] - meta["rs_c"]), abs=1e-12
+    )
+    s = lineage["summary"]
+    assert (s["rs_p"], s["rs_c"], s["rs_d"]) == pytest.approx(
+        (meta["rs_p"], meta["rs_c"], meta["rs_d"])
+    )
+
+
+def test_relearning_starts_from_p_and_replays_to_its_q_final(lineage):
+    att, app = lineage["att"], lineage["app"]
+    src = plain_attachments(app)
+    assert np.array_equal(att["q_initial.npy"], src["q_final.npy"])
+    assert np.array_equal(att["visits_initial.npy"], src["visits_final.npy"])
+    ref = reference_replay(att["q_initial.npy"], lineage["decisions"])
+    assert np.max(np.abs(ref - att["q_final.npy"])) <= 1e-12
+    rb = rebuild_faithful([lineage["rel"]])
+    assert rb.matches is True
+    assert np.max(np.abs(rb.q - att["q_final.npy"])) <= 1e-12
+    assert rb.updates == sum(d["learned"] for d in lineage["decisions"]) > 0
+    assert np.array_equal(rb.visits, att["visits_final.npy"])
+
+
+def test_lineage_names_the_parent_and_its_sha256(lineage):
+    meta, app = lineage["meta"], lineage["app"]
+    assert meta["parent"] == app.name
+    assert meta["parent_sha256"] == hashlib.sha256(app.read_bytes()).hexdigest()
+    chain = meta.get("lineage", [])
+    assert [x["file"] for x in chain] == [lineage["train"].name, app.name]
+    assert chain[0]["sha256"] == hashlib.sha256(lineage["train"].read_bytes()).hexdigest()
+    assert chain[-1]["phase"] == "application"
+
+
+def test_relearning_does_not_write_over_a_recording(lineage):
+    with pytest.raises(FileExistsError):
+        relearn(lineage["app"], lineage["rel"], max_trials=1, config=REL_CFG)
+
+
+# -- honest cases: navlearn relearn ---------------------------------------------------------
+
+
+def test_a_recording_without_collisions_has_nothing_to_relearn(lineage, tmp_path):
+    # an empty field: P can reach, time out or leave the field, but never collide
+    w = replace(load_world("E1"), name="E0", obstacles=(), source="")
+    src = tmp_path / "empty_field.mcap"
+    s = record_application(w, lineage["train"], src, seed=0, trials=3)
+    assert s["outcomes"]["COLLIDED"] == 0
+    with pytest.raises(NothingToRelearn):
+        relearn(src, tmp_path / "never.mcap", max_trials=5, config=REL_CFG)
+    out = tmp_path / "p2.mcap"
+    r = cli("relearn", src, "-o", out, "--max-trials", 5, "--json", "--quiet")
+    no_traceback(r)
+    assert r.exit_code == 0, r.output + r.stderr
+    j = json.loads(r.stdout)
+    assert j["nothing_to_relearn"] is True
+    assert "no collision" in j["reason"]
+    assert not out.exists()
+    r = cli("relearn", src, "-o", out, "--max-trials", 5, "--quiet")
+    no_traceback(r)
+    assert r.exit_code == 0 and "no collision" in r.output
+    assert not out.exists()
+
+
+def test_a_learning_recording_is_a_one_line_error(lineage, tmp_path):
+    out = tmp_path / "x.mcap"
+    line = one_line_error(cli("relearn", lineage["train"], "-o", out, "--quiet"))
+    assert "learning" in line
+    assert not out.exists()
+
+
+def test_a_foreign_mcap_is_a_one_line_error(tmp_path):
+    src = tmp_path / "foreign.mcap"
+    with open(src, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="someone else")
+        sid = w.register_schema(name="chatter", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/chatter", message_encoding="json", schema_id=sid)
+        for i in range(3):
+            w.add_message(cid, log_time=i, data=json.dumps({"i": i}).encode(), publish_time=i)
+        w.finish()
+    out = tmp_path / "x.mcap"
+    line = one_line_error(cli("relearn", src, "-o", out, "--quiet"))
+    assert "navlearn" in line
+    assert not out.exists()
+
+
+def test_a_missing_file_is_a_one_line_error(tmp_path):
+    one_line_error(cli("relearn", tmp_path / "nope.mcap", "-o", tmp_path / "x.mcap"))
+
+
+def top_level_records(path: Path) -> list[tuple[int, int, int]]:
+    """(opcode, start, end) of each record after the magic (MCAP framing: op u8, len u64)."""
+    data = path.read_bytes()
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        op = data[pos]
+        n = int.from_bytes(data[pos + 1 : pos + 9], "little")
+        out.append((op, pos, pos + 9 + n))
+        pos += 9 + n
+    return out
+
+
+def test_a_cut_off_application_recording_still_relearns(lineage, tmp_path):
+    full = lineage["app"]
+    chunks = [(s, e) for op, s, e in top_level_records(full) if op == 0x06]
+    n_eps = len(list(open_recording(full).episodes()))
+    # cut inside a chunk two thirds into the episodes
+    s, e = chunks[(2 * len(chunks)) // 3]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(full.read_bytes()[: (s + e) // 2])
+    rec = open_recording(cut)
+    eps = list(rec.episodes())
+    assert rec.truncated
+    assert 0 < len(eps) < n_eps
+    assert any(x.outcome == "COLLIDED" for x in eps), "the cut left no collision"
+    out = tmp_path / "p2.mcap"
+    r = cli("relearn", cut, "-o", out, "--max-trials", 10, "--seed", 3, "--json", "--quiet")
+    no_traceback(r)
+    assert r.exit_code == 0, r.output + r.stderr
+    j = json.loads(r.stdout)
+    assert j["source_truncated"] is True
+    assert j["rs_c"] == pytest.approx(sum(x.reached for x in eps) / len(eps), abs=1e-12)
+    assert j["s_r_initial"] == len(collision_states(eps, 3))
+    meta = plain_metadata(out)["navlearn"]
+    assert meta["parent_sha256"] == hashlib.sha256(cut.read_bytes()).hexdigest()
+    assert meta["rs_c"] == pytest.approx(j["rs_c"])
+    assert meta["rs_d"] == pytest.approx(desired_rate(meta["rs_p"], meta["rs_c"], 0.5))
+    att = plain_attachments(out)
+    assert np.array_equal(att["q_initial.npy"], plain_attachments(full)["q_final.npy"])
+    # S_u at the start: from the initial visits plus what the salvaged episodes show
+    v = np.array(plain_attachments(full)["visits_initial.npy"], dtype=np.int64)
+    for x in eps:
+        np.add.at(v, (x.states, x.actions), 1)
+    assert att["unexperienced_states.npy"].tolist() == np.flatnonzero(v.sum(1) == 0).tolist()
+    assert rebuild_faithful([out]).matches is True

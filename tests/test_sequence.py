@@ -1,0 +1,236 @@
+"""The whole algorithm over a sequence of worlds and Table 2 (paper sections 4-5): the run
+folder's recordings, Table 2 rebuilt from the evaluation recordings alone, resuming
+without rewriting, ``navlearn table``, and a world where P carries over.
+
+The budgets are tiny, so P1 is weak (a few percent in E1) and the real monitor, which
+looks for a drop of 20 points below RS_p, would rarely see one; the run that must
+relearn uses a real ChangeMonitor with a low threshold instead.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from navlearn import sequence
+from navlearn.adaptation import ChangeMonitor
+from navlearn.cli import main
+from navlearn.learner import LearnConfig
+from navlearn.replay import open_recording
+from navlearn.runs import record_training
+from navlearn.sequence import AdaptConfig, adapt, table_from_recordings
+from navlearn.world import load_world
+
+ACFG = AdaptConfig(
+    learn_trials=40, apply_trials=30, min_apply=10, relearn_trials=40, eval_trials=20
+)
+LCFG = LearnConfig(eval_every=20, eval_trials=20)
+
+
+def plain_outcomes(path: Path) -> list[str]:
+    """The /episode outcomes, read with the plain mcap library."""
+    out = []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _s, _ch, _m, d in reader.iter_decoded_messages(topics=["/episode"]):
+            name = d.DESCRIPTOR.fields_by_name["outcome"].enum_type.values_by_number[d.outcome]
+            out.append(name.name.removeprefix("OUTCOME_"))
+    return out
+
+
+def plain_rate(path: Path) -> float:
+    o = plain_outcomes(path)
+    return sum(x == "REACHED" for x in o) / len(o)
+
+
+def cli(*args: object):
+    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
+
+
+def run_adapt(out: Path, worlds, monitor, *, config=ACFG, lcfg=LCFG, seed=0):
+    logs: list[str] = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sequence, "ChangeMonitor", monitor)
+        table = adapt(worlds, out, seed=seed, config=config, learn_config=lcfg, log=logs.append)
+    return table, logs
+
+
+@pytest.fixture(scope="module")
+def changed(tmp_path_factory) -> dict:
+    """E1 -> E2 with a monitor that raises on a small drop, so that E2 is relearned."""
+    out = tmp_path_factory.mktemp("seq") / "run"
+    sensitive = functools.partial(ChangeMonitor, threshold=0.3)
+    table, logs = run_adapt(out, ["E1", "E2"], sensitive)
+    assert table["steps"][0]["change_detected"], "the monitor did not raise: nothing relearned"
+    assert table["steps"][0]["relearn"], "change detected but no relearning (no collision?)"
+    return {"dir": out, "table": table, "logs": logs, "sensitive": sensitive}
+
+
+def test_the_run_folder_holds_every_phase(changed):
+    d = changed["dir"]
+    names = sorted(p.name for p in d.glob("*.mcap"))
+    assert names == sorted(
+        [
+            "01_learn_E1.mcap",
+            "02_apply_P1_E2.mcap",
+            "03_relearn_E2.mcap",
+            "eval_P1_E1.mcap",
+            "eval_P1_E2.mcap",
+            "eval_P2_E1.mcap",
+            "eval_P2_E2.mcap",
+        ]
+    )
+    assert (d / "table2.json").is_file() and (d / "table2.md").is_file()
+    phases = {p.name: open_recording(p) for p in d.glob("*.mcap")}
+    assert phases["01_learn_E1.mcap"].phase == "learning"
+    assert phases["02_apply_P1_E2.mcap"].phase == "application"
+    assert phases["03_relearn_E2.mcap"].phase == "relearning"
+    assert phases["03_relearn_E2.mcap"].metadata["parent"] == "02_apply_P1_E2.mcap"
+    assert phases["02_apply_P1_E2.mcap"].metadata["parent"] == "01_learn_E1.mcap"
+    for name, rec in phases.items():
+        assert not rec.truncated, name
+        if name.startswith("eval_"):
+            label, world = name[5:-5].split("_")
+            assert rec.phase == "application"
+            assert rec.metadata["purpose"] == "evaluation"
+            assert rec.metadata["policy_label"] == label
+            assert rec.world == world
+            want = "01_learn_E1.mcap" if label == "P1" else "03_relearn_E2.mcap"
+            assert rec.metadata["policy_file"] == want
+            assert rec.metadata["parent"] == want
+            assert len(plain_outcomes(rec.path)) == ACFG.eval_trials
+
+
+def test_evaluations_use_the_same_starts(changed):
+    """P1 and P2 are compared on the fixed evaluation starts of each world."""
+    d = changed["dir"]
+    for w in ("E1", "E2"):
+        s1 = [e.start_pose for e in open_recording(d / f"eval_P1_{w}.mcap").episodes()]
+        s2 = [e.start_pose for e in open_recording(d / f"eval_P2_{w}.mcap").episodes()]
+        expected = load_world(w).sample_starts(LCFG.eval_seed, ACFG.eval_trials)
+        assert s1 == s2
+        assert np.allclose(np.array(s1), np.array(expected), atol=1e-9)
+
+
+def test_table_reproduces_the_evaluation_outcomes_exactly(changed):
+    d, table = changed["dir"], changed["table"]
+    again = table_from_recordings(d)
+    stored = json.loads((d / "table2.json").read_text())
+    assert again["policies"] == stored["policies"] == ["P1", "P2"]
+    assert again["worlds"] == stored["worlds"] == ["E1", "E2"]
+    for i, p in enumerate(again["policies"]):
+        for j, w in enumerate(again["worlds"]):
+            rate = plain_rate(d / f"eval_{p}_{w}.mcap")
+            assert again["success"][i][j] == rate
+            assert stored["success"][i][j] == rate
+            assert table["success"][i][j] == rate
+    n_sr = len(open_recording(d / "03_relearn_E2.mcap").attachment("relearn_states.npy"))
+    assert again["s_r"] == stored["s_r"] == [None, n_sr]
+    md = (d / "table2.md").read_text()
+    for p, row, nsr in zip(again["policies"], again["success"], again["s_r"], strict=True):
+        line = next(x for x in md.splitlines() if x.startswith(f"| {p} |"))
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[1] == ("-" if nsr is None else str(nsr))
+        assert cells[2:] == [f"{100 * v:.1f}" for v in row]
+
+
+def test_steps_record_the_detection_and_the_relearning(changed):
+    d, step = changed["dir"], changed["table"]["steps"][0]
+    app = d / "02_apply_P1_E2.mcap"
+    n_app = len(plain_outcomes(app))
+    assert step["world"] == "E2" and step["apply"] == app.name
+    assert step["rs_c"] == plain_rate(app)
+    assert step["detected_at"] is not None
+    # stopped once the change was declared and min_apply trials were run
+    assert n_app == max(step["detected_at"], ACFG.min_apply) <= ACFG.apply_trials
+    rel = open_recording(d / "03_relearn_E2.mcap")
+    assert step["relearn"] == rel.path.name
+    assert step["s_r"] == len(rel.attachment("relearn_states.npy"))
+    assert rel.metadata["rs_c"] == pytest.approx(plain_rate(app))
+    p1 = open_recording(d / "01_learn_E1.mcap").result["greedy_success_rate"]
+    assert rel.metadata["rs_p"] == pytest.approx(p1)
+    assert any("change detected in E2" in x for x in changed["logs"])
+
+
+def test_adapt_resumes_without_rewriting_a_recording(changed):
+    d = changed["dir"]
+    before = {p.name: p.stat().st_mtime_ns for p in d.glob("*.mcap")}
+    table, logs = run_adapt(d, ["E1", "E2"], changed["sensitive"])
+    after = {p.name: p.stat().st_mtime_ns for p in d.glob("*.mcap")}
+    assert after == before
+    assert table["success"] == changed["table"]["success"]
+    assert table["steps"] == changed["table"]["steps"]
+    assert not any(x.startswith(("learning in", "applying", "change detected")) for x in logs)
+
+
+def test_table_cli_matches_table2_json(changed):
+    d = changed["dir"]
+    r = cli("table", d, "--json")
+    assert r.exit_code == 0, r.output + r.stderr
+    j = json.loads(r.stdout)
+    stored = json.loads((d / "table2.json").read_text())
+    assert j["success"] == stored["success"]
+    assert j["policies"] == stored["policies"] and j["worlds"] == stored["worlds"]
+    text = cli("table", d)
+    assert text.exit_code == 0 and "| P2 |" in text.stdout
+
+
+def test_table_of_a_folder_without_evaluations_is_a_one_line_error(tmp_path):
+    r = cli("table", tmp_path)
+    assert r.exit_code != 0
+    assert "Traceback" not in r.output + r.stderr
+    assert r.stderr.strip().startswith("navlearn: error: ")
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_monitor_that_never_raises_carries_p_over(tmp_path):
+    quiet = functools.partial(ChangeMonitor, threshold=1e9)
+    d = tmp_path / "run"
+    table, logs = run_adapt(d, ["E1", "E2"], quiet)
+    step = table["steps"][0]
+    assert step["change_detected"] is False and step["relearn"] is None
+    assert any("P1 carries over as P2" in x for x in logs)
+    assert not list(d.glob("*_relearn_*.mcap"))
+    assert len(plain_outcomes(d / "02_apply_P1_E2.mcap")) == ACFG.apply_trials
+    for w in ("E1", "E2"):
+        assert open_recording(d / f"eval_P2_{w}.mcap").metadata["policy_file"] == (
+            "01_learn_E1.mcap"
+        )
+    assert table["policies"] == ["P1", "P2"]
+    assert table["success"][0] == table["success"][1]  # one policy, the same starts
+
+
+@pytest.fixture
+def zero_rate_p1(tmp_path) -> Path:
+    """A run folder whose P1 (learned in E1) reached the target in none of its
+    evaluation trials: RS_p = 0."""
+    d = tmp_path / "run"
+    lcfg = LearnConfig(eval_every=20, eval_trials=10)
+    for seed in range(10):
+        s = record_training(
+            "E1", d / "01_learn_E1.mcap", seed=seed, trials=40, config=lcfg, force=True
+        )
+        if s["greedy_success_rate"] == 0.0:
+            return d
+    pytest.fail("no seed gave a P1 with a greedy success rate of 0")
+
+
+def test_a_policy_that_never_succeeded_cannot_drop(zero_rate_p1):
+    """With RS_p = 0 there is no rate to fall from: in the same world, no change."""
+    cfg = AdaptConfig(
+        learn_trials=40, apply_trials=30, min_apply=10, relearn_trials=20, eval_trials=10
+    )
+    table = adapt(
+        ["E1", "E1"],
+        zero_rate_p1,
+        config=cfg,
+        learn_config=LearnConfig(eval_every=20, eval_trials=10),
+    )
+    assert table["steps"][0]["change_detected"] is False
