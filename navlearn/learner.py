@@ -232,6 +232,7 @@ def train(
     seed: int = 0,
     trials: int = 20_000,
     until: float | None = None,
+    min_trials: int = 0,
     q_init: np.ndarray | None = None,
     visits_init: np.ndarray | None = None,
     env_wrap: Callable[[Any], Any] | None = None,
@@ -240,7 +241,8 @@ def train(
 ) -> TrainResult:
     """Q-learning in ``world`` for at most ``trials`` trials, evaluating every K trials.
 
-    With ``until`` it stops at the first evaluation whose success rate reaches it.
+    With ``until`` it stops at the first evaluation whose success rate reaches it, once
+    at least ``min_trials`` trials were run.
     ``env_wrap`` wraps the learner's env (the recorder). ``should_stop`` is asked after
     every trial (a signal handler sets it); it, or a KeyboardInterrupt, ends the run
     early with what was learned in the complete trials (``interrupted``).
@@ -289,7 +291,7 @@ def train(
                 curve.append({"trials": done, "success_rate": rate})
                 if progress:
                     progress(done, rate)
-                if until is not None and rate >= until:
+                if until is not None and rate >= until and done >= min_trials:
                     break
             elif progress and done % 50 == 0:
                 progress(done, None)

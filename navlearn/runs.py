@@ -218,6 +218,7 @@ def record_training(
     seed: int = 0,
     trials: int = 20_000,
     until: float | None = None,
+    min_trials: int = 0,
     config: LearnConfig | None = None,
     spec: QuantizerSpec | None = None,
     init: str | Path | None = None,
@@ -233,7 +234,9 @@ def record_training(
     spec = parent.spec if parent else (spec or default_spec())
     q0 = parent.q if parent else new_q(spec.n_states)
     v0 = parent.visits if parent else new_visits(spec.n_states)
-    meta = run_metadata("learning", w, seed, config, spec, parent, trials=trials, until=until)
+    meta = run_metadata(
+        "learning", w, seed, config, spec, parent, trials=trials, until=until, min_trials=min_trials
+    )
     wrap, holder = recorder_factory(out, meta, q0, v0, force)
     res = train(
         w,
@@ -242,6 +245,7 @@ def record_training(
         seed=seed,
         trials=trials,
         until=until,
+        min_trials=min_trials,
         q_init=q0,
         visits_init=v0,
         env_wrap=wrap,

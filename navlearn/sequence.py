@@ -32,6 +32,9 @@ class AdaptConfig:
     """success rate that ends learning in the first world (paper: RS)"""
     learn_trials: int = 20_000
     """trial budget of learning in the first world"""
+    learn_min_trials: int | None = None
+    """trials learned at least before RS may end learning (None: the epsilon decay, so that
+    P is the greedy policy of a learner that has stopped exploring; docs/design.md)"""
     apply_trials: int = 400
     """trials P is applied in a new world at most, under the monitor"""
     min_apply: int = 200
@@ -96,6 +99,9 @@ def adapt(
             seed=seed,
             trials=cfg.learn_trials,
             until=cfg.rs,
+            min_trials=(
+                lcfg.epsilon_decay_trials if cfg.learn_min_trials is None else cfg.learn_min_trials
+            ),
             config=lcfg,
             force=True,
             should_stop=should_stop,
