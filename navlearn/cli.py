@@ -790,5 +790,434 @@ def demo_cmd(output: str, seed: int, quiet: bool, as_json: bool) -> None:
     click.echo("Look inside a recording with:  navlearn inspect " + r["files"][1])
 
 
+# --- navlearn experiment: the paper's experiments as resumable sweeps (issue 6) ---------
+
+
+@main.group("experiment")
+def experiment_group() -> None:
+    """The paper's experiments (section 5) as resumable sweeps over seeds.
+
+    Every job (one seed x one configuration) writes its own folder under -o and a
+    result.json when it finishes; running the same command again skips finished jobs.
+    Jobs run in local processes (--workers) or as Ray tasks on a cluster (--ray).
+    """
+
+
+_sweep_opts = [
+    click.option(
+        "-o",
+        "--output",
+        required=True,
+        type=click.Path(file_okay=False),
+        help="The experiment folder (resumed if it exists).",
+    ),
+    click.option(
+        "--seeds", type=click.IntRange(min=1), default=5, show_default=True, help="Seeds 0..N-1."
+    ),
+    click.option(
+        "--workers",
+        type=click.IntRange(min=1),
+        default=None,
+        help="Local worker processes [default: the number of CPUs; 1 runs in this process].",
+    ),
+    click.option(
+        "--ray",
+        "ray_address",
+        default=None,
+        metavar="ADDRESS",
+        help="Run the jobs as Ray tasks on this cluster ('auto', 'ray://host:10001', or "
+        "'local' to start one here); needs navlearn[ray] and a folder the nodes share.",
+    ),
+    click.option(
+        "--eval-trials",
+        type=click.IntRange(min=1),
+        default=500,
+        show_default=True,
+        help="Trials of every greedy evaluation (on the fixed evaluation starts).",
+    ),
+    click.option("--json", "as_json", is_flag=True, help="Print the aggregate as JSON."),
+    click.option("--quiet", "-q", is_flag=True, help="No line per finished job."),
+]
+
+
+def sweep_options(fn: Callable) -> Callable:
+    for opt in reversed(_sweep_opts):
+        fn = opt(fn)
+    return fn
+
+
+def _command_line() -> str:
+    """The command as typed, without the options left at their defaults (for the reports)."""
+    import shlex
+
+    from click.core import ParameterSource
+
+    ctx = click.get_current_context()
+    parts = ["navlearn", *ctx.command_path.split()[1:]]
+    for p in ctx.command.params:
+        if ctx.get_parameter_source(p.name) is not ParameterSource.COMMANDLINE:
+            continue
+        v = ctx.params[p.name]
+        opt = max(p.opts, key=len)
+        if getattr(p, "is_flag", False):
+            parts.append(opt)
+        else:
+            for x in v if getattr(p, "multiple", False) else [v]:
+                parts += [opt, str(x)]
+    return shlex.join(parts)
+
+
+def _run_experiment(
+    name: str,
+    run: Callable[..., dict],
+    as_json: bool,
+    quiet: bool,
+    check_worlds: tuple[str, ...] = (),
+    **kw: Any,
+) -> None:
+    """Call one ``navlearn.experiments.run_*``; print its report; stopped: exit 130."""
+    from pathlib import Path
+
+    from navlearn.experiments import ExperimentError, ExperimentIncomplete
+    from navlearn.world import load_world
+
+    for w in check_worlds or kw.get("worlds", ()):
+        load_world(w)  # unknown worlds fail before any work
+    log = None if quiet else (lambda msg: click.echo(msg, err=True))
+    try:
+        agg = run(log=log or (lambda _m: None), command=_command_line(), **kw)
+    except ExperimentIncomplete as exc:
+        click.echo(f"navlearn: {exc}", err=True)
+        sys.exit(130 if exc.report.stopped else 1)
+    except ExperimentError as exc:
+        raise UserError(str(exc)) from None
+    out = Path(kw["out_dir"])
+    if as_json:
+        click.echo(json.dumps(agg, default=_jsonable))
+        return
+    click.echo((out / f"{name}.md").read_text().rstrip())
+    made = ", ".join(p.name for p in sorted(out.glob(f"{name}.*")))
+    click.echo(f"wrote {made} in {out}")
+
+
+def _adapt_config(**kw: Any) -> Any:
+    from navlearn.sequence import AdaptConfig
+
+    return AdaptConfig(**{k: v for k, v in kw.items() if v is not None})
+
+
+def _world_list(worlds: str) -> list[str]:
+    names = [w.strip() for w in worlds.split(",") if w.strip()]
+    if not names:
+        raise UserError("--worlds needs at least one world")
+    return names
+
+
+@experiment_group.command("table2")
+@sweep_options
+@click.option("--worlds", default="E1,E2,E3,E4,E5", show_default=True, help="The sequence.")
+@click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True)
+@click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
+@click.option("--apply-trials", type=click.IntRange(min=1), default=400, show_default=True)
+@click.option("--beta", type=click.FloatRange(0, 1), default=0.5, show_default=True)
+@friendly
+def experiment_table2(
+    output: str,
+    seeds: int,
+    workers: int | None,
+    ray_address: str | None,
+    eval_trials: int,
+    as_json: bool,
+    quiet: bool,
+    worlds: str,
+    learn_trials: int,
+    relearn_trials: int,
+    apply_trials: int,
+    beta: float,
+) -> None:
+    """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
+    from navlearn.experiments import run_table2
+
+    cfg = _adapt_config(
+        learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
+        apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
+    )  # fmt: skip
+    _run_experiment(
+        "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),
+        worlds=_world_list(worlds), config=cfg, workers=workers, ray_address=ray_address,
+    )  # fmt: skip
+
+
+@experiment_group.command("transfer")
+@sweep_options
+@click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True,
+              help="Budget of P1's learning in E1.")  # fmt: skip
+@click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True,
+              help="Budget of the relearning in E2 (case 2).")  # fmt: skip
+@click.option("--scratch-trials", type=click.IntRange(min=1), default=20_000, show_default=True,
+              help="Budget of learning in E2 from scratch (case 1).")  # fmt: skip
+@click.option("--eval-every", type=click.IntRange(min=1), default=250, show_default=True,
+              help="Trials between the evaluations of case 1 (relearning evaluates every 250).")  # fmt: skip
+@friendly
+def experiment_transfer(
+    output: str,
+    seeds: int,
+    workers: int | None,
+    ray_address: str | None,
+    eval_trials: int,
+    as_json: bool,
+    quiet: bool,
+    learn_trials: int,
+    relearn_trials: int,
+    scratch_trials: int,
+    eval_every: int,
+) -> None:
+    """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %)."""
+    from navlearn.experiments import run_transfer
+
+    cfg = _adapt_config(
+        learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials
+    )
+    _run_experiment(
+        "transfer", run_transfer, as_json, quiet, out_dir=output, seeds=range(seeds), config=cfg,
+        scratch_trials=scratch_trials, eval_every=eval_every, workers=workers,
+        ray_address=ray_address,
+    )  # fmt: skip
+
+
+def _feature_choice(values: tuple[str, ...], allowed: tuple, what: str) -> list:
+    out = []
+    for v in values:
+        f = None if v == "none" else v
+        if f not in allowed:
+            names = ", ".join(a or "none" for a in allowed)
+            raise UserError(f"unknown {what} feature {v!r} (known: {names})")
+        out.append(f)
+    return out or list(allowed)
+
+
+@experiment_group.command("features")
+@sweep_options
+@click.option("--trials", type=click.IntRange(min=1), default=5000, show_default=True,
+              help="Trials every space learns for.")  # fmt: skip
+@click.option("--world", default="E1", show_default=True, help="The world they learn in.")
+@click.option("--max-states", type=click.IntRange(min=1), default=3060, show_default=True,
+              help="The cap on every space's number of states.")  # fmt: skip
+@click.option("--eval-every", type=click.IntRange(min=1), default=500, show_default=True)
+@click.option("--image", "images", multiple=True, metavar="SET",
+              help="Only these image sets (g_x, g_h, g_x+g_h); repeatable.")  # fmt: skip
+@click.option("--range", "ranges", multiple=True, metavar="FEATURE",
+              help="Only these range features (d_min, d_max, d_mean, d_diff, none).")  # fmt: skip
+@click.option("--direction", "directions", multiple=True, metavar="FEATURE",
+              help="Only these direction features (theta_min, ..., none).")  # fmt: skip
+@click.option("--no-record", is_flag=True, help="Do not record the learning runs (faster).")
+@friendly
+def experiment_features(
+    output: str,
+    seeds: int,
+    workers: int | None,
+    ray_address: str | None,
+    eval_trials: int,
+    as_json: bool,
+    quiet: bool,
+    trials: int,
+    world: str,
+    max_states: int,
+    eval_every: int,
+    images: tuple[str, ...],
+    ranges: tuple[str, ...],
+    directions: tuple[str, ...],
+    no_record: bool,
+) -> None:
+    """Figure 4: every image x range x direction feature space learned in one world."""
+    from navlearn.experiments import (
+        DIRECTION_FEATURES,
+        IMAGE_SETS,
+        RANGE_FEATURES,
+        feature_spaces,
+        run_features,
+    )
+    from navlearn.learner import LearnConfig
+
+    img_names = {"+".join(s): s for s in IMAGE_SETS}
+    for v in images:
+        if v not in img_names:
+            raise UserError(f"unknown image set {v!r} (known: {', '.join(img_names)})")
+    spaces = feature_spaces(
+        [img_names[v] for v in images] or IMAGE_SETS,
+        _feature_choice(ranges, RANGE_FEATURES, "range"),
+        _feature_choice(directions, DIRECTION_FEATURES, "direction"),
+    )
+    _run_experiment(
+        "features", run_features, as_json, quiet, out_dir=output, seeds=range(seeds),
+        spaces=spaces, world=world, check_worlds=(world,), trials=trials, max_states=max_states,
+        learn_config=LearnConfig(eval_every=eval_every, eval_trials=eval_trials),
+        record=not no_record, workers=workers, ray_address=ray_address,
+    )  # fmt: skip
+
+
+@experiment_group.command("baselines")
+@sweep_options
+@click.option("--worlds", default="E1,E2,E3,E4,E5", show_default=True, help="The sequence.")
+@click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True,
+              help="Budget of every learning from scratch.")  # fmt: skip
+@click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True,
+              help="Budget of naive transfer in every new world.")  # fmt: skip
+@click.option("--no-record", is_flag=True, help="Do not record the evaluations.")
+@friendly
+def experiment_baselines(
+    output: str,
+    seeds: int,
+    workers: int | None,
+    ray_address: str | None,
+    eval_trials: int,
+    as_json: bool,
+    quiet: bool,
+    worlds: str,
+    learn_trials: int,
+    relearn_trials: int,
+    no_record: bool,
+) -> None:
+    """Naive transfer and one policy per world: retention on earlier worlds, memory."""
+    from navlearn.experiments import run_baselines
+
+    cfg = _adapt_config(
+        learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials
+    )
+    _run_experiment(
+        "baselines", run_baselines, as_json, quiet, out_dir=output, seeds=range(seeds),
+        worlds=_world_list(worlds), config=cfg, record=not no_record, workers=workers,
+        ray_address=ray_address,
+    )  # fmt: skip
+
+
+# -- view and plot (issue 5): readers of recordings -------------------------------------
+
+
+def _episode_slice(value: str | None) -> Any:
+    from navlearn.viewer import parse_episodes
+
+    try:
+        return parse_episodes(value)
+    except ValueError as exc:
+        raise UserError(f"--episodes: {exc}") from None
+
+
+@main.command("view")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path())
+@click.option(
+    "--episodes",
+    default=None,
+    metavar="START:STOP",
+    help="Episodes of each recording to show, by position from 0, STOP excluded: 0:20, "
+    "100:, :50 or 7.",
+)
+@click.option(
+    "--stride",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Log every N-th decision (by its index in the file), for very long runs.",
+)
+@click.option(
+    "--save",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Write an .rrd file (open it later with `rerun FILE`) instead of a viewer.",
+)
+@click.option("--web", is_flag=True, help="Serve a web viewer instead of the native one.")
+@click.option("--force", is_flag=True, help="Overwrite an existing --save file.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@friendly
+def view_cmd(
+    recordings: tuple[str, ...],
+    episodes: str | None,
+    stride: int,
+    save: str | None,
+    web: bool,
+    force: bool,
+    as_json: bool,
+) -> None:
+    """Show recordings in the rerun viewer (several side by side), or save them as .rrd."""
+    import time
+    from pathlib import Path
+
+    from navlearn.viewer import view
+
+    if save and web:
+        raise UserError("--save and --web exclude each other")
+    sel = _episode_slice(episodes)
+    if save and Path(save).exists() and not force:
+        raise FileExistsError(f"{save} exists (use --force to overwrite)")
+    s = view(list(recordings), episodes=sel, stride=stride, save=save, web=web, spawn=True)
+    stream = s.pop("stream")  # keeps a web viewer's server alive while we wait
+    where = save or s["url"] or "the rerun viewer"
+    lines = [
+        f"{r['path']}: {r['episodes']} episodes, {r['decisions']} decisions "
+        f"({r['rows']} logged{', cut off' if r['truncated'] else ''})"
+        + (f" as {r['prefix']}/" if r["prefix"] else "")
+        for r in s["recordings"]
+    ]
+    lines.append(f"  sent to {where} in {s['seconds']:.1f} s")
+    _emit(s, as_json, lines)
+    if web:
+        click.echo("serving the web viewer; Ctrl-C to stop", err=True)
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
+    del stream
+
+
+@main.group("plot")
+def plot_group() -> None:
+    """Figures from recordings and tables, as PNG (matplotlib)."""
+
+
+_plot_out = click.option(
+    "-o", "--output", required=True, type=click.Path(dir_okay=False), help="The PNG to write."
+)
+
+
+@plot_group.command("trajectories")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path())
+@_plot_out
+@click.option(
+    "--episodes", default=None, metavar="START:STOP", help="Episodes to draw (default all)."
+)
+@friendly
+def plot_trajectories_cmd(recordings: tuple[str, ...], output: str, episodes: str | None) -> None:
+    """Trajectories coloured by outcome, one panel per recording (paper Figure 6)."""
+    from navlearn.plots import plot_trajectories
+
+    s = plot_trajectories(list(recordings), output, episodes=_episode_slice(episodes))
+    click.echo(f"wrote {output}: {s['panels']} panels, {s['episodes']} trajectories")
+
+
+@plot_group.command("curve")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path())
+@_plot_out
+@friendly
+def plot_curve_cmd(recordings: tuple[str, ...], output: str) -> None:
+    """Greedy success rate against trials, from training recordings' results."""
+    from navlearn.plots import curves_from_recordings, plot_learning_curves
+
+    s = plot_learning_curves(curves_from_recordings(list(recordings)), output)
+    click.echo(f"wrote {output}: {s['lines']} curves")
+
+
+@plot_group.command("table2")
+@click.argument("table", type=click.Path())
+@_plot_out
+@friendly
+def plot_table2_cmd(table: str, output: str) -> None:
+    """Success rates of policies P_i on worlds E_j as a heat map (paper Table 2)."""
+    from navlearn.plots import load_table, plot_table2
+
+    s = plot_table2(load_table(table), output)
+    click.echo(f"wrote {output}: {s['rows']} policies x {s['columns']} worlds")
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

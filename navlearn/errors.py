@@ -14,11 +14,16 @@ class PolicyError(ValueError):
     """A policy file (recording or .npy Q-table) that cannot be used."""
 
 
+class PlotError(ValueError):
+    """Input that cannot be plotted (a table of the wrong shape, a run without a curve...)."""
+
+
 EXPECTED: tuple[type[BaseException], ...] = (
     WorldError,
     SpecError,
     RecordingError,
     PolicyError,
+    PlotError,
     FileExistsError,
     FileNotFoundError,
     IsADirectoryError,

@@ -72,10 +72,11 @@ def relearn_inputs(
     if rs_p is None:
         raise RecordingError(f"{rec.path}: RS_p is not in its lineage; pass --rs-prev")
     s_r = collision_states(episodes, k, outcomes)
+    # S_u: states never experienced in any world so far, the application included
+    # (docs/design.md: counting only the training visits made relearning fail)
     visits = rec.attachment("visits_final.npy")
     if visits is None:  # cut off: the initial visits plus what the episodes show
-        visits = rec.attachment("visits_initial.npy")
-        visits = np.array(visits, dtype=np.int64)
+        visits = np.array(rec.attachment("visits_initial.npy"), dtype=np.int64)
         for e in episodes:
             np.add.at(visits, (e.states, e.actions), 1)
     return {

@@ -227,7 +227,7 @@ def _iter_episodes(
                 pending = _new_pending()
             if stop is not None and pos >= stop:
                 return
-        elif sensors and (stop is None or pos < stop) and pos >= start:
+        elif sensors and topic in _SENSOR_TOPICS and pos >= start:
             _collect_sensor(pending, topic, t, data)
 
 
@@ -263,16 +263,26 @@ def _new_pending() -> dict[str, list]:
     return {"t": [], "pose": [], "sonar": [], "camera": []}
 
 
-def _collect_sensor(pending: dict[str, list], topic: str, t: int, data: bytes) -> None:
-    if topic == m.TOPIC_SONAR:
+_SENSOR_TOPICS = frozenset((m.TOPIC_SONAR, m.TOPIC_POSE, m.TOPIC_CAMERA))
+_FOX: dict[str, Any] = {}
+
+
+def _foxglove_classes() -> dict[str, Any]:
+    """LaserScan and FrameTransform, imported once (they pull in every Foxglove schema)."""
+    if not _FOX:
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
         from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
 
-        pending["sonar"].append(list(LaserScan.FromString(data).ranges))
+        _FOX.update(LaserScan=LaserScan, FrameTransform=FrameTransform)
+    return _FOX
+
+
+def _collect_sensor(pending: dict[str, list], topic: str, t: int, data: bytes) -> None:
+    if topic == m.TOPIC_SONAR:
+        pending["sonar"].append(list(_foxglove_classes()["LaserScan"].FromString(data).ranges))
         pending["t"].append(t)
     elif topic == m.TOPIC_POSE:
-        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-
-        tf = FrameTransform.FromString(data)
+        tf = _foxglove_classes()["FrameTransform"].FromString(data)
         heading = 2.0 * np.arctan2(tf.rotation.z, tf.rotation.w)
         pending["pose"].append((tf.translation.x, tf.translation.y, heading))
     elif topic == m.TOPIC_CAMERA:
@@ -282,10 +292,12 @@ def _collect_sensor(pending: dict[str, list], topic: str, t: int, data: bytes) -
 
 def _attach_sensors(ep: Episode, pending: dict[str, list]) -> None:
     n = ep.steps
-    ep.t = np.array(pending["t"][-n:], dtype=np.float64) / 1e9 if n else np.zeros(0)
-    ep.pose = np.array(pending["pose"][-n:], dtype=np.float64).reshape(-1, 3)
-    ep.sonar = np.array(pending["sonar"][-n:], dtype=np.float64).reshape(-1, 12)
-    ep.camera = np.array(pending["camera"][-n:], dtype=np.float64).reshape(-1, 4)
+    # the episode's decisions are the last n of what its chunks held (n may be 0)
+    take = slice(len(pending["t"]) - n, None)
+    ep.t = np.array(pending["t"][take], dtype=np.float64) / 1e9
+    ep.pose = np.array(pending["pose"][take], dtype=np.float64).reshape(-1, 3)
+    ep.sonar = np.array(pending["sonar"][take], dtype=np.float64).reshape(-1, 12)
+    ep.camera = np.array(pending["camera"][take], dtype=np.float64).reshape(-1, 4)
 
 
 # -- a minimal streaming MCAP record walker --------------------------------------------
@@ -358,12 +370,22 @@ def _next_record(
     return [], None
 
 
+_ZSTD: list[Any] = []
+
+
+def _zstd() -> Any:
+    """One zstd decompressor, reused for every chunk."""
+    if not _ZSTD:
+        import zstandard
+
+        _ZSTD.append(zstandard.ZstdDecompressor())
+    return _ZSTD[0]
+
+
 def _decompress(compression: str, raw: bytes, usize: int) -> bytes | None:
     try:
         if compression == "zstd":
-            import zstandard
-
-            return zstandard.ZstdDecompressor().decompress(raw, max_output_size=usize)
+            return _zstd().decompress(raw, max_output_size=usize)
         if compression == "lz4":
             import lz4.frame
 

@@ -1,0 +1,1234 @@
+"""The rerun view of recordings: a reader of MCAP files, never a passenger in the learner.
+
+:func:`view` reads one or more recordings (SPEC 5) episode by episode and logs them to a
+rerun stream: a viewer it spawns, a web viewer, or an ``.rrd`` file. With several
+recordings each goes under its own entity prefix (the file stem), so two policies in one
+world can be watched side by side. Entity paths, below a prefix ``P`` (empty for one
+recording):
+
+| entity | archetype | rows |
+|---|---|---|
+| ``P/world`` | Transform3D (static) | y-flip so the top view shows y up; data stay in metres |
+| ``P/world/field``, ``.../start_region`` | LineStrips2D, Boxes2D (static) | the field outline, the start box |
+| ``P/world/target``, ``.../obstacles`` | Points2D with radii (static) | circles, metres |
+| ``P/world/robot`` | Points2D | one per decision: x, y; colour = action mode |
+| ``P/world/robot/heading`` | Arrows2D | one per decision: the heading |
+| ``P/world/sonar`` | LineStrips2D | one per decision: 12 rays from the robot's surface |
+| ``P/world/trajectory`` | LineStrips2D | one per episode, at its start, coloured by outcome |
+| ``P/world/collisions`` | Points2D | one per COLLIDED episode, at its end pose |
+| ``P/camera`` | Scalars x3 | g_x, g_h, visible |
+| ``P/state`` | Scalars | the discrete state index |
+| ``P/action`` | Scalars x2 | action index (0-8), mode (1 POLICY, 2 GREEDY, 3 EXPLORE) |
+| ``P/reward`` | Scalars x2 | reward, learned (1 when a Q-update was applied) |
+| ``P/relearn/in_s_r`` | Scalars | 1 when the decision's state is in S_r (relearning runs) |
+| ``P/episodes/outcome`` | Scalars | outcome code per episode (1 REACHED .. 4 OUT_OF_FIELD) |
+| ``P/episodes/success_rate`` | Scalars x2 | running success rate and over the last 50 episodes |
+| ``P/episodes/greedy_success`` | Scalars | the learning curve of a training run (episode timeline) |
+| ``P/episodes/log`` | TextLog | one line per episode |
+| ``P/q/max_q``, ``P/q/greedy_action`` | Image, SegmentationImage (static) | q_final: rows = image block, columns = sonar digits |
+| ``P/q/relearn_states`` | SegmentationImage (static) | S_r (1) and S_u (2) as a state mask |
+| ``P/info`` | TextDocument (static) | the recording's metadata, outcomes and S_r |
+
+Timelines: ``sim_time`` (the log time of the decision, seconds on the file's clock),
+``step`` (the global decision index in the file) and ``episode`` (the episode index).
+
+Every per-decision quantity is logged with ``send_columns`` in batches of about
+``batch`` decisions, so memory stays bounded for files of any size. Sensor columns are
+read by a private NumPy decoder of the public format (MCAP records, the protobuf wire
+format and the SPEC 5 schemas), several times faster than ``Recording.episodes
+(sensors=True)``; it is held equal to that reader by the tests, and hands over to it
+wherever a file does not look the way it expects.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import struct
+import time
+import zlib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from navlearn import messages as m
+from navlearn.errors import RecordingError
+from navlearn.replay import Episode, Recording, open_recording
+from navlearn.sensors import N_SONAR, SONAR_ANGLES
+from navlearn.world import ROBOT_RADIUS
+
+APPLICATION_ID = "navlearn"
+TIMELINES = ("sim_time", "step", "episode")
+BATCH_DECISIONS = 20_000  # decisions per send_columns batch (memory vs. per-call cost)
+SUCCESS_WINDOW = 50  # episodes in the moving success rate
+HEADING_LENGTH = 0.35  # metres, the drawn heading arrow
+
+OUTCOME_CODES = {"REACHED": 1, "COLLIDED": 2, "TIMEOUT": 3, "OUT_OF_FIELD": 4}
+OUTCOME_COLORS = {
+    "REACHED": (40, 170, 60, 255),  # green
+    "COLLIDED": (220, 40, 40, 255),  # red
+    "TIMEOUT": (150, 150, 150, 255),  # grey
+    "OUT_OF_FIELD": (245, 140, 20, 255),  # orange
+}
+OUTCOME_LEVELS = {
+    "REACHED": "INFO",
+    "COLLIDED": "ERROR",
+    "TIMEOUT": "DEBUG",
+    "OUT_OF_FIELD": "WARN",
+}
+# robot colour by action mode, indexed by messages.MODE_*
+MODE_COLORS = np.array(
+    [(200, 200, 200, 255), (70, 130, 230, 255), (40, 200, 200, 255), (250, 200, 40, 255)],
+    dtype=np.uint8,
+)
+SONAR_COLOR = (120, 170, 255, 160)
+UNLEARNED = 9  # greedy-action class of a state whose Q-row is all zero
+
+
+@dataclass
+class RecordingStats:
+    """What was logged of one recording."""
+
+    path: str
+    prefix: str
+    episodes: int = 0
+    decisions: int = 0  # decisions read
+    rows: int = 0  # decisions logged (after the stride)
+    fast: bool = True  # whether the private sensor decoder served every episode
+    truncated: bool = False
+
+
+# -- small pure helpers -----------------------------------------------------------------
+
+
+def parse_episodes(text: str | None) -> slice | None:
+    """``"0:20"``, ``"5:"``, ``":10"`` or ``"7"`` as a slice of episode positions (None: all)."""
+    if text is None or text.strip() in ("", ":"):
+        return None
+    s = text.strip()
+    match = re.fullmatch(r"(\d*)\s*:\s*(\d*)", s)
+    if match:
+        a, b = match.groups()
+        start, stop = int(a) if a else 0, int(b) if b else None
+    elif s.isdigit():
+        start, stop = int(s), int(s) + 1
+    else:
+        raise ValueError(f"episodes {text!r}: expected START:STOP, START:, :STOP or N (0-based)")
+    if stop is not None and stop <= start:
+        raise ValueError(f"episodes {text!r}: STOP must be above START")
+    return slice(start, stop)
+
+
+def entity_prefixes(paths: Sequence[str | Path]) -> list[str]:
+    """One entity prefix per recording: empty for one, the (unique) file stems for several."""
+    if len(paths) <= 1:
+        return [""] * len(paths)
+    out: list[str] = []
+    for p in paths:
+        stem = re.sub(r"[^A-Za-z0-9_.-]", "_", Path(p).stem) or "rec"
+        name, k = stem, 1
+        while name in out:
+            k += 1
+            name = f"{stem}_{k}"
+        out.append(name)
+    return out
+
+
+def pack_colors(rgba: np.ndarray) -> np.ndarray:
+    """(n, 4) uint8 RGBA as rerun's packed 0xRRGGBBAA uint32."""
+    c = np.asarray(rgba, dtype=np.uint32)
+    return (c[:, 0] << 24) | (c[:, 1] << 16) | (c[:, 2] << 8) | c[:, 3]
+
+
+def sonar_rays(pose: np.ndarray, sonar: np.ndarray) -> np.ndarray:
+    """(n, 12, 2, 2) float32: each sonar's ray from the robot's surface to its reading."""
+    f4 = np.float32
+    h = pose[:, 2]
+    ch, sh = np.cos(h).astype(f4)[:, None], np.sin(h).astype(f4)[:, None]
+    ca, sa = np.cos(SONAR_ANGLES).astype(f4), np.sin(SONAR_ANGLES).astype(f4)
+    dx = ch * ca - sh * sa  # cos(heading + angle)
+    dy = sh * ca + ch * sa  # sin(heading + angle)
+    x, y = pose[:, 0:1].astype(f4), pose[:, 1:2].astype(f4)
+    far = sonar.astype(f4) + f4(ROBOT_RADIUS)
+    rays = np.empty((len(pose), N_SONAR, 2, 2), f4)
+    rays[:, :, 0, 0] = x + f4(ROBOT_RADIUS) * dx
+    rays[:, :, 0, 1] = y + f4(ROBOT_RADIUS) * dy
+    rays[:, :, 1, 0] = x + far * dx
+    rays[:, :, 1, 1] = y + far * dy
+    return rays
+
+
+def heading_vectors(pose: np.ndarray) -> np.ndarray:
+    """(n, 2) float32 arrows of HEADING_LENGTH along each heading."""
+    h = pose[:, 2]
+    return (HEADING_LENGTH * np.stack([np.cos(h), np.sin(h)], axis=1)).astype(np.float32)
+
+
+def running_success(
+    reached: np.ndarray, before: tuple[int, int], window: Sequence[bool]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative and moving-window success rates, continuing from earlier episodes.
+
+    ``before`` is (reached, episodes) so far; ``window`` the last outcomes (True = reached).
+    """
+    r = np.asarray(reached, dtype=np.float64)
+    cum = (before[0] + np.cumsum(r)) / (before[1] + np.arange(1, len(r) + 1))
+    hist = np.concatenate([np.asarray(window, dtype=np.float64), r])
+    c = np.concatenate([[0.0], np.cumsum(hist)])
+    ends = np.arange(len(window) + 1, len(hist) + 1)
+    starts = np.maximum(0, ends - SUCCESS_WINDOW)
+    return cum, (c[ends] - c[starts]) / (ends - starts)
+
+
+def q_grid(values: np.ndarray, radices: Sequence[int]) -> np.ndarray:
+    """Per-state values as a 2D grid: rows = the most significant digit (the image block)."""
+    rows = int(radices[0]) if len(radices) > 1 else 1
+    return np.asarray(values).reshape(rows, -1)
+
+
+# 9 stops of matplotlib's viridis, so the viewer needs no matplotlib
+_VIRIDIS = np.array(
+    [
+        (68, 1, 84),
+        (71, 44, 122),
+        (59, 81, 139),
+        (44, 113, 142),
+        (33, 144, 141),
+        (39, 173, 129),
+        (92, 200, 99),
+        (170, 220, 50),
+        (253, 231, 37),
+    ],
+    dtype=np.float64,
+)
+
+
+def colormap(values: np.ndarray) -> np.ndarray:
+    """Values mapped to viridis RGB (uint8), scaled from their minimum to their maximum."""
+    v = np.asarray(values, dtype=np.float64)
+    lo, hi = float(np.min(v)), float(np.max(v))
+    x = np.zeros_like(v) if hi <= lo else (v - lo) / (hi - lo)
+    pos = x * (len(_VIRIDIS) - 1)
+    i = np.minimum(pos.astype(np.int64), len(_VIRIDIS) - 2)
+    f = (pos - i)[..., None]
+    rgb = _VIRIDIS[i] * (1 - f) + _VIRIDIS[i + 1] * f
+    return np.round(rgb).astype(np.uint8)
+
+
+def greedy_classes(q: np.ndarray) -> np.ndarray:
+    """Greedy action per state (lowest index on ties), UNLEARNED where the row is all zero."""
+    cls = np.argmax(q, axis=1).astype(np.uint8)
+    cls[~np.any(q != 0, axis=1)] = UNLEARNED
+    return cls
+
+
+# -- a private fast path for reading ---------------------------------------------------
+# navlearn.replay decodes a decision chunk message by message in Python (about 15 us a
+# decision, see docs/viewer.md). This reader walks the file once and decodes whole
+# batches of decision chunks with NumPy: their records are walked in lockstep, all chunks
+# at once, and the three sensor messages (foxglove LaserScan and FrameTransform, navlearn
+# Camera) are decoded by a vectorised scanner of the protobuf wire format. It uses the
+# public format only (MCAP records, protobuf, the SPEC 5 schemas) and yields what
+# Recording.episodes(sensors=True) yields, with the same rules (sensor rows pending since
+# the previous /episode message, the last ``steps`` of them attached; a cut or a damaged
+# chunk ends the file and sets ``truncated``); tests hold the two equal. Where a file
+# holds something it does not decode, _Unsupported hands the rest to the public reader.
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x04, 0x05, 0x06
+_REC = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_SENSOR_TOPICS = (m.TOPIC_SONAR, m.TOPIC_POSE, m.TOPIC_CAMERA)
+_PAD = 16  # zero bytes after a batch, so varint reads never run off its end
+# protobuf field numbers of the SPEC 5 schemas (a test holds them to the descriptors)
+LASERSCAN_RANGES = 6  # foxglove.LaserScan.ranges, packed doubles
+FRAME_TRANSLATION, FRAME_ROTATION = 4, 5  # foxglove.FrameTransform
+VECTOR_X, VECTOR_Y = 1, 2  # foxglove.Vector3
+QUATERNION_Z, QUATERNION_W = 3, 4  # foxglove.Quaternion
+CAMERA_VISIBLE, CAMERA_G_X, CAMERA_G_H, CAMERA_SIDE = 3, 4, 5, 6  # navlearn.Camera
+_LOCKSTEP_MIN = 32  # chunks still to walk below which the plain loop is cheaper
+
+
+class _Unsupported(Exception):
+    """Something the fast reader does not decode: the public reader takes over."""
+
+
+@dataclass
+class _Sensors:
+    """Sensor rows of one decision chunk, per topic (the counts may differ)."""
+
+    t_ns: np.ndarray  # (k,) log times of the sonar messages
+    sonar: np.ndarray  # (k, 12)
+    pose: np.ndarray  # (k', 3)
+    camera: np.ndarray  # (k'', 4)
+
+
+def _register_channel(body: bytes | memoryview, channels: dict[int, str]) -> None:
+    (cid,) = _U16.unpack_from(body, 0)
+    (n,) = _U32.unpack_from(body, 4)
+    channels[cid] = bytes(body[8 : 8 + n]).decode()
+
+
+class _Decompressor:
+    """Chunk decompression with one reusable zstd context."""
+
+    def __init__(self) -> None:
+        self._zstd = None
+
+    def __call__(self, compression: str, raw: bytes, usize: int) -> bytes:
+        if compression == "zstd":
+            if self._zstd is None:
+                import zstandard
+
+                self._zstd = zstandard.ZstdDecompressor()
+            return self._zstd.decompress(raw, max_output_size=usize)
+        if compression == "lz4":
+            import lz4.frame
+
+            return lz4.frame.decompress(raw)
+        if compression == "":
+            return raw
+        raise _Unsupported(f"compression {compression!r}")
+
+
+def _walk_records(data: bytes | memoryview, base: int) -> list[int]:
+    """The offsets (from ``base``) of the records of one chunk body, one after another."""
+    pos, end = 0, len(data)
+    unpack = _U64.unpack_from
+    out = []
+    append = out.append
+    while pos + 9 <= end:
+        append(base + pos)
+        pos += 9 + unpack(data, pos + 1)[0]
+    if pos != end:
+        raise _Unsupported("a record runs past its chunk")
+    return out
+
+
+def _records(raw: bytes, u8: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """The record offsets of chunk bodies laid end to end in ``raw`` (``bounds``: their
+    edges; ``u8``: ``raw`` as unaligned u64 at every byte).
+
+    Records can only be found one after another, so the chunks are walked in lockstep: one
+    NumPy step advances every chunk by one record. A plain Python loop costs about 0.2 us a
+    record and a lockstep step about 10 us, so the last few long chunks are walked plainly.
+    """
+    pos, end = bounds[:-1], bounds[1:]
+    live = pos < end
+    pos, end = pos[live], end[live]
+    out = []
+    while pos.size > _LOCKSTEP_MIN:
+        out.append(pos)
+        size = u8[pos + 1]
+        if np.any(size > np.uint64(1 << 40)):
+            raise _Unsupported("a record length beyond any chunk")
+        pos = pos + 9 + size.astype(np.int64)
+        live = pos < end
+        if not live.all():
+            if np.any(pos[~live] != end[~live]):
+                raise _Unsupported("a record runs past its chunk")
+            pos, end = pos[live], end[live]
+    view = memoryview(raw)
+    for a, z in zip(pos.tolist(), end.tolist(), strict=True):
+        out.append(np.array(_walk_records(view[a:z], a), np.int64))
+    return np.sort(np.concatenate(out)) if out else np.zeros(0, np.int64)
+
+
+def _varint(b: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Protobuf varints at ``pos``: (values as uint64, their byte counts)."""
+    first = b[pos]
+    val = (first & 0x7F).astype(np.uint64)
+    n = np.ones(len(pos), np.int64)
+    idx = np.flatnonzero(first >= 0x80)  # the varints that go on, fewer at each byte
+    for k in range(1, 10):
+        if not idx.size:
+            return val, n
+        byte = b[pos[idx] + k]
+        val[idx] |= (byte & 0x7F).astype(np.uint64) << np.uint64(7 * k)
+        n[idx] += 1
+        idx = idx[byte >= 0x80]
+    if idx.size:
+        raise _Unsupported("a varint longer than 10 bytes")
+    return val, n
+
+
+def _fields(
+    b: np.ndarray, start: np.ndarray, stop: np.ndarray, wanted: Sequence[int]
+) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Top-level fields of protobuf messages ``b[start:stop]``: for each wanted field
+    number, (value offset or -1 if absent, value length, wire type)."""
+    n = len(start)
+    res = {
+        f: (np.full(n, -1, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int8)) for f in wanted
+    }
+    seen = {f: np.zeros(n, np.int32) for f in wanted}
+    idx = np.flatnonzero(start < stop)
+    pos = start[idx]
+    while idx.size:
+        tag, tlen = _varint(b, pos)
+        wt = (tag & np.uint64(7)).astype(np.int8)
+        num = (tag >> np.uint64(3)).astype(np.int64)
+        vpos = pos + tlen
+        vlen = np.zeros(len(idx), np.int64)
+        m0, m2 = wt == 0, wt == 2
+        if not np.all(m0 | m2 | (wt == 1) | (wt == 5)):
+            raise _Unsupported("a protobuf group or a bad wire type")
+        if m0.any():
+            vlen[m0] = _varint(b, vpos[m0])[1]
+        vlen[wt == 1] = 8
+        vlen[wt == 5] = 4
+        if m2.any():
+            size, slen = _varint(b, vpos[m2])
+            if np.any(size > np.uint64(1 << 30)):
+                raise _Unsupported("a length-delimited field too long")
+            vpos[m2] += slen
+            vlen[m2] = size.astype(np.int64)
+        for f in wanted:
+            sel = num == f
+            if sel.any():
+                at = idx[sel]
+                res[f][0][at], res[f][1][at], res[f][2][at] = vpos[sel], vlen[sel], wt[sel]
+                seen[f][at] += 1
+        pos = vpos + vlen
+        end = stop[idx]
+        if np.any(pos > end):
+            raise _Unsupported("a protobuf field runs past its message")
+        live = pos < end
+        idx, pos = idx[live], pos[live]
+    for f in wanted:
+        # a repeated scalar is last-one-wins and a repeated packed field concatenates:
+        # neither is written by navlearn, so neither is decoded here
+        if np.any(seen[f] > 1):
+            raise _Unsupported(f"field {f} repeated")
+    return res
+
+
+def _doubles(f8: np.ndarray, fld: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """A double field's values (0.0 where absent)."""
+    at, _, wt = fld
+    present = at >= 0
+    if np.any(wt[present] != 1):
+        raise _Unsupported("a double field with another wire type")
+    out = np.zeros(len(at), np.float64)
+    out[present] = f8[at[present]]
+    return out
+
+
+def _ints(b: np.ndarray, fld: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """A varint field's values as int64 (0 where absent; int32 negatives sign-extended)."""
+    at, _, wt = fld
+    present = at >= 0
+    if np.any(wt[present] != 0):
+        raise _Unsupported("a varint field with another wire type")
+    out = np.zeros(len(at), np.int64)
+    if present.any():
+        out[present] = _varint(b, at[present])[0].view(np.int64)
+    return out
+
+
+def _submessage(fld: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(start, stop) of an embedded message field (empty where absent)."""
+    at, ln, wt = fld
+    present = at >= 0
+    if np.any(wt[present] != 2):
+        raise _Unsupported("an embedded message with another wire type")
+    start = np.where(present, at, 0)
+    return start, start + np.where(present, ln, 0)
+
+
+def _decode_sensors(datas: list[bytes], channels: dict[int, str]) -> list[_Sensors]:
+    """The sensor rows of each decision chunk of a batch, decoded with NumPy."""
+    bounds = np.concatenate([[0], np.cumsum([len(d) for d in datas])]).astype(np.int64)
+    raw = b"".join([*datas, bytes(_PAD)])
+    b = np.frombuffer(raw, np.uint8)
+    # every byte offset as the start of an unaligned little-endian u16 / u64 / f64
+    u2 = np.ndarray((len(raw) - 1,), dtype="<u2", buffer=raw, strides=(1,))
+    u8 = np.ndarray((len(raw) - 7,), dtype="<u8", buffer=raw, strides=(1,))
+    f8 = np.ndarray((len(raw) - 7,), dtype="<f8", buffer=raw, strides=(1,))
+    rec = _records(raw, u8, bounds)
+    ops = b[rec]
+    for at in rec[ops == _OP_CHANNEL].tolist():
+        _register_channel(memoryview(raw)[at + 9 : at + 9 + int(u8[at + 1])], channels)
+    msg = rec[ops == _OP_MESSAGE]
+    cid = u2[msg + 9].astype(np.int64)
+    cols = {}
+    for topic in _SENSOR_TOPICS:
+        o = msg[np.isin(cid, [c for c, name in channels.items() if name == topic])]
+        start, stop = o + 31, o + 9 + u8[o + 1].astype(np.int64)  # after ids and times
+        counts = np.bincount(np.searchsorted(bounds, o, side="right") - 1, minlength=len(datas))
+        cols[topic] = (o, start, stop, np.concatenate([[0], np.cumsum(counts)]))
+
+    o, start, stop, edges_s = cols[m.TOPIC_SONAR]
+    t_ns = u8[o + 15].astype(np.int64)  # log time
+    fl = _fields(b, start, stop, (LASERSCAN_RANGES,))[LASERSCAN_RANGES]
+    present = fl[0] >= 0
+    if np.any(fl[2][present] != 2) or np.any(fl[1][present] != 8 * N_SONAR) or not present.all():
+        raise _Unsupported("sonar ranges that are not 12 packed doubles")
+    sonar = f8[fl[0][:, None] + 8 * np.arange(N_SONAR)]
+
+    _, start, stop, edges_p = cols[m.TOPIC_POSE]
+    top = _fields(b, start, stop, (FRAME_TRANSLATION, FRAME_ROTATION))
+    tr = _fields(b, *_submessage(top[FRAME_TRANSLATION]), (VECTOR_X, VECTOR_Y))
+    ro = _fields(b, *_submessage(top[FRAME_ROTATION]), (QUATERNION_Z, QUATERNION_W))
+    heading = 2.0 * np.arctan2(_doubles(f8, ro[QUATERNION_Z]), _doubles(f8, ro[QUATERNION_W]))
+    pose = np.stack([_doubles(f8, tr[VECTOR_X]), _doubles(f8, tr[VECTOR_Y]), heading], axis=1)
+
+    _, start, stop, edges_c = cols[m.TOPIC_CAMERA]
+    cam = _fields(b, start, stop, (CAMERA_VISIBLE, CAMERA_G_X, CAMERA_G_H, CAMERA_SIDE))
+    camera = np.stack(
+        [
+            (_ints(b, cam[CAMERA_VISIBLE]) != 0).astype(np.float64),
+            _doubles(f8, cam[CAMERA_G_X]),
+            _doubles(f8, cam[CAMERA_G_H]),
+            _ints(b, cam[CAMERA_SIDE]).astype(np.int32).astype(np.float64),
+        ],
+        axis=1,
+    )
+    return [
+        _Sensors(
+            t_ns[edges_s[k] : edges_s[k + 1]],
+            sonar[edges_s[k] : edges_s[k + 1]],
+            pose[edges_p[k] : edges_p[k + 1]],
+            camera[edges_c[k] : edges_c[k + 1]],
+        )
+        for k in range(len(datas))
+    ]
+
+
+def _episode(data: bytes, t: int) -> Episode:
+    """An /episode message as the public reader's Episode (no sensor columns yet)."""
+    e = m.Episode.FromString(data)
+    states = np.array(e.states, dtype=np.int64)
+    nxt = np.empty_like(states)
+    if len(states):
+        nxt[:-1] = states[1:]
+        nxt[-1] = e.final_state
+    return Episode(
+        index=e.index,
+        world=e.world,
+        seed=e.seed,
+        outcome=m.OUTCOMES[e.outcome],
+        steps=e.steps,
+        ticks=e.ticks,
+        duration=e.duration,
+        start_pose=(e.start_x, e.start_y, e.start_heading),
+        end_pose=(e.end_x, e.end_y, e.end_heading),
+        states=states,
+        actions=np.array(e.actions, dtype=np.int64),
+        modes=np.array(e.modes, dtype=np.int64),
+        learned=np.array(e.learned, dtype=bool),
+        rewards=np.array(e.rewards, dtype=np.float64),
+        next_states=nxt,
+        terminated=e.terminated,
+        truncated=e.truncated,
+        end_time_ns=t,
+    )
+
+
+def _attach(ep: Episode, pending: list[_Sensors]) -> None:
+    """The last ``steps`` sensor rows pending since the previous episode, as in replay."""
+    n = ep.steps
+    if len(pending) == 1:
+        s = pending[0]
+        t_ns, sonar, pose, camera = s.t_ns, s.sonar, s.pose, s.camera
+    else:
+        t_ns = np.concatenate([s.t_ns for s in pending]) if pending else np.zeros(0, np.int64)
+        sonar = np.concatenate([s.sonar for s in pending]) if pending else np.zeros((0, 12))
+        pose = np.concatenate([s.pose for s in pending]) if pending else np.zeros((0, 3))
+        camera = np.concatenate([s.camera for s in pending]) if pending else np.zeros((0, 4))
+    keep = slice(len(t_ns) - min(n, len(t_ns)), None)
+    ep.t = t_ns[keep].astype(np.float64) / 1e9
+    ep.sonar = sonar[len(sonar) - min(n, len(sonar)) :]
+    ep.pose = pose[len(pose) - min(n, len(pose)) :]
+    ep.camera = camera[len(camera) - min(n, len(camera)) :]
+
+
+def _small_chunk_messages(data: bytes, channels: dict[int, str]) -> list[tuple[str, int, bytes]]:
+    """The (topic, log time, data) messages of a small chunk; channels registered."""
+    out = []
+    for at in _walk_records(data, 0):
+        op, length = _REC.unpack_from(data, at)
+        if op == _OP_CHANNEL:
+            _register_channel(memoryview(data)[at + 9 : at + 9 + length], channels)
+        elif op == _OP_MESSAGE:
+            cid, _seq, t, _pt = _MSG.unpack_from(data, at + 9)
+            if cid in channels:
+                out.append((channels[cid], t, data[at + 31 : at + 9 + length]))
+    return out
+
+
+def _fast_reader(
+    rec: Recording, start: int, stop: int | None, batch_bytes: int
+) -> Iterator[tuple[int, list[Episode]]]:
+    """Batches of episodes with sensors, each with the position of its first episode."""
+    channels: dict[int, str] = {}
+    decompress = _Decompressor()
+    items: list[tuple[int, Any]] = []  # (0, decision chunk number) or (1, (t, data))
+    datas: list[bytes] = []
+    size, pos, first = 0, 0, start
+    path = rec.path
+    total = path.stat().st_size
+
+    def batch() -> list[Episode]:
+        sensors = _decode_sensors(datas, channels) if datas else []
+        out, pending = [], []
+        for kind, item in items:
+            if kind == 0:
+                pending.append(sensors[item])
+            else:
+                ep = _episode(item[1], item[0])
+                _attach(ep, pending)
+                out.append(ep)
+                pending = []
+        return out
+
+    with open(path, "rb") as f:
+        if f.read(8) != _MAGIC:
+            raise _Unsupported("no MCAP magic")
+        cut = True
+        while stop is None or pos < stop:
+            try:
+                head = f.read(9)
+                if len(head) < 9:
+                    break
+                op, length = _REC.unpack(head)
+                at = f.tell()
+                if at + length > total:
+                    break
+                if op != _OP_CHUNK:
+                    body = f.read(length)
+                    if op == _OP_FOOTER:
+                        cut = f.read(8) != _MAGIC  # intact only with the closing magic
+                        break
+                    if op == _OP_CHANNEL:
+                        _register_channel(body, channels)
+                    elif op == _OP_MESSAGE:
+                        raise _Unsupported("a message outside any chunk")
+                    continue
+                t0, t1, usize, crc = _CHUNK_HEAD.unpack(f.read(28))
+                if t0 != t1 and pos < start:
+                    f.seek(at + length)  # the decisions of an episode before the first wanted
+                    continue
+                body = f.read(length - 28)
+                (clen,) = _U32.unpack_from(body, 0)
+                (rlen,) = _U64.unpack_from(body, 4 + clen)
+                try:
+                    data = decompress(
+                        body[4 : 4 + clen].decode(), body[12 + clen : 12 + clen + rlen], usize
+                    )
+                except _Unsupported:
+                    raise
+                except Exception:  # noqa: BLE001 - any decoder failure is a damaged chunk
+                    break
+                if crc and zlib.crc32(data) != crc:
+                    break  # a damaged chunk: the cut
+                if t0 != t1:
+                    items.append((0, len(datas)))
+                    datas.append(data)
+                    size += len(data)
+                    continue
+                messages = _small_chunk_messages(data, channels)
+            except (struct.error, UnicodeDecodeError, ValueError, OverflowError, MemoryError):
+                break  # a damaged record: everything from here on is lost, as in replay
+            for topic, t, msg in messages:
+                if topic == m.TOPIC_EPISODE:
+                    if pos >= start:
+                        items.append((1, (t, msg)))
+                    else:
+                        items.clear()
+                        datas.clear()
+                    pos += 1
+                    if size >= batch_bytes or (stop is not None and pos >= stop):
+                        yield first, batch()
+                        items, datas, size, first = [], [], 0, pos
+                    if stop is not None and pos >= stop:
+                        break
+                elif pos >= start and topic in _SENSOR_TOPICS:
+                    raise _Unsupported("a sensor message in a single-instant chunk")
+        if stop is not None and pos >= stop:
+            cut = False  # stopped at ``stop``: what follows is not read
+    if items:
+        yield first, batch()
+    if cut:
+        rec.truncated = True
+
+
+def episodes_with_sensors(
+    rec: Recording,
+    start: int = 0,
+    stop: int | None = None,
+    fast: bool = True,
+    batch_bytes: int = 8 << 20,
+    stats: RecordingStats | None = None,
+) -> Iterator[Episode]:
+    """The episodes of ``rec`` with their sensor columns, as ``rec.episodes(sensors=True)``
+    yields them; ``fast`` reads with the private NumPy decoder."""
+    stats = stats or RecordingStats(str(rec.path), "")
+    if not fast:
+        stats.fast = False
+        yield from rec.episodes(sensors=True, start=start, stop=stop)
+        return
+    pos = start
+    try:
+        for first, eps in _fast_reader(rec, start, stop, batch_bytes):
+            pos = first
+            for ep in eps:
+                yield ep
+                pos += 1
+    except _Unsupported:
+        stats.fast = False
+        yield from rec.episodes(sensors=True, start=pos, stop=stop)
+
+
+# -- logging ----------------------------------------------------------------------------
+
+
+def _path(prefix: str, *parts: str) -> str:
+    return "/" + "/".join(p for p in (prefix, *parts) if p)
+
+
+def _times(rr: Any, t_ns: np.ndarray, step: np.ndarray, episode: np.ndarray) -> list:
+    return [
+        rr.TimeColumn("sim_time", duration=np.asarray(t_ns, np.int64).astype("timedelta64[ns]")),
+        rr.TimeColumn("step", sequence=np.asarray(step, np.int64)),
+        rr.TimeColumn("episode", sequence=np.asarray(episode, np.int64)),
+    ]
+
+
+def _strips(points: np.ndarray, lengths: np.ndarray) -> Any:
+    """A LineStrip2D arrow array: ``points`` (k, 2) float32 cut into strips of ``lengths``."""
+    import pyarrow as pa
+    from rerun.components.line_strip2d import LineStrip2DBatch
+
+    dtype = LineStrip2DBatch._ARROW_DATATYPE
+    flat = pa.array(np.ascontiguousarray(points, np.float32).reshape(-1))
+    values = pa.FixedSizeListArray.from_arrays(flat, type=dtype.value_type)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    return pa.ListArray.from_arrays(pa.array(offsets), values, type=dtype)
+
+
+def _log_world(rr: Any, stream: Any, prefix: str, world: Any) -> None:
+    """The field, the start region, the target and the obstacles, static."""
+    w, h = world.width, world.height
+    # y-flip: rerun's 2D views draw y down; the field is y up (its data stay in metres)
+    stream.log(
+        _path(prefix, "world"),
+        rr.Transform3D(translation=[0.0, h, 0.0], mat3x3=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]),
+        static=True,
+    )
+    stream.log(
+        _path(prefix, "world/field"),
+        rr.LineStrips2D(
+            [[[0, 0], [w, 0], [w, h], [0, h], [0, 0]]], colors=[(90, 90, 90)], radii=0.01
+        ),
+        static=True,
+    )
+    s = world.start
+    stream.log(
+        _path(prefix, "world/start_region"),
+        rr.Boxes2D(
+            mins=[[s.x[0], s.y[0]]],
+            sizes=[[s.x[1] - s.x[0], s.y[1] - s.y[0]]],
+            colors=[(70, 130, 230, 90)],
+            labels=["start"],
+        ),
+        static=True,
+    )
+    t = world.target
+    stream.log(
+        _path(prefix, "world/target"),
+        rr.Points2D([[t.x, t.y]], radii=[t.radius], colors=[(40, 170, 60)], labels=["target"]),
+        static=True,
+    )
+    obs = list(world.obstacles)
+    stream.log(
+        _path(prefix, "world/obstacles"),
+        rr.Points2D(
+            [[o.x, o.y] for o in obs] or np.zeros((0, 2)),
+            radii=[o.radius for o in obs],
+            colors=[(110, 110, 110)] * len(obs),
+        ),
+        static=True,
+    )
+    stream.log(
+        _path(prefix, "world/robot"),
+        rr.Points2D.from_fields(radii=[ROBOT_RADIUS], draw_order=40.0),
+        static=True,
+    )
+    stream.log(
+        _path(prefix, "world/robot/heading"),
+        rr.Arrows2D.from_fields(colors=[(255, 255, 255)], radii=[0.02], draw_order=41.0),
+        static=True,
+    )
+    stream.log(
+        _path(prefix, "world/sonar"),
+        rr.LineStrips2D.from_fields(colors=[SONAR_COLOR], radii=[0.006], draw_order=35.0),
+        static=True,
+    )
+    stream.log(
+        _path(prefix, "world/collisions"),
+        rr.Points2D.from_fields(radii=[0.06], colors=[OUTCOME_COLORS["COLLIDED"]], draw_order=45.0),
+        static=True,
+    )
+
+
+def _log_series_styles(rr: Any, stream: Any, prefix: str, relearn: bool) -> None:
+    """Series names and styles, static."""
+    for name, names in (
+        ("camera", ["g_x", "g_h", "visible"]),
+        ("state", ["state"]),
+        ("action", ["action", "mode"]),
+        ("reward", ["reward", "learned"]),
+        ("episodes/success_rate", ["success (running)", f"success (last {SUCCESS_WINDOW})"]),
+    ):
+        stream.log(_path(prefix, name), rr.SeriesLines(names=names), static=True)
+    stream.log(
+        _path(prefix, "episodes/outcome"),
+        rr.SeriesPoints(names=["outcome (1 reached, 2 collided, 3 timeout, 4 out)"]),
+        static=True,
+    )
+    if relearn:
+        stream.log(_path(prefix, "relearn/in_s_r"), rr.SeriesLines(names=["in S_r"]), static=True)
+
+
+def _attachment(rec: Recording, name: str) -> np.ndarray | None:
+    """An attachment, without a pass over the file when the recording has none of that name."""
+    return rec.attachment(name) if name in rec.attachment_names else None
+
+
+def _log_q(rr: Any, stream: Any, prefix: str, rec: Recording, sr: np.ndarray | None) -> None:
+    """The final Q-table as pictures: max Q and the greedy action per state; S_r, S_u."""
+    from navlearn.robot import ACTION_NAMES
+
+    q = _attachment(rec, "q_final.npy")
+    if q is None:
+        q = _attachment(rec, "q_initial.npy")
+    if q is None or q.ndim != 2:
+        return
+    radices = rec.spec().radices
+    if math.prod(radices) != q.shape[0]:
+        radices = (1, q.shape[0])
+    stream.log(
+        _path(prefix, "q/max_q"), rr.Image(colormap(q_grid(q.max(axis=1), radices))), static=True
+    )
+    labels = [
+        (i, name, tuple(int(c) for c in _action_color(i))) for i, name in enumerate(ACTION_NAMES)
+    ]
+    labels.append((UNLEARNED, "Q = 0 (unlearned)", (30, 30, 30)))
+    stream.log(_path(prefix, "q/greedy_action"), rr.AnnotationContext(labels), static=True)
+    stream.log(
+        _path(prefix, "q/greedy_action"),
+        rr.SegmentationImage(q_grid(greedy_classes(q), radices)),
+        static=True,
+    )
+    su = _attachment(rec, "unexperienced_states.npy")
+    if sr is not None or su is not None:
+        mask = np.zeros(q.shape[0], np.uint8)
+        if su is not None:
+            mask[np.asarray(su, np.int64)] = 2
+        if sr is not None:
+            mask[np.asarray(sr, np.int64)] = 1
+        ctx = [(0, "other", (0, 0, 0)), (1, "S_r", (230, 60, 200)), (2, "S_u", (250, 200, 40))]
+        stream.log(_path(prefix, "q/relearn_states"), rr.AnnotationContext(ctx), static=True)
+        stream.log(
+            _path(prefix, "q/relearn_states"),
+            rr.SegmentationImage(q_grid(mask, radices)),
+            static=True,
+        )
+
+
+def _action_color(i: int) -> np.ndarray:
+    """A distinct colour per action (a 9-step hue wheel)."""
+    hue = i / 9.0
+    k = (np.array([5.0, 3.0, 1.0]) + hue * 6.0) % 6.0
+    rgb = 1.0 - np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0) * 0.75
+    return np.round(rgb * 255).astype(np.uint8)
+
+
+def _info_text(rec: Recording, sr: np.ndarray | None, stats: RecordingStats, counts: dict) -> str:
+    """A Markdown summary of a recording."""
+    md = rec.metadata
+    n = max(stats.episodes, 1)
+    lines = [
+        f"# {rec.path.name}",
+        "",
+        f"- phase **{rec.phase}** in world **{rec.world}**, seed {md.get('seed')}",
+        f"- state space {rec.spec().label} ({rec.spec().n_states} states)",
+        f"- episodes shown {stats.episodes}, decisions {stats.decisions} "
+        f"(logged {stats.rows}), success {counts.get('REACHED', 0) / n:.1%}",
+        "- outcomes " + ", ".join(f"{k} {counts.get(k, 0)}" for k in OUTCOME_CODES),
+    ]
+    for k in ("rs_p", "rs_c", "rs_d"):
+        if md.get(k) is not None:
+            lines.append(f"- {k.upper()} {float(md[k]):.1%}")
+    if md.get("parent"):
+        lines.append(f"- parent {md['parent']}")
+    if rec.truncated:
+        lines.append("- **cut off**: the complete episodes before the cut are shown")
+    if sr is not None:
+        from navlearn.quantizer import Quantizer
+
+        quant = Quantizer(rec.spec())
+        lines += ["", f"## S_r: {len(sr)} states", ""]
+        for s in np.asarray(sr, np.int64)[:200]:
+            bins = ", ".join(f"{k} {v}" for k, v in quant.decode(int(s)).items())
+            lines.append(f"- {int(s)}: {bins}")
+        if len(sr) > 200:
+            lines.append(f"- ... and {len(sr) - 200} more")
+    return "\n".join(lines)
+
+
+def _concat(eps: list[Episode], name: str) -> np.ndarray:
+    return np.concatenate([getattr(e, name) for e in eps])
+
+
+class _RecordingLogger:
+    """Logs one recording's episodes under its prefix, a batch of episodes at a time."""
+
+    def __init__(self, rr: Any, stream: Any, prefix: str, rec: Recording, stride: int):
+        self.rr, self.stream, self.prefix, self.rec, self.stride = rr, stream, prefix, rec, stride
+        sr = _attachment(rec, "relearn_states.npy")
+        self.sr = None if sr is None else np.asarray(sr, np.int64).ravel()
+        self.in_sr = None
+        if self.sr is not None:
+            self.in_sr = np.zeros(max(rec.spec().n_states, int(self.sr.max(initial=-1)) + 1), bool)
+            self.in_sr[self.sr] = True
+        self.queue: list[Episode] = []
+        self.g0: list[int] = []  # global index of each queued episode's first decision
+        self.queued = 0  # decisions queued
+        self.rows = 0  # decisions logged
+        self.reached = 0
+        self.seen = 0
+        self.window: list[bool] = []
+        self.counts: dict[str, int] = {}
+
+    def add(self, ep: Episode, g0: int) -> None:
+        """Queue one episode whose first decision has global index ``g0``."""
+        self.queue.append(ep)
+        self.g0.append(g0)
+        self.queued += ep.steps
+        self.counts[ep.outcome] = self.counts.get(ep.outcome, 0) + 1
+
+    def flush(self) -> None:
+        """Send the queued episodes' columns."""
+        if self.queue:
+            self._send_decisions(self.queue, np.array(self.g0, np.int64))
+            self._send_episodes(self.queue, np.array(self.g0, np.int64))
+        self.queue, self.g0, self.queued = [], [], 0
+
+    def _send_decisions(self, eps: list[Episode], g0: np.ndarray) -> None:
+        rr, send, p = self.rr, self.stream.send_columns, self.prefix
+        steps = np.array([e.steps for e in eps], np.int64)
+        # global decision index and episode index of every decision
+        step = np.repeat(g0 - np.concatenate([[0], np.cumsum(steps)[:-1]]), steps)
+        step += np.arange(len(step))
+        episode = np.repeat(np.array([e.index for e in eps], np.int64), steps)
+        keep = slice(None) if self.stride == 1 else np.flatnonzero(step % self.stride == 0)
+        step, episode = step[keep], episode[keep]
+        n = len(step)
+        self.rows += n
+        if n == 0:
+            return
+        t_ns = np.round(_concat(eps, "t")[keep] * 1e9).astype(np.int64)
+        idx = _times(rr, t_ns, step, episode)
+        pose = _concat(eps, "pose")[keep]
+        xy = pose[:, :2].astype(np.float32)
+        mode = _concat(eps, "modes")[keep]
+        colors = pack_colors(MODE_COLORS[np.clip(mode, 0, 3)])
+        send(
+            _path(p, "world/robot"),
+            indexes=idx,
+            columns=rr.Points2D.columns(positions=xy, colors=colors),
+            strict=True,
+        )
+        send(
+            _path(p, "world/robot/heading"),
+            indexes=idx,
+            columns=rr.Arrows2D.columns(origins=xy, vectors=heading_vectors(pose)),
+            strict=True,
+        )
+        rays = sonar_rays(pose, _concat(eps, "sonar")[keep]).reshape(-1, 2)
+        strips = _strips(rays, np.full(n * N_SONAR, 2))
+        send(
+            _path(p, "world/sonar"),
+            indexes=idx,
+            columns=rr.LineStrips2D.columns(strips=strips).partition(np.full(n, N_SONAR)),
+            strict=True,
+        )
+        cam = _concat(eps, "camera")[keep]
+        state = _concat(eps, "states")[keep]
+        series = {
+            "camera": np.stack([cam[:, 1], cam[:, 2], cam[:, 0]], axis=1),
+            "state": state.astype(np.float64),
+            "action": np.stack([_concat(eps, "actions")[keep], mode], axis=1).astype(np.float64),
+            "reward": np.stack(
+                [_concat(eps, "rewards")[keep], _concat(eps, "learned")[keep]], axis=1
+            ).astype(np.float64),
+        }
+        if self.in_sr is not None:
+            series["relearn/in_s_r"] = self.in_sr[np.clip(state, 0, len(self.in_sr) - 1)].astype(
+                np.float64
+            )
+        for name, values in series.items():
+            send(
+                _path(p, name), indexes=idx, columns=rr.Scalars.columns(scalars=values), strict=True
+            )
+
+    def _send_episodes(self, eps: list[Episode], g0: np.ndarray) -> None:
+        rr, send, p = self.rr, self.stream.send_columns, self.prefix
+        index = np.array([e.index for e in eps], np.int64)
+        outcome = [e.outcome for e in eps]
+        steps = np.array([e.steps for e in eps], np.int64)
+        t1 = np.array([e.end_time_ns for e in eps], np.int64)
+        t0 = np.array(
+            [int(round(e.t[0] * 1e9)) if e.steps else e.end_time_ns for e in eps], np.int64
+        )
+        g1 = g0 + np.maximum(steps - 1, 0)
+        reached = np.array([o == "REACHED" for o in outcome])
+        cum, win = running_success(reached, (self.reached, self.seen), self.window)
+        self.reached += int(reached.sum())
+        self.seen += len(reached)
+        self.window = (self.window + reached.tolist())[-SUCCESS_WINDOW:]
+        at_end = _times(rr, t1, g1, index)
+        send(
+            _path(p, "episodes/outcome"),
+            indexes=at_end,
+            columns=rr.Scalars.columns(
+                scalars=np.array([OUTCOME_CODES.get(o, 0) for o in outcome], np.float64)
+            ),
+            strict=True,
+        )
+        send(
+            _path(p, "episodes/success_rate"),
+            indexes=at_end,
+            columns=rr.Scalars.columns(scalars=np.stack([cum, win], axis=1)),
+            strict=True,
+        )
+        text = [
+            f"episode {e.index}: {e.outcome} after {e.steps} decisions ({e.duration:.1f} s)"
+            for e in eps
+        ]
+        send(
+            _path(p, "episodes/log"),
+            indexes=at_end,
+            columns=rr.TextLog.columns(
+                text=text, level=[OUTCOME_LEVELS.get(o, "INFO") for o in outcome]
+            ),
+            strict=True,
+        )
+        # the trajectories, each at the start of its episode, coloured by outcome:
+        # every stride-th pose and the end pose
+        trajs = [np.vstack([e.pose[:: self.stride, :2], [e.end_pose[:2]]]) for e in eps]
+        colors = pack_colors(
+            np.array([OUTCOME_COLORS.get(o, (255, 255, 255, 255)) for o in outcome])
+        )
+        send(
+            _path(p, "world/trajectory"),
+            indexes=_times(rr, t0, g0, index),
+            columns=rr.LineStrips2D.columns(
+                strips=_strips(np.vstack(trajs), [len(t) for t in trajs]), colors=colors
+            ),
+            strict=True,
+        )
+        hit = np.flatnonzero([o == "COLLIDED" for o in outcome])
+        if hit.size:
+            ends = np.array([eps[i].end_pose[:2] for i in hit], np.float32)
+            send(
+                _path(p, "world/collisions"),
+                indexes=_times(rr, t1[hit], g1[hit], index[hit]),
+                columns=rr.Points2D.columns(positions=ends),
+                strict=True,
+            )
+
+    def finish(self, stats: RecordingStats) -> None:
+        """The static pictures and the summary, once every episode is logged."""
+        rr, p = self.rr, self.prefix
+        _log_q(rr, self.stream, p, self.rec, self.sr)
+        curve = self.rec.result.get("curve") or []
+        pts = [(int(c["trials"]), float(c["success_rate"])) for c in curve if "trials" in c]
+        if pts:
+            self.stream.log(
+                _path(p, "episodes/greedy_success"),
+                rr.SeriesLines(names=["greedy success (evaluation)"]),
+                static=True,
+            )
+            self.stream.send_columns(
+                _path(p, "episodes/greedy_success"),
+                indexes=[rr.TimeColumn("episode", sequence=[max(t - 1, 0) for t, _ in pts])],
+                columns=rr.Scalars.columns(scalars=[r for _, r in pts]),
+                strict=True,
+            )
+        self.stream.log(
+            _path(p, "info"),
+            rr.TextDocument(
+                _info_text(self.rec, self.sr, stats, self.counts), media_type="text/markdown"
+            ),
+            static=True,
+        )
+
+
+def _log_recording(
+    rr: Any,
+    stream: Any,
+    prefix: str,
+    rec: Recording,
+    episodes: slice | None,
+    stride: int,
+    batch: int,
+    fast: bool,
+) -> RecordingStats:
+    """Log one recording under ``prefix``; what was logged."""
+    from navlearn.world import world_from_dict
+
+    stats = RecordingStats(str(rec.path), prefix)
+    _log_world(rr, stream, prefix, world_from_dict(rec.world_data() or {}, str(rec.path)))
+    log = _RecordingLogger(rr, stream, prefix, rec, stride)
+    _log_series_styles(rr, stream, prefix, log.sr is not None)
+    start = (episodes.start or 0) if episodes is not None else 0
+    stop = episodes.stop if episodes is not None else None
+    g = sum(ep.steps for ep in rec.episodes(stop=start)) if start else 0
+    for ep in episodes_with_sensors(rec, start, stop, fast=fast, stats=stats):
+        log.add(ep, g)
+        g += ep.steps
+        stats.episodes += 1
+        stats.decisions += ep.steps
+        if log.queued >= batch:
+            log.flush()
+    log.flush()
+    stats.rows = log.rows
+    stats.truncated = rec.truncated
+    log.finish(stats)
+    return stats
+
+
+def blueprint(prefixes: Sequence[str], names: Sequence[str] | None = None) -> Any:
+    """The default layout: the top view large, the time series beside it."""
+    import rerun.blueprint as rrb
+
+    names = list(names or prefixes)
+    panels = [
+        _panel(rrb, p, n if len(prefixes) > 1 else "") for p, n in zip(prefixes, names, strict=True)
+    ]
+    root = panels[0] if len(panels) == 1 else rrb.Horizontal(*panels)
+    return rrb.Blueprint(root, rrb.TimePanel(timeline="sim_time"), collapse_panels=False)
+
+
+def _panel(rrb: Any, prefix: str, name: str) -> Any:
+    """One recording's views."""
+    root = _path(prefix) if prefix else "/"
+    at = (lambda s: f"{root.rstrip('/')}/{s}") if prefix else (lambda s: f"/{s}")
+    title = f"{name}: " if name else ""
+    every = rrb.TimeRangeBoundary.infinite()
+    upto = rrb.TimeRangeBoundary.cursor_relative()
+    history = rrb.Spatial2DView(
+        name=f"{title}all trajectories and collisions so far",
+        origin=root,
+        contents=[
+            at("world"),
+            at("world/field"),
+            at("world/start_region"),
+            at("world/target"),
+            at("world/obstacles"),
+            at("world/trajectory"),
+            at("world/collisions"),
+        ],
+        time_ranges=[rrb.VisibleTimeRange(t, start=every, end=upto) for t in TIMELINES],
+    )
+    top = rrb.Spatial2DView(name=f"{title}top view", origin=root, contents=[at("world/**")])
+    series = [
+        rrb.TimeSeriesView(name=f"{title}camera", origin=at("camera")),
+        rrb.TimeSeriesView(
+            name=f"{title}state", origin=at("state"), contents=[at("state"), at("relearn/**")]
+        ),
+        rrb.TimeSeriesView(name=f"{title}action and mode", origin=at("action")),
+        rrb.TimeSeriesView(name=f"{title}reward", origin=at("reward")),
+        rrb.TimeSeriesView(name=f"{title}episodes", origin=at("episodes")),
+    ]
+    extra = rrb.Tabs(
+        history,
+        rrb.Spatial2DView(name=f"{title}max Q per state", origin=at("q/max_q")),
+        rrb.Spatial2DView(name=f"{title}greedy action per state", origin=at("q/greedy_action")),
+        rrb.Spatial2DView(name=f"{title}S_r and S_u", origin=at("q/relearn_states")),
+        rrb.TextLogView(name=f"{title}episode log", origin=at("episodes/log")),
+        rrb.TextDocumentView(name=f"{title}info", origin=at("info")),
+    )
+    if name:  # side by side: one column per recording
+        return rrb.Vertical(top, rrb.Tabs(*series), extra, row_shares=[3, 2, 2], name=name)
+    return rrb.Horizontal(
+        rrb.Vertical(top, extra, row_shares=[3, 2]),
+        rrb.Vertical(*series),
+        column_shares=[3, 2],
+    )
+
+
+def view(
+    paths: Sequence[str | Path] | str | Path,
+    episodes: slice | None = None,
+    stride: int = 1,
+    save: str | Path | None = None,
+    web: bool = False,
+    spawn: bool = True,
+    *,
+    batch: int = BATCH_DECISIONS,
+    fast: bool = True,
+) -> dict[str, Any]:
+    """Show recordings in rerun: into ``save`` (an .rrd), a web viewer, or a spawned viewer.
+
+    ``episodes`` selects episodes by position in each recording (``slice(0, 20)``),
+    ``stride`` logs the decisions whose global index is a multiple of it. Returns what was
+    logged per recording and in all, and under ``stream`` the open RecordingStream of a
+    web viewer or spawned viewer (a web viewer's server lives as long as it does).
+    """
+    if isinstance(paths, str | Path):
+        paths = [paths]
+    if not paths:
+        raise ValueError("view: no recording given")
+    if stride < 1:
+        raise ValueError(f"stride must be at least 1, got {stride}")
+    if episodes is not None and (episodes.step not in (None, 1) or (episodes.start or 0) < 0):
+        raise ValueError("episodes: a slice START:STOP of non-negative positions, step 1")
+    if save is None and not web and not spawn:
+        raise ValueError("view: nothing to show into (give save=, web=True or spawn=True)")
+    recs = [open_recording(p) for p in paths]  # every file checked before anything is logged
+    for r in recs:
+        if not r.world_data():
+            raise RecordingError(f"{r.path}: no world_data in its metadata; cannot draw the world")
+    import rerun as rr
+
+    prefixes = entity_prefixes([r.path for r in recs])
+    bp = blueprint(prefixes, prefixes)
+    stream = rr.RecordingStream(APPLICATION_ID)
+    url = None
+    if save is not None:
+        stream.save(save, default_blueprint=bp)
+    elif web:
+        url = stream.serve_grpc(default_blueprint=bp)
+        rr.serve_web_viewer(connect_to=url)
+    else:
+        stream.spawn(default_blueprint=bp)
+    t0 = time.perf_counter()
+    try:
+        stats = [
+            _log_recording(rr, stream, p, r, episodes, stride, batch, fast)
+            for p, r in zip(prefixes, recs, strict=True)
+        ]
+    finally:
+        stream.flush()
+        if save is not None:
+            stream.disconnect()
+    return {
+        "recordings": [s.__dict__ for s in stats],
+        "prefixes": prefixes,
+        "episodes": sum(s.episodes for s in stats),
+        "decisions": sum(s.decisions for s in stats),
+        "rows": sum(s.rows for s in stats),
+        "seconds": time.perf_counter() - t0,
+        "save": None if save is None else str(save),
+        "url": url,
+        "stream": stream if save is None else None,
+    }

@@ -1,0 +1,495 @@
+"""The rerun viewer: its pure helpers, its fast reader against navlearn.replay, and the
+.rrd it writes, read back with rerun's own reader and held against the MCAP recording.
+
+No test spawns a viewer, opens a window or a port: every view goes to an .rrd file.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from navlearn import messages as m
+from navlearn import viewer
+from navlearn.cli import main
+from navlearn.errors import RecordingError
+from navlearn.learner import LearnConfig
+from navlearn.quantizer import default_spec
+from navlearn.relearning import relearn, relearn_config
+from navlearn.replay import open_recording
+from navlearn.runs import record_application, record_training
+
+os.environ.pop("FORCE_RERUN_ANALYTICS", None)  # rerun 0.41's only analytics switch; keep it off
+
+EPISODE_FIELDS = (
+    "index world seed outcome steps ticks duration start_pose end_pose terminated truncated "
+    "end_time_ns"
+).split()
+COLUMNS = "states actions modes learned rewards next_states t pose sonar camera".split()
+
+
+# -- recordings ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A tiny training run in E1, its policy applied in E2 (with collisions), and the
+    relearning run made from that application."""
+    d = tmp_path_factory.mktemp("recordings")
+    train = d / "train_e1.mcap"
+    record_training(
+        world="E1", out=train, trials=30, config=LearnConfig(eval_every=15, eval_trials=10)
+    )
+    app = d / "p1_e2.mcap"
+    for seed in range(20):  # a P1 that collides in E2, so that S_r is not empty
+        a = record_application("E2", train, app, trials=12, seed=seed, force=True)
+        if a["outcomes"]["COLLIDED"]:
+            break
+    assert a["outcomes"]["COLLIDED"], "no seed gave a collision of P1 in E2"
+    rel = d / "p2_e2.mcap"
+    cfg = relearn_config(LearnConfig(eval_every=10, eval_trials=10))
+    relearn(app, rel, max_trials=20, batch=10, config=cfg, seed=2)
+    return {"train": train, "app": app, "relearn": rel}
+
+
+def assert_same_episodes(a: list, b: list) -> None:
+    """Two lists of Episodes are equal field by field (heading to 1e-12 rad)."""
+    assert [e.index for e in a] == [e.index for e in b]
+    for x, y in zip(a, b, strict=True):
+        for f in EPISODE_FIELDS:
+            assert getattr(x, f) == getattr(y, f), (x.index, f)
+        for f in COLUMNS:
+            u, v = getattr(x, f), getattr(y, f)
+            assert u.shape == v.shape, (x.index, f)
+            if f == "pose":  # atan2 of the same doubles, scalar vs vector loop
+                assert np.array_equal(u[:, :2], v[:, :2]), (x.index, f)
+                assert np.allclose(u[:, 2], v[:, 2], rtol=0, atol=1e-12), (x.index, f)
+            else:
+                assert np.array_equal(u, v), (x.index, f)
+
+
+# -- pure helpers ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        (None, None),
+        ("", None),
+        (":", None),
+        ("0:20", slice(0, 20)),
+        ("5:", slice(5, None)),
+        (":10", slice(0, 10)),
+        ("7", slice(7, 8)),
+        (" 2 : 4 ", slice(2, 4)),
+    ],
+)
+def test_parse_episodes(text: str | None, expected: slice | None) -> None:
+    assert viewer.parse_episodes(text) == expected
+
+
+@pytest.mark.parametrize("text", ["abc", "3:1", "2:2", "-1:4", "1:2:3", "1.5"])
+def test_parse_episodes_refuses(text: str) -> None:
+    with pytest.raises(ValueError, match="episodes"):
+        viewer.parse_episodes(text)
+
+
+def test_entity_prefixes() -> None:
+    assert viewer.entity_prefixes(["a/rec.mcap"]) == [""]
+    assert viewer.entity_prefixes(["x/p1 e4.mcap", "y/p5_e4.mcap", "z/p5_e4.mcap"]) == [
+        "p1_e4",
+        "p5_e4",
+        "p5_e4_2",
+    ]
+
+
+def test_running_success_matches_a_plain_loop() -> None:
+    rng = np.random.default_rng(1)
+    reached = rng.random(300) < 0.6
+    cum, win = viewer.running_success(
+        reached[100:], (int(reached[:100].sum()), 100), reached[50:100]
+    )
+    for k in range(100, 300):
+        assert cum[k - 100] == pytest.approx(reached[: k + 1].mean())
+        lo = max(0, k + 1 - viewer.SUCCESS_WINDOW)
+        assert win[k - 100] == pytest.approx(reached[lo : k + 1].mean())
+
+
+def test_sonar_rays_start_at_the_surface_and_end_at_the_reading() -> None:
+    rng = np.random.default_rng(2)
+    pose = np.column_stack([rng.uniform(0, 6, 50), rng.uniform(0, 6, 50), rng.uniform(-4, 4, 50)])
+    sonar = rng.uniform(0, 3, (50, 12))
+    rays = viewer.sonar_rays(pose, sonar)
+    ang = pose[:, 2:3] + np.radians(30.0) * np.arange(12)
+    u = np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+    assert np.allclose(rays[:, :, 0], pose[:, None, :2] + 0.2 * u, atol=1e-5)
+    assert np.allclose(rays[:, :, 1], pose[:, None, :2] + (0.2 + sonar[..., None]) * u, atol=1e-5)
+
+
+def test_q_pictures() -> None:
+    q = np.zeros((3060, 9))
+    q[10, 4] = 0.7
+    q[11, [2, 5]] = 0.3  # a tie: the lowest index wins
+    cls = viewer.greedy_classes(q)
+    assert cls[10] == 4 and cls[11] == 2 and cls[0] == viewer.UNLEARNED
+    grid = viewer.q_grid(np.arange(3060), default_spec().radices)
+    assert grid.shape == (17, 180)
+    assert grid[1, 0] == 180  # the image block is the most significant digit
+    rgb = viewer.colormap(np.array([0.0, 0.5, 1.0]))
+    assert rgb.dtype == np.uint8 and rgb.shape == (3, 3)
+    assert tuple(rgb[0]) == (68, 1, 84) and tuple(rgb[2]) == (253, 231, 37)
+
+
+@pytest.mark.parametrize("value", [1, 127, 128, 300, 2**31 - 1, -1, -300])
+def test_varint_decodes_what_protobuf_writes(value: int) -> None:
+    data = m.State(index=value).SerializeToString()
+    assert data[0] == 0x18  # field 3, wire type 0; the varint follows (negatives: 10 bytes)
+    enc = data[1:]
+    buf = np.frombuffer(b"\x07" + enc + b"\xff" * 12, np.uint8)
+    val, n = viewer._varint(buf, np.array([1]))
+    assert n[0] == len(enc) and int(val.view(np.int64)[0]) == value
+
+
+def test_varint_decodes_many_lengths_at_once() -> None:
+    values = [5, 300, -1, 2**40, 0, 127, 16384]
+    raw, pos = b"", []
+    for v in values:
+        pos.append(len(raw))
+        raw += _encode_varint(v)
+    val, n = viewer._varint(np.frombuffer(raw + bytes(16), np.uint8), np.array(pos))
+    assert val.view(np.int64).tolist() == values
+    assert n.tolist() == [len(_encode_varint(v)) for v in values]
+
+
+def _encode_varint(v: int) -> bytes:
+    v &= (1 << 64) - 1
+    out = bytearray()
+    while True:
+        b, v = v & 0x7F, v >> 7
+        out.append(b | (0x80 if v else 0))
+        if not v:
+            return bytes(out)
+
+
+# -- the fast reader against the public one -----------------------------------------------
+
+
+@pytest.mark.parametrize("lockstep", [0, 10**9], ids=["lockstep", "plain-walk"])
+@pytest.mark.parametrize("name", ["train", "app", "relearn"])
+def test_fast_reader_equals_the_public_reader(
+    runs: dict[str, Path], name: str, lockstep: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(viewer, "_LOCKSTEP_MIN", lockstep)  # both ways of finding records
+    rec = open_recording(runs[name])
+    stats = viewer.RecordingStats(str(rec.path), "")
+    fast = list(viewer.episodes_with_sensors(rec, stats=stats, batch_bytes=20_000))
+    assert stats.fast, "the fast reader handed over to the public one"
+    assert_same_episodes(fast, list(open_recording(runs[name]).episodes(sensors=True)))
+
+
+@pytest.mark.parametrize("start, stop", [(0, 1), (3, 9), (10, None), (25, 26), (40, None)])
+def test_fast_reader_selects_like_the_public_reader(
+    runs: dict[str, Path], start: int, stop: int | None
+) -> None:
+    rec = open_recording(runs["train"])
+    fast = list(viewer.episodes_with_sensors(rec, start, stop, batch_bytes=5_000))
+    public = list(open_recording(runs["train"]).episodes(sensors=True, start=start, stop=stop))
+    assert_same_episodes(fast, public)
+
+
+def _chunk_span(data: bytes) -> tuple[int, int]:
+    """Where an MCAP file's chunks start and end (attachments sit before and after)."""
+    pos, spans = 8, []
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            spans.append((pos, pos + 9 + length))
+        pos += 9 + length
+    return spans[0][0], spans[-1][1]
+
+
+@pytest.mark.parametrize("fraction", [0.05, 0.5, 0.61, 0.999])
+def test_fast_reader_on_a_cut_off_file(
+    runs: dict[str, Path], tmp_path: Path, fraction: float
+) -> None:
+    data = runs["train"].read_bytes()
+    a, z = _chunk_span(data)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: a + int((z - a) * fraction)])
+    fast_rec, public_rec = open_recording(cut), open_recording(cut)
+    fast = list(viewer.episodes_with_sensors(fast_rec))
+    public = list(public_rec.episodes(sensors=True))
+    assert len(public) < 30 and (fraction < 0.1 or public)
+    assert_same_episodes(fast, public)
+    assert fast_rec.truncated and public_rec.truncated
+
+
+def test_fast_reader_hands_over_to_the_public_reader(
+    runs: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls = collections.Counter()
+
+    def refuse(datas: list, channels: dict) -> list:
+        calls["batch"] += 1
+        if calls["batch"] > 1:  # the first batch decodes, the second one does not
+            raise viewer._Unsupported("test")
+        return real(datas, channels)
+
+    real = viewer._decode_sensors
+    monkeypatch.setattr(viewer, "_decode_sensors", refuse)
+    rec = open_recording(runs["train"])
+    stats = viewer.RecordingStats(str(rec.path), "")
+    got = list(viewer.episodes_with_sensors(rec, stats=stats, batch_bytes=20_000))
+    assert not stats.fast and calls["batch"] == 2
+    assert_same_episodes(got, list(open_recording(runs["train"]).episodes(sensors=True)))
+
+
+# -- the .rrd against the recording ---------------------------------------------------------
+
+
+class Rrd:
+    """An .rrd read back with rerun's reader: per entity, static and temporal record batches."""
+
+    def __init__(self, path: Path) -> None:
+        from rerun.chunk import RrdReader
+
+        reader = RrdReader(path)
+        self.blueprints = reader.blueprints()
+        self.static: dict[str, list] = collections.defaultdict(list)
+        self.temporal: dict[str, list] = collections.defaultdict(list)
+        for chunk in reader.stream():
+            if chunk.is_empty:
+                continue
+            target = self.static if chunk.is_static else self.temporal
+            target[chunk.entity_path].append(chunk.to_record_batch())
+
+    def rows(self, entity: str) -> int:
+        return sum(b.num_rows for b in self.temporal.get(entity, []))
+
+    def column(self, entity: str, name: str) -> list:
+        """A temporal column over all chunks of an entity, as Python values, in step order."""
+        values, steps = [], []
+        for b in self.temporal[entity]:
+            values += b.column(name).to_pylist()
+            steps += b.column("step").to_pylist()
+        return [values[i] for i in np.argsort(steps, kind="stable")]
+
+    def times(self, entity: str, timeline: str) -> np.ndarray:
+        """A timeline's values (sim_time in nanoseconds), in step order."""
+        import pyarrow as pa
+
+        values, steps = [], []
+        for b in self.temporal[entity]:
+            col = b.column(timeline)
+            if pa.types.is_duration(col.type):
+                col = col.cast(pa.int64())
+            values.append(col.to_numpy(zero_copy_only=False))
+            steps.append(b.column("step").to_numpy())
+        order = np.argsort(np.concatenate(steps), kind="stable")
+        return np.concatenate(values)[order]
+
+
+def _view(paths: list[Path], out: Path, **kw) -> tuple[dict, Rrd]:
+    s = viewer.view(paths, save=out, spawn=False, **kw)
+    return s, Rrd(out)
+
+
+def test_view_matches_the_recording(runs: dict[str, Path], tmp_path: Path) -> None:
+    s, rrd = _view([runs["train"]], tmp_path / "train.rrd")
+    eps = list(open_recording(runs["train"]).episodes(sensors=True))
+    n = sum(e.steps for e in eps)
+    assert s["decisions"] == s["rows"] == n and s["episodes"] == len(eps) == 30
+    assert rrd.blueprints, "no default blueprint in the file"
+    # the robot track: one row per decision, at the recorded pose, on every timeline
+    assert rrd.rows("/world/robot") == n
+    pos = np.array([p[0] for p in rrd.column("/world/robot", "Points2D:positions")])
+    pose = np.vstack([e.pose for e in eps])
+    assert np.array_equal(pos, pose[:, :2].astype(np.float32))
+    assert np.array_equal(rrd.times("/world/robot", "step"), np.arange(n))
+    assert np.array_equal(
+        rrd.times("/world/robot", "episode"),
+        np.repeat([e.index for e in eps], [e.steps for e in eps]),
+    )
+    t_ns = np.round(np.concatenate([e.t for e in eps]) * 1e9).astype(np.int64)
+    assert np.array_equal(rrd.times("/world/robot", "sim_time"), t_ns)
+    heading = np.array([v[0] for v in rrd.column("/world/robot/heading", "Arrows2D:vectors")])
+    assert np.allclose(
+        np.arctan2(heading[:, 1], heading[:, 0]), np.angle(np.exp(1j * pose[:, 2])), atol=1e-5
+    )
+    # sonar: 12 rays per decision, each as long as its reading
+    strips = rrd.column("/world/sonar", "LineStrips2D:strips")
+    assert len(strips) == n and all(len(r) == 12 for r in strips)
+    rays = np.array(strips, dtype=np.float64)  # (n, 12, 2, 2)
+    length = np.linalg.norm(rays[:, :, 1] - rays[:, :, 0], axis=-1)
+    assert np.allclose(length, np.vstack([e.sonar for e in eps]), atol=2e-6)
+    # the series are the recorded columns
+    state = np.array(rrd.column("/state", "Scalars:scalars"))[:, 0]
+    assert np.array_equal(state, np.concatenate([e.states for e in eps]))
+    action = np.array(rrd.column("/action", "Scalars:scalars"))
+    assert np.array_equal(action[:, 0], np.concatenate([e.actions for e in eps]))
+    assert np.array_equal(action[:, 1], np.concatenate([e.modes for e in eps]))
+    cam = np.vstack([e.camera for e in eps])
+    assert np.array_equal(np.array(rrd.column("/camera", "Scalars:scalars")), cam[:, [1, 2, 0]])
+    reward = np.array(rrd.column("/reward", "Scalars:scalars"))
+    assert np.array_equal(reward[:, 0], np.concatenate([e.rewards for e in eps]))
+    assert np.array_equal(reward[:, 1], np.concatenate([e.learned for e in eps]))
+    # the episode timeline: one outcome per episode, the running success rate
+    assert rrd.rows("/episodes/outcome") == len(eps)
+    codes = np.array(rrd.column("/episodes/outcome", "Scalars:scalars"))[:, 0]
+    assert list(codes) == [viewer.OUTCOME_CODES[e.outcome] for e in eps]
+    assert sorted(set(rrd.times("/episodes/outcome", "episode"))) == [e.index for e in eps]
+    rate = np.array(rrd.column("/episodes/success_rate", "Scalars:scalars"))
+    assert rate[-1, 0] == pytest.approx(np.mean([e.reached for e in eps]))
+    assert rrd.rows("/episodes/log") == rrd.rows("/world/trajectory") == len(eps)
+    assert rrd.rows("/world/collisions") == sum(e.outcome == "COLLIDED" for e in eps)
+    # the learning curve of the training run
+    curve = open_recording(runs["train"]).result["curve"]
+    assert rrd.rows("/episodes/greedy_success") == len(curve)
+
+
+def test_world_and_pictures_are_static(runs: dict[str, Path], tmp_path: Path) -> None:
+    _, rrd = _view([runs["train"]], tmp_path / "w.rrd")
+    for e in ("/world", "/world/field", "/world/target", "/world/obstacles", "/world/start_region"):
+        assert rrd.static[e] and e not in rrd.temporal, e
+    for e in ("/q/max_q", "/q/greedy_action", "/info"):
+        assert rrd.static[e] and e not in rrd.temporal, e
+    target = rrd.static["/world/target"][0].column("Points2D:positions").to_pylist()[0]
+    assert target == [[3.0, 5.300000190734863]]  # E1's target, float32
+    img = rrd.static["/q/greedy_action"]
+    assert any("SegmentationImage:buffer" in b.schema.names for b in img)
+
+
+def test_view_with_episodes_and_stride(runs: dict[str, Path], tmp_path: Path) -> None:
+    s, rrd = _view([runs["train"]], tmp_path / "s.rrd", episodes=slice(3, 9), stride=3)
+    all_eps = list(open_recording(runs["train"]).episodes())
+    first = sum(e.steps for e in all_eps[:3])
+    steps = np.arange(first, first + sum(e.steps for e in all_eps[3:9]))
+    kept = steps[steps % 3 == 0]
+    assert s["episodes"] == 6 and s["rows"] == len(kept)
+    assert np.array_equal(rrd.times("/world/robot", "step"), kept)
+    assert np.array_equal(rrd.times("/state", "step"), kept)
+    assert rrd.rows("/episodes/outcome") == 6
+    assert sorted(rrd.times("/episodes/outcome", "episode")) == [e.index for e in all_eps[3:9]]
+
+
+def test_two_recordings_side_by_side(runs: dict[str, Path], tmp_path: Path) -> None:
+    s, rrd = _view([runs["train"], runs["app"]], tmp_path / "two.rrd")
+    assert s["prefixes"] == ["train_e1", "p1_e2"]
+    for prefix, name in (("train_e1", "train"), ("p1_e2", "app")):
+        eps = list(open_recording(runs[name]).episodes())
+        assert rrd.rows(f"/{prefix}/world/robot") == sum(e.steps for e in eps)
+        assert rrd.rows(f"/{prefix}/episodes/outcome") == len(eps)
+        assert rrd.static[f"/{prefix}/world/field"]
+    assert not rrd.rows("/world/robot")
+    world = {e for e in rrd.static if e.endswith("/world/obstacles")}
+    assert world == {"/train_e1/world/obstacles", "/p1_e2/world/obstacles"}
+
+
+def test_relearning_run_shows_s_r(runs: dict[str, Path], tmp_path: Path) -> None:
+    _, rrd = _view([runs["relearn"]], tmp_path / "r.rrd")
+    rec = open_recording(runs["relearn"])
+    s_r = rec.attachment("relearn_states.npy")
+    assert s_r is not None and len(s_r)
+    eps = list(rec.episodes())
+    states = np.concatenate([e.states for e in eps])
+    in_sr = np.array(rrd.column("/relearn/in_s_r", "Scalars:scalars"))[:, 0]
+    assert np.array_equal(in_sr, np.isin(states, s_r).astype(float))
+    modes = np.array(rrd.column("/action", "Scalars:scalars"))[:, 1]
+    assert set(modes) <= {m.MODE_POLICY, m.MODE_GREEDY, m.MODE_EXPLORE}
+    assert rrd.static["/q/relearn_states"]
+    info = rrd.static["/info"][0].column("TextDocument:text").to_pylist()[0][0]
+    assert f"S_r: {len(s_r)} states" in info and f"- {int(s_r[0])}: " in info
+
+
+def test_view_refuses_bad_input(runs: dict[str, Path], tmp_path: Path) -> None:
+    with pytest.raises(RecordingError, match="no such file"):
+        viewer.view([tmp_path / "missing.mcap"], save=tmp_path / "x.rrd")
+    foreign = tmp_path / "foreign.mcap"
+    _write_foreign_mcap(foreign)
+    with pytest.raises(RecordingError, match="not a navlearn recording"):
+        viewer.view([foreign], save=tmp_path / "x.rrd")
+    with pytest.raises(ValueError, match="nothing to show"):
+        viewer.view([runs["app"]], spawn=False)
+    with pytest.raises(ValueError, match="stride"):
+        viewer.view([runs["app"]], save=tmp_path / "x.rrd", stride=0)
+    assert not (tmp_path / "x.rrd").exists()
+
+
+def _write_foreign_mcap(path: Path) -> None:
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        w.finish()
+
+
+# -- the command line -------------------------------------------------------------------------
+
+
+def test_cli_view_save(runs: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "cli.rrd"
+    res = CliRunner().invoke(
+        main,
+        ["view", str(runs["train"]), str(runs["app"]), "--episodes", "0:5", "--save", str(out)],
+    )
+    assert res.exit_code == 0, res.output
+    assert "train_e1" in res.output and out.exists()
+    rrd = Rrd(out)
+    assert rrd.rows("/train_e1/episodes/outcome") == 5 and rrd.rows("/p1_e2/episodes/outcome") == 5
+    again = CliRunner().invoke(main, ["view", str(runs["train"]), "--save", str(out)])
+    assert again.exit_code == 1 and "exists" in again.output
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["view", "/nonexistent/missing.mcap", "--save", "{out}"], "no such file"),
+        (["view", "{app}", "--episodes", "9:3", "--save", "{out}"], "--episodes"),
+        (["view", "{app}", "--episodes", "x", "--save", "{out}"], "--episodes"),
+        (["view", "{app}", "--save", "{out}", "--web"], "exclude"),
+        (["view", "{notmcap}", "--save", "{out}"], "not an MCAP file"),
+    ],
+)
+def test_cli_view_errors_are_one_line(
+    runs: dict[str, Path], tmp_path: Path, args: list[str], message: str
+) -> None:
+    notmcap = tmp_path / "notes.txt"
+    notmcap.write_text("hello")
+    out = tmp_path / "o.rrd"
+    args = [a.format(app=runs["app"], notmcap=notmcap, out=out) for a in args]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code != 0
+    assert message in res.output
+    assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def test_field_numbers_match_the_schemas() -> None:
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
+    from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+
+    def number(cls, name: str) -> int:
+        return cls.DESCRIPTOR.fields_by_name[name].number
+
+    assert viewer.LASERSCAN_RANGES == number(LaserScan, "ranges")
+    assert viewer.FRAME_TRANSLATION == number(FrameTransform, "translation")
+    assert viewer.FRAME_ROTATION == number(FrameTransform, "rotation")
+    assert (viewer.VECTOR_X, viewer.VECTOR_Y) == (number(Vector3, "x"), number(Vector3, "y"))
+    assert viewer.QUATERNION_Z == number(Quaternion, "z")
+    assert viewer.QUATERNION_W == number(Quaternion, "w")
+    for name in ("visible", "g_x", "g_h", "side"):
+        assert getattr(viewer, f"CAMERA_{name.upper()}") == number(m.Camera, name)
+
+
+def test_mcap_header_constants_match_the_spec() -> None:
+    # the fast reader's record layout: opcode u8, length u64; message: ids, u64 log time
+    assert viewer._MAGIC == b"\x89MCAP0\r\n"
+    assert struct.calcsize("<BQ") == 9 and viewer._MSG.size == 22
