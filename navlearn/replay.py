@@ -218,7 +218,7 @@ def _iter_episodes(
         topic, t, data = payload
         if topic == m.TOPIC_EPISODE:
             if pos >= start and (stop is None or pos < stop):
-                ep = _episode_from(m.Episode.FromString(data), t)
+                ep = episode_from_message(m.Episode.FromString(data), t)
                 if sensors:
                     _attach_sensors(ep, pending)
                 yield ep
@@ -231,7 +231,8 @@ def _iter_episodes(
             _collect_sensor(pending, topic, t, data)
 
 
-def _episode_from(e: Any, t: int) -> Episode:
+def episode_from_message(e: Any, t: int) -> Episode:
+    """An Episode from a decoded ``/episode`` message logged at ``t`` (ns)."""
     states = np.array(e.states, dtype=np.int64)
     nxt = np.empty_like(states)
     if len(states):

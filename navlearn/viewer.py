@@ -56,7 +56,7 @@ import numpy as np
 
 from navlearn import messages as m
 from navlearn.errors import RecordingError
-from navlearn.replay import Episode, Recording, open_recording
+from navlearn.replay import Episode, Recording, episode_from_message, open_recording
 from navlearn.sensors import N_SONAR, SONAR_ANGLES
 from navlearn.world import ROBOT_RADIUS
 
@@ -502,32 +502,7 @@ def _decode_sensors(datas: list[bytes], channels: dict[int, str]) -> list[_Senso
 
 def _episode(data: bytes, t: int) -> Episode:
     """An /episode message as the public reader's Episode (no sensor columns yet)."""
-    e = m.Episode.FromString(data)
-    states = np.array(e.states, dtype=np.int64)
-    nxt = np.empty_like(states)
-    if len(states):
-        nxt[:-1] = states[1:]
-        nxt[-1] = e.final_state
-    return Episode(
-        index=e.index,
-        world=e.world,
-        seed=e.seed,
-        outcome=m.OUTCOMES[e.outcome],
-        steps=e.steps,
-        ticks=e.ticks,
-        duration=e.duration,
-        start_pose=(e.start_x, e.start_y, e.start_heading),
-        end_pose=(e.end_x, e.end_y, e.end_heading),
-        states=states,
-        actions=np.array(e.actions, dtype=np.int64),
-        modes=np.array(e.modes, dtype=np.int64),
-        learned=np.array(e.learned, dtype=bool),
-        rewards=np.array(e.rewards, dtype=np.float64),
-        next_states=nxt,
-        terminated=e.terminated,
-        truncated=e.truncated,
-        end_time_ns=t,
-    )
+    return episode_from_message(m.Episode.FromString(data), t)
 
 
 def _attach(ep: Episode, pending: list[_Sensors]) -> None:
