@@ -45,8 +45,9 @@ class LearnConfig:
     """discount per decision (paper: 0.9)"""
     epsilon_start: float = 0.3
     """exploration probability at the first trial"""
-    epsilon_end: float = 0.02
-    """exploration probability after ``epsilon_decay_trials``"""
+    epsilon_end: float = 0.0
+    """exploration probability after ``epsilon_decay_trials`` (0: measured to keep the greedy
+    rate steady where 0.02 let it collapse, docs/learning.md)"""
     epsilon_decay_trials: int = 4_000
     """trials over which epsilon falls linearly (0: constant epsilon_start)"""
     curriculum_trials: int = 3_000

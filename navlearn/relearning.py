@@ -28,7 +28,7 @@ from navlearn.world import World, load_world, world_from_dict
 
 # exploration inside S_r and S_u while relearning (ours; docs/adaptation.md)
 RELEARN_CONFIG = LearnConfig(
-    epsilon_start=0.3, epsilon_end=0.05, epsilon_decay_trials=2000, curriculum_trials=0
+    epsilon_start=0.3, epsilon_end=0.0, epsilon_decay_trials=1000, curriculum_trials=0
 )
 
 
@@ -99,7 +99,7 @@ def relearn(
     beta: float = 0.5,
     k: int = 3,
     max_trials: int = 5000,
-    batch: int = 250,
+    batch: int = 100,
     world: str | World | None = None,
     rs_prev: float | None = None,
     seed: int = 0,
