@@ -176,6 +176,8 @@ def adapt(
                         config=relearn_config(lcfg, cfg.eval_trials),
                     )
                 except NothingToRelearn:
+                    say(f"no collision of P{i - 1} in {w} (its failures are time-outs): "
+                        f"nothing to relearn, P{i - 1} carries over as P{i}")  # fmt: skip
                     rres = None
             if rres is None:
                 step.update(relearn=None, s_r=0)
