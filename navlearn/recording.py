@@ -20,11 +20,14 @@ import io
 import json
 import math
 import os
+import struct
+import zlib
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from mcap.records import Chunk, ChunkIndex
 from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.schema import register_schema
 
@@ -38,6 +41,97 @@ PROFILE = "navlearn"
 # Each episode is two chunks: its decisions (log times t0 < t1), then its /episode message
 # alone (start time == end time). A reader that only needs episodes reads the second kind.
 LAYOUT = "episode-chunks-v1"
+
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, times
+_F32x12 = struct.Struct("<12f")
+
+
+_ZSTD: list[Any] = []
+
+
+def _zstd_compressor() -> Any:
+    """One zstd compressor for every chunk (making one per call costs ~150 us)."""
+    if not _ZSTD:
+        import zstandard
+
+        _ZSTD.append(zstandard.ZstdCompressor())
+    return _ZSTD[0]
+
+
+class EpisodeWriter(Writer):
+    """The ``mcap`` library's Writer, plus one fast path for a whole episode of messages.
+
+    ``Writer.add_message`` costs about 3.7 us a message in Python (a record object, the
+    statistics, per-message index bookkeeping); at six messages a decision that alone was
+    half the cost of a training step. :meth:`add_chunk` packs the message records of one
+    chunk with ``struct`` and keeps the library's chunk index and statistics, so the file
+    is the one ``add_message`` + ``flush`` would write, without message indexes
+    (``tests/test_recording.py`` reads every file with the plain ``mcap`` reader). It
+    uses the Writer's private state, so ``pyproject.toml`` pins mcap below 2.
+    """
+
+    def add_chunk(self, messages: list[tuple[int, int, bytes]]) -> None:
+        """Write ``messages`` (channel id, log time ns, data) as one chunk, log time = publish time."""
+        if not messages:
+            return
+        self.flush()  # whatever add_message left pending goes first
+        stats = self._Writer__statistics  # type: ignore[attr-defined]
+        counts = stats.channel_message_counts
+        pack = _MESSAGE_HEAD.pack
+        parts = []
+        t_min = t_max = messages[0][1]
+        for channel, t, data in messages:
+            parts.append(pack(0x05, 22 + len(data), channel, 0, t, t))
+            parts.append(data)
+            counts[channel] += 1
+            if t < t_min:
+                t_min = t
+            elif t > t_max:
+                t_max = t
+        raw = b"".join(parts)
+        if stats.message_count == 0:
+            stats.message_start_time = t_min
+        else:
+            stats.message_start_time = min(t_min, stats.message_start_time)
+        stats.message_end_time = max(t_max, stats.message_end_time)
+        stats.message_count += len(messages)
+        stats.chunk_count += 1
+        compression = self._Writer__compression  # type: ignore[attr-defined]
+        if compression == CompressionType.ZSTD:
+            name, data = "zstd", _zstd_compressor().compress(raw)
+        elif compression == CompressionType.LZ4:
+            import lz4.frame
+
+            name, data = "lz4", lz4.frame.compress(raw)
+        else:
+            name, data = "", raw
+        chunk = Chunk(
+            compression=name,
+            data=data,
+            message_start_time=t_min,
+            message_end_time=t_max,
+            uncompressed_crc=zlib.crc32(raw),
+            uncompressed_size=len(raw),
+        )
+        builder = self._Writer__record_builder  # type: ignore[attr-defined]
+        start = self._Writer__stream.tell()  # type: ignore[attr-defined]
+        chunk.write(builder)
+        length = builder.count
+        self._Writer__flush()  # type: ignore[attr-defined]
+        self._Writer__chunk_indices.append(  # type: ignore[attr-defined]
+            ChunkIndex(
+                message_start_time=t_min,
+                message_end_time=t_max,
+                chunk_start_offset=start,
+                chunk_length=length,
+                message_index_offsets={},
+                message_index_length=0,
+                compression=name,
+                compressed_size=len(data),
+                uncompressed_size=len(raw),
+            )
+        )
 
 
 def npy_bytes(array: np.ndarray) -> bytes:
@@ -136,7 +230,7 @@ class Recorder(gym.Wrapper):
         # No per-message indexes: at 7 messages a decision they would double the file
         # (16 bytes each, uncompressed). Readers find messages through the chunk indexes;
         # navlearn's own reader finds episodes by the layout below (LAYOUT).
-        self._writer = Writer(
+        self._writer = EpisodeWriter(
             self._file,
             compression=comp[compression],
             chunk_size=1 << 22,
@@ -217,9 +311,10 @@ class Recorder(gym.Wrapper):
         ch = self._ch
         x, y, h = r0.pose
         scan = self._scan
-        scan.timestamp.FromNanoseconds(t0)
+        sec, nanos = divmod(t0, NS)
+        scan.timestamp.seconds, scan.timestamp.nanos = sec, nanos
         # float32 precision (sub-micrometre) is all a sonar has, and it compresses 3x better
-        scan.ranges[:] = np.asarray(r0.sonar, np.float32).tolist()
+        scan.ranges[:] = _F32x12.unpack(_F32x12.pack(*r0.sonar))
         buf.append((ch[m.TOPIC_SONAR], t0, scan.SerializeToString()))
         buf.append(
             (
@@ -231,7 +326,7 @@ class Recorder(gym.Wrapper):
             )
         )
         tf = self._tf
-        tf.timestamp.FromNanoseconds(t0)
+        tf.timestamp.seconds, tf.timestamp.nanos = sec, nanos
         tf.translation.x, tf.translation.y = x, y
         tf.rotation.z, tf.rotation.w = math.sin(h / 2), math.cos(h / 2)
         buf.append((ch[m.TOPIC_POSE], t0, tf.SerializeToString()))
@@ -304,10 +399,8 @@ class Recorder(gym.Wrapper):
             **cols,
         )
         w = self._writer
-        for channel, t, data in self._buffer:
-            w.add_message(channel, t, data, t)
-        w.flush()
-        w.add_message(self._ch[m.TOPIC_EPISODE], t1, msg.SerializeToString(), t1)
+        w.add_chunk(self._buffer)
+        w.add_chunk([(self._ch[m.TOPIC_EPISODE], t1, msg.SerializeToString())])
         # from here the episode is part of the file: an interrupt must not undo it in Q
         self.episodes_written += 1
         self.decisions_written += self._step
