@@ -59,8 +59,8 @@ class ChangeMonitor:
     ``p1 = rs_p - drop`` against ``p0 = rs_p``; the statistic never goes below 0, and a
     change is declared when it reaches ``threshold``. With RS_p = 0.9, drop 0.2 and
     threshold 10, a fall to 60 % is declared after about 35 trials on average (95 % within
-    60), and an unchanged world raises within 1,000 trials in about 0.6 % of runs; a
-    threshold of 5 halves the delay but raised in 39 % of unchanged runs
+    61), and an unchanged world raises within 1,000 trials in 0.1-0.4 % of runs; a
+    threshold of 5 halves the delay but raised in 35-40 % of unchanged runs
     (``docs/adaptation-measurements.md``).
     """
 

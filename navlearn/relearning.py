@@ -26,7 +26,7 @@ from navlearn.replay import open_recording
 from navlearn.runs import check_output, load_policy, recorder_factory, run_metadata
 from navlearn.world import World, load_world, world_from_dict
 
-# exploration inside S_r and S_u while relearning (ours; docs/adaptation.md)
+# exploration inside S_r and S_u while relearning (ours; docs/design.md)
 RELEARN_CONFIG = LearnConfig(
     epsilon_start=0.3, epsilon_end=0.0, epsilon_decay_trials=1000, curriculum_trials=0
 )

@@ -1,0 +1,599 @@
+"""What recording every decision to MCAP costs (issue 3): time, bytes, durability.
+
+(a) overhead: the same training run (same seed, same trials, E1,
+    ``LearnConfig(eval_every=10**9, eval_trials=1)`` so that greedy evaluation does not
+    dominate: the one evaluation ``train`` runs at its last trial has a single trial) with
+    and without the :class:`navlearn.recording.Recorder`, attached exactly as
+    ``navlearn.runs.record_training`` does it (``runs.recorder_factory``), interleaved
+    repeat by repeat. Times are end to end: the recorded run includes opening the file,
+    the initial attachments and ``Recorder.finish`` (final attachments, summary, fsync).
+    Reported: decisions/s of each and the cost ratio 1 - rec/plain (target <= 25 %).
+(b) size: bytes per recorded decision with the default compression (zstd, one chunk per
+    episode), with and without the fixed-size attachments (q/visits tables of 3060 x 9
+    float64/int64, four of them), and the raw (uncompressed) message bytes per decision
+    of each topic, read with the ``mcap`` library. Measured on every recording this
+    script writes; the figure that matters is the one of full training runs from (c).
+(c) wall time of ``navlearn train --world E1 --until 0.9 -o ...`` (the command line,
+    recording on, default evaluation: 500 trials every 500), pinned to one core with
+    ``taskset``, for a few seeds: median and range.
+(d) fsync per episode (``Recorder(durable=True)``) against the default flush to the OS,
+    same run, interleaved: the time ratio.
+(f) where the recording time goes (``--breakdown``), in microseconds per decision: building
+    and serialising the six per-decision protobuf messages the way the Recorder does
+    (representative values), the mcap library's ``Writer.add_message`` for the messages
+    of the (a) recording replayed in file order with the Recorder's two flushes per
+    episode, and zstd alone on each episode's bytes; set against the measured cost
+    1/rec - 1/plain of (a).
+(e) layout ablation, for the reasons in ``navlearn/recording.py``: the largest recording
+    rewritten message for message with the mcap library's Writer in other layouts (with
+    per-message indexes; one 4 MiB chunk for many episodes instead of two chunks per
+    episode; lz4 and no compression), bytes per decision of each.
+
+Reproduce (from the repository root; about 12 minutes on a shared 2-core machine):
+
+    /tmp/venv/bin/python tools/bench_recording.py --trials 1500 --repeats 5 \
+        --until-seeds 0 1 2 --durable-trials 1000 --durable-repeats 3 --ablation --breakdown
+    /tmp/venv/bin/python tools/bench_recording.py --json ...   # machine-readable
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from navlearn.learner import LearnConfig, train
+from navlearn.qlearning import new_q, new_visits
+from navlearn.quantizer import default_spec
+from navlearn.recording import Recorder
+from navlearn.runs import recorder_factory, run_metadata
+from navlearn.world import load_world
+
+TARGET_COST = 0.25  # recording may cost at most 25 % of the decision rate
+TARGET_BYTES = 150  # bytes per recorded decision
+# an MCAP Message record: opcode (1) + length (8) + channel (2) + sequence (4) + 2 times (16)
+MESSAGE_RECORD_OVERHEAD = 31
+
+
+def pin_to_one_core(cpu: int | None) -> str:
+    """Pin this process to one CPU; what was done, for the report."""
+    if not hasattr(os, "sched_setaffinity"):
+        return "not pinned (no sched_setaffinity)"
+    cpu = min(os.sched_getaffinity(0)) if cpu is None else cpu
+    os.sched_setaffinity(0, {cpu})
+    return f"pinned to CPU {cpu}"
+
+
+def one_run(
+    world: str,
+    seed: int,
+    trials: int,
+    out: Path | None,
+    durable: bool | None = None,
+) -> dict[str, Any]:
+    """One training run, recorded to ``out`` (or not, when ``out`` is None).
+
+    ``durable=None`` attaches the recorder with ``runs.recorder_factory`` (what
+    ``navlearn train`` does); True/False builds the same Recorder with that ``durable``.
+    """
+    w = load_world(world)
+    spec = default_spec()
+    config = LearnConfig(eval_every=10**9, eval_trials=1)
+    q0, v0 = new_q(spec.n_states), new_visits(spec.n_states)
+    wrap = None
+    holder: list[Recorder] = []
+    t0 = time.perf_counter()
+    if out is not None:
+        meta = run_metadata("learning", w, seed, config, spec, trials=trials)
+        if durable is None:
+            wrap, holder = recorder_factory(out, meta, q0, v0, force=True)
+        else:
+
+            def wrap(env: Any) -> Recorder:
+                rec = Recorder(
+                    env,
+                    out,
+                    metadata=meta,
+                    attachments={"q_initial.npy": q0, "visits_initial.npy": v0},
+                    force=True,
+                    durable=durable,
+                )
+                holder.append(rec)
+                return rec
+
+    res = train(
+        w,
+        spec=spec,
+        config=config,
+        seed=seed,
+        trials=trials,
+        q_init=q0,
+        visits_init=v0,
+        env_wrap=wrap,
+    )
+    if holder:
+        holder[0].finish(
+            attachments={"q_final.npy": res.q, "visits_final.npy": res.visits},
+            result={"trials": res.trials, "decisions": res.decisions},
+        )
+    seconds = time.perf_counter() - t0
+    return {
+        "seconds": seconds,
+        "train_seconds": res.wall_time,
+        "decisions": res.decisions,
+        "decisions_per_s": res.decisions / seconds,
+    }
+
+
+def overhead(world: str, seed: int, trials: int, repeats: int, work: Path) -> dict[str, Any]:
+    """(a): plain and recorded runs of the same training, interleaved."""
+    one_run(world, seed, min(trials, 200), None)  # warm-up: imports, caches
+    one_run(world, seed, min(trials, 200), work / "warmup.mcap")
+    plain: list[float] = []
+    rec: list[float] = []
+    decisions = set()
+    path = work / f"overhead_{world}_s{seed}.mcap"
+    for r in range(repeats):
+        # alternate which goes first, so a drift in machine speed hits both
+        order = ("plain", "rec") if r % 2 == 0 else ("rec", "plain")
+        for kind in order:
+            x = one_run(world, seed, trials, None if kind == "plain" else path)
+            (plain if kind == "plain" else rec).append(x["decisions_per_s"])
+            decisions.add(x["decisions"])
+    assert len(decisions) == 1, f"recording changed the run: decisions {decisions}"
+    p, q = statistics.median(plain), statistics.median(rec)
+    # the cost ratio within each repeat too, since machine speed drifts between repeats
+    per_repeat = [1 - b / a for a, b in zip(plain, rec, strict=True)]
+    return {
+        "world": world,
+        "seed": seed,
+        "trials": trials,
+        "repeats": repeats,
+        "decisions": decisions.pop(),
+        "plain_decisions_per_s": plain,
+        "recorded_decisions_per_s": rec,
+        "plain_median": p,
+        "recorded_median": q,
+        "cost": 1 - q / p,
+        "cost_per_repeat": per_repeat,
+        "cost_per_repeat_median": statistics.median(per_repeat),
+        "file": str(path),
+    }
+
+
+def sizes(path: Path) -> dict[str, Any]:
+    """(b): bytes per decision with and without attachments, and per topic (raw)."""
+    from mcap.reader import make_reader
+
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None, f"{path}: no summary section"
+        att_bytes = sum(a.length for a in summary.attachment_indexes)
+        chunk_c = sum(c.compressed_size for c in summary.chunk_indexes)
+        chunk_u = sum(c.uncompressed_size for c in summary.chunk_indexes)
+        n_chunks = len(summary.chunk_indexes)
+        topic_bytes: dict[str, int] = {}
+        topic_count: dict[str, int] = {}
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            t = channel.topic
+            topic_bytes[t] = topic_bytes.get(t, 0) + len(message.data)
+            topic_count[t] = topic_count.get(t, 0) + 1
+    decisions = topic_count.get("/action", 0)
+    per_topic = {
+        t: {
+            "messages": topic_count[t],
+            "payload_bytes_per_decision": topic_bytes[t] / decisions,
+            "record_bytes_per_decision": (topic_bytes[t] + MESSAGE_RECORD_OVERHEAD * topic_count[t])
+            / decisions,
+        }
+        for t in sorted(topic_bytes)
+    }
+    return {
+        "file": str(path),
+        "file_bytes": size,
+        "decisions": decisions,
+        "episodes": topic_count.get("/episode", 0),
+        "attachment_bytes": att_bytes,
+        "bytes_per_decision": size / decisions,
+        "bytes_per_decision_without_attachments": (size - att_bytes) / decisions,
+        "chunks": n_chunks,
+        "chunk_compressed_bytes": chunk_c,
+        "chunk_uncompressed_bytes": chunk_u,
+        "compression_ratio": chunk_u / chunk_c,
+        "raw_payload_bytes_per_decision": sum(topic_bytes.values()) / decisions,
+        "per_topic": per_topic,
+    }
+
+
+def until_runs(world: str, seeds: list[int], until: float, cpu: int | None, work: Path):
+    """(c): the command line's wall time to the first evaluation >= ``until``."""
+    exe = Path(sys.executable).with_name("navlearn")
+    cmd0 = [str(exe)] if exe.exists() else [shutil.which("navlearn") or "navlearn"]
+    pin: list[str] = []
+    if shutil.which("taskset"):
+        c = min(os.sched_getaffinity(0)) if cpu is None else cpu
+        pin = ["taskset", "-c", str(c)]
+    rows = []
+    for seed in seeds:
+        out = work / f"until_{world}_s{seed}.mcap"
+        cmd = (
+            pin
+            + cmd0
+            + [
+                "train",
+                "--world",
+                world,
+                "--until",
+                str(until),
+                "--seed",
+                str(seed),
+                "-o",
+                str(out),
+                "--force",
+                "--json",
+                "--quiet",
+            ]
+        )
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        wall = time.perf_counter() - t0
+        s = json.loads(proc.stdout)
+        rows.append(
+            {
+                "seed": seed,
+                "wall_seconds": wall,
+                "train_seconds": s["wall_time"],
+                "trials": s["trials"],
+                "decisions": s["decisions"],
+                "greedy_success_rate": s["greedy_success_rate"],
+                "file": str(out),
+                "command": " ".join(cmd),
+            }
+        )
+    walls = [r["wall_seconds"] for r in rows]
+    return {
+        "world": world,
+        "until": until,
+        "pinned": " ".join(pin) or "not pinned",
+        "runs": rows,
+        "median_wall_seconds": statistics.median(walls),
+        "min_wall_seconds": min(walls),
+        "max_wall_seconds": max(walls),
+    }
+
+
+def durability(world: str, seed: int, trials: int, repeats: int, work: Path) -> dict[str, Any]:
+    """(d): durable=True (fsync per episode) against durable=False, interleaved."""
+    fast: list[float] = []
+    slow: list[float] = []
+    for r in range(repeats):
+        order = (False, True) if r % 2 == 0 else (True, False)
+        for durable in order:
+            x = one_run(world, seed, trials, work / f"durable_{durable}.mcap", durable=durable)
+            (slow if durable else fast).append(x["seconds"])
+    ratios = [b / a for a, b in zip(fast, slow, strict=True)]
+    return {
+        "trials": trials,
+        "repeats": repeats,
+        "flush_seconds": fast,
+        "fsync_seconds": slow,
+        "ratio_per_repeat": ratios,
+        "ratio_median": statistics.median(ratios),
+    }
+
+
+def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
+    """(f): microseconds per decision of the parts of recording."""
+    import io
+    import math
+
+    import numpy as np
+    import zstandard
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    from navlearn import messages as m
+
+    with open(path, "rb") as f:
+        records = [
+            (c.topic, msg.log_time, msg.data)
+            for _s, c, msg in make_reader(f).iter_messages(log_time_order=False)
+        ]
+    decisions = sum(t == "/action" for t, _, _ in records)
+    topics = sorted({t for t, _, _ in records})
+    episodes: list[bytes] = []
+    cur: list[bytes] = []
+    for t, _, d in records:
+        cur.append(d)
+        if t == "/episode":
+            episodes.append(b"".join(cur))
+            cur = []
+
+    def writer_pass() -> None:
+        w = Writer(
+            io.BytesIO(),
+            compression=CompressionType.ZSTD,
+            chunk_size=1 << 22,
+            index_types=IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA,
+        )
+        w.start()
+        ch = {
+            t: w.register_channel(topic=t, message_encoding="protobuf", schema_id=0) for t in topics
+        }
+        for t, lt, d in records:
+            if t == "/episode":
+                w.flush()
+                w.add_message(ch[t], lt, d, lt)
+                w.flush()
+            else:
+                w.add_message(ch[t], lt, d, lt)
+        w.finish()
+
+    def zstd_pass() -> None:
+        for e in episodes:
+            zstandard.compress(e)
+
+    scan = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)
+    scan.pose.orientation.w = 1.0
+    tf = FrameTransform(parent_frame_id="world", child_frame_id="robot")
+    sonar = [0.8 + 0.1 * i for i in range(12)]
+
+    def serialise_pass() -> None:
+        for i in range(decisions):  # what Recorder.step builds for one decision
+            t0 = i * 200_000_000
+            scan.timestamp.FromNanoseconds(t0)
+            scan.ranges[:] = np.asarray(sonar, np.float32).tolist()
+            scan.SerializeToString()
+            m.Camera(episode=7, step=i, visible=True, g_x=0.12, g_h=0.3, side=1).SerializeToString()
+            tf.timestamp.FromNanoseconds(t0)
+            tf.translation.x, tf.translation.y = 2.5, 1.5
+            tf.rotation.z, tf.rotation.w = math.sin(0.7), math.cos(0.7)
+            tf.SerializeToString()
+            m.State(episode=7, step=i, index=1234).SerializeToString()
+            m.Action(episode=7, step=i, index=4, mode=1).SerializeToString()
+            m.Reward(
+                episode=7,
+                step=i,
+                reward=0.0,
+                next_state=1235,
+                terminated=False,
+                truncated=False,
+                learned=True,
+                ticks=3,
+            ).SerializeToString()
+
+    out: dict[str, float] = {"decisions": decisions}
+    for name, fn in (
+        ("serialise_6_messages", serialise_pass),
+        ("mcap_writer", writer_pass),
+        ("zstd_only", zstd_pass),
+    ):
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        out[name + "_us_per_decision"] = statistics.median(ts) / decisions * 1e6
+    return out
+
+
+LAYOUTS = {
+    # name: (compression, one chunk per episode part, per-message indexes)
+    "as recorded (rewritten): zstd, episode chunks, no message index": ("zstd", True, False),
+    "zstd, episode chunks, message indexes": ("zstd", True, True),
+    "zstd, 4 MiB chunks, no message index": ("zstd", False, False),
+    "zstd, 4 MiB chunks, message indexes (mcap default)": ("zstd", False, True),
+    "lz4, episode chunks, no message index": ("lz4", True, False),
+    "none, episode chunks, no message index": ("none", True, False),
+}
+
+
+def rewrite(src: Path, dst: Path, compression: str, episode_chunks: bool, msg_index: bool):
+    """Copy every record of ``src`` into ``dst`` in another layout; its size in bytes."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[
+        compression
+    ]
+    index = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA
+    if msg_index:
+        index |= IndexType.MESSAGE
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        w = Writer(g, compression=comp, chunk_size=1 << 22, index_types=index)
+        w.start(profile="navlearn", library="bench_recording rewrite")
+        sids = {
+            sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()
+        }
+        cids = {
+            cid: w.register_channel(
+                c.topic, c.message_encoding, sids.get(c.schema_id, 0), dict(c.metadata)
+            )
+            for cid, c in summary.channels.items()
+        }
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, dict(m.metadata))
+        atts = list(reader.iter_attachments())
+        for a in atts[:2]:  # the initial tables, written first as the Recorder does
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            episode = channel.topic == "/episode"
+            if episode and episode_chunks:
+                w.flush()  # the decisions of the episode are one chunk
+            w.add_message(cids[channel.id], message.log_time, message.data, message.publish_time)
+            if episode and episode_chunks:
+                w.flush()  # and its /episode message another
+        for a in atts[2:]:
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        w.finish()
+    return dst.stat().st_size
+
+
+def ablation(src: Path, work: Path, decisions: int, att_bytes: int) -> list[dict[str, Any]]:
+    rows = []
+    for name, (comp, per_ep, idx) in LAYOUTS.items():
+        dst = work / f"ablation_{len(rows)}.mcap"
+        size = rewrite(src, dst, comp, per_ep, idx)
+        rows.append(
+            {
+                "layout": name,
+                "file_bytes": size,
+                "bytes_per_decision": size / decisions,
+                "bytes_per_decision_without_attachments": (size - att_bytes) / decisions,
+            }
+        )
+        dst.unlink()
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--world", default="E1")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the (a) and (d) runs")
+    parser.add_argument("--trials", type=int, default=1500, help="(a) trials per run")
+    parser.add_argument("--repeats", type=int, default=5, help="(a) interleaved repeats")
+    parser.add_argument(
+        "--until-seeds", type=int, nargs="*", default=[0, 1, 2], help="(c) seeds (none: skip)"
+    )
+    parser.add_argument("--until", type=float, default=0.9, help="(c) target greedy rate")
+    parser.add_argument("--durable-trials", type=int, default=1000, help="(d) trials per run")
+    parser.add_argument("--durable-repeats", type=int, default=3, help="(d) repeats (0: skip)")
+    parser.add_argument("--ablation", action="store_true", help="(e) rewrite in other layouts")
+    parser.add_argument("--breakdown", action="store_true", help="(f) where the time goes")
+    parser.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: lowest)")
+    parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU")
+    parser.add_argument(
+        "--dir", type=Path, default=Path("recordings/bench_recording"), help="where files go"
+    )
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    args = parser.parse_args(argv)
+    if args.trials <= 0 or args.repeats <= 0:
+        parser.error("--trials and --repeats must be positive")
+    args.dir.mkdir(parents=True, exist_ok=True)
+    pinned = "not pinned (--no-pin)" if args.no_pin else pin_to_one_core(args.cpu)
+    say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else print
+    out: dict[str, Any] = {
+        "machine": {
+            "python": sys.version.split()[0],
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "cpu": pinned,
+            "note": "2 vCPUs shared with other workers; compare within one run",
+        }
+    }
+    say(
+        f"(a) overhead: {args.world}, seed {args.seed}, {args.trials} trials x {args.repeats} "
+        f"interleaved repeats, {pinned}"
+    )
+    a = overhead(args.world, args.seed, args.trials, args.repeats, args.dir)
+    out["overhead"] = a
+    say(f"  {'run':<10} {'median decisions/s':>19} {'min..max':>17}")
+    for name, key in (("plain", "plain_decisions_per_s"), ("recorded", "recorded_decisions_per_s")):
+        v = a[key]
+        say(f"  {name:<10} {statistics.median(v):>19,.0f} {min(v):>8,.0f}..{max(v):<8,.0f}")
+    verdict = "met" if a["cost"] <= TARGET_COST else "MISSED"
+    say(
+        f"  cost 1 - rec/plain: {a['cost']:.1%} of medians, {a['cost_per_repeat_median']:.1%} "
+        f"median per repeat (target <= {TARGET_COST:.0%}: {verdict}); {a['decisions']} decisions"
+    )
+
+    if args.breakdown:
+        f = breakdown(Path(a["file"]))
+        f["measured_cost_us_per_decision"] = (
+            1 / a["recorded_median"] - 1 / a["plain_median"]
+        ) * 1e6
+        f["plain_us_per_decision"] = 1e6 / a["plain_median"]
+        out["breakdown"] = f
+        say("(f) where the time goes, us per decision")
+        for k in (
+            "plain_us_per_decision",
+            "measured_cost_us_per_decision",
+            "serialise_6_messages_us_per_decision",
+            "mcap_writer_us_per_decision",
+            "zstd_only_us_per_decision",
+        ):
+            say(f"  {k.replace('_us_per_decision', ''):<34} {f[k]:>7.1f}")
+
+    files = [Path(a["file"])]
+    if args.until_seeds:
+        say(
+            f"(c) navlearn train --world {args.world} --until {args.until}: seeds {args.until_seeds}"
+        )
+        c = until_runs(args.world, args.until_seeds, args.until, args.cpu, args.dir)
+        out["until"] = c
+        say(f"  {'seed':>4} {'wall s':>8} {'trials':>7} {'decisions':>10} {'greedy':>7}")
+        for r in c["runs"]:
+            say(
+                f"  {r['seed']:>4} {r['wall_seconds']:>8.1f} {r['trials']:>7} "
+                f"{r['decisions']:>10,} {r['greedy_success_rate']:>7.1%}"
+            )
+        say(
+            f"  median {c['median_wall_seconds']:.1f} s, range {c['min_wall_seconds']:.1f}.."
+            f"{c['max_wall_seconds']:.1f} s ({c['pinned']})"
+        )
+        files += [Path(r["file"]) for r in c["runs"]]
+
+    say("(b) bytes per decision (zstd, default layout)")
+    out["sizes"] = [sizes(p) for p in files]
+    say(f"  {'file':<28} {'decisions':>10} {'B/dec':>7} {'B/dec -att':>10} {'zstd x':>7}")
+    for s in out["sizes"]:
+        say(
+            f"  {Path(s['file']).name:<28} {s['decisions']:>10,} {s['bytes_per_decision']:>7.1f} "
+            f"{s['bytes_per_decision_without_attachments']:>10.1f} {s['compression_ratio']:>7.2f}"
+        )
+    big = max(out["sizes"], key=lambda s: s["decisions"])
+    say(
+        f"  raw message bytes per decision ({Path(big['file']).name}; payload / with the "
+        f"{MESSAGE_RECORD_OVERHEAD}-byte record header)"
+    )
+    for t, v in big["per_topic"].items():
+        say(
+            f"    {t:<16} {v['payload_bytes_per_decision']:>8.2f} {v['record_bytes_per_decision']:>8.2f}"
+        )
+    verdict = "met" if big["bytes_per_decision"] <= TARGET_BYTES else "MISSED"
+    say(f"  target < {TARGET_BYTES} B/decision (largest file, attachments included): {verdict}")
+
+    if args.durable_repeats > 0:
+        say(
+            f"(d) fsync per episode vs flush: {args.durable_trials} trials x "
+            f"{args.durable_repeats} repeats"
+        )
+        d = durability(args.world, args.seed, args.durable_trials, args.durable_repeats, args.dir)
+        out["durable"] = d
+        say(
+            f"  flush s {statistics.median(d['flush_seconds']):.2f}, fsync s "
+            f"{statistics.median(d['fsync_seconds']):.2f}, ratio fsync/flush "
+            f"{d['ratio_median']:.3f} (per repeat {', '.join(f'{x:.3f}' for x in d['ratio_per_repeat'])})"
+        )
+    if args.ablation:
+        say(f"(e) layout ablation: {Path(big['file']).name} rewritten")
+        e = ablation(Path(big["file"]), args.dir, big["decisions"], big["attachment_bytes"])
+        out["ablation"] = e
+        say(f"  {'layout':<66} {'B/dec':>7} {'B/dec -att':>10}")
+        for r in e:
+            say(
+                f"  {r['layout']:<66} {r['bytes_per_decision']:>7.1f} "
+                f"{r['bytes_per_decision_without_attachments']:>10.1f}"
+            )
+    if args.json:
+        print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
