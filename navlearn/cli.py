@@ -853,7 +853,11 @@ def _command_line() -> str:
     from click.core import ParameterSource
 
     ctx = click.get_current_context()
-    parts = ["navlearn", *ctx.command_path.split()[1:]]
+    names, c = [], ctx
+    while c.parent is not None:  # the subcommands' names, whatever the program is called
+        names.append(c.info_name)
+        c = c.parent
+    parts = ["navlearn", *reversed(names)]
     for p in ctx.command.params:
         if ctx.get_parameter_source(p.name) is not ParameterSource.COMMANDLINE:
             continue
@@ -956,8 +960,8 @@ def experiment_table2(
               help="Budget of the relearning in E2 (case 2).")  # fmt: skip
 @click.option("--scratch-trials", type=click.IntRange(min=1), default=20_000, show_default=True,
               help="Budget of learning in E2 from scratch (case 1).")  # fmt: skip
-@click.option("--eval-every", type=click.IntRange(min=1), default=250, show_default=True,
-              help="Trials between the evaluations of case 1 (relearning evaluates every 250).")  # fmt: skip
+@click.option("--eval-every", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Trials between the evaluations of case 1 (as the relearning's batch).")  # fmt: skip
 @friendly
 def experiment_transfer(
     output: str,
