@@ -194,14 +194,22 @@ def evaluate(
 def curriculum_pose(
     world: World, frac: float, rng: np.random.Generator
 ) -> tuple[float, float, float]:
-    """A start pose ``frac`` of the way from the target back to a start-region draw."""
-    for _ in range(1000):
-        x, y, h = world.sample_start(rng)
-        tx, ty = world.target.x, world.target.y
-        px, py = tx + frac * (x - tx), ty + frac * (y - ty)
-        if world.pose_is_free(px, py):
-            return px, py, h
-    raise RuntimeError(f"world {world.name}: no free start pose at curriculum fraction {frac}")
+    """A start pose ``frac`` of the way from the target back to a start-region draw.
+
+    Where obstacles fill that band around the target (an obstacle guarding it), the
+    start moves further back until a free pose is found, at worst to the region itself.
+    """
+    f = frac
+    while True:
+        for _ in range(200):
+            x, y, h = world.sample_start(rng)
+            tx, ty = world.target.x, world.target.y
+            px, py = tx + f * (x - tx), ty + f * (y - ty)
+            if world.pose_is_free(px, py):
+                return px, py, h
+        if f >= 1.0:
+            raise RuntimeError(f"world {world.name}: no free start pose in its start region")
+        f = min(1.0, f + 0.05)
 
 
 @dataclass
