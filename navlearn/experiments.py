@@ -311,14 +311,12 @@ def run_jobs(
     ``workers``: processes (default ``os.cpu_count()``; 1 runs the jobs in this process).
     ``ray_address``: run the jobs as Ray tasks on that cluster instead ("local": start a
     local instance of ``workers`` CPUs); the folder must be on a file system the nodes share.
-    A job's folder that holds a result.json made with other parameters is an error; a
-    result whose ``errors`` is not empty (parts of the job failed) is redone.
+    A job's folder that holds a result.json made with other parameters is an error.
     """
     say = log if log is not None else (lambda m: print(m, file=sys.stderr, flush=True))
     root = Path(root).resolve()
     report = RunReport()
     pending: list[Job] = []
-    redo: list[str] = []
     if len({j.key for j in jobs}) != len(jobs):
         raise ExperimentError("two jobs share a folder")
     for job in jobs:
@@ -335,17 +333,11 @@ def run_jobs(
                 f"{path} was made with other settings ({', '.join(diff)}); "
                 "use another output folder, or delete that job's folder"
             )
-        if rec["result"].get("errors"):  # finished, but with parts that failed: redo it
-            redo.append(job.key)
-            pending.append(job)
-            continue
         report.results[job.key] = rec["result"]
         report.skipped.append(job.key)
         report.wall_time += float(rec.get("wall_time") or 0.0)
     if report.skipped:
         say(f"{len(report.skipped)} of {len(jobs)} jobs already finished in {root}: skipped")
-    if redo:
-        say(f"{len(redo)} jobs finished with errors last time: redone ({', '.join(redo)})")
     workers = max(1, min(workers or os.cpu_count() or 1, len(pending) or 1))
     total, n = len(pending), 0
     seen: set[str] = set()
@@ -1428,7 +1420,7 @@ def baselines_job(
 
     # learning from scratch exactly as adapt learns P1 (the same floor under RS's stop)
     floor = config.learn_min_trials
-    errors: dict[str, str] = {}  # policies that could not be made: the job is redone next time
+    errors: dict[str, str] = {}  # policies that could not be made (reported, not retried)
     scratch = {
         "trials": config.learn_trials,
         "until": config.rs,
@@ -1614,7 +1606,10 @@ def baselines_markdown(agg: dict[str, Any], command: str = "", compute: float | 
         out.append(f"- {name}: {s['note']}.")
     for seed, errs in agg.get("errors", {}).items():
         for label, msg in errs.items():
-            out.append(f"- **{label} could not be learned** (seed {seed}): {msg}.")
+            out.append(
+                f"- **{label} could not be learned** (seed {seed}): {msg}. To redo it, "
+                f"delete baselines/seed_{seed} and run this command again."
+            )
     if not agg["method_included"]:
         out += [
             "",

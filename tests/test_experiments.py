@@ -142,21 +142,6 @@ def fail(out_dir: Path, *, n: int, should_stop) -> dict:
     return {"n": n}
 
 
-def partly(out_dir: Path, *, n: int, should_stop) -> dict:
-    """A job that finishes, but with a part that failed (as a world it cannot learn in)."""
-    return {"n": n, "errors": {"M_x": "RuntimeError: no start"} if n == 1 else {}}
-
-
-def test_a_job_that_finished_with_errors_is_redone(tmp_path: Path) -> None:
-    jobs = [ex.Job(f"j{n}", partly, {"n": n}) for n in range(2)]
-    rep = ex.run_jobs(jobs, tmp_path, workers=1, log=Log())
-    assert sorted(rep.ran) == ["j0", "j1"] and rep.complete
-    log = Log()
-    rep = ex.run_jobs(jobs, tmp_path, workers=1, log=log)
-    assert rep.skipped == ["j0"] and rep.ran == ["j1"]
-    assert any("finished with errors last time: redone (j1)" in m for m in log)
-
-
 def test_a_stopped_job_writes_no_result_and_the_sweep_stops(tmp_path: Path) -> None:
     jobs = [ex.Job(f"j{n}", stop_myself, {"n": n}) for n in range(3)]
     log = Log()
