@@ -1399,7 +1399,8 @@ def baselines_job(
     budget (M of the first world is N1).
     """
     from navlearn.learner import evaluate
-    from navlearn.runs import load_policy, record_application, record_training
+    from navlearn.runs import load_policy, record_training
+    from navlearn.sequence import record_evaluation
     from navlearn.world import load_world
 
     stop = should_stop or (lambda: False)
@@ -1464,19 +1465,13 @@ def baselines_job(
             return None
         if (p["file"], j) not in rates:
             if record:
-                r = record_application(
+                r = record_evaluation(
                     loaded[j],
                     out_dir / p["file"],
                     out_dir / f"eval_{p['label']}_{names[j]}.mcap",
-                    trials=config.eval_trials,
-                    config=learn_config,
-                    force=True,
-                    eval_starts=True,
-                    extra_meta={
-                        "purpose": "evaluation",
-                        "policy_label": p["label"],
-                        "policy_file": p["file"],
-                    },
+                    p["label"],
+                    config.eval_trials,
+                    learn_config,
                 )
                 rates[(p["file"], j)] = r["success_rate"]
             else:

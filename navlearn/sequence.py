@@ -216,25 +216,34 @@ def adapt(
                 break
             ev = out / f"eval_{p['label']}_{w}.mcap"
             if _complete(ev) is None:
-                record_application(
-                    w,
-                    out / p["file"],
-                    ev,
-                    trials=cfg.eval_trials,
-                    config=lcfg,
-                    force=True,
-                    eval_starts=True,
-                    extra_meta={
-                        "purpose": "evaluation",
-                        "policy_label": p["label"],
-                        "policy_file": p["file"],
-                    },
-                )
+                record_evaluation(w, out / p["file"], ev, p["label"], cfg.eval_trials, lcfg)
     table = table_from_recordings(out)
     table["steps"] = steps
     table["seed"] = seed
     write_table(table, out)
     return table
+
+
+def record_evaluation(
+    world: str | Any,
+    policy: Path,
+    out: Path,
+    label: str,
+    trials: int,
+    config: LearnConfig,
+) -> dict[str, Any]:
+    """P_i (``policy``, named ``label``) applied on the evaluation starts, recorded as an
+    evaluation that :func:`table_from_recordings` finds."""
+    return record_application(
+        world,
+        policy,
+        out,
+        trials=trials,
+        config=config,
+        force=True,
+        eval_starts=True,
+        extra_meta={"purpose": "evaluation", "policy_label": label, "policy_file": policy.name},
+    )
 
 
 def table_from_recordings(run_dir: str | Path) -> dict[str, Any]:
