@@ -55,7 +55,7 @@ from navlearn.world import World, load_world
 DEFAULT_DT = 0.2  # seconds per sensing period (SPEC 1)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Reading:
     """Everything sensed at one instant."""
 

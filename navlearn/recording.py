@@ -27,12 +27,13 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from mcap.records import Chunk, ChunkIndex
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.schema import register_schema
 
 from navlearn import __version__
 from navlearn import messages as m
+from navlearn.pbcolumns import RowTemplate
 from navlearn.robot import Outcome
 from navlearn.world import World
 
@@ -44,7 +45,8 @@ LAYOUT = "episode-chunks-v1"
 
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, times
-_F32x12 = struct.Struct("<12f")
+# Chunk: opcode, record length, start and end time, uncompressed size and crc, len(compression)
+_CHUNK_HEAD = struct.Struct("<BQQQQII")
 
 
 _ZSTD: list[Any] = []
@@ -75,59 +77,75 @@ class EpisodeWriter(Writer):
         """Write ``messages`` (channel id, log time ns, data) as one chunk, log time = publish time."""
         if not messages:
             return
-        self.flush()  # whatever add_message left pending goes first
-        stats = self._Writer__statistics  # type: ignore[attr-defined]
-        counts = stats.channel_message_counts
         pack = _MESSAGE_HEAD.pack
         parts = []
         t_min = t_max = messages[0][1]
         for channel, t, data in messages:
             parts.append(pack(0x05, 22 + len(data), channel, 0, t, t))
             parts.append(data)
-            counts[channel] += 1
             if t < t_min:
                 t_min = t
             elif t > t_max:
                 t_max = t
-        raw = b"".join(parts)
+        self.add_raw_chunk(b"".join(parts), counts_of(messages), t_min, t_max)
+
+    def add_raw_chunk(self, raw: bytes, counts: dict[int, int], t_min: int, t_max: int) -> None:
+        """Write ``raw``, message records already packed, as one chunk.
+
+        ``counts`` is the number of messages of each channel id in ``raw``; ``t_min`` and
+        ``t_max`` the least and greatest log time among them.
+        """
+        # whatever add_message left pending goes first (without flushing the OS buffer)
+        self._Writer__finalize_chunk()  # type: ignore[attr-defined]
+        self._Writer__flush()  # type: ignore[attr-defined]
+        stats = self._Writer__statistics  # type: ignore[attr-defined]
+        for channel, k in counts.items():
+            stats.channel_message_counts[channel] += k
         if stats.message_count == 0:
             stats.message_start_time = t_min
         else:
             stats.message_start_time = min(t_min, stats.message_start_time)
         stats.message_end_time = max(t_max, stats.message_end_time)
-        stats.message_count += len(messages)
+        stats.message_count += sum(counts.values())
         stats.chunk_count += 1
         compression = self._Writer__compression  # type: ignore[attr-defined]
         if compression == CompressionType.ZSTD:
-            name, data = "zstd", _zstd_compressor().compress(raw)
+            name, data = b"zstd", _zstd_compressor().compress(raw)
         elif compression == CompressionType.LZ4:
             import lz4.frame
 
-            name, data = "lz4", lz4.frame.compress(raw)
+            name, data = b"lz4", lz4.frame.compress(raw)
         else:
-            name, data = "", raw
-        chunk = Chunk(
-            compression=name,
-            data=data,
-            message_start_time=t_min,
-            message_end_time=t_max,
-            uncompressed_crc=zlib.crc32(raw),
-            uncompressed_size=len(raw),
+            name, data = b"", raw
+        # the Chunk record (mcap spec), packed here: the library's record builder costs
+        # more than the rest of a chunk together
+        head = _CHUNK_HEAD.pack(
+            0x06,
+            8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data),
+            t_min,
+            t_max,
+            len(raw),
+            zlib.crc32(raw),
+            len(name),
         )
-        builder = self._Writer__record_builder  # type: ignore[attr-defined]
-        start = self._Writer__stream.tell()  # type: ignore[attr-defined]
-        chunk.write(builder)
-        length = builder.count
-        self._Writer__flush()  # type: ignore[attr-defined]
+        stream = self._Writer__stream  # type: ignore[attr-defined]
+        start = stream.tell()
+        record = b"".join((head, name, struct.pack("<Q", len(data)), data))
+        if self._Writer__enable_data_crcs:  # type: ignore[attr-defined]
+            self._Writer__data_section_crc = zlib.crc32(  # type: ignore[attr-defined]
+                record,
+                self._Writer__data_section_crc,  # type: ignore[attr-defined]
+            )
+        stream.write(record)
         self._Writer__chunk_indices.append(  # type: ignore[attr-defined]
             ChunkIndex(
                 message_start_time=t_min,
                 message_end_time=t_max,
                 chunk_start_offset=start,
-                chunk_length=length,
+                chunk_length=len(record),
                 message_index_offsets={},
                 message_index_length=0,
-                compression=name,
+                compression=name.decode(),
                 compressed_size=len(data),
                 uncompressed_size=len(raw),
             )
@@ -197,6 +215,154 @@ def scene_update(world: World) -> Any:
     return msg
 
 
+# a decision's messages, in the order they follow each other in a chunk
+DECISION_TOPICS = (
+    m.TOPIC_SONAR,
+    m.TOPIC_CAMERA,
+    m.TOPIC_POSE,
+    m.TOPIC_STATE,
+    m.TOPIC_ACTION,
+    m.TOPIC_REWARD,
+)
+
+
+def counts_of(messages: list[tuple[int, int, bytes]]) -> dict[int, int]:
+    """Messages per channel id."""
+    counts: dict[int, int] = {}
+    for channel, _t, _data in messages:
+        counts[channel] = counts.get(channel, 0) + 1
+    return counts
+
+
+# the columns of an episode's decisions (decision_columns), as pbcolumns encodes them
+INT_COLUMNS = [
+    "t0",  # log time of the decision's start, ns on the file's clock
+    "t1",  # log time of its end (the reward's)
+    "sec",  # t0 as a header stamp
+    "nanos",
+    "episode",
+    "step",
+    "visible",
+    "side",
+    "state",
+    "next_state",
+    "action",
+    "mode",
+    "learned",
+    "ticks",
+    "terminated",
+    "truncated",
+]
+SONAR_COLUMNS = [f"sonar{i}" for i in range(12)]
+FLOAT_COLUMNS = ["x", "y", "g_x", "g_h", "reward", "qz", "qw", *SONAR_COLUMNS]
+
+
+def decision_template(channels: dict[str, int]) -> RowTemplate:
+    """One decision's six MCAP message records (SPEC 5), laid out for :mod:`pbcolumns`."""
+    LaserScan, FrameTransform, _ = _foxglove()
+
+    def number(cls: Any, name: str) -> int:
+        return cls.DESCRIPTOR.fields_by_name[name].number
+
+    def stamp(cls: Any) -> None:  # header stamp: a touched Timestamp, so always present
+        t.begin(number(cls, "timestamp"))
+        t.varint_field(1, "sec")
+        t.varint_field(2, "nanos")
+        t.end()
+
+    def fields(cls: Any, names: list[str], columns: list[str] | None = None) -> None:
+        for name, col in zip(names, columns or names, strict=True):
+            f = cls.DESCRIPTOR.fields_by_name[name]
+            if f.type == f.TYPE_DOUBLE:
+                t.double_field(f.number, col)
+            else:
+                t.varint_field(f.number, col)
+
+    t = RowTemplate(INT_COLUMNS, FLOAT_COLUMNS)
+    for topic in DECISION_TOPICS:
+        time = "t1" if topic == m.TOPIC_REWARD else "t0"
+        t.const(b"\x05")  # opcode Message
+        t.begin(size=8)  # record length: everything after it
+        t.const(struct.pack("<HI", channels[topic], 0))  # channel id, sequence
+        t.uint64(time)  # log time
+        t.uint64(time)  # publish time
+        if topic == m.TOPIC_SONAR:
+            stamp(LaserScan)
+            fixed = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)
+            fixed.pose.orientation.w = 1.0
+            t.const(fixed.SerializeToString())  # frame_id, pose, start/end angle
+            t.packed_doubles(number(LaserScan, "ranges"), SONAR_COLUMNS)
+        elif topic == m.TOPIC_POSE:
+            stamp(FrameTransform)
+            frames = FrameTransform(parent_frame_id="world", child_frame_id="robot")
+            t.const(frames.SerializeToString())
+            t.begin(number(FrameTransform, "translation"))
+            t.double_field(1, "x")
+            t.double_field(2, "y")
+            t.end()
+            t.begin(number(FrameTransform, "rotation"))
+            t.double_field(3, "qz")
+            t.double_field(4, "qw")
+            t.end()
+        elif topic == m.TOPIC_CAMERA:
+            fields(m.Camera, ["episode", "step", "visible", "g_x", "g_h", "side"])
+        elif topic == m.TOPIC_STATE:
+            fields(m.State, ["episode", "step", "index"], ["episode", "step", "state"])
+        elif topic == m.TOPIC_ACTION:
+            fields(
+                m.Action,
+                ["episode", "step", "index", "mode"],
+                ["episode", "step", "action", "mode"],
+            )
+        else:
+            names = ["episode", "step", "reward", "next_state", "terminated", "truncated"]
+            fields(m.Reward, [*names, "learned", "ticks"])
+        t.end()
+    return t
+
+
+_I = {c: i for i, c in enumerate(INT_COLUMNS)}
+
+
+def decision_columns(
+    readings: list, decisions: list[tuple], world_time: int, episode: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The (ints, floats) matrices of :data:`INT_COLUMNS`/:data:`FLOAT_COLUMNS` for one episode.
+
+    ``readings`` are the episode's :class:`navlearn.env.Reading` s (one more than the
+    decisions: the last is where the episode ended); ``decisions`` one
+    ``(action, mode, learned, reward, ticks)`` each; ``world_time`` the episode's start
+    on the file's clock (ns). ``terminated``/``truncated`` come back 0.
+    """
+    n = len(decisions)
+    # one row a reading: t, visible, side, state, x, y, h, g_x, g_h, 12 sonar ranges
+    r = np.array(
+        [(x.t, x.visible, x.side, x.state, *x.pose, x.g_x, x.g_h, *x.sonar) for x in readings],
+        dtype=np.float64,
+    )
+    d = np.array(decisions, dtype=np.float64)  # action, mode, learned, reward, ticks
+    ints = np.zeros((n, len(INT_COLUMNS)), dtype=np.int64)
+    t = world_time + np.rint(r[:, 0] * NS).astype(np.int64)
+    ints[:, 0] = t[:-1]
+    ints[:, 1] = t[1:]
+    ints[:, 2], ints[:, 3] = np.divmod(t[:-1], NS)
+    ints[:, 4] = episode
+    ints[:, 5] = np.arange(n)
+    ints[:, 6:9] = r[:-1, 1:4]  # visible, side, state
+    ints[:, 9] = r[1:, 3]  # next state
+    ints[:, 10:14] = d[:, [0, 1, 2, 4]]  # action, mode, learned, ticks
+    floats = np.empty((n, len(FLOAT_COLUMNS)), dtype=np.float64)
+    floats[:, 0:2] = r[:-1, 4:6]  # x, y
+    floats[:, 2:4] = r[:-1, 7:9]  # g_x, g_h
+    floats[:, 4] = d[:, 3]  # reward
+    half = r[:-1, 6] / 2
+    floats[:, 5] = np.sin(half)
+    floats[:, 6] = np.cos(half)
+    # float32 precision (sub-micrometre) is all a sonar has, and it compresses 3x better
+    floats[:, 7:] = r[:-1, 9:].astype(np.float32)
+    return ints, floats
+
+
 class Recorder(gym.Wrapper):
     """Records each decision of the wrapped environment to an MCAP file.
 
@@ -253,26 +419,22 @@ class Recorder(gym.Wrapper):
             sid = register_schema(w, cls)
             ch[topic] = w.register_channel(topic=topic, message_encoding="protobuf", schema_id=sid)
         self._ch = ch
+        self._decision_channels = [ch[t] for t in DECISION_TOPICS]
         meta = {k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}
         meta.setdefault("version", __version__)
         meta["layout"] = LAYOUT
         w.add_metadata(m.METADATA_NAME, meta)
         for name, arr in (attachments or {}).items():
             w.add_attachment(0, 0, name, "application/x-npy", npy_bytes(arr))
-        # reusable messages: filling a message is cheaper than building one
-        self._scan = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)
-        self._scan.pose.orientation.w = 1.0
-        self._tf = FrameTransform(parent_frame_id="world", child_frame_id="robot")
+        self._template = decision_template(ch)
         self._world_time = 0  # ns, start of the current episode on the file's clock
         self._clock_ns = 0  # ns, last log time written
         self._episode_index = -1
-        self._buffer: list[tuple[int, int, bytes]] = []
-        self._columns: dict[str, list] = {}
-        self._reading = None
+        self._episode_seed = 0
+        self._readings: list = []  # the episode's readings, one more than decisions
+        self._decisions: list[tuple] = []  # (action, mode, learned, reward, ticks)
         self._mode = m.MODE_GREEDY
         self._learned = False
-        self._episode_seed = 0
-        self._step = 0
         self.episodes_written = 0
         self.decisions_written = 0
         self.finished = False
@@ -287,104 +449,48 @@ class Recorder(gym.Wrapper):
         self._mode = mode
         self._learned = learned
 
+    @property
+    def episode_decisions(self) -> int:
+        """Decisions of the episode in progress (not yet written)."""
+        return len(self._decisions)
+
     # -- Gymnasium -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self._buffer.clear()  # an episode abandoned by a reset is not recorded
+        # an episode abandoned by a reset is not recorded
+        self._readings = [info["reading"]]
+        self._decisions = []
         self._episode_index += 1
         self._episode_seed = int(seed or 0)
-        self._step = 0
-        self._reading = info["reading"]
-        self._start_pose = self._reading.pose
-        self._columns = {"states": [], "actions": [], "modes": [], "learned": [], "rewards": []}
         self._world_time = self._clock_ns + (NS // 5 if self._clock_ns else 0)
         return obs, info
 
     def step(self, action: Any):
+        # the hot path only keeps references; the messages are encoded at the episode's end
         obs, reward, terminated, truncated, info = self.env.step(action)
-        r0 = self._reading
-        r1 = info["reading"]
-        t0 = self._world_time + int(round(r0.t * NS))
-        t1 = self._world_time + int(round(r1.t * NS))
-        ep, st, a = self._episode_index, self._step, int(action)
-        buf = self._buffer
-        ch = self._ch
-        x, y, h = r0.pose
-        scan = self._scan
-        sec, nanos = divmod(t0, NS)
-        scan.timestamp.seconds, scan.timestamp.nanos = sec, nanos
-        # float32 precision (sub-micrometre) is all a sonar has, and it compresses 3x better
-        scan.ranges[:] = _F32x12.unpack(_F32x12.pack(*r0.sonar))
-        buf.append((ch[m.TOPIC_SONAR], t0, scan.SerializeToString()))
-        buf.append(
-            (
-                ch[m.TOPIC_CAMERA],
-                t0,
-                m.Camera(
-                    episode=ep, step=st, visible=r0.visible, g_x=r0.g_x, g_h=r0.g_h, side=r0.side
-                ).SerializeToString(),
-            )
-        )
-        tf = self._tf
-        tf.timestamp.seconds, tf.timestamp.nanos = sec, nanos
-        tf.translation.x, tf.translation.y = x, y
-        tf.rotation.z, tf.rotation.w = math.sin(h / 2), math.cos(h / 2)
-        buf.append((ch[m.TOPIC_POSE], t0, tf.SerializeToString()))
-        buf.append(
-            (
-                ch[m.TOPIC_STATE],
-                t0,
-                m.State(episode=ep, step=st, index=r0.state).SerializeToString(),
-            )
-        )
-        buf.append(
-            (
-                ch[m.TOPIC_ACTION],
-                t0,
-                m.Action(episode=ep, step=st, index=a, mode=self._mode).SerializeToString(),
-            )
-        )
-        buf.append(
-            (
-                ch[m.TOPIC_REWARD],
-                t1,
-                m.Reward(
-                    episode=ep,
-                    step=st,
-                    reward=reward,
-                    next_state=r1.state,
-                    terminated=terminated,
-                    truncated=truncated,
-                    learned=self._learned,
-                    ticks=int(info.get("ticks", 1)),
-                ).SerializeToString(),
-            )
-        )
-        cols = self._columns
-        cols["states"].append(r0.state)
-        cols["actions"].append(a)
-        cols["modes"].append(self._mode)
-        cols["learned"].append(self._learned)
-        cols["rewards"].append(reward)
-        self._step += 1
-        self._reading = r1
-        self._clock_ns = t1
+        self._readings.append(info["reading"])
+        self._decisions.append((action, self._mode, self._learned, reward, info.get("ticks", 1)))
         if terminated or truncated:
-            self._end_episode(info["outcome"], r1, terminated, truncated, t1)
+            self._end_episode(info["outcome"], terminated, truncated)
         return obs, reward, terminated, truncated, info
 
-    def _end_episode(
-        self, outcome: Outcome, r1, terminated: bool, truncated: bool, t1: int
-    ) -> None:
-        sx, sy, sh = self._start_pose
+    def _end_episode(self, outcome: Outcome, terminated: bool, truncated: bool) -> None:
+        readings = self._readings
+        n = len(self._decisions)
+        ep = self._episode_index
+        ints, floats = decision_columns(readings, self._decisions, self._world_time, ep)
+        ints[-1, _I["terminated"]] = terminated
+        ints[-1, _I["truncated"]] = truncated
+        t0, t1 = int(ints[0, _I["t0"]]), int(ints[-1, _I["t1"]])
+        r0, r1 = readings[0], readings[-1]
+        sx, sy, sh = r0.pose
         ex, ey, eh = r1.pose
-        cols = self._columns
         msg = m.Episode(
-            index=self._episode_index,
+            index=ep,
             world=self._world_name,
             seed=self._episode_seed,
             outcome=int(outcome),
-            steps=self._step,
+            steps=n,
             ticks=int(round(r1.t / self.env.unwrapped.dt)),
             duration=r1.t,
             start_x=sx,
@@ -393,18 +499,24 @@ class Recorder(gym.Wrapper):
             end_x=ex,
             end_y=ey,
             end_heading=eh,
+            states=ints[:, _I["state"]].tolist(),
+            actions=ints[:, _I["action"]].tolist(),
+            modes=ints[:, _I["mode"]].tolist(),
+            learned=ints[:, _I["learned"]].astype(bool).tolist(),
+            rewards=floats[:, FLOAT_COLUMNS.index("reward")].tolist(),
             final_state=r1.state,
             terminated=terminated,
             truncated=truncated,
-            **cols,
         )
         w = self._writer
-        w.add_chunk(self._buffer)
+        raw = self._template.encode(ints, floats)
+        w.add_raw_chunk(raw, {c: n for c in self._decision_channels}, t0, max(t0, t1))
         w.add_chunk([(self._ch[m.TOPIC_EPISODE], t1, msg.SerializeToString())])
         # from here the episode is part of the file: an interrupt must not undo it in Q
         self.episodes_written += 1
-        self.decisions_written += self._step
-        self._buffer.clear()
+        self.decisions_written += n
+        self._clock_ns = t1
+        self._decisions = []
         self._flush()
 
     def _flush(self) -> None:

@@ -261,7 +261,10 @@ def _train_interrupted_at(monkeypatch, tmp_path, method: str, when) -> tuple[Pat
 def test_a_second_ctrl_c_mid_episode_leaves_no_trace(monkeypatch, tmp_path):
     # after 30 episodes (Q is no longer all zero near the target), five decisions into one
     out, s = _train_interrupted_at(
-        monkeypatch, tmp_path, "step", lambda r: r.episodes_written >= 30 and r._step == 5
+        monkeypatch,
+        tmp_path,
+        "step",
+        lambda r: r.episodes_written >= 30 and r.episode_decisions == 5,
     )
     assert 30 <= s["episodes"] == s["trials"] < 40
     rec = open_recording(out)

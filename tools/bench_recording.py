@@ -18,12 +18,12 @@
     ``taskset``, for a few seeds: median and range.
 (d) fsync per episode (``Recorder(durable=True)``) against the default flush to the OS,
     same run, interleaved: the time ratio.
-(f) where the recording time goes (``--breakdown``), in microseconds per decision: building
-    and serialising the six per-decision protobuf messages the way the Recorder does
-    (representative values), the mcap library's ``Writer.add_message`` for the messages
-    of the (a) recording replayed in file order with the Recorder's two flushes per
-    episode, and zstd alone on each episode's bytes; set against the measured cost
-    1/rec - 1/plain of (a).
+(f) where the recording time goes (``--breakdown``), in microseconds per decision, each
+    part of ``Recorder._end_episode`` timed alone on the episodes of the (a) recording:
+    the columns from the readings, the columnar encoding of the six decision topics
+    (``navlearn.pbcolumns``), zstd, the ``/episode`` message; and, for comparison, the
+    six protobuf objects a decision that the Recorder serialised before; set against the
+    measured cost 1/rec - 1/plain of (a).
 (e) layout ablation, for the reasons in ``navlearn/recording.py``: the largest recording
     rewritten message for message with the mcap library's Writer in other layouts (with
     per-message indexes; one 4 MiB chunk for many episodes instead of two chunks per
@@ -293,99 +293,114 @@ def durability(world: str, seed: int, trials: int, repeats: int, work: Path) -> 
 
 
 def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
-    """(f): microseconds per decision of the parts of recording."""
-    import io
+    """(f): microseconds per decision of the parts of recording an episode at its end.
+
+    The episodes of ``path`` are read back (sensors included) and turned into the
+    readings and decisions the Recorder holds when an episode ends; each part of
+    ``Recorder._end_episode`` is then timed alone over all of them: the columns, the
+    columnar encoding of the six decision topics (``navlearn.pbcolumns``), zstd, and the
+    ``/episode`` message. For comparison, the per-message path the Recorder used before
+    (six protobuf objects serialised a decision) on the same values.
+    """
     import math
 
     import numpy as np
-    import zstandard
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
     from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, IndexType, Writer
 
     from navlearn import messages as m
+    from navlearn.env import Reading
+    from navlearn.recording import (
+        DECISION_TOPICS,
+        _zstd_compressor,
+        decision_columns,
+        decision_template,
+    )
+    from navlearn.replay import open_recording
 
-    with open(path, "rb") as f:
-        records = [
-            (c.topic, msg.log_time, msg.data)
-            for _s, c, msg in make_reader(f).iter_messages(log_time_order=False)
+    episodes = []
+    for ep in open_recording(path).episodes(sensors=True):
+        cam = ep.camera
+        readings = [
+            Reading(float(ep.t[i] - ep.t[0]), tuple(ep.pose[i]), tuple(ep.sonar[i]),
+                    bool(cam[i, 0]), float(cam[i, 1]), float(cam[i, 2]), int(cam[i, 3]),
+                    int(ep.states[i]))
+            for i in range(ep.steps)
+        ]  # fmt: skip
+        readings.append(
+            Reading(readings[-1].t + 0.2, ep.end_pose, readings[-1].sonar, False, 0.0, 0.0, 1,
+                    int(ep.next_states[-1]))
+        )  # fmt: skip
+        decisions = [
+            (int(a), int(mo), bool(le), float(r), 1)
+            for a, mo, le, r in zip(ep.actions, ep.modes, ep.learned, ep.rewards, strict=True)
         ]
-    decisions = sum(t == "/action" for t, _, _ in records)
-    topics = sorted({t for t, _, _ in records})
-    episodes: list[bytes] = []
-    cur: list[bytes] = []
-    for t, _, d in records:
-        cur.append(d)
-        if t == "/episode":
-            episodes.append(b"".join(cur))
-            cur = []
+        episodes.append((ep.index, readings, decisions))
+    decisions_total = sum(len(d) for _, _, d in episodes)
+    template = decision_template({t: i + 1 for i, t in enumerate(DECISION_TOPICS)})
+    columns = [decision_columns(r, d, 0, i) for i, r, d in episodes]
+    raws = [template.encode(a, b) for a, b in columns]
+    zstd = _zstd_compressor()
 
-    def writer_pass() -> None:
-        w = Writer(
-            io.BytesIO(),
-            compression=CompressionType.ZSTD,
-            chunk_size=1 << 22,
-            index_types=IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA,
-        )
-        w.start()
-        ch = {
-            t: w.register_channel(topic=t, message_encoding="protobuf", schema_id=0) for t in topics
-        }
-        for t, lt, d in records:
-            if t == "/episode":
-                w.flush()
-                w.add_message(ch[t], lt, d, lt)
-                w.flush()
-            else:
-                w.add_message(ch[t], lt, d, lt)
-        w.finish()
+    def columns_pass() -> None:
+        for i, r, d in episodes:
+            decision_columns(r, d, 0, i)
+
+    def encode_pass() -> None:
+        for a, b in columns:
+            template.encode(a, b)
 
     def zstd_pass() -> None:
-        for e in episodes:
-            zstandard.compress(e)
+        for raw in raws:
+            zstd.compress(raw)
+
+    def episode_pass() -> None:
+        for (i, r, d), (a, b) in zip(episodes, columns, strict=True):
+            m.Episode(
+                index=i, world="E1", steps=len(d), states=a[:, 8].tolist(),
+                actions=a[:, 10].tolist(), modes=a[:, 11].tolist(),
+                learned=a[:, 12].astype(bool).tolist(), rewards=b[:, 4].tolist(),
+                final_state=r[-1].state, terminated=True,
+            ).SerializeToString()  # fmt: skip
 
     scan = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)
     scan.pose.orientation.w = 1.0
     tf = FrameTransform(parent_frame_id="world", child_frame_id="robot")
-    sonar = [0.8 + 0.1 * i for i in range(12)]
 
-    def serialise_pass() -> None:
-        for i in range(decisions):  # what Recorder.step builds for one decision
-            t0 = i * 200_000_000
-            scan.timestamp.FromNanoseconds(t0)
-            scan.ranges[:] = np.asarray(sonar, np.float32).tolist()
-            scan.SerializeToString()
-            m.Camera(episode=7, step=i, visible=True, g_x=0.12, g_h=0.3, side=1).SerializeToString()
-            tf.timestamp.FromNanoseconds(t0)
-            tf.translation.x, tf.translation.y = 2.5, 1.5
-            tf.rotation.z, tf.rotation.w = math.sin(0.7), math.cos(0.7)
-            tf.SerializeToString()
-            m.State(episode=7, step=i, index=1234).SerializeToString()
-            m.Action(episode=7, step=i, index=4, mode=1).SerializeToString()
-            m.Reward(
-                episode=7,
-                step=i,
-                reward=0.0,
-                next_state=1235,
-                terminated=False,
-                truncated=False,
-                learned=True,
-                ticks=3,
-            ).SerializeToString()
+    def per_message_pass() -> None:  # the Recorder before pbcolumns, on the same values
+        for ep, readings, decisions in episodes:
+            for st, (r0, dec) in enumerate(zip(readings, decisions, strict=False)):
+                t0 = int(round(r0.t * 1e9))
+                sec, nanos = divmod(t0, 1_000_000_000)
+                scan.timestamp.seconds, scan.timestamp.nanos = sec, nanos
+                scan.ranges[:] = np.asarray(r0.sonar, np.float32).tolist()
+                scan.SerializeToString()
+                m.Camera(episode=ep, step=st, visible=r0.visible, g_x=r0.g_x, g_h=r0.g_h,
+                         side=r0.side).SerializeToString()  # fmt: skip
+                tf.timestamp.seconds, tf.timestamp.nanos = sec, nanos
+                tf.translation.x, tf.translation.y = r0.pose[0], r0.pose[1]
+                tf.rotation.z = math.sin(r0.pose[2] / 2)
+                tf.rotation.w = math.cos(r0.pose[2] / 2)
+                tf.SerializeToString()
+                m.State(episode=ep, step=st, index=r0.state).SerializeToString()
+                m.Action(episode=ep, step=st, index=dec[0], mode=dec[1]).SerializeToString()
+                m.Reward(episode=ep, step=st, reward=dec[3], next_state=r0.state,
+                         learned=dec[2], ticks=dec[4]).SerializeToString()  # fmt: skip
 
-    out: dict[str, float] = {"decisions": decisions}
+    out: dict[str, float] = {"decisions": decisions_total, "episodes": len(episodes)}
     for name, fn in (
-        ("serialise_6_messages", serialise_pass),
-        ("mcap_writer", writer_pass),
-        ("zstd_only", zstd_pass),
+        ("columns", columns_pass),
+        ("encode_6_topics", encode_pass),
+        ("zstd", zstd_pass),
+        ("episode_message", episode_pass),
+        ("before_per_message_protobuf", per_message_pass),
     ):
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
             fn()
             ts.append(time.perf_counter() - t0)
-        out[name + "_us_per_decision"] = statistics.median(ts) / decisions * 1e6
+        out[name + "_us_per_decision"] = statistics.median(ts) / decisions_total * 1e6
     return out
 
 
@@ -523,9 +538,11 @@ def main(argv: list[str] | None = None) -> int:
         for k in (
             "plain_us_per_decision",
             "measured_cost_us_per_decision",
-            "serialise_6_messages_us_per_decision",
-            "mcap_writer_us_per_decision",
-            "zstd_only_us_per_decision",
+            "columns_us_per_decision",
+            "encode_6_topics_us_per_decision",
+            "zstd_us_per_decision",
+            "episode_message_us_per_decision",
+            "before_per_message_protobuf_us_per_decision",
         ):
             say(f"  {k.replace('_us_per_decision', ''):<34} {f[k]:>7.1f}")
 

@@ -1,0 +1,153 @@
+"""The columnar encoder writes exactly the bytes the protobuf runtime writes, record by record."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
+
+from navlearn import messages as m
+from navlearn.pbcolumns import RowTemplate, varint
+from navlearn.recording import (
+    DECISION_TOPICS,
+    FLOAT_COLUMNS,
+    INT_COLUMNS,
+    NS,
+    decision_columns,
+    decision_template,
+)
+
+CHANNELS = {t: 3 + i for i, t in enumerate(DECISION_TOPICS)}
+
+
+def _reference(ints: np.ndarray, floats: np.ndarray) -> bytes:
+    """One decision's six records the slow way: protobuf objects, struct headers."""
+    out = []
+    for iv, fv in zip(ints, floats, strict=True):
+        i = dict(zip(INT_COLUMNS, (int(x) for x in iv), strict=True))
+        f = dict(zip(FLOAT_COLUMNS, (float(x) for x in fv), strict=True))
+        scan = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)
+        scan.pose.orientation.w = 1.0
+        scan.timestamp.seconds, scan.timestamp.nanos = i["sec"], i["nanos"]
+        scan.ranges[:] = [f[f"sonar{k}"] for k in range(12)]
+        tf = FrameTransform(parent_frame_id="world", child_frame_id="robot")
+        tf.timestamp.seconds, tf.timestamp.nanos = i["sec"], i["nanos"]
+        tf.translation.x, tf.translation.y = f["x"], f["y"]
+        tf.rotation.z, tf.rotation.w = f["qz"], f["qw"]
+        ep, st = i["episode"], i["step"]
+        msgs = [
+            scan,
+            m.Camera(
+                episode=ep, step=st, visible=bool(i["visible"]), g_x=f["g_x"], g_h=f["g_h"],
+                side=i["side"],
+            ),
+            tf,
+            m.State(episode=ep, step=st, index=i["state"]),
+            m.Action(episode=ep, step=st, index=i["action"], mode=i["mode"]),
+            m.Reward(
+                episode=ep, step=st, reward=f["reward"], next_state=i["next_state"],
+                terminated=bool(i["terminated"]), truncated=bool(i["truncated"]),
+                learned=bool(i["learned"]), ticks=i["ticks"],
+            ),
+        ]  # fmt: skip
+        for topic, msg in zip(DECISION_TOPICS, msgs, strict=True):
+            data = msg.SerializeToString()
+            t = i["t1"] if topic == m.TOPIC_REWARD else i["t0"]
+            out.append(struct.pack("<BQHIQQ", 5, 22 + len(data), CHANNELS[topic], 0, t, t))
+            out.append(data)
+    return b"".join(out)
+
+
+def _random_rows(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    ints = np.zeros((n, len(INT_COLUMNS)), dtype=np.int64)
+    col = {c: k for k, c in enumerate(INT_COLUMNS)}
+    zero_some = rng.random((n, len(INT_COLUMNS))) < 0.2  # defaults are left out
+    t0 = rng.integers(0, 10**13, n) * (rng.random(n) < 0.9)
+    ints[:, col["t0"]] = t0
+    ints[:, col["t1"]] = t0 + rng.integers(0, 10**9, n)
+    ints[:, col["sec"]], ints[:, col["nanos"]] = np.divmod(t0, NS)
+    ints[:, col["episode"]] = rng.integers(0, 2**31 - 1, n)
+    ints[:, col["step"]] = rng.integers(0, 300, n)
+    ints[:, col["visible"]] = rng.integers(0, 2, n)
+    ints[:, col["side"]] = rng.choice([-1, 1], n)  # -1: a ten-byte varint
+    for c in ("state", "next_state"):
+        ints[:, col[c]] = rng.integers(0, 3060, n)
+    ints[:, col["action"]] = rng.integers(0, 9, n)
+    ints[:, col["mode"]] = rng.integers(0, 4, n)
+    for c in ("learned", "terminated", "truncated"):
+        ints[:, col[c]] = rng.integers(0, 2, n)
+    ints[:, col["ticks"]] = rng.integers(1, 40, n)
+    keep_times = [col[c] for c in ("t0", "t1", "sec", "nanos")]
+    zero_some[:, keep_times] = False  # the times are made consistent above
+    ints[zero_some] = 0
+    floats = rng.normal(size=(n, len(FLOAT_COLUMNS))) * 3
+    floats[rng.random(floats.shape) < 0.15] = 0.0
+    floats[rng.random(floats.shape) < 0.05] = -0.0  # written: only +0.0 is the default
+    return ints, floats
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 64])
+def test_decision_records_are_byte_identical_to_protobuf(n: int) -> None:
+    tpl = decision_template(CHANNELS)
+    ints, floats = _random_rows(np.random.default_rng(n), n)
+    assert tpl.encode(ints, floats) == _reference(ints, floats)
+
+
+def test_small_values_and_positive_sides_use_narrow_varints() -> None:
+    # no ten-byte varint in the episode: a narrower layout, still the same bytes
+    tpl = decision_template(CHANNELS)
+    ints, floats = _random_rows(np.random.default_rng(9), 20)
+    ints[:, INT_COLUMNS.index("side")] = 1
+    ints[:, INT_COLUMNS.index("episode")] = 5
+    assert tpl.encode(ints, floats) == _reference(ints, floats)
+
+
+def test_columns_of_a_real_episode_encode_like_the_readings_say() -> None:
+    from navlearn.env import NavigationEnv
+
+    env = NavigationEnv("E1")
+    _, info = env.reset(seed=4)
+    readings, decisions = [info["reading"]], []
+    for k in range(25):
+        _, reward, term, trunc, info = env.step(k % 9)
+        readings.append(info["reading"])
+        decisions.append((k % 9, m.MODE_EXPLORE, k % 2 == 0, reward, 1))
+        if term or trunc:
+            break
+    ints, floats = decision_columns(readings, decisions, world_time=7 * NS, episode=12)
+    tpl = decision_template(CHANNELS)
+    raw = tpl.encode(ints, floats)
+    assert raw == _reference(ints, floats)
+    # and the columns hold the readings: state, pose and float32-rounded sonar
+    n = len(decisions)
+    assert ints[:, INT_COLUMNS.index("state")].tolist() == [r.state for r in readings[:n]]
+    assert ints[:, INT_COLUMNS.index("next_state")].tolist() == [r.state for r in readings[1:]]
+    assert ints[0, INT_COLUMNS.index("t0")] == 7 * NS + round(readings[0].t * NS)
+    x = floats[:, FLOAT_COLUMNS.index("x")]
+    assert np.array_equal(x, [r.pose[0] for r in readings[:n]])
+    sonar = floats[:, FLOAT_COLUMNS.index("sonar0") :]
+    assert np.array_equal(sonar, np.float32([r.sonar for r in readings[:n]]))
+    heading = 2 * np.arctan2(
+        floats[:, FLOAT_COLUMNS.index("qz")], floats[:, FLOAT_COLUMNS.index("qw")]
+    )
+    assert np.allclose(np.angle(np.exp(1j * (heading - [r.pose[2] for r in readings[:n]]))), 0)
+
+
+def test_varint_matches_protobuf() -> None:
+    for v in (0, 1, 127, 128, 300, 2**31 - 1, -1, -(2**31)):
+        assert varint(v) == m.State(index=v).SerializeToString()[1:] or v == 0
+
+
+def test_a_sub_message_of_128_bytes_is_refused() -> None:
+    tpl = RowTemplate(["a"], [f"f{i}" for i in range(15)])
+    tpl.begin(1)
+    for i in range(15):  # 15 doubles of 9 bytes: 135 bytes, no 1-byte length
+        tpl.double_field(i + 1, f"f{i}")
+    tpl.end()
+    with pytest.raises(ValueError, match="128"):
+        tpl.encode(np.zeros((2, 1), np.int64), np.ones((2, 15)))
+    assert tpl.encode(np.zeros((0, 1), np.int64), np.ones((0, 15))) == b""
