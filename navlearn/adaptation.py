@@ -14,6 +14,7 @@ import math
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -44,6 +45,40 @@ def collision_states(
             tail = list(ep.states[-k:])  # type: ignore[attr-defined]
             counts.update(int(s) for s in dict.fromkeys(tail))  # a state once per collision
     return counts
+
+
+ANGULAR_FEATURES = ("theta_min", "theta_max", "theta_mean")  # bins wrap around 360 degrees
+
+
+def state_neighbours(states: Iterable[int], spec: Any, radius: int = 1) -> set[int]:
+    """``states`` and the states around them in the quantised space: every state whose
+    sonar-feature bins are each within ``radius`` bins of one of ``states`` (angles wrap
+    around), with the same camera bin. The paper's S_r is "around states where the
+    robot makes a collision"; this is "around" in the state space.
+    """
+    radices = spec.radices  # (image block, *sonar features), most significant first
+    sonar = spec.sonar
+    out: set[int] = set()
+    for s in states:
+        digits = []
+        rest = int(s)
+        for r in reversed(radices):
+            digits.append(rest % r)
+            rest //= r
+        digits.reverse()
+        combos = [[digits[0]]]
+        for f, d, r in zip(sonar, digits[1:], radices[1:], strict=True):
+            if f.feature in ANGULAR_FEATURES:
+                near = {(d + o) % r for o in range(-radius, radius + 1)}
+            else:
+                near = {d + o for o in range(-radius, radius + 1) if 0 <= d + o < r}
+            combos = [c + [x] for c in combos for x in sorted(near)]
+        for c in combos:
+            idx = 0
+            for r, d in zip(radices, c, strict=True):
+                idx = idx * r + d
+            out.add(idx)
+    return out
 
 
 def unexperienced_states(visits: np.ndarray) -> np.ndarray:

@@ -663,6 +663,14 @@ def relearn_cmd(
             f"  |S_r| {s['s_r_initial']} -> {s['s_r']}   |S_u| {s['s_u']}",
             f"  trials {s['trials']}, final greedy success rate {_rate(s['final_success_rate'])}"
             + ("" if s["reached_rs_d"] else "  (RS_d not reached within the budget)"),
+            *(
+                [
+                    f"  policy handed on: the Q after {s['policy_trials']} trials "
+                    f"({_rate(s['policy_success_rate'])}, its best evaluation)"
+                ]
+                if s["policy"] != "q_final.npy"
+                else []
+            ),
             f"  wrote {s['output']}",
         ],
     )

@@ -60,7 +60,7 @@ def run_demo(
         should_stop=should_stop,
     )  # fmt: skip
     say(f"    RS_p {rel['rs_p']:.1%}, RS_c {rel['rs_c']:.1%}, RS_d {rel['rs_d']:.1%}; "
-        f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; P2: {rel['final_success_rate']:.1%} "
+        f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; P2: {rel['policy_success_rate'] or 0:.1%} "
         f"after {rel['trials']} trials")  # fmt: skip
     say("4/5 applying P2 in E2 ...")
     chk = record_application(

@@ -39,13 +39,18 @@ class RebuildResult:
 
 
 def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> RebuildResult:
-    """Replay the learned transitions of ``paths`` (one lineage, in order)."""
+    """Replay the learned transitions of ``paths`` (one lineage, in order).
+
+    ``q`` is the Q-table at the end of the last recording. A relearning recording that
+    handed on an earlier Q (its result's ``policy``) is checked against that too
+    (``policy_matches``), and the next recording goes on from it.
+    """
     if not paths:
         raise RecordingError("no recording given")
     q_rows: list[list[float]] | None = None
     visits: list[list[int]] | None = None
     out = RebuildResult(np.zeros(0), np.zeros(0))
-    for path in paths:
+    for n_path, path in enumerate(paths, start=1):
         rec = open_recording(path)
         cfg = rec.metadata.get("config") or {}
         alpha = float(rec.metadata.get("alpha", cfg.get("alpha", 0.25)))
@@ -66,7 +71,12 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
         touched: dict[tuple[int, int], tuple[int, int]] = {}  # (s, a) -> first (episode, step)
         last_touch: dict[tuple[int, int], tuple[int, int]] = {}  # (s, a) -> last (episode, step)
         upd = 0
-        for ep in rec.episodes():
+        # a relearning that hands on an earlier Q (relearning.relearn): the lineage goes on
+        # from the Q after its first policy_episodes episodes
+        handed_on = rec.result.get("policy", "q_final.npy") != "q_final.npy"
+        policy_at = int(rec.result.get("policy_episodes", -1)) if handed_on else -1
+        snapshot: list[list[float]] | None = None
+        for n_ep, ep in enumerate(rec.episodes(), start=1):
             s_l = ep.states.tolist()
             a_l = ep.actions.tolist()
             r_l = ep.rewards.tolist()
@@ -85,6 +95,8 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
                     last_touch[(s, a)] = (ep.index, i)
             out.decisions += ep.steps
             out.episodes += 1
+            if n_ep == policy_at:
+                snapshot = [row[:] for row in q_rows]
         out.updates += upd
         out.truncated |= rec.truncated
         qf = rec.attachment("q_final.npy")
@@ -105,6 +117,14 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
                      "at_latest": {"episode": min(lasts)[0], "step": min(lasts)[1]}}
                     if firsts else "an entry never updated"
                 )  # fmt: skip
+        if handed_on:
+            qp = rec.attachment(rec.result["policy"])
+            if snapshot is None or qp is None:
+                info["policy_matches"] = None
+            else:
+                info["policy_matches"] = bool(np.abs(qp - to_array(snapshot)).max() <= tolerance)
+                if n_path < len(paths):
+                    q_rows = snapshot  # what the next recording of the lineage started from
         out.files.append(info)
     out.q = to_array(q_rows)
     out.visits = np.array(visits, dtype=np.int64)

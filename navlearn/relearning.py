@@ -18,7 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from navlearn.adaptation import collision_states, desired_rate, unexperienced_states
+from navlearn.adaptation import (
+    collision_states,
+    desired_rate,
+    state_neighbours,
+    unexperienced_states,
+)
 from navlearn.errors import RecordingError
 from navlearn.learner import Agent, LearnConfig, Progress, evaluate, make_env, run_episode
 from navlearn.qlearning import greedy_action, to_array, to_rows
@@ -106,6 +111,7 @@ def relearn(
     config: LearnConfig | None = None,
     widen_on: tuple[str, ...] = ("COLLIDED",),
     s_r_from: tuple[str, ...] = ("COLLIDED",),
+    radius: int = 0,
     force: bool = False,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
@@ -119,7 +125,13 @@ def relearn(
     out = check_output(out, force)
     inp = relearn_inputs(source, k, rs_prev, beta, s_r_from)
     rec = inp["recording"]
-    s_r: set[int] = set(inp["s_r"])
+    pol = load_policy(source)
+    spec = pol.spec
+
+    def around(states: set[int]) -> set[int]:
+        return state_neighbours(states, spec, radius) if radius else set(states)
+
+    s_r: set[int] = around(set(inp["s_r"]))
     if not s_r:
         raise NothingToRelearn(
             f"{rec.path}: no collision in {inp['episodes']} episodes: nothing to relearn"
@@ -129,14 +141,13 @@ def relearn(
         w = world_from_dict(wd, str(rec.path)) if wd else load_world(rec.world)
     else:
         w = load_world(world) if isinstance(world, str | Path) else world
-    pol = load_policy(source)
-    spec = pol.spec
     config = config or relearn_config()
     s_u = set(int(s) for s in inp["s_u"])
     meta = run_metadata(
         "relearning", w, seed, config, spec, pol,
         beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
+        radius=radius,
     )  # fmt: skip
     q0 = pol.q
     v0 = inp["visits"]
@@ -161,6 +172,9 @@ def relearn(
     outcomes = {"REACHED": 0, "COLLIDED": 0, "TIMEOUT": 0, "OUT_OF_FIELD": 0}
     widenings = 0
     interrupted = False
+    # the best evaluated Q so far: the policy handed on when RS_d is not reached
+    # (evaluations swing by tens of points between batches; docs/design.md)
+    best: dict[str, Any] = {"rate": -1.0, "trials": 0, "episodes": 0, "q": None}
     try:
         while trials < max_trials:
             batch_eps = []
@@ -181,12 +195,16 @@ def relearn(
             ev = evaluate([greedy_action(row) for row in q], w, spec, config)
             rate = ev["success_rate"]
             curve.append({"trials": trials, "success_rate": rate, "s_r": len(s_r)})
+            if rate > best["rate"]:
+                best.update(
+                    rate=rate, trials=trials, episodes=recorder.episodes_written, q=to_array(q)
+                )
             if progress:
                 progress(trials, rate)
             if rate >= inp["rs_d"]:
                 break
             # widen S_r with the states around the new collisions (SPEC 4 step 6)
-            new = set(collision_states(batch_eps, k, widen_on)) - s_r
+            new = around(set(collision_states(batch_eps, k, widen_on))) - s_r
             if new:
                 s_r |= new
                 learnable |= new
@@ -194,6 +212,9 @@ def relearn(
     except KeyboardInterrupt:
         interrupted = True
     q_final = to_array(q)
+    # hand on the best evaluated Q when the last evaluation fell below it
+    keep_best = best["q"] is not None and best["rate"] > rate
+    policy_rate = best["rate"] if keep_best else (None if rate != rate else rate)
     summary = {
         "output": str(out),
         "phase": "relearning",
@@ -204,14 +225,20 @@ def relearn(
         "rs_d": inp["rs_d"],
         "beta": beta,
         "k": k,
-        "s_r_initial": len(inp["s_r"]),
+        "s_r_initial": meta["s_r_initial"],
         "s_r": len(s_r),
         "s_u": len(s_u),
         "trials": trials,
         "episodes": recorder.episodes_written,
         "success_rate": outcomes["REACHED"] / trials if trials else 0.0,
         "final_success_rate": None if rate != rate else rate,
-        "reached_rs_d": bool(rate == rate and rate >= inp["rs_d"]),
+        "reached_rs_d": bool(policy_rate is not None and policy_rate >= inp["rs_d"]),
+        # the policy this relearning hands on (runs.load_policy): the Q at the end, or the
+        # Q after the first policy_episodes episodes when an earlier evaluation was better
+        "policy": "q_best.npy" if keep_best else "q_final.npy",
+        "policy_success_rate": policy_rate,
+        "policy_trials": best["trials"] if keep_best else trials,
+        "policy_episodes": best["episodes"] if keep_best else recorder.episodes_written,
         "widenings": widenings,
         "curve": curve,
         "outcomes": outcomes,
@@ -219,12 +246,15 @@ def relearn(
         "interrupted": interrupted,
         "source_truncated": inp["truncated"],
     }
+    attachments = {
+        "q_final.npy": q_final,
+        "visits_final.npy": np.array(visits, dtype=np.int64),
+        "relearn_states.npy": np.array(sorted(s_r), dtype=np.int64),
+    }
+    if keep_best:
+        attachments["q_best.npy"] = best["q"]
     recorder.finish(
-        attachments={
-            "q_final.npy": q_final,
-            "visits_final.npy": np.array(visits, dtype=np.int64),
-            "relearn_states.npy": np.array(sorted(s_r), dtype=np.int64),
-        },
+        attachments=attachments,
         result={k_: v for k_, v in summary.items() if k_ != "output"},
     )
     return summary

@@ -41,7 +41,7 @@ class Policy:
     @property
     def success_rate(self) -> float | None:
         """The rate P reached where it was made (RS_p for the next world), if known."""
-        for key in ("final_success_rate", "greedy_success_rate"):
+        for key in ("policy_success_rate", "final_success_rate", "greedy_success_rate"):
             if self.result.get(key) is not None:
                 return float(self.result[key])
         return None
@@ -52,8 +52,9 @@ class Policy:
 
 
 def load_policy(path: str | Path) -> Policy:
-    """A policy from a recording (its ``q_final.npy``, or rebuilt if the file was cut off)
-    or from a ``.npy`` Q-table of shape (states, 9)."""
+    """A policy from a recording (its ``q_final.npy``, or the ``q_best.npy`` its result
+    names as its policy, or rebuilt if the file was cut off) or from a ``.npy`` Q-table
+    of shape (states, 9)."""
     p = Path(path)
     if not p.exists():
         raise PolicyError(f"{p}: no such policy file")
@@ -83,7 +84,8 @@ def load_policy(path: str | Path) -> Policy:
     except RecordingError as exc:
         raise PolicyError(f"unusable policy: {exc}") from None
     spec = rec.spec()
-    q = rec.attachment("q_final.npy")
+    # a relearning may hand on an earlier, better evaluated Q (relearning.relearn)
+    q = rec.attachment(rec.result.get("policy", "q_final.npy"))
     visits = rec.attachment("visits_final.npy")
     if q is None:  # cut off before it was closed: rebuild from what it holds
         from navlearn.rebuild import rebuild_faithful

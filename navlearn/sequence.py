@@ -190,12 +190,12 @@ def adapt(
                     rs_p=rres["rs_p"],
                     rs_d=rres["rs_d"],
                     trials=rres["trials"],
-                    final=rres["final_success_rate"],
+                    final=rres["policy_success_rate"],
                     reached_rs_d=rres["reached_rs_d"],
                 )
                 say(
                     f"P{i}: RS_p {rres['rs_p']:.1%} RS_c {rres['rs_c']:.1%} RS_d {rres['rs_d']:.1%}"
-                    f" -> {rres['final_success_rate']:.1%} in {rres['trials']} trials,"
+                    f" -> {rres['policy_success_rate']:.1%} in {rres['trials']} trials,"
                     f" |S_r| {rres['s_r']}"
                 )
         steps.append(step)

@@ -302,3 +302,30 @@ def test_default_monitor_stays_quiet_on_an_unchanged_world():
     fraction (here: a per-stream rate of 5 %, 99.9 % binomial bound) of 50 seeds."""
     alarms = sum(alarm_time(stream(0.9, 1000, s)) is not None for s in range(50))
     assert alarms <= binom_upper(50, 0.05), f"{alarms} of 50 unchanged streams raised"
+
+
+# -- "around" in the state space ------------------------------------------------------------
+
+
+def test_state_neighbours_in_the_default_space():
+    from navlearn.adaptation import state_neighbours
+    from navlearn.quantizer import Quantizer, default_spec
+
+    spec = default_spec()
+    qz = Quantizer(spec)
+    radices = spec.radices  # image 17, theta_min 12, d_min 15
+
+    def state(img: int, theta: int, d: int) -> int:
+        return (img * radices[1] + theta) * radices[2] + d
+
+    got = state_neighbours([state(4, 0, 7)], spec, radius=1)
+    # theta wraps around (bins 11, 0, 1), d_min does not need to; the camera bin stays
+    assert got == {state(4, t, d) for t in (11, 0, 1) for d in (6, 7, 8)}
+    edge = state_neighbours([state(16, 5, 0)], spec, radius=1)
+    assert edge == {state(16, t, d) for t in (4, 5, 6) for d in (0, 1)}  # no d_min below 0
+    src = qz.decode(state(4, 0, 7))
+    for s in got:  # by the quantiser's own decoding: same camera bins, sonar bins close
+        d = qz.decode(s)
+        assert (d["g_x"], d["g_h"]) == (src["g_x"], src["g_h"])
+        assert abs(d["d_min"] - src["d_min"]) <= 1 and min(d["theta_min"], 12 - d["theta_min"]) <= 1
+    assert state_neighbours([state(4, 0, 7)], spec, radius=0) == {state(4, 0, 7)}

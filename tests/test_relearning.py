@@ -368,3 +368,57 @@ def test_a_cut_off_application_recording_still_relearns(lineage, tmp_path):
         np.add.at(v, (x.states, x.actions), 1)
     assert att["unexperienced_states.npy"].tolist() == np.flatnonzero(v.sum(1) == 0).tolist()
     assert rebuild_faithful([out]).matches is True
+
+
+# -- the policy handed on: the best evaluated Q when the last evaluation fell below it -------
+
+
+def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path, monkeypatch):
+    import navlearn.relearning as relearning_module
+    from navlearn.runs import load_policy
+
+    rates = iter([0.05, 0.2, 0.04, 0.03])  # the second evaluation is the best; RS_d not met
+
+    def fake_evaluate(*_args, **_kwargs):
+        return {"success_rate": next(rates)}
+
+    monkeypatch.setattr(relearning_module, "evaluate", fake_evaluate)
+    out = tmp_path / "best.mcap"
+    rs = relearn(lineage["app"], out, max_trials=80, batch=20, config=REL_CFG, seed=2, rs_prev=0.9)
+    monkeypatch.undo()
+    assert rs["rs_d"] > 0.2
+    assert (rs["policy"], rs["policy_trials"], rs["policy_episodes"]) == ("q_best.npy", 40, 40)
+    assert rs["policy_success_rate"] == 0.2 and rs["final_success_rate"] == 0.03
+    assert rs["reached_rs_d"] is False
+    att = plain_attachments(out)
+    # q_best is the Q after the first 40 episodes: replaying them gives it
+    dec, _ = plain_decisions(out)
+    first = [d for d in dec if d["episode"] < 40]
+    ref = reference_replay(att["q_initial.npy"], first)
+    assert np.max(np.abs(ref - att["q_best.npy"])) <= 1e-12
+    assert not np.array_equal(att["q_best.npy"], att["q_final.npy"])  # learning went on
+    # still P outside S_r and S_u
+    outside = np.setdiff1d(
+        np.arange(len(att["q_initial.npy"])),
+        np.union1d(att["relearn_states.npy"], att["unexperienced_states.npy"]),
+    )
+    assert np.array_equal(att["q_best.npy"][outside], att["q_initial.npy"][outside])
+    # it is what a policy load gives, and what the next phase of the lineage starts from
+    pol = load_policy(out)
+    assert np.array_equal(pol.q, att["q_best.npy"]) and pol.success_rate == 0.2
+    nxt = tmp_path / "p2_e3.mcap"
+    record_application("E3", out, nxt, seed=1, trials=5)
+    assert np.array_equal(plain_attachments(nxt)["q_initial.npy"], att["q_best.npy"])
+    rb = rebuild_faithful([out, nxt])
+    assert rb.files[0]["matches"] is True and rb.files[0]["policy_matches"] is True
+    assert np.max(np.abs(rb.q - att["q_best.npy"])) <= 1e-12
+
+
+def test_the_last_evaluation_when_it_is_the_best_is_the_policy(lineage):
+    rs = lineage["summary"]
+    best = max(c["success_rate"] for c in rs["curve"])
+    if rs["curve"][-1]["success_rate"] >= best:
+        assert rs["policy"] == "q_final.npy" and "q_best.npy" not in lineage["att"]
+    else:
+        assert rs["policy"] == "q_best.npy" and "q_best.npy" in lineage["att"]
+    assert rs["policy_success_rate"] == best

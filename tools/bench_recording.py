@@ -91,6 +91,7 @@ def one_run(
     wrap = None
     holder: list[Recorder] = []
     t0 = time.perf_counter()
+    c0 = time.process_time()
     if out is not None:
         meta = run_metadata("learning", w, seed, config, spec, trials=trials)
         if durable is None:
@@ -125,8 +126,11 @@ def one_run(
             result={"trials": res.trials, "decisions": res.decisions},
         )
     seconds = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     return {
         "seconds": seconds,
+        "cpu_seconds": cpu,
+        "decisions_per_cpu_s": res.decisions / cpu,
         "train_seconds": res.wall_time,
         "decisions": res.decisions,
         "decisions_per_s": res.decisions / seconds,
@@ -139,6 +143,8 @@ def overhead(world: str, seed: int, trials: int, repeats: int, work: Path) -> di
     one_run(world, seed, min(trials, 200), work / "warmup.mcap")
     plain: list[float] = []
     rec: list[float] = []
+    plain_cpu: list[float] = []
+    rec_cpu: list[float] = []
     decisions = set()
     path = work / f"overhead_{world}_s{seed}.mcap"
     for r in range(repeats):
@@ -147,6 +153,7 @@ def overhead(world: str, seed: int, trials: int, repeats: int, work: Path) -> di
         for kind in order:
             x = one_run(world, seed, trials, None if kind == "plain" else path)
             (plain if kind == "plain" else rec).append(x["decisions_per_s"])
+            (plain_cpu if kind == "plain" else rec_cpu).append(x["decisions_per_cpu_s"])
             decisions.add(x["decisions"])
     assert len(decisions) == 1, f"recording changed the run: decisions {decisions}"
     p, q = statistics.median(plain), statistics.median(rec)
@@ -165,6 +172,10 @@ def overhead(world: str, seed: int, trials: int, repeats: int, work: Path) -> di
         "cost": 1 - q / p,
         "cost_per_repeat": per_repeat,
         "cost_per_repeat_median": statistics.median(per_repeat),
+        # the same per CPU-second of this process: less sensitive to other tenants
+        "plain_decisions_per_cpu_s": plain_cpu,
+        "recorded_decisions_per_cpu_s": rec_cpu,
+        "cost_cpu": 1 - statistics.median(rec_cpu) / statistics.median(plain_cpu),
         "file": str(path),
     }
 
@@ -525,6 +536,11 @@ def main(argv: list[str] | None = None) -> int:
     say(
         f"  cost 1 - rec/plain: {a['cost']:.1%} of medians, {a['cost_per_repeat_median']:.1%} "
         f"median per repeat (target <= {TARGET_COST:.0%}: {verdict}); {a['decisions']} decisions"
+    )
+    say(
+        f"  per CPU-second: plain {statistics.median(a['plain_decisions_per_cpu_s']):,.0f}, "
+        f"recorded {statistics.median(a['recorded_decisions_per_cpu_s']):,.0f}, "
+        f"cost {a['cost_cpu']:.1%}"
     )
 
     if args.breakdown:
