@@ -194,6 +194,14 @@ def common_out(fn: Callable) -> Callable:
     help="Stop at the first evaluation with this greedy success rate.",
 )
 @click.option(
+    "--min-trials",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="With --until: do not stop before this many trials (a lucky early evaluation "
+    "is not a converged policy).",
+)
+@click.option(
     "--init",
     "init",
     type=click.Path(),
@@ -220,6 +228,7 @@ def train_cmd(
     world: str,
     trials: int,
     until: float | None,
+    min_trials: int,
     init: str | None,
     eval_every: int,
     eval_trials: int,
@@ -243,6 +252,7 @@ def train_cmd(
                 seed=seed,
                 trials=trials,
                 until=until,
+                min_trials=min_trials,
                 config=config,
                 init=init,
                 force=force,

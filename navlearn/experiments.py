@@ -793,7 +793,7 @@ def transfer_job(
     pair (E1, E2)."""
     from navlearn.replay import open_recording
     from navlearn.runs import record_training
-    from navlearn.sequence import adapt
+    from navlearn.sequence import adapt, world_slug
     from navlearn.world import load_world
 
     stop = should_stop or (lambda: False)
@@ -822,7 +822,7 @@ def transfer_job(
         "worlds": table["worlds"],
         "p1_success": table["success"][0],  # on both worlds' evaluation starts
         "p2_success": table["success"][1],
-        "p1_trials": open_recording(method / f"01_learn_{first}.mcap").result["trials"],
+        "p1_trials": open_recording(method / f"01_learn_{world_slug(first)}.mcap").result["trials"],
         "apply_trials": apply_res["trials"],
     }
     if not relearned:  # no RS_d, so no R: P1 carried over unchanged, case 1 is not run

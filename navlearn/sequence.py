@@ -89,7 +89,7 @@ def adapt(
         return bool(should_stop and should_stop())
 
     # 1-2: learn in the first world until RS or the budget
-    first = out / f"01_learn_{worlds[0]}.mcap"
+    first = out / f"01_learn_{world_slug(worlds[0])}.mcap"
     res = _complete(first)
     if res is None:
         say(f"learning in {worlds[0]} until {cfg.rs:.0%} ...")
@@ -125,7 +125,7 @@ def adapt(
         if stopped():
             break
         # 3: apply P under the monitor
-        app = out / f"{n:02d}_apply_P{i - 1}_{w}.mcap"
+        app = out / f"{n:02d}_apply_P{i - 1}_{world_slug(w)}.mcap"
         n += 1
         res = _complete(app)
         if res is None:
@@ -154,7 +154,7 @@ def adapt(
         if stopped():
             break
         # 4-6: relearn around the collisions
-        rel = out / f"{n:02d}_relearn_{w}.mcap"
+        rel = out / f"{n:02d}_relearn_{world_slug(w)}.mcap"
         n += 1
         if not res.get("change_detected"):
             say(f"no change detected in {w}: P{i - 1} carries over as P{i}")
@@ -214,7 +214,7 @@ def adapt(
         for w in worlds:
             if stopped():
                 break
-            ev = out / f"eval_{p['label']}_{w}.mcap"
+            ev = out / f"eval_{p['label']}_{world_slug(w)}.mcap"
             if _complete(ev) is None:
                 record_evaluation(w, out / p["file"], ev, p["label"], cfg.eval_trials, lcfg)
     table = table_from_recordings(out)
@@ -222,6 +222,13 @@ def adapt(
     table["seed"] = seed
     write_table(table, out)
     return table
+
+
+def world_slug(world: str) -> str:
+    """The part of a file name that names a world: a built-in name as it is, a world
+    file by its stem (``adapt --worlds E1,maps/x.toml`` writes ``..._x.mcap``)."""
+    p = Path(str(world))
+    return p.stem if p.suffix == ".toml" else str(world)
 
 
 def record_evaluation(

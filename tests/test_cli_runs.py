@@ -234,6 +234,15 @@ def test_train_from_a_policy_and_until(trained, tmp_path):
     )
     assert rec.metadata["parent"] == out.name
     assert rebuild_faithful([out, child]).matches is True
+    # --min-trials holds --until back: evaluations at 20 and 40 pass, the stop waits for 60
+    held = tmp_path / "held.mcap"
+    p = navlearn(
+        "train", "-w", "E1", *BUDGET, "--trials", 100, "--until", 0.0, "--min-trials", 50,
+        "-o", held, "--json", "-q",
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["trials"] == 60
+    assert open_recording(held).metadata["min_trials"] == 50
 
 
 def _train_interrupted_at(monkeypatch, tmp_path, method: str, when) -> tuple[Path, dict]:

@@ -234,3 +234,20 @@ def test_a_policy_that_never_succeeded_cannot_drop(zero_rate_p1):
         learn_config=LearnConfig(eval_every=20, eval_trials=10),
     )
     assert table["steps"][0]["change_detected"] is False
+
+
+def test_a_world_file_in_the_sequence_names_its_recordings_by_its_stem(changed, tmp_path):
+    import navlearn
+    from navlearn.sequence import world_slug
+
+    world_file = tmp_path / "maps" / "my_e2.toml"
+    world_file.parent.mkdir()
+    world_file.write_text((Path(navlearn.__file__).parent / "worlds" / "E2.toml").read_text())
+    assert world_slug(str(world_file)) == "my_e2" and world_slug("E3") == "E3"
+    out = tmp_path / "run"
+    short = AdaptConfig(learn_trials=20, apply_trials=10, min_apply=5, relearn_trials=20,
+                        eval_trials=5)  # fmt: skip
+    table, _ = run_adapt(out, ["E1", str(world_file)], changed["sensitive"], config=short)
+    names = {p.name for p in out.glob("*.mcap")}
+    assert "02_apply_P1_my_e2.mcap" in names and "eval_P1_my_e2.mcap" in names
+    assert table["steps"][0]["apply"] == "02_apply_P1_my_e2.mcap"
