@@ -38,6 +38,39 @@ class RebuildResult:
         return all(checked) if checked else None
 
 
+def replay_episode(
+    ep: Any,
+    q_rows: list[list[float]],
+    visits: list[list[int]],
+    alpha: float,
+    gamma: float,
+    touched: dict[tuple[int, int], tuple[int, int]] | None = None,
+    last_touch: dict[tuple[int, int], tuple[int, int]] | None = None,
+) -> int:
+    """Replay one recorded episode's decisions into ``q_rows`` and ``visits`` (in place):
+    every ``learned`` transition through ``td_update``; the number of updates. ``touched``
+    and ``last_touch`` note each (s, a)'s first and last update as (episode, step)."""
+    s_l = ep.states.tolist()
+    a_l = ep.actions.tolist()
+    r_l = ep.rewards.tolist()
+    n_l = ep.next_states.tolist()
+    learned = ep.learned.tolist()
+    last = ep.steps - 1
+    term = ep.terminated
+    upd = 0
+    for i in range(ep.steps):
+        s, a = s_l[i], a_l[i]
+        visits[s][a] += 1
+        if learned[i]:
+            td_update(q_rows, s, a, r_l[i], n_l[i], term and i == last, alpha, gamma)
+            upd += 1
+            if touched is not None and (s, a) not in touched:
+                touched[(s, a)] = (ep.index, i)
+            if last_touch is not None:
+                last_touch[(s, a)] = (ep.index, i)
+    return upd
+
+
 def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> RebuildResult:
     """Replay the learned transitions of ``paths`` (one lineage, in order).
 
@@ -77,22 +110,7 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
         policy_at = int(rec.result.get("policy_episodes", -1)) if handed_on else -1
         snapshot: list[list[float]] | None = None
         for n_ep, ep in enumerate(rec.episodes(), start=1):
-            s_l = ep.states.tolist()
-            a_l = ep.actions.tolist()
-            r_l = ep.rewards.tolist()
-            n_l = ep.next_states.tolist()
-            learned = ep.learned.tolist()
-            last = ep.steps - 1
-            term = ep.terminated
-            for i in range(ep.steps):
-                s, a = s_l[i], a_l[i]
-                visits[s][a] += 1
-                if learned[i]:
-                    td_update(q_rows, s, a, r_l[i], n_l[i], term and i == last, alpha, gamma)
-                    upd += 1
-                    if (s, a) not in touched:
-                        touched[(s, a)] = (ep.index, i)
-                    last_touch[(s, a)] = (ep.index, i)
+            upd += replay_episode(ep, q_rows, visits, alpha, gamma, touched, last_touch)
             out.decisions += ep.steps
             out.episodes += 1
             if n_ep == policy_at:

@@ -90,6 +90,9 @@ class Recording:
     attachment_names: list[str] = field(default_factory=list)
     truncated: bool = False
     channel_counts: dict[str, int] = field(default_factory=dict)
+    # every attachment's bytes by name (the last of each name), read in one walk of the
+    # file at the first look-up: a few tables of a few hundred KB
+    _attachments: dict[str, bytes] | None = field(default=None, repr=False, compare=False)
 
     @property
     def phase(self) -> str:
@@ -113,10 +116,9 @@ class Recording:
 
     def attachment(self, name: str) -> np.ndarray | None:
         """A ``.npy`` attachment by name (the last one of that name), or None."""
-        found = None
-        for n, data in _scan_attachments(self.path):
-            if n == name:
-                found = data
+        if self._attachments is None:
+            self._attachments = dict(_scan_attachments(self.path))
+        found = self._attachments.get(name)
         if found is None:
             return None
         try:

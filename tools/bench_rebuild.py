@@ -44,8 +44,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from navlearn.qlearning import td_update, to_rows
-from navlearn.rebuild import rebuild_faithful
+from navlearn.qlearning import to_rows
+from navlearn.rebuild import rebuild_faithful, replay_episode
 from navlearn.replay import open_recording
 
 TARGET = 200_000  # decisions per second
@@ -118,26 +118,14 @@ def open_and_attachments(path: Path) -> int:
 
 
 def replay_loop(episodes: list, q0, v0, alpha: float, gamma: float) -> int:
-    """(iv) the loop of rebuild_faithful, on episodes in memory."""
+    """(iv) the loop of rebuild_faithful (``rebuild.replay_episode``), on episodes in memory."""
     q_rows = to_rows(q0)
     visits = v0.tolist()
     touched: dict[tuple[int, int], tuple[int, int]] = {}
+    last_touch: dict[tuple[int, int], tuple[int, int]] = {}
     decisions = 0
     for ep in episodes:
-        s_l = ep.states.tolist()
-        a_l = ep.actions.tolist()
-        r_l = ep.rewards.tolist()
-        n_l = ep.next_states.tolist()
-        learned = ep.learned.tolist()
-        last = ep.steps - 1
-        term = ep.terminated
-        for i in range(ep.steps):
-            s, a = s_l[i], a_l[i]
-            visits[s][a] += 1
-            if learned[i]:
-                td_update(q_rows, s, a, r_l[i], n_l[i], term and i == last, alpha, gamma)
-                if (s, a) not in touched:
-                    touched[(s, a)] = (ep.index, i)
+        replay_episode(ep, q_rows, visits, alpha, gamma, touched, last_touch)
         decisions += ep.steps
     return decisions
 
