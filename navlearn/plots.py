@@ -88,7 +88,6 @@ def plot_trajectories(
     """One panel per recording: its world from the metadata, every episode's path
     (decision poses, then the end pose) coloured by outcome. Returns a summary."""
     from navlearn.replay import open_recording
-    from navlearn.viewer import episodes_with_sensors
     from navlearn.world import world_from_dict
 
     if not recordings:
@@ -107,7 +106,7 @@ def plot_trajectories(
         ax = fig.add_subplot(rows, cols, k + 1)
         _draw_world(ax, world)
         counts = dict.fromkeys(OUTCOME_COLORS, 0)
-        for ep in episodes_with_sensors(rec, start, stop):
+        for ep in rec.episodes(sensors=True, start=start, stop=stop):
             xy = np.vstack([ep.pose[:, :2], [ep.end_pose[:2]]])
             color = OUTCOME_COLORS.get(ep.outcome, "k")
             ax.plot(xy[:, 0], xy[:, 1], color=color, lw=0.7, alpha=0.6, zorder=2)

@@ -93,6 +93,9 @@ class Recording:
     # every attachment's bytes by name (the last of each name), read in one walk of the
     # file at the first look-up: a few tables of a few hundred KB
     _attachments: dict[str, bytes] | None = field(default=None, repr=False, compare=False)
+    # False once the batch sensor decoder (replay_columns) handed a read over to the
+    # message-by-message one
+    fast_sensors: bool = True
 
     @property
     def phase(self) -> str:
@@ -129,10 +132,19 @@ class Recording:
             ) from None
 
     def episodes(
-        self, sensors: bool = False, start: int = 0, stop: int | None = None
+        self, sensors: bool = False, start: int = 0, stop: int | None = None, fast: bool = True
     ) -> Iterator[Episode]:
-        """The complete episodes, in order (``start``..``stop`` by episode position)."""
-        yield from _iter_episodes(self, sensors, start, stop)
+        """The complete episodes, in order (``start``..``stop`` by episode position).
+
+        With ``sensors=True`` the sensor columns are decoded in batches with NumPy
+        (:mod:`navlearn.replay_columns`); ``fast=False`` decodes them message by message.
+        """
+        if sensors and fast:
+            from navlearn.replay_columns import episodes_with_sensors
+
+            yield from episodes_with_sensors(self, start, stop)
+        else:
+            yield from _iter_episodes(self, sensors, start, stop)
 
     def scan(self) -> dict[str, Any]:
         """One pass over the whole file: message counts per topic, episodes, truncation."""

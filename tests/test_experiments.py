@@ -185,7 +185,7 @@ def test_table2_writes_its_files_and_aggregates_every_cell(table2_dir: Path) -> 
     for s, t in zip(SEEDS, per_seed, strict=True):
         assert t["seed"] == s
         assert load(table2_dir / "table2" / f"seed_{s}" / ex.RESULT)["result"] == t
-        assert (table2_dir / "table2" / f"seed_{s}" / "01_learn_near1.toml.mcap").exists()
+        assert (table2_dir / "table2" / f"seed_{s}" / "01_learn_near1.mcap").exists()
     assert agg["seeds"] == list(SEEDS)
     assert agg["policies"] == ["P1", "P2"] and agg["worlds"] == ["near1", "near2"]
     for i in range(2):

@@ -16,7 +16,7 @@ import pytest
 from click.testing import CliRunner
 
 from navlearn import messages as m
-from navlearn import viewer
+from navlearn import replay_columns, viewer
 from navlearn.cli import main
 from navlearn.errors import RecordingError
 from navlearn.learner import LearnConfig
@@ -152,7 +152,7 @@ def test_varint_decodes_what_protobuf_writes(value: int) -> None:
     assert data[0] == 0x18  # field 3, wire type 0; the varint follows (negatives: 10 bytes)
     enc = data[1:]
     buf = np.frombuffer(b"\x07" + enc + b"\xff" * 12, np.uint8)
-    val, n = viewer._varint(buf, np.array([1]))
+    val, n = replay_columns._varint(buf, np.array([1]))
     assert n[0] == len(enc) and int(val.view(np.int64)[0]) == value
 
 
@@ -162,7 +162,7 @@ def test_varint_decodes_many_lengths_at_once() -> None:
     for v in values:
         pos.append(len(raw))
         raw += _encode_varint(v)
-    val, n = viewer._varint(np.frombuffer(raw + bytes(16), np.uint8), np.array(pos))
+    val, n = replay_columns._varint(np.frombuffer(raw + bytes(16), np.uint8), np.array(pos))
     assert val.view(np.int64).tolist() == values
     assert n.tolist() == [len(_encode_varint(v)) for v in values]
 
@@ -185,11 +185,13 @@ def _encode_varint(v: int) -> bytes:
 def test_fast_reader_equals_the_public_reader(
     runs: dict[str, Path], name: str, lockstep: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(viewer, "_LOCKSTEP_MIN", lockstep)  # both ways of finding records
+    monkeypatch.setattr(replay_columns, "_LOCKSTEP_MIN", lockstep)  # both ways of finding records
     rec = open_recording(runs[name])
-    stats = viewer.RecordingStats(str(rec.path), "")
-    fast = list(viewer.episodes_with_sensors(rec, stats=stats, batch_bytes=20_000))
-    assert stats.fast, "the fast reader handed over to the public one"
+    fast = list(replay_columns.episodes_with_sensors(rec, batch_bytes=20_000))
+    assert rec.fast_sensors, "the batch decoder handed over to the message-by-message one"
+    public = open_recording(runs[name]).episodes(sensors=True, fast=False)
+    assert_same_episodes(fast, list(public))
+    # and it is what the public API gives
     assert_same_episodes(fast, list(open_recording(runs[name]).episodes(sensors=True)))
 
 
@@ -198,8 +200,10 @@ def test_fast_reader_selects_like_the_public_reader(
     runs: dict[str, Path], start: int, stop: int | None
 ) -> None:
     rec = open_recording(runs["train"])
-    fast = list(viewer.episodes_with_sensors(rec, start, stop, batch_bytes=5_000))
-    public = list(open_recording(runs["train"]).episodes(sensors=True, start=start, stop=stop))
+    fast = list(replay_columns.episodes_with_sensors(rec, start, stop, batch_bytes=5_000))
+    public = list(
+        open_recording(runs["train"]).episodes(sensors=True, start=start, stop=stop, fast=False)
+    )
     assert_same_episodes(fast, public)
 
 
@@ -223,8 +227,8 @@ def test_fast_reader_on_a_cut_off_file(
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: a + int((z - a) * fraction)])
     fast_rec, public_rec = open_recording(cut), open_recording(cut)
-    fast = list(viewer.episodes_with_sensors(fast_rec))
-    public = list(public_rec.episodes(sensors=True))
+    fast = list(fast_rec.episodes(sensors=True))
+    public = list(public_rec.episodes(sensors=True, fast=False))
     assert len(public) < 30 and (fraction < 0.1 or public)
     assert_same_episodes(fast, public)
     assert fast_rec.truncated and public_rec.truncated
@@ -238,16 +242,16 @@ def test_fast_reader_hands_over_to_the_public_reader(
     def refuse(datas: list, channels: dict) -> list:
         calls["batch"] += 1
         if calls["batch"] > 1:  # the first batch decodes, the second one does not
-            raise viewer._Unsupported("test")
+            raise replay_columns.Unsupported("test")
         return real(datas, channels)
 
-    real = viewer._decode_sensors
-    monkeypatch.setattr(viewer, "_decode_sensors", refuse)
+    real = replay_columns._decode_sensors
+    monkeypatch.setattr(replay_columns, "_decode_sensors", refuse)
     rec = open_recording(runs["train"])
-    stats = viewer.RecordingStats(str(rec.path), "")
-    got = list(viewer.episodes_with_sensors(rec, stats=stats, batch_bytes=20_000))
-    assert not stats.fast and calls["batch"] == 2
-    assert_same_episodes(got, list(open_recording(runs["train"]).episodes(sensors=True)))
+    got = list(replay_columns.episodes_with_sensors(rec, batch_bytes=20_000))
+    assert not rec.fast_sensors and calls["batch"] == 2
+    public = open_recording(runs["train"]).episodes(sensors=True, fast=False)
+    assert_same_episodes(got, list(public))
 
 
 # -- the .rrd against the recording ---------------------------------------------------------
@@ -479,17 +483,20 @@ def test_field_numbers_match_the_schemas() -> None:
     def number(cls, name: str) -> int:
         return cls.DESCRIPTOR.fields_by_name[name].number
 
-    assert viewer.LASERSCAN_RANGES == number(LaserScan, "ranges")
-    assert viewer.FRAME_TRANSLATION == number(FrameTransform, "translation")
-    assert viewer.FRAME_ROTATION == number(FrameTransform, "rotation")
-    assert (viewer.VECTOR_X, viewer.VECTOR_Y) == (number(Vector3, "x"), number(Vector3, "y"))
-    assert viewer.QUATERNION_Z == number(Quaternion, "z")
-    assert viewer.QUATERNION_W == number(Quaternion, "w")
+    assert replay_columns.LASERSCAN_RANGES == number(LaserScan, "ranges")
+    assert replay_columns.FRAME_TRANSLATION == number(FrameTransform, "translation")
+    assert replay_columns.FRAME_ROTATION == number(FrameTransform, "rotation")
+    assert (replay_columns.VECTOR_X, replay_columns.VECTOR_Y) == (
+        number(Vector3, "x"),
+        number(Vector3, "y"),
+    )
+    assert replay_columns.QUATERNION_Z == number(Quaternion, "z")
+    assert replay_columns.QUATERNION_W == number(Quaternion, "w")
     for name in ("visible", "g_x", "g_h", "side"):
-        assert getattr(viewer, f"CAMERA_{name.upper()}") == number(m.Camera, name)
+        assert getattr(replay_columns, f"CAMERA_{name.upper()}") == number(m.Camera, name)
 
 
 def test_mcap_header_constants_match_the_spec() -> None:
     # the fast reader's record layout: opcode u8, length u64; message: ids, u64 log time
-    assert viewer._MAGIC == b"\x89MCAP0\r\n"
-    assert struct.calcsize("<BQ") == 9 and viewer._MSG.size == 22
+    assert replay_columns._MAGIC == b"\x89MCAP0\r\n"
+    assert struct.calcsize("<BQ") == 9 and replay_columns._MSG.size == 22
