@@ -156,9 +156,14 @@ class RowTemplate:
         starts.append(width)
         # a span's length is the number of kept bytes between its prefix and its end
         spans = [k for k, p in enumerate(pieces) if p.kind == "len"]
-        inside = np.zeros((width, len(spans)), dtype=np.float32)
-        for j, k in enumerate(spans):
-            inside[starts[k] + pieces[k].size : starts[pieces[k].end], j] = 1
+        # the kept bytes between span boundaries are summed segment by segment
+        # (np.add.reduceat), a span is a run of segments: no matrix product, whose BLAS
+        # threads cost more than the whole encoding on a busy core
+        lo = [starts[k] + pieces[k].size for k in spans]
+        hi = [starts[pieces[k].end] for k in spans]
+        bounds = sorted({0, *lo, *hi} - {width})
+        seg = {b: i for i, b in enumerate(bounds)}
+        seg[width] = len(bounds)
         prefix = np.array([pieces[k].size for k in spans], dtype=np.intp)
         if not set(prefix.tolist()) <= {1, 8}:
             raise ValueError("length prefixes are 1 or 8 bytes")
@@ -174,7 +179,9 @@ class RowTemplate:
             byte_shift=np.concatenate([_SHIFTS[:w] for w in (0, *widths)]),
             float_at=np.array(pos["double"] + pos["float"], dtype=np.intp),
             int_at=np.array(pos["int"], dtype=np.intp),
-            inside=inside,
+            bounds=np.array(bounds, dtype=np.intp),
+            span_lo=np.array([seg[c] for c in lo], dtype=np.intp),
+            span_hi=np.array([seg[c] for c in hi], dtype=np.intp),
             short=short,
             short_at=np.array([starts[spans[j]] for j in short], dtype=np.intp),
             long=long,
@@ -209,7 +216,11 @@ class RowTemplate:
             values = np.ascontiguousarray(ints[:, self._columns("raw_int")], dtype="<i8")
             row[:, lay.int_at] = values.view(np.uint8)
         if len(lay.short) or len(lay.long):
-            spans = (keep.astype(np.float32) @ lay.inside).astype(np.int64)
+            counts = np.zeros((n, len(lay.bounds) + 1), dtype=np.int64)
+            np.cumsum(
+                np.add.reduceat(keep, lay.bounds, axis=1, dtype=np.int64), axis=1, out=counts[:, 1:]
+            )
+            spans = counts[:, lay.span_hi] - counts[:, lay.span_lo]
             if len(lay.short):
                 short = spans[:, lay.short]
                 if short.max() >= 128:
@@ -230,7 +241,9 @@ class _Layout:
     byte_shift: np.ndarray
     float_at: np.ndarray  # columns of the 8 bytes of each double field, then raw floats
     int_at: np.ndarray  # columns of raw ints (8 bytes each)
-    inside: np.ndarray  # (width, spans) float32: 1 where a column is inside a span
+    bounds: np.ndarray  # columns where a segment starts (every span edge)
+    span_lo: np.ndarray  # each span: its first segment and the segment after its last
+    span_hi: np.ndarray
     short: np.ndarray  # spans with a 1-byte length, and their columns
     short_at: np.ndarray
     long: np.ndarray  # spans with an 8-byte length; long_at: 8 columns each, in order
