@@ -108,7 +108,8 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
         # from the Q after its first policy_episodes episodes
         handed_on = rec.result.get("policy", "q_final.npy") != "q_final.npy"
         policy_at = int(rec.result.get("policy_episodes", -1)) if handed_on else -1
-        snapshot: list[list[float]] | None = None
+        # policy_episodes 0: P itself was handed on (q_initial.npy)
+        snapshot = [row[:] for row in q_rows] if policy_at == 0 else None
         for n_ep, ep in enumerate(rec.episodes(), start=1):
             upd += replay_episode(ep, q_rows, visits, alpha, gamma, touched, last_touch)
             out.decisions += ep.steps

@@ -172,9 +172,13 @@ def relearn(
     outcomes = {"REACHED": 0, "COLLIDED": 0, "TIMEOUT": 0, "OUT_OF_FIELD": 0}
     widenings = 0
     interrupted = False
-    # the best evaluated Q so far: the policy handed on when RS_d is not reached
-    # (evaluations swing by tens of points between batches; docs/design.md)
-    best: dict[str, Any] = {"rate": -1.0, "trials": 0, "episodes": 0, "q": None}
+    # the best evaluated Q so far, P itself to begin with: the policy handed on (the
+    # greedy rate swings by tens of points between batches and often stays below P's;
+    # docs/design.md)
+    initial_rate = evaluate([greedy_action(row) for row in q], w, spec, config)["success_rate"]
+    best: dict[str, Any] = {
+        "rate": initial_rate, "trials": 0, "episodes": 0, "q": None, "name": "q_initial.npy"
+    }  # fmt: skip
     try:
         while trials < max_trials:
             batch_eps = []
@@ -197,8 +201,9 @@ def relearn(
             curve.append({"trials": trials, "success_rate": rate, "s_r": len(s_r)})
             if rate > best["rate"]:
                 best.update(
-                    rate=rate, trials=trials, episodes=recorder.episodes_written, q=to_array(q)
-                )
+                    rate=rate, trials=trials, episodes=recorder.episodes_written, q=to_array(q),
+                    name="q_best.npy",
+                )  # fmt: skip
             if progress:
                 progress(trials, rate)
             if rate >= inp["rs_d"]:
@@ -212,9 +217,10 @@ def relearn(
     except KeyboardInterrupt:
         interrupted = True
     q_final = to_array(q)
-    # hand on the best evaluated Q when the last evaluation fell below it
-    keep_best = best["q"] is not None and best["rate"] > rate
-    policy_rate = best["rate"] if keep_best else (None if rate != rate else rate)
+    # hand on the best evaluated Q (P itself if nothing beat it) when the last evaluation
+    # fell below it
+    keep_best = not rate >= best["rate"]  # also when no evaluation ran (rate is NaN)
+    policy_rate = best["rate"] if keep_best else rate
     summary = {
         "output": str(out),
         "phase": "relearning",
@@ -235,7 +241,8 @@ def relearn(
         "reached_rs_d": bool(policy_rate is not None and policy_rate >= inp["rs_d"]),
         # the policy this relearning hands on (runs.load_policy): the Q at the end, or the
         # Q after the first policy_episodes episodes when an earlier evaluation was better
-        "policy": "q_best.npy" if keep_best else "q_final.npy",
+        "initial_success_rate": initial_rate,
+        "policy": best["name"] if keep_best else "q_final.npy",
         "policy_success_rate": policy_rate,
         "policy_trials": best["trials"] if keep_best else trials,
         "policy_episodes": best["episodes"] if keep_best else recorder.episodes_written,
@@ -251,7 +258,7 @@ def relearn(
         "visits_final.npy": np.array(visits, dtype=np.int64),
         "relearn_states.npy": np.array(sorted(s_r), dtype=np.int64),
     }
-    if keep_best:
+    if keep_best and best["q"] is not None:
         attachments["q_best.npy"] = best["q"]
     recorder.finish(
         attachments=attachments,

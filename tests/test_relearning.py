@@ -377,7 +377,8 @@ def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path,
     import navlearn.relearning as relearning_module
     from navlearn.runs import load_policy
 
-    rates = iter([0.05, 0.2, 0.04, 0.03])  # the second evaluation is the best; RS_d not met
+    # P itself, then after 20, 40, 60, 80 trials: the second batch is the best; RS_d not met
+    rates = iter([0.1, 0.05, 0.2, 0.04, 0.03])
 
     def fake_evaluate(*_args, **_kwargs):
         return {"success_rate": next(rates)}
@@ -389,7 +390,7 @@ def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path,
     assert rs["rs_d"] > 0.2
     assert (rs["policy"], rs["policy_trials"], rs["policy_episodes"]) == ("q_best.npy", 40, 40)
     assert rs["policy_success_rate"] == 0.2 and rs["final_success_rate"] == 0.03
-    assert rs["reached_rs_d"] is False
+    assert rs["initial_success_rate"] == 0.1 and rs["reached_rs_d"] is False
     att = plain_attachments(out)
     # q_best is the Q after the first 40 episodes: replaying them gives it
     dec, _ = plain_decisions(out)
@@ -414,11 +415,38 @@ def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path,
     assert np.max(np.abs(rb.q - att["q_best.npy"])) <= 1e-12
 
 
-def test_the_last_evaluation_when_it_is_the_best_is_the_policy(lineage):
+def test_p_itself_is_handed_on_when_no_evaluation_beats_it(lineage, tmp_path, monkeypatch):
+    import navlearn.relearning as relearning_module
+    from navlearn.runs import load_policy
+
+    rates = iter([0.3, 0.1, 0.2])  # P, then two batches below it
+
+    def fake_evaluate(*_args, **_kwargs):
+        return {"success_rate": next(rates)}
+
+    monkeypatch.setattr(relearning_module, "evaluate", fake_evaluate)
+    out = tmp_path / "p_kept.mcap"
+    rs = relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2, rs_prev=0.9)
+    monkeypatch.undo()
+    assert (rs["policy"], rs["policy_trials"], rs["policy_episodes"]) == ("q_initial.npy", 0, 0)
+    assert rs["policy_success_rate"] == 0.3 and rs["trials"] == 40
+    att = plain_attachments(out)
+    assert "q_best.npy" not in att
+    assert not np.array_equal(att["q_final.npy"], att["q_initial.npy"])  # it did relearn
+    assert np.array_equal(load_policy(out).q, att["q_initial.npy"])
+    nxt = tmp_path / "p1_again.mcap"
+    record_application("E3", out, nxt, seed=1, trials=5)
+    rb = rebuild_faithful([out, nxt])  # the lineage goes on from P
+    assert rb.files[0]["matches"] is True and rb.files[0]["policy_matches"] is True
+
+
+def test_the_policy_handed_on_is_the_best_evaluation(lineage):
     rs = lineage["summary"]
-    best = max(c["success_rate"] for c in rs["curve"])
+    best = max([rs["initial_success_rate"]] + [c["success_rate"] for c in rs["curve"]])
     if rs["curve"][-1]["success_rate"] >= best:
         assert rs["policy"] == "q_final.npy" and "q_best.npy" not in lineage["att"]
+    elif rs["initial_success_rate"] == best:
+        assert rs["policy"] == "q_initial.npy" and "q_best.npy" not in lineage["att"]
     else:
         assert rs["policy"] == "q_best.npy" and "q_best.npy" in lineage["att"]
     assert rs["policy_success_rate"] == best
