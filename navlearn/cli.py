@@ -619,6 +619,14 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
     default=None,
     help="RS_p, when the lineage does not hold it.",
 )
+@click.option(
+    "--s-u/--no-s-u",
+    "use_s_u",
+    default=False,
+    show_default=True,
+    help="Also learn in S_u, the never-experienced states (the paper's rule; off by "
+    "default, docs/design.md).",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing recording.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
@@ -632,6 +640,7 @@ def relearn_cmd(
     max_trials: int,
     world: str | None,
     rs_prev: float | None,
+    use_s_u: bool,
     force: bool,
     seed: int,
     as_json: bool,
@@ -652,6 +661,7 @@ def relearn_cmd(
                 max_trials=max_trials,
                 world=world,
                 rs_prev=rs_prev,
+                use_s_u=use_s_u,
                 seed=seed,
                 force=force,
                 progress=bar,

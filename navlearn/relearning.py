@@ -112,6 +112,7 @@ def relearn(
     widen_on: tuple[str, ...] = ("COLLIDED",),
     s_r_from: tuple[str, ...] = ("COLLIDED",),
     radius: int = 0,
+    use_s_u: bool = False,
     force: bool = False,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
@@ -120,6 +121,9 @@ def relearn(
 
     ``widen_on``: the outcomes whose last ``k`` states widen S_r between evaluations
     (collisions, as in the paper; adding time-outs was measured to make things worse,
+    docs/design.md). ``use_s_u``: also learn in S_u, the never-experienced states (the
+    paper's rule; off by default: here S_u is about three quarters of the state space,
+    and learning in it was measured to undo P within the first 100 trials,
     docs/design.md).
     """
     out = check_output(out, force)
@@ -142,12 +146,12 @@ def relearn(
     else:
         w = load_world(world) if isinstance(world, str | Path) else world
     config = config or relearn_config()
-    s_u = set(int(s) for s in inp["s_u"])
+    s_u = set(int(s) for s in inp["s_u"]) if use_s_u else set()
     meta = run_metadata(
         "relearning", w, seed, config, spec, pol,
         beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
-        radius=radius,
+        radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]),
     )  # fmt: skip
     q0 = pol.q
     v0 = inp["visits"]

@@ -47,6 +47,8 @@ class AdaptConfig:
     """trial budget of one relearning"""
     eval_trials: int = 500
     """trials of every evaluation of P_i on E_j"""
+    use_s_u: bool = False
+    """relearn in S_u too (the paper's rule; off: measured to undo P here, docs/design.md)"""
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -170,6 +172,7 @@ def adapt(
                         beta=cfg.beta,
                         k=cfg.k,
                         max_trials=cfg.relearn_trials,
+                        use_s_u=cfg.use_s_u,
                         seed=seed + 100 + i,
                         force=True,
                         should_stop=should_stop,

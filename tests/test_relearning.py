@@ -140,7 +140,8 @@ def lineage(tmp_path_factory) -> dict:
         if a["outcomes"]["COLLIDED"] >= 2:
             break
     assert a["outcomes"]["COLLIDED"] >= 2, "no seed gave collisions of P1 in E2"
-    rs = relearn(app, rel, max_trials=40, batch=20, config=REL_CFG, seed=2)
+    # the paper's rule, S_u included (the default leaves S_u out: see the test below)
+    rs = relearn(app, rel, max_trials=40, batch=20, config=REL_CFG, seed=2, use_s_u=True)
     dec, eps = plain_decisions(rel)
     return {
         "dir": d,
@@ -349,7 +350,9 @@ def test_a_cut_off_application_recording_still_relearns(lineage, tmp_path):
     assert 0 < len(eps) < n_eps
     assert any(x.outcome == "COLLIDED" for x in eps), "the cut left no collision"
     out = tmp_path / "p2.mcap"
-    r = cli("relearn", cut, "-o", out, "--max-trials", 10, "--seed", 3, "--json", "--quiet")
+    r = cli(
+        "relearn", cut, "-o", out, "--max-trials", 10, "--seed", 3, "--s-u", "--json", "--quiet"
+    )
     no_traceback(r)
     assert r.exit_code == 0, r.output + r.stderr
     j = json.loads(r.stdout)
@@ -450,3 +453,22 @@ def test_the_policy_handed_on_is_the_best_evaluation(lineage):
     else:
         assert rs["policy"] == "q_best.npy" and "q_best.npy" in lineage["att"]
     assert rs["policy_success_rate"] == best
+
+
+def test_by_default_relearning_stays_inside_s_r(lineage, tmp_path):
+    out = tmp_path / "no_su.mcap"
+    rs = relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2)
+    att = plain_attachments(out)
+    meta = plain_metadata(out)["navlearn"]
+    assert rs["s_u"] == 0 and att["unexperienced_states.npy"].size == 0
+
+    def value(x):
+        return json.loads(x) if isinstance(x, str) else x
+
+    assert value(meta["use_s_u"]) is False and value(meta["s_u_available"]) > 100
+    s_r = set(att["relearn_states.npy"].tolist())
+    dec, _ = plain_decisions(out)
+    explored = {d["state"] for d in dec if d["mode"] == "EXPLORE" or d["learned"]}
+    assert explored and explored <= s_r  # exploration and updates only in S_r
+    outside = np.setdiff1d(np.arange(len(att["q_initial.npy"])), att["relearn_states.npy"])
+    assert np.array_equal(att["q_final.npy"][outside], att["q_initial.npy"][outside])
