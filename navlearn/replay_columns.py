@@ -25,16 +25,27 @@ from typing import Any
 import numpy as np
 
 from navlearn import messages as m
-from navlearn.replay import Episode, Recording, episode_from_message
+from navlearn.replay import (  # the record layout, as the message-by-message reader has it
+    _CHUNK_HEAD,
+    _REC,
+    _SENSOR_TOPICS,
+    _U32,
+    _U64,
+    Episode,
+    Recording,
+    _chunk_messages,
+    _decompress,
+    _register_channel,
+    episode_from_message,
+)
+from navlearn.replay import MAGIC as _MAGIC
+from navlearn.replay import OP_CHANNEL as _OP_CHANNEL
+from navlearn.replay import OP_CHUNK as _OP_CHUNK
+from navlearn.replay import OP_FOOTER as _OP_FOOTER
+from navlearn.replay import OP_MESSAGE as _OP_MESSAGE
 from navlearn.sensors import N_SONAR
 
-_MAGIC = b"\x89MCAP0\r\n"
-_OP_FOOTER, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x04, 0x05, 0x06
-_REC = struct.Struct("<BQ")
-_MSG = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
-_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
-_SENSOR_TOPICS = (m.TOPIC_SONAR, m.TOPIC_POSE, m.TOPIC_CAMERA)
+_COMPRESSIONS = ("zstd", "lz4", "")  # what navlearn.replay._decompress knows
 _PAD = 16  # zero bytes after a batch, so varint reads never run off its end
 # protobuf field numbers of the SPEC 5 schemas (a test holds them to the descriptors)
 LASERSCAN_RANGES = 6  # foxglove.LaserScan.ranges, packed doubles
@@ -57,34 +68,6 @@ class _Sensors:
     sonar: np.ndarray  # (k, 12)
     pose: np.ndarray  # (k', 3)
     camera: np.ndarray  # (k'', 4)
-
-
-def _register_channel(body: bytes | memoryview, channels: dict[int, str]) -> None:
-    (cid,) = _U16.unpack_from(body, 0)
-    (n,) = _U32.unpack_from(body, 4)
-    channels[cid] = bytes(body[8 : 8 + n]).decode()
-
-
-class _Decompressor:
-    """Chunk decompression with one reusable zstd context."""
-
-    def __init__(self) -> None:
-        self._zstd = None
-
-    def __call__(self, compression: str, raw: bytes, usize: int) -> bytes:
-        if compression == "zstd":
-            if self._zstd is None:
-                import zstandard
-
-                self._zstd = zstandard.ZstdDecompressor()
-            return self._zstd.decompress(raw, max_output_size=usize)
-        if compression == "lz4":
-            import lz4.frame
-
-            return lz4.frame.decompress(raw)
-        if compression == "":
-            return raw
-        raise Unsupported(f"compression {compression!r}")
 
 
 def _walk_records(data: bytes | memoryview, base: int) -> list[int]:
@@ -244,7 +227,7 @@ def _decode_sensors(datas: list[bytes], channels: dict[int, str]) -> list[_Senso
     rec = _records(raw, u8, bounds)
     ops = b[rec]
     for at in rec[ops == _OP_CHANNEL].tolist():
-        _register_channel(memoryview(raw)[at + 9 : at + 9 + int(u8[at + 1])], channels)
+        _register_channel(raw[at + 9 : at + 9 + int(u8[at + 1])], channels)
     msg = rec[ops == _OP_MESSAGE]
     cid = u2[msg + 9].astype(np.int64)
     cols = {}
@@ -316,16 +299,7 @@ def _attach(ep: Episode, pending: list[_Sensors]) -> None:
 
 def _small_chunk_messages(data: bytes, channels: dict[int, str]) -> list[tuple[str, int, bytes]]:
     """The (topic, log time, data) messages of a small chunk; channels registered."""
-    out = []
-    for at in _walk_records(data, 0):
-        op, length = _REC.unpack_from(data, at)
-        if op == _OP_CHANNEL:
-            _register_channel(memoryview(data)[at + 9 : at + 9 + length], channels)
-        elif op == _OP_MESSAGE:
-            cid, _seq, t, _pt = _MSG.unpack_from(data, at + 9)
-            if cid in channels:
-                out.append((channels[cid], t, data[at + 31 : at + 9 + length]))
-    return out
+    return [message for _kind, message in _chunk_messages(data, channels)]
 
 
 def _fast_reader(
@@ -333,7 +307,6 @@ def _fast_reader(
 ) -> Iterator[tuple[int, list[Episode]]]:
     """Batches of episodes with sensors, each with the position of its first episode."""
     channels: dict[int, str] = {}
-    decompress = _Decompressor()
     items: list[tuple[int, Any]] = []  # (0, decision chunk number) or (1, (t, data))
     datas: list[bytes] = []
     size, pos, first = 0, 0, start
@@ -383,14 +356,12 @@ def _fast_reader(
                 body = f.read(length - 28)
                 (clen,) = _U32.unpack_from(body, 0)
                 (rlen,) = _U64.unpack_from(body, 4 + clen)
-                try:
-                    data = decompress(
-                        body[4 : 4 + clen].decode(), body[12 + clen : 12 + clen + rlen], usize
-                    )
-                except Unsupported:
-                    raise
-                except Exception:  # noqa: BLE001 - any decoder failure is a damaged chunk
-                    break
+                compression = body[4 : 4 + clen].decode()
+                if compression not in _COMPRESSIONS:
+                    raise Unsupported(f"compression {compression!r}")
+                data = _decompress(compression, body[12 + clen : 12 + clen + rlen], usize)
+                if data is None:
+                    break  # any decoder failure is a damaged chunk: the cut
                 if crc and zlib.crc32(data) != crc:
                     break  # a damaged chunk: the cut
                 if t0 != t1:

@@ -497,6 +497,9 @@ def test_field_numbers_match_the_schemas() -> None:
 
 
 def test_mcap_header_constants_match_the_spec() -> None:
-    # the fast reader's record layout: opcode u8, length u64; message: ids, u64 log time
-    assert replay_columns._MAGIC == b"\x89MCAP0\r\n"
-    assert struct.calcsize("<BQ") == 9 and replay_columns._MSG.size == 22
+    # the readers' record layout (replay_columns takes it from replay): opcode u8, length
+    # u64; message: ids, u64 log time
+    from navlearn import replay
+
+    assert replay_columns._MAGIC == replay.MAGIC == b"\x89MCAP0\r\n"
+    assert struct.calcsize("<BQ") == 9 and replay._MSG.size == 22
