@@ -322,6 +322,10 @@ def decision_template(channels: dict[str, int]) -> RowTemplate:
 
 
 _I = {c: i for i, c in enumerate(INT_COLUMNS)}
+_F = {c: i for i, c in enumerate(FLOAT_COLUMNS)}
+_INTS_FROM_READING = [_I[c] for c in ("visible", "side", "state")]
+_INTS_FROM_DECISION = [_I[c] for c in ("action", "mode", "learned", "ticks")]
+_FLOATS_FROM_READING = [_F[c] for c in ("x", "y", "g_x", "g_h")]
 
 
 def decision_columns(
@@ -343,23 +347,22 @@ def decision_columns(
     d = np.array(decisions, dtype=np.float64)  # action, mode, learned, reward, ticks
     ints = np.zeros((n, len(INT_COLUMNS)), dtype=np.int64)
     t = world_time + np.rint(r[:, 0] * NS).astype(np.int64)
-    ints[:, 0] = t[:-1]
-    ints[:, 1] = t[1:]
-    ints[:, 2], ints[:, 3] = np.divmod(t[:-1], NS)
-    ints[:, 4] = episode
-    ints[:, 5] = np.arange(n)
-    ints[:, 6:9] = r[:-1, 1:4]  # visible, side, state
-    ints[:, 9] = r[1:, 3]  # next state
-    ints[:, 10:14] = d[:, [0, 1, 2, 4]]  # action, mode, learned, ticks
+    ints[:, _I["t0"]] = t[:-1]
+    ints[:, _I["t1"]] = t[1:]
+    ints[:, _I["sec"]], ints[:, _I["nanos"]] = np.divmod(t[:-1], NS)
+    ints[:, _I["episode"]] = episode
+    ints[:, _I["step"]] = np.arange(n)
+    ints[:, _INTS_FROM_READING] = r[:-1, 1:4]  # visible, side, state
+    ints[:, _I["next_state"]] = r[1:, 3]
+    ints[:, _INTS_FROM_DECISION] = d[:, [0, 1, 2, 4]]  # action, mode, learned, ticks
     floats = np.empty((n, len(FLOAT_COLUMNS)), dtype=np.float64)
-    floats[:, 0:2] = r[:-1, 4:6]  # x, y
-    floats[:, 2:4] = r[:-1, 7:9]  # g_x, g_h
-    floats[:, 4] = d[:, 3]  # reward
+    floats[:, _FLOATS_FROM_READING] = r[:-1, [4, 5, 7, 8]]  # x, y, g_x, g_h
+    floats[:, _F["reward"]] = d[:, 3]
     half = r[:-1, 6] / 2
-    floats[:, 5] = np.sin(half)
-    floats[:, 6] = np.cos(half)
+    floats[:, _F["qz"]] = np.sin(half)
+    floats[:, _F["qw"]] = np.cos(half)
     # float32 precision (sub-micrometre) is all a sonar has, and it compresses 3x better
-    floats[:, 7:] = r[:-1, 9:].astype(np.float32)
+    floats[:, _F["sonar0"] :] = r[:-1, 9:].astype(np.float32)
     return ints, floats
 
 
@@ -503,7 +506,7 @@ class Recorder(gym.Wrapper):
             actions=ints[:, _I["action"]].tolist(),
             modes=ints[:, _I["mode"]].tolist(),
             learned=ints[:, _I["learned"]].astype(bool).tolist(),
-            rewards=floats[:, FLOAT_COLUMNS.index("reward")].tolist(),
+            rewards=floats[:, _F["reward"]].tolist(),
             final_state=r1.state,
             terminated=terminated,
             truncated=truncated,
