@@ -176,10 +176,14 @@ def relearn(
     outcomes = {"REACHED": 0, "COLLIDED": 0, "TIMEOUT": 0, "OUT_OF_FIELD": 0}
     widenings = 0
     interrupted = False
+
     # the best evaluated Q so far, P itself to begin with: the policy handed on (the
     # greedy rate swings by tens of points between batches and often stays below P's;
     # docs/design.md)
-    initial_rate = evaluate([greedy_action(row) for row in q], w, spec, config)["success_rate"]
+    def greedy_rate() -> float:
+        return evaluate([greedy_action(row) for row in q], w, spec, config)["success_rate"]
+
+    initial_rate = greedy_rate()
     best: dict[str, Any] = {
         "rate": initial_rate, "trials": 0, "episodes": 0, "q": None, "name": "q_initial.npy"
     }  # fmt: skip
@@ -200,8 +204,7 @@ def relearn(
                 batch_eps.append(res)
             if interrupted:
                 break
-            ev = evaluate([greedy_action(row) for row in q], w, spec, config)
-            rate = ev["success_rate"]
+            rate = greedy_rate()
             curve.append({"trials": trials, "success_rate": rate, "s_r": len(s_r)})
             if rate > best["rate"]:
                 best.update(
