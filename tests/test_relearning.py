@@ -376,20 +376,30 @@ def test_a_cut_off_application_recording_still_relearns(lineage, tmp_path):
 # -- the policy handed on: the best evaluated Q when the last evaluation fell below it -------
 
 
-def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path, monkeypatch):
+def _relearn_scripted(lineage, out, monkeypatch, rates, max_trials: int) -> dict:
+    """relearn in batches of 20 with every greedy evaluation's rate taken from ``rates``
+    (P's own first), RS_p 0.9 so that RS_d stays out of reach."""
     import navlearn.relearning as relearning_module
+
+    script = iter(rates)
+    monkeypatch.setattr(
+        relearning_module, "evaluate", lambda *_a, **_k: {"success_rate": next(script)}
+    )
+    try:
+        return relearn(
+            lineage["app"], out, max_trials=max_trials, batch=20, config=REL_CFG, seed=2,
+            rs_prev=0.9,
+        )  # fmt: skip
+    finally:
+        monkeypatch.undo()
+
+
+def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path, monkeypatch):
     from navlearn.runs import load_policy
 
     # P itself, then after 20, 40, 60, 80 trials: the second batch is the best; RS_d not met
-    rates = iter([0.1, 0.05, 0.2, 0.04, 0.03])
-
-    def fake_evaluate(*_args, **_kwargs):
-        return {"success_rate": next(rates)}
-
-    monkeypatch.setattr(relearning_module, "evaluate", fake_evaluate)
     out = tmp_path / "best.mcap"
-    rs = relearn(lineage["app"], out, max_trials=80, batch=20, config=REL_CFG, seed=2, rs_prev=0.9)
-    monkeypatch.undo()
+    rs = _relearn_scripted(lineage, out, monkeypatch, [0.1, 0.05, 0.2, 0.04, 0.03], 80)
     assert rs["rs_d"] > 0.2
     assert (rs["policy"], rs["policy_trials"], rs["policy_episodes"]) == ("q_best.npy", 40, 40)
     assert rs["policy_success_rate"] == 0.2 and rs["final_success_rate"] == 0.03
@@ -419,18 +429,10 @@ def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path,
 
 
 def test_p_itself_is_handed_on_when_no_evaluation_beats_it(lineage, tmp_path, monkeypatch):
-    import navlearn.relearning as relearning_module
     from navlearn.runs import load_policy
 
-    rates = iter([0.3, 0.1, 0.2])  # P, then two batches below it
-
-    def fake_evaluate(*_args, **_kwargs):
-        return {"success_rate": next(rates)}
-
-    monkeypatch.setattr(relearning_module, "evaluate", fake_evaluate)
     out = tmp_path / "p_kept.mcap"
-    rs = relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2, rs_prev=0.9)
-    monkeypatch.undo()
+    rs = _relearn_scripted(lineage, out, monkeypatch, [0.3, 0.1, 0.2], 40)  # P, then lower
     assert (rs["policy"], rs["policy_trials"], rs["policy_episodes"]) == ("q_initial.npy", 0, 0)
     assert rs["policy_success_rate"] == 0.3 and rs["trials"] == 40
     att = plain_attachments(out)
