@@ -19,12 +19,14 @@ written even when empty.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 _SHIFTS = np.arange(0, 70, 7, dtype=np.uint64)  # the ten 7-bit groups of a 64-bit varint
-_THRESHOLDS = np.array([1 << (7 * i) for i in range(1, 10)], dtype=np.uint64)
-_CONT = np.uint8(0x80)
+# searchsorted(_THRESHOLDS, v, "right") is the bytes of varint v: 0 for 0 (left out), 1..10
+_THRESHOLDS = np.array([1 << (7 * i) for i in range(10)], dtype=np.uint64)
+_FIELD_BYTES = np.array([0, *range(2, 12)], dtype=np.int64)  # with the (1-byte) key
 
 
 def varint(value: int) -> bytes:
@@ -44,6 +46,13 @@ def varint(value: int) -> bytes:
 def tag(number: int, wire_type: int) -> bytes:
     """A field's key: field number and wire type (0 varint, 1 fixed64, 2 length-delimited)."""
     return varint((number << 3) | wire_type)
+
+
+def _short_tag(number: int, wire_type: int) -> bytes:
+    """The key of a field that may be left out: one byte (field numbers 1..15) here."""
+    if not 1 <= number <= 15:
+        raise ValueError(f"field {number}: only fields 1..15 can be left out at their default")
+    return tag(number, wire_type)
 
 
 @dataclass
@@ -68,17 +77,25 @@ class RowTemplate:
         self.pieces: list[_Piece] = []
         self._open: list[int] = []
         self._cache: dict[tuple[int, ...], _Layout] = {}
-        self._input_columns: dict[tuple[str, int], np.ndarray] = {}
+        self._input_columns: dict[tuple[str, int], Any] = {}
 
     def _columns(self, kind: str) -> np.ndarray:
         """The input columns of the pieces of one kind, in order (cached per layout)."""
         key = (kind, len(self.pieces))
-        kinds = ("double", "raw_float") if kind == "float" else (kind,)
+        kinds = {"float": ("double", "raw_float"), "int": ("varint", "raw_int")}.get(kind, (kind,))
         if key not in self._input_columns:
             self._input_columns[key] = np.array(
                 [c for k in kinds for p in self.pieces if p.kind == k for c in p.columns],
                 dtype=np.intp,
             )
+        return self._input_columns[key]
+
+    def _float_identity(self) -> bool:
+        """Whether the template takes the float columns as they are, each once, in order."""
+        key = ("identity", len(self.pieces))
+        if key not in self._input_columns:
+            cols = self._columns("float").tolist()
+            self._input_columns[key] = cols == list(range(len(self.float_columns)))
         return self._input_columns[key]
 
     # -- building ------------------------------------------------------------------------
@@ -91,11 +108,11 @@ class RowTemplate:
 
     def varint_field(self, number: int, column: str) -> None:
         """An int32/int64/uint64/bool/enum field from int column ``column``; left out at 0."""
-        self.pieces.append(_Piece("varint", tag(number, 0), (self.int_columns[column],)))
+        self.pieces.append(_Piece("varint", _short_tag(number, 0), (self.int_columns[column],)))
 
     def double_field(self, number: int, column: str) -> None:
         """A double field from float column ``column``; left out at +0.0 (as proto3 does)."""
-        self.pieces.append(_Piece("double", tag(number, 1), (self.float_columns[column],)))
+        self.pieces.append(_Piece("double", _short_tag(number, 1), (self.float_columns[column],)))
 
     def packed_doubles(self, number: int, columns: list[str]) -> None:
         """A repeated double field, one value a row from each of the float ``columns``."""
@@ -154,97 +171,119 @@ class RowTemplate:
                 row += bytes(8 * len(p.columns))
         width = len(row)
         starts.append(width)
-        # a span's length is the number of kept bytes between its prefix and its end
+        # A span's length is its fixed bytes (consts, prefixes, raw words) plus the kept
+        # bytes of the varint and double fields inside it. The fields' kept lengths are
+        # summed in row order (a cumulative sum over the few fields, not over every byte
+        # of the row), and a span is a run of fields: its sum is a difference of two.
         spans = [k for k, p in enumerate(pieces) if p.kind == "len"]
-        # the kept bytes between span boundaries are summed segment by segment
-        # (np.add.reduceat), a span is a run of segments: no matrix product, whose BLAS
-        # threads cost more than the whole encoding on a busy core
-        lo = [starts[k] + pieces[k].size for k in spans]
-        hi = [starts[pieces[k].end] for k in spans]
-        bounds = sorted({0, *lo, *hi} - {width})
-        seg = {b: i for i, b in enumerate(bounds)}
-        seg[width] = len(bounds)
-        prefix = np.array([pieces[k].size for k in spans], dtype=np.intp)
-        if not set(prefix.tolist()) <= {1, 8}:
+        if not {pieces[k].size for k in spans} <= {1, 8}:
             raise ValueError("length prefixes are 1 or 8 bytes")
-        short, long = np.flatnonzero(prefix == 1), np.flatnonzero(prefix == 8)
-        # varint keys first, then double keys, as encode's keep mask has them
-        keys = [starts[k] for k, p in enumerate(pieces) if p.kind == "varint"]
-        keys += [starts[k] for k, p in enumerate(pieces) if p.kind == "double"]
+        spans.sort(key=lambda k: pieces[k].size)  # 1-byte lengths first, then 8-byte
+        n_short = sum(1 for k in spans if pieces[k].size == 1)
+        varying = [k for k, p in enumerate(pieces) if p.kind in ("varint", "double")]
+        # the fields' lengths come as varints then doubles (see encode); in row order:
+        order = [k for k, p in enumerate(pieces) if p.kind == "varint"]
+        order += [k for k, p in enumerate(pieces) if p.kind == "double"]
+        rank = {k: i for i, k in enumerate(order)}
+
+        def fixed(k: int) -> int:
+            p = pieces[k]
+            if p.kind == "const":
+                return len(p.data)
+            if p.kind == "len":
+                return p.size
+            return 8 * len(p.columns) if p.kind in ("raw_int", "raw_float") else 0
+
+        span_fixed, span_lo, span_hi = [], [], []
+        for k in spans:
+            inside = range(k + 1, pieces[k].end)
+            span_fixed.append(sum(fixed(j) for j in inside))
+            span_lo.append(sum(1 for j in varying if j <= k))
+            span_hi.append(sum(1 for j in varying if j < pieces[k].end))
+        short_at = [starts[k] for k in spans[:n_short]]
+        long_at = [starts[k] + b for k in spans[n_short:] for b in range(8)]
+        keys = [starts[k] for k in order]  # varint keys, then double keys
         out = _Layout(
             row=np.frombuffer(bytes(row), dtype=np.uint8),
-            key_at=np.array(keys, dtype=np.intp),
-            byte_at=np.array(pos["byte"], dtype=np.intp),
+            # encode writes one block of values and one block of keep flags, each in
+            # the order of these positions
+            write_at=np.array(
+                pos["byte"] + pos["double"] + pos["float"] + pos["int"] + short_at + long_at,
+                dtype=np.intp,
+            ),
+            keep_at=np.array(keys + pos["byte"] + pos["double"], dtype=np.intp),
             byte_field=np.repeat(np.arange(nv), widths),
             byte_shift=np.concatenate([_SHIFTS[:w] for w in (0, *widths)]),
-            float_at=np.array(pos["double"] + pos["float"], dtype=np.intp),
-            int_at=np.array(pos["int"], dtype=np.intp),
-            bounds=np.array(bounds, dtype=np.intp),
-            span_lo=np.array([seg[c] for c in lo], dtype=np.intp),
-            span_hi=np.array([seg[c] for c in hi], dtype=np.intp),
-            short=short,
-            short_at=np.array([starts[spans[j]] for j in short], dtype=np.intp),
-            long=long,
-            long_at=np.array([starts[spans[j]] + b for j in long for b in range(8)], np.intp),
+            field_order=np.array([rank[k] for k in varying], dtype=np.intp),
+            span_fixed=np.array(span_fixed, dtype=np.int64)[:, None],
+            span_lo=np.array(span_lo, dtype=np.intp),
+            span_hi=np.array(span_hi, dtype=np.intp),
+            n_short=n_short,
         )
         self._cache[widths] = out
         return out
 
     def encode(self, ints: np.ndarray, floats: np.ndarray) -> bytes:
-        """The rows of ``ints`` (n, int columns) and ``floats`` (n, float columns), concatenated."""
+        """The rows of ``ints`` (n, int columns) and ``floats`` (n, float columns), concatenated.
+
+        About thirty NumPy calls whatever the number of rows: in a training run they run
+        once an episode, cold, and their number is what costs (a 2-D fancy assignment
+        costs some 5 us however few its elements); so the values are written into the row
+        matrix by one assignment and the keep flags by another.
+        """
         n = len(ints)
         if n == 0:
             return b""
-        u = np.ascontiguousarray(ints[:, self._columns("varint")], dtype=np.int64).view(np.uint64)
-        widths = np.searchsorted(_THRESHOLDS, u.max(axis=0), side="right") + 1
-        widths[~u.any(axis=0)] = 0  # a field that is 0 in every row takes no bytes
-        lay = self._layout(tuple(widths.tolist()))
-        row = np.repeat(lay.row[None, :], n, axis=0)
-        keep = np.ones(row.shape, dtype=bool)
-        f = np.ascontiguousarray(floats[:, self._columns("float")], dtype="<f8")
-        nd = len(lay.key_at) - u.shape[1]
+        # the varint columns, then the raw 8-byte ones, in one gather
+        g = ints.take(self._columns("int"), axis=1).astype("<i8", copy=False)
+        nv = len(self._columns("varint"))
+        u = g[:, :nv].view(np.uint64)
+        nbytes = np.searchsorted(_THRESHOLDS, u, side="right")  # 0 for a 0, else 1..10
+        lay = self._layout(tuple(nbytes.max(axis=0).tolist()))
+        f = floats  # used as it is when it is in the template's order
+        if not (self._float_identity() and f.dtype == "<f8" and f.flags.c_contiguous):
+            f = np.ascontiguousarray(floats[:, self._columns("float")], dtype="<f8")
+        nd = len(self._columns("double"))
         # proto3: a field at its default (0, +0.0) is left out, key and all
-        keep[:, lay.key_at] = np.concatenate([u != 0, f[:, :nd].view(np.uint64) != 0], axis=1)
+        present = f[:, :nd].view(np.uint64) != 0
         # a varint is 7 bits a byte, low bits first, the top bit set on all but the last;
         # the byte of rank r is kept where the value shifted right by 7r is not 0
         shifted = u[:, lay.byte_field] >> lay.byte_shift
-        keep[:, lay.byte_at] = shifted != 0
-        row[:, lay.byte_at] = np.where(shifted > 0x7F, shifted | 0x80, shifted).astype(np.uint8)
-        row[:, lay.float_at] = f.view(np.uint8)
-        keep[:, lay.float_at[: 8 * nd]] = np.repeat(keep[:, lay.key_at[u.shape[1] :]], 8, axis=1)
-        if len(lay.int_at):
-            values = np.ascontiguousarray(ints[:, self._columns("raw_int")], dtype="<i8")
-            row[:, lay.int_at] = values.view(np.uint8)
-        if len(lay.short) or len(lay.long):
-            counts = np.zeros((n, len(lay.bounds) + 1), dtype=np.int64)
-            np.cumsum(
-                np.add.reduceat(keep, lay.bounds, axis=1, dtype=np.int64), axis=1, out=counts[:, 1:]
-            )
-            spans = counts[:, lay.span_hi] - counts[:, lay.span_lo]
-            if len(lay.short):
-                short = spans[:, lay.short]
-                if short.max() >= 128:
-                    raise ValueError("a sub-message of 128 bytes or more")
-                row[:, lay.short_at] = short
-            if len(lay.long):
-                long = np.ascontiguousarray(spans[:, lay.long], dtype="<i8")
-                row[:, lay.long_at] = long.view(np.uint8)
+        values = [
+            np.where(shifted > 0x7F, shifted | 0x80, shifted).astype(np.uint8),
+            f.view(np.uint8),
+            g[:, nv:].view(np.uint8),
+        ]
+        if len(lay.span_lo):
+            # each field's kept bytes (key and value), a row a field (fields x decisions:
+            # the cumulative sum then adds whole rows, which NumPy does fast)
+            kept = np.concatenate([_FIELD_BYTES[nbytes.T], 9 * present.T])[lay.field_order]
+            total = np.zeros((len(kept) + 1, n), dtype=np.int64)
+            np.cumsum(kept, axis=0, out=total[1:])
+            spans = total[lay.span_hi] - total[lay.span_lo] + lay.span_fixed
+            short = spans[: lay.n_short]
+            if lay.n_short and short.max() >= 128:
+                raise ValueError("a sub-message of 128 bytes or more")
+            values.append(short.T.astype(np.uint8))
+            values.append(np.ascontiguousarray(spans[lay.n_short :].T, "<i8").view(np.uint8))
+        row = np.repeat(lay.row[None, :], n, axis=0)
+        row[:, lay.write_at] = np.concatenate(values, axis=1)
+        keep = np.ones(row.shape, dtype=bool)
+        keep[:, lay.keep_at] = np.concatenate(
+            [nbytes != 0, present, shifted != 0, np.repeat(present, 8, axis=1)], axis=1
+        )
         return row[keep].tobytes()
 
 
 @dataclass
 class _Layout:
     row: np.ndarray  # (width,) uint8: the constant bytes in place, zeros elsewhere
-    key_at: np.ndarray  # columns of the keys of varint fields, then of double fields
-    byte_at: np.ndarray  # columns of the varint bytes; of each, its field and 7 * rank
-    byte_field: np.ndarray
+    write_at: np.ndarray  # columns of varint bytes, doubles and raw floats, raw ints, lengths
+    keep_at: np.ndarray  # columns of the keys (varints, doubles), varint bytes, double bytes
+    byte_field: np.ndarray  # each varint byte: its field and 7 * its rank
     byte_shift: np.ndarray
-    float_at: np.ndarray  # columns of the 8 bytes of each double field, then raw floats
-    int_at: np.ndarray  # columns of raw ints (8 bytes each)
-    bounds: np.ndarray  # columns where a segment starts (every span edge)
-    span_lo: np.ndarray  # each span: its first segment and the segment after its last
+    field_order: np.ndarray  # the varint and double fields in row order (encode's columns)
+    span_fixed: np.ndarray  # (spans, 1) each span's bytes other than the fields'
+    span_lo: np.ndarray  # each span: fields before it, and fields before its end
     span_hi: np.ndarray
-    short: np.ndarray  # spans with a 1-byte length, and their columns
-    short_at: np.ndarray
-    long: np.ndarray  # spans with an 8-byte length; long_at: 8 columns each, in order
-    long_at: np.ndarray
+    n_short: int  # spans with a 1-byte length (first), then those with 8 bytes

@@ -22,6 +22,7 @@ import math
 import os
 import struct
 import zlib
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -53,11 +54,20 @@ _ZSTD: list[Any] = []
 
 
 def _zstd_compressor() -> Any:
-    """One zstd compressor for every chunk (making one per call costs ~150 us)."""
+    """One zstd compressor for every chunk (making one per call costs ~150 us).
+
+    Level 3 (the default) with match tables sized for an episode's chunk (tens of KB)
+    rather than for megabytes: as small as the default's output (+0.7 B a decision) and
+    a quarter faster in a training run, where the large tables fall out of the cache
+    between episodes (docs/recording.md).
+    """
     if not _ZSTD:
         import zstandard
 
-        _ZSTD.append(zstandard.ZstdCompressor())
+        params = zstandard.ZstdCompressionParameters(
+            compression_level=3, window_log=15, hash_log=12, chain_log=12
+        )
+        _ZSTD.append(zstandard.ZstdCompressor(compression_params=params))
     return _ZSTD[0]
 
 
@@ -87,69 +97,74 @@ class EpisodeWriter(Writer):
                 t_min = t
             elif t > t_max:
                 t_max = t
-        self.add_raw_chunk(b"".join(parts), counts_of(messages), t_min, t_max)
+        self.add_raw_chunks([(b"".join(parts), counts_of(messages), t_min, t_max)])
 
-    def add_raw_chunk(self, raw: bytes, counts: dict[int, int], t_min: int, t_max: int) -> None:
-        """Write ``raw``, message records already packed, as one chunk.
+    def add_raw_chunks(self, chunks: list[tuple[bytes, dict[int, int], int, int]]) -> None:
+        """Write several chunks of packed message records at once, in one stream write.
 
-        ``counts`` is the number of messages of each channel id in ``raw``; ``t_min`` and
-        ``t_max`` the least and greatest log time among them.
+        Each is ``(raw, counts, t_min, t_max)``: message records already packed, the
+        number of messages of each channel id in them, their least and greatest log time.
         """
         # whatever add_message left pending goes first (without flushing the OS buffer)
         self._Writer__finalize_chunk()  # type: ignore[attr-defined]
         self._Writer__flush()  # type: ignore[attr-defined]
         stats = self._Writer__statistics  # type: ignore[attr-defined]
-        for channel, k in counts.items():
-            stats.channel_message_counts[channel] += k
-        if stats.message_count == 0:
-            stats.message_start_time = t_min
-        else:
-            stats.message_start_time = min(t_min, stats.message_start_time)
-        stats.message_end_time = max(t_max, stats.message_end_time)
-        stats.message_count += sum(counts.values())
-        stats.chunk_count += 1
         compression = self._Writer__compression  # type: ignore[attr-defined]
-        if compression == CompressionType.ZSTD:
-            name, data = b"zstd", _zstd_compressor().compress(raw)
-        elif compression == CompressionType.LZ4:
-            import lz4.frame
-
-            name, data = b"lz4", lz4.frame.compress(raw)
-        else:
-            name, data = b"", raw
-        # the Chunk record (mcap spec), packed here: the library's record builder costs
-        # more than the rest of a chunk together
-        head = _CHUNK_HEAD.pack(
-            0x06,
-            8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data),
-            t_min,
-            t_max,
-            len(raw),
-            zlib.crc32(raw),
-            len(name),
-        )
         stream = self._Writer__stream  # type: ignore[attr-defined]
         start = stream.tell()
-        record = b"".join((head, name, struct.pack("<Q", len(data)), data))
+        records = []
+        for raw, counts, t_min, t_max in chunks:
+            for channel, k in counts.items():
+                stats.channel_message_counts[channel] += k
+            if stats.message_count == 0:
+                stats.message_start_time = t_min
+            else:
+                stats.message_start_time = min(t_min, stats.message_start_time)
+            stats.message_end_time = max(t_max, stats.message_end_time)
+            stats.message_count += sum(counts.values())
+            stats.chunk_count += 1
+            if compression == CompressionType.NONE:
+                name, data = b"", raw
+            elif compression == CompressionType.ZSTD:
+                name, data = b"zstd", _zstd_compressor().compress(raw)
+            else:
+                import lz4.frame
+
+                name, data = b"lz4", lz4.frame.compress(raw)
+            # the Chunk record (mcap spec), packed here: the library's record builder
+            # costs more than the rest of a chunk together
+            head = _CHUNK_HEAD.pack(
+                0x06,
+                8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data),
+                t_min,
+                t_max,
+                len(raw),
+                zlib.crc32(raw),
+                len(name),
+            )
+            record = b"".join((head, name, struct.pack("<Q", len(data)), data))
+            records.append(record)
+            self._Writer__chunk_indices.append(  # type: ignore[attr-defined]
+                ChunkIndex(
+                    message_start_time=t_min,
+                    message_end_time=t_max,
+                    chunk_start_offset=start,
+                    chunk_length=len(record),
+                    message_index_offsets={},
+                    message_index_length=0,
+                    compression=name.decode(),
+                    compressed_size=len(data),
+                    uncompressed_size=len(raw),
+                )
+            )
+            start += len(record)
+        out = b"".join(records)
         if self._Writer__enable_data_crcs:  # type: ignore[attr-defined]
             self._Writer__data_section_crc = zlib.crc32(  # type: ignore[attr-defined]
-                record,
+                out,
                 self._Writer__data_section_crc,  # type: ignore[attr-defined]
             )
-        stream.write(record)
-        self._Writer__chunk_indices.append(  # type: ignore[attr-defined]
-            ChunkIndex(
-                message_start_time=t_min,
-                message_end_time=t_max,
-                chunk_start_offset=start,
-                chunk_length=len(record),
-                message_index_offsets={},
-                message_index_length=0,
-                compression=name.decode(),
-                compressed_size=len(data),
-                uncompressed_size=len(raw),
-            )
-        )
+        stream.write(out)
 
 
 def npy_bytes(array: np.ndarray) -> bytes:
@@ -254,7 +269,9 @@ INT_COLUMNS = [
     "truncated",
 ]
 SONAR_COLUMNS = [f"sonar{i}" for i in range(12)]
-FLOAT_COLUMNS = ["x", "y", "g_x", "g_h", "reward", "qz", "qw", *SONAR_COLUMNS]
+# in the order the template takes them (camera, pose, reward doubles, then the ranges), so
+# the encoder uses the matrix as it is
+FLOAT_COLUMNS = ["g_x", "g_h", "x", "y", "qz", "qw", "reward", *SONAR_COLUMNS]
 
 
 def decision_template(channels: dict[str, int]) -> RowTemplate:
@@ -323,9 +340,10 @@ def decision_template(channels: dict[str, int]) -> RowTemplate:
 
 _I = {c: i for i, c in enumerate(INT_COLUMNS)}
 _F = {c: i for i, c in enumerate(FLOAT_COLUMNS)}
-_INTS_FROM_READING = [_I[c] for c in ("visible", "side", "state")]
-_INTS_FROM_DECISION = [_I[c] for c in ("action", "mode", "learned", "ticks")]
-_FLOATS_FROM_READING = [_F[c] for c in ("x", "y", "g_x", "g_h")]
+# runs of columns filled by one slice each
+assert INT_COLUMNS[6:9] == ["visible", "side", "state"]
+assert INT_COLUMNS[10:14] == ["action", "mode", "learned", "ticks"]
+assert FLOAT_COLUMNS[:4] == ["g_x", "g_h", "x", "y"]
 
 
 def decision_columns(
@@ -335,32 +353,34 @@ def decision_columns(
 
     ``readings`` are the episode's :class:`navlearn.env.Reading` s (one more than the
     decisions: the last is where the episode ended); ``decisions`` one
-    ``(action, mode, learned, reward, ticks)`` each; ``world_time`` the episode's start
+    ``(action, mode, learned, ticks, reward)`` each; ``world_time`` the episode's start
     on the file's clock (ns). ``terminated``/``truncated`` come back 0.
+
+    Few NumPy calls, each on a block of columns: they run once an episode, after 1-2 ms
+    of simulation, and it is their number more than their size that costs there.
     """
     n = len(decisions)
-    # one row a reading: t, visible, side, state, x, y, h, g_x, g_h, 12 sonar ranges
-    r = np.array(
-        [(x.t, x.visible, x.side, x.state, *x.pose, x.g_x, x.g_h, *x.sonar) for x in readings],
-        dtype=np.float64,
-    )
-    d = np.array(decisions, dtype=np.float64)  # action, mode, learned, reward, ticks
+    # a row a reading: t, visible, side, state, g_x, g_h, x, y, heading, 12 sonar ranges
+    rows = ((x.t, x.visible, x.side, x.state, x.g_x, x.g_h, *x.pose, *x.sonar) for x in readings)
+    r = np.fromiter(chain.from_iterable(rows), np.float64, 21 * len(readings)).reshape(-1, 21)
+    d = np.fromiter(chain.from_iterable(decisions), np.float64, 5 * n).reshape(n, 5)
     ints = np.zeros((n, len(INT_COLUMNS)), dtype=np.int64)
-    t = world_time + np.rint(r[:, 0] * NS).astype(np.int64)
+    t = np.rint(r[:, 0] * NS).astype(np.int64)
+    t += world_time
     ints[:, _I["t0"]] = t[:-1]
     ints[:, _I["t1"]] = t[1:]
     ints[:, _I["sec"]], ints[:, _I["nanos"]] = np.divmod(t[:-1], NS)
     ints[:, _I["episode"]] = episode
     ints[:, _I["step"]] = np.arange(n)
-    ints[:, _INTS_FROM_READING] = r[:-1, 1:4]  # visible, side, state
+    ints[:, 6:9] = r[:-1, 1:4]  # visible, side, state
     ints[:, _I["next_state"]] = r[1:, 3]
-    ints[:, _INTS_FROM_DECISION] = d[:, [0, 1, 2, 4]]  # action, mode, learned, ticks
+    ints[:, 10:14] = d[:, :4]  # action, mode, learned, ticks
     floats = np.empty((n, len(FLOAT_COLUMNS)), dtype=np.float64)
-    floats[:, _FLOATS_FROM_READING] = r[:-1, [4, 5, 7, 8]]  # x, y, g_x, g_h
-    floats[:, _F["reward"]] = d[:, 3]
-    half = r[:-1, 6] / 2
-    floats[:, _F["qz"]] = np.sin(half)
-    floats[:, _F["qw"]] = np.cos(half)
+    floats[:, :4] = r[:-1, 4:8]  # g_x, g_h, x, y
+    half = r[:-1, 8] * 0.5
+    np.sin(half, out=floats[:, _F["qz"]])
+    np.cos(half, out=floats[:, _F["qw"]])
+    floats[:, _F["reward"]] = d[:, 4]
     # float32 precision (sub-micrometre) is all a sonar has, and it compresses 3x better
     floats[:, _F["sonar0"] :] = r[:-1, 9:].astype(np.float32)
     return ints, floats
@@ -435,7 +455,7 @@ class Recorder(gym.Wrapper):
         self._episode_index = -1
         self._episode_seed = 0
         self._readings: list = []  # the episode's readings, one more than decisions
-        self._decisions: list[tuple] = []  # (action, mode, learned, reward, ticks)
+        self._decisions: list[tuple] = []  # (action, mode, learned, ticks, reward)
         self._mode = m.MODE_GREEDY
         self._learned = False
         self.episodes_written = 0
@@ -472,7 +492,7 @@ class Recorder(gym.Wrapper):
         # the hot path only keeps references; the messages are encoded at the episode's end
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._readings.append(info["reading"])
-        self._decisions.append((action, self._mode, self._learned, reward, info.get("ticks", 1)))
+        self._decisions.append((action, self._mode, self._learned, info.get("ticks", 1), reward))
         if terminated or truncated:
             self._end_episode(info["outcome"], terminated, truncated)
         return obs, reward, terminated, truncated, info
@@ -513,8 +533,15 @@ class Recorder(gym.Wrapper):
         )
         w = self._writer
         raw = self._template.encode(ints, floats)
-        w.add_raw_chunk(raw, {c: n for c in self._decision_channels}, t0, max(t0, t1))
-        w.add_chunk([(self._ch[m.TOPIC_EPISODE], t1, msg.SerializeToString())])
+        data = msg.SerializeToString()
+        ch = self._ch[m.TOPIC_EPISODE]
+        episode = _MESSAGE_HEAD.pack(0x05, 22 + len(data), ch, 0, t1, t1) + data
+        w.add_raw_chunks(
+            [
+                (raw, dict.fromkeys(self._decision_channels, n), t0, max(t0, t1)),
+                (episode, {ch: 1}, t1, t1),
+            ]
+        )
         # from here the episode is part of the file: an interrupt must not undo it in Q
         self.episodes_written += 1
         self.decisions_written += n

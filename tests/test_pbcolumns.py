@@ -115,7 +115,7 @@ def test_columns_of_a_real_episode_encode_like_the_readings_say() -> None:
     for k in range(25):
         _, reward, term, trunc, info = env.step(k % 9)
         readings.append(info["reading"])
-        decisions.append((k % 9, m.MODE_EXPLORE, k % 2 == 0, reward, 1))
+        decisions.append((k % 9, m.MODE_EXPLORE, k % 2 == 0, 1 + k % 3, reward))
         if term or trunc:
             break
     ints, floats = decision_columns(readings, decisions, world_time=7 * NS, episode=12)
@@ -151,3 +151,12 @@ def test_a_sub_message_of_128_bytes_is_refused() -> None:
     with pytest.raises(ValueError, match="128"):
         tpl.encode(np.zeros((2, 1), np.int64), np.ones((2, 15)))
     assert tpl.encode(np.zeros((0, 1), np.int64), np.ones((0, 15))) == b""
+
+
+def test_only_fields_with_a_one_byte_key_can_be_left_out() -> None:
+    tpl = RowTemplate(["a"], ["f"])
+    tpl.varint_field(15, "a")  # key 0x78: one byte
+    with pytest.raises(ValueError, match="16"):
+        tpl.varint_field(16, "a")
+    with pytest.raises(ValueError, match="16"):
+        tpl.double_field(16, "f")

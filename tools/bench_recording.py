@@ -323,6 +323,8 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
     from navlearn.env import Reading
     from navlearn.recording import (
         DECISION_TOPICS,
+        FLOAT_COLUMNS,
+        INT_COLUMNS,
         _zstd_compressor,
         decision_columns,
         decision_template,
@@ -343,7 +345,7 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
                     int(ep.next_states[-1]))
         )  # fmt: skip
         decisions = [
-            (int(a), int(mo), bool(le), float(r), 1)
+            (int(a), int(mo), bool(le), 1, float(r))
             for a, mo, le, r in zip(ep.actions, ep.modes, ep.learned, ep.rewards, strict=True)
         ]
         episodes.append((ep.index, readings, decisions))
@@ -365,12 +367,15 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
         for raw in raws:
             zstd.compress(raw)
 
+    I = {c: k for k, c in enumerate(INT_COLUMNS)}  # noqa: E741
+    F = {c: k for k, c in enumerate(FLOAT_COLUMNS)}
+
     def episode_pass() -> None:
         for (i, r, d), (a, b) in zip(episodes, columns, strict=True):
             m.Episode(
-                index=i, world="E1", steps=len(d), states=a[:, 8].tolist(),
-                actions=a[:, 10].tolist(), modes=a[:, 11].tolist(),
-                learned=a[:, 12].astype(bool).tolist(), rewards=b[:, 4].tolist(),
+                index=i, world="E1", steps=len(d), states=a[:, I["state"]].tolist(),
+                actions=a[:, I["action"]].tolist(), modes=a[:, I["mode"]].tolist(),
+                learned=a[:, I["learned"]].astype(bool).tolist(), rewards=b[:, F["reward"]].tolist(),
                 final_state=r[-1].state, terminated=True,
             ).SerializeToString()  # fmt: skip
 
@@ -395,8 +400,8 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
                 tf.SerializeToString()
                 m.State(episode=ep, step=st, index=r0.state).SerializeToString()
                 m.Action(episode=ep, step=st, index=dec[0], mode=dec[1]).SerializeToString()
-                m.Reward(episode=ep, step=st, reward=dec[3], next_state=r0.state,
-                         learned=dec[2], ticks=dec[4]).SerializeToString()  # fmt: skip
+                m.Reward(episode=ep, step=st, reward=dec[4], next_state=r0.state,
+                         learned=dec[2], ticks=dec[3]).SerializeToString()  # fmt: skip
 
     out: dict[str, float] = {"decisions": decisions_total, "episodes": len(episodes)}
     for name, fn in (
