@@ -26,7 +26,8 @@ import numpy as np
 _SHIFTS = np.arange(0, 70, 7, dtype=np.uint64)  # the ten 7-bit groups of a 64-bit varint
 # searchsorted(_THRESHOLDS, v, "right") is the bytes of varint v: 0 for 0 (left out), 1..10
 _THRESHOLDS = np.array([1 << (7 * i) for i in range(10)], dtype=np.uint64)
-_FIELD_BYTES = np.array([0, *range(2, 12)], dtype=np.int64)  # with the (1-byte) key
+_FIELD_BYTES = np.array([0, *range(2, 12)], dtype=np.float64)  # with the (1-byte) key
+_BLOCK = 512  # rows per span product: 10 spans x 30 fields x 512 rows < 262,144
 
 
 def varint(value: int) -> bytes:
@@ -172,16 +173,14 @@ class RowTemplate:
         width = len(row)
         starts.append(width)
         # A span's length is its fixed bytes (consts, prefixes, raw words) plus the kept
-        # bytes of the varint and double fields inside it. The fields' kept lengths are
-        # summed in row order (a cumulative sum over the few fields, not over every byte
-        # of the row), and a span is a run of fields: its sum is a difference of two.
+        # bytes of the varint and double fields inside it (encode: a product with the
+        # span x field membership matrix, over the few fields, not every byte of the row).
         spans = [k for k, p in enumerate(pieces) if p.kind == "len"]
         if not {pieces[k].size for k in spans} <= {1, 8}:
             raise ValueError("length prefixes are 1 or 8 bytes")
         spans.sort(key=lambda k: pieces[k].size)  # 1-byte lengths first, then 8-byte
         n_short = sum(1 for k in spans if pieces[k].size == 1)
-        varying = [k for k, p in enumerate(pieces) if p.kind in ("varint", "double")]
-        # the fields' lengths come as varints then doubles (see encode); in row order:
+        # the fields' lengths come as varints then doubles (see encode)
         order = [k for k, p in enumerate(pieces) if p.kind == "varint"]
         order += [k for k, p in enumerate(pieces) if p.kind == "double"]
         rank = {k: i for i, k in enumerate(order)}
@@ -194,12 +193,13 @@ class RowTemplate:
                 return p.size
             return 8 * len(p.columns) if p.kind in ("raw_int", "raw_float") else 0
 
-        span_fixed, span_lo, span_hi = [], [], []
-        for k in spans:
+        # which fields each span holds (columns in encode's order: varints, then doubles)
+        member = np.zeros((len(spans), len(order)))
+        span_fixed = []
+        for i, k in enumerate(spans):
             inside = range(k + 1, pieces[k].end)
             span_fixed.append(sum(fixed(j) for j in inside))
-            span_lo.append(sum(1 for j in varying if j <= k))
-            span_hi.append(sum(1 for j in varying if j < pieces[k].end))
+            member[i, [rank[j] for j in inside if j in rank]] = 1.0
         short_at = [starts[k] for k in spans[:n_short]]
         long_at = [starts[k] + b for k in spans[n_short:] for b in range(8)]
         keys = [starts[k] for k in order]  # varint keys, then double keys
@@ -214,10 +214,8 @@ class RowTemplate:
             keep_at=np.array(keys + pos["byte"] + pos["double"], dtype=np.intp),
             byte_field=np.repeat(np.arange(nv), widths),
             byte_shift=np.concatenate([_SHIFTS[:w] for w in (0, *widths)]),
-            field_order=np.array([rank[k] for k in varying], dtype=np.intp),
-            span_fixed=np.array(span_fixed, dtype=np.int64)[:, None],
-            span_lo=np.array(span_lo, dtype=np.intp),
-            span_hi=np.array(span_hi, dtype=np.intp),
+            spans=member,
+            span_fixed=np.array(span_fixed, dtype=np.float64)[:, None],
             n_short=n_short,
         )
         self._cache[widths] = out
@@ -254,13 +252,17 @@ class RowTemplate:
             f.view(np.uint8),
             g[:, nv:].view(np.uint8),
         ]
-        if len(lay.span_lo):
-            # each field's kept bytes (key and value), a row a field (fields x decisions:
-            # the cumulative sum then adds whole rows, which NumPy does fast)
-            kept = np.concatenate([_FIELD_BYTES[nbytes.T], 9 * present.T])[lay.field_order]
-            total = np.zeros((len(kept) + 1, n), dtype=np.int64)
-            np.cumsum(kept, axis=0, out=total[1:])
-            spans = total[lay.span_hi] - total[lay.span_lo] + lay.span_fixed
+        if len(lay.spans):
+            # each field's kept bytes (key and value), a row a field, varints then doubles;
+            # a span's length is its fixed bytes plus the kept bytes of its fields: one
+            # small product, (spans x fields) @ (fields x rows), in blocks of rows that
+            # keep it under OpenBLAS's threading threshold (M N K <= 262,144), whose
+            # threads would cost more on a busy core than the whole encoding
+            kept = np.concatenate([_FIELD_BYTES[nbytes.T], 9.0 * present.T])
+            spans = np.concatenate(
+                [lay.spans @ kept[:, i : i + _BLOCK] for i in range(0, n, _BLOCK)], axis=1
+            )
+            spans += lay.span_fixed
             short = spans[: lay.n_short]
             if lay.n_short and short.max() >= 128:
                 raise ValueError("a sub-message of 128 bytes or more")
@@ -282,8 +284,6 @@ class _Layout:
     keep_at: np.ndarray  # columns of the keys (varints, doubles), varint bytes, double bytes
     byte_field: np.ndarray  # each varint byte: its field and 7 * its rank
     byte_shift: np.ndarray
-    field_order: np.ndarray  # the varint and double fields in row order (encode's columns)
+    spans: np.ndarray  # (spans, fields) 1 where a span holds a field (varints, doubles)
     span_fixed: np.ndarray  # (spans, 1) each span's bytes other than the fields'
-    span_lo: np.ndarray  # each span: fields before it, and fields before its end
-    span_hi: np.ndarray
     n_short: int  # spans with a 1-byte length (first), then those with 8 bytes

@@ -22,6 +22,7 @@ import math
 import os
 import struct
 import zlib
+from collections.abc import Sequence
 from itertools import chain
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ from mcap_protobuf.schema import register_schema
 
 from navlearn import __version__
 from navlearn import messages as m
-from navlearn.pbcolumns import RowTemplate
+from navlearn.pbcolumns import RowTemplate, tag, varint
 from navlearn.robot import Outcome
 from navlearn.world import World
 
@@ -386,6 +387,51 @@ def decision_columns(
     return ints, floats
 
 
+# the keys of Episode's packed columns (fields 14..18, wire type 2)
+_EPISODE_COLUMN_KEYS = [tag(m.Episode.DESCRIPTOR.fields_by_name[f].number, 2) for f in
+                        ("states", "actions", "modes", "learned", "rewards")]  # fmt: skip
+
+
+def packed_varints(values: Sequence[int]) -> bytes:
+    """The payload of a packed repeated int32/bool field (non-negative values)."""
+    if not values:
+        return b""
+    if 0 <= min(values) and max(values) < 128:
+        return bytes(values)  # one byte each
+    return b"".join(varint(int(v)) for v in values)
+
+
+def episode_message(
+    head: Any,
+    states: Sequence[int],
+    actions: Sequence[int],
+    modes: Sequence[int],
+    learned: Sequence[bool],
+    rewards: Sequence[float],
+    tail: Any,
+) -> bytes:
+    """The ``/episode`` message: ``head`` (an Episode with fields 1-13 set), the decision
+    columns (fields 14-18), ``tail`` (fields 19-21), exactly as ``SerializeToString`` of
+    the whole message writes it (fields in number order; tests hold it to that).
+
+    Building the five repeated fields through the protobuf runtime cost more, at each
+    episode's end in a training run, than the rest of the message's way to the file.
+    """
+    parts = [head.SerializeToString()]
+    columns = (
+        packed_varints(states),
+        packed_varints(actions),
+        packed_varints(modes),
+        packed_varints(learned),
+        struct.pack(f"<{len(rewards)}d", *rewards),
+    )
+    for key, payload in zip(_EPISODE_COLUMN_KEYS, columns, strict=True):
+        if payload:  # an empty repeated field is left out
+            parts += (key, varint(len(payload)), payload)
+    parts.append(tail.SerializeToString())
+    return b"".join(parts)
+
+
 class Recorder(gym.Wrapper):
     """Records each decision of the wrapped environment to an MCAP file.
 
@@ -508,7 +554,7 @@ class Recorder(gym.Wrapper):
         r0, r1 = readings[0], readings[-1]
         sx, sy, sh = r0.pose
         ex, ey, eh = r1.pose
-        msg = m.Episode(
+        head = m.Episode(
             index=ep,
             world=self._world_name,
             seed=self._episode_seed,
@@ -522,18 +568,13 @@ class Recorder(gym.Wrapper):
             end_x=ex,
             end_y=ey,
             end_heading=eh,
-            states=ints[:, _I["state"]].tolist(),
-            actions=ints[:, _I["action"]].tolist(),
-            modes=ints[:, _I["mode"]].tolist(),
-            learned=ints[:, _I["learned"]].astype(bool).tolist(),
-            rewards=floats[:, _F["reward"]].tolist(),
-            final_state=r1.state,
-            terminated=terminated,
-            truncated=truncated,
         )
+        tail = m.Episode(final_state=r1.state, terminated=terminated, truncated=truncated)
+        actions, modes, learned, _ticks, rewards = zip(*self._decisions, strict=True)
+        states = [x.state for x in readings[:-1]]
+        data = episode_message(head, states, actions, modes, learned, rewards, tail)
         w = self._writer
         raw = self._template.encode(ints, floats)
-        data = msg.SerializeToString()
         ch = self._ch[m.TOPIC_EPISODE]
         episode = _MESSAGE_HEAD.pack(0x05, 22 + len(data), ch, 0, t1, t1) + data
         w.add_raw_chunks(

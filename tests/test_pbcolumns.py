@@ -160,3 +160,30 @@ def test_only_fields_with_a_one_byte_key_can_be_left_out() -> None:
         tpl.varint_field(16, "a")
     with pytest.raises(ValueError, match="16"):
         tpl.double_field(16, "f")
+
+
+@pytest.mark.parametrize("n", [1, 3, 40])
+def test_episode_message_is_byte_identical_to_protobuf(n: int) -> None:
+    from navlearn.recording import episode_message
+
+    rng = np.random.default_rng(n)
+    states = rng.integers(0, 3060, n).tolist()  # two-byte varints among them
+    states[0] = 0
+    actions = rng.integers(0, 9, n).tolist()
+    modes = rng.integers(0, 4, n).tolist()
+    learned = (rng.random(n) < 0.5).tolist()
+    rewards = rng.choice([0.0, -0.0, 1.0, 0.25], n).tolist()
+    scalars = dict(
+        index=n, world="E1", seed=2**40 + n, outcome=2, steps=n, ticks=3 * n, duration=0.2 * n,
+        start_x=1.5, start_y=0.0, start_heading=-0.5, end_x=3.0, end_y=5.1, end_heading=2.0,
+    )  # fmt: skip
+    end = dict(final_state=states[-1], terminated=True, truncated=False)
+    full = m.Episode(
+        **scalars, **end, states=states, actions=actions, modes=modes, learned=learned,
+        rewards=rewards,
+    )  # fmt: skip
+    got = episode_message(
+        m.Episode(**scalars), states, actions, modes, learned, rewards, m.Episode(**end)
+    )
+    assert got == full.SerializeToString()
+    assert m.Episode.FromString(got) == full
