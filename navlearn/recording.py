@@ -536,12 +536,13 @@ class Recorder(gym.Wrapper):
 
     def step(self, action: Any):
         # the hot path only keeps references; the messages are encoded at the episode's end
-        obs, reward, terminated, truncated, info = self.env.step(action)
+        out = self.env.step(action)  # obs, reward, terminated, truncated, info
+        info = out[4]
         self._readings.append(info["reading"])
-        self._decisions.append((action, self._mode, self._learned, info.get("ticks", 1), reward))
-        if terminated or truncated:
-            self._end_episode(info["outcome"], terminated, truncated)
-        return obs, reward, terminated, truncated, info
+        self._decisions.append((action, self._mode, self._learned, info.get("ticks", 1), out[1]))
+        if out[2] or out[3]:
+            self._end_episode(info["outcome"], out[2], out[3])
+        return out
 
     def _end_episode(self, outcome: Outcome, terminated: bool, truncated: bool) -> None:
         readings = self._readings
