@@ -28,24 +28,33 @@
     rewritten message for message with the mcap library's Writer in other layouts (with
     per-message indexes; one 4 MiB chunk for many episodes instead of two chunks per
     episode; lz4 and no compression), bytes per decision of each.
+(g) this Recorder against earlier commits' (``--against REV ...``), in one process: each
+    commit's package is extracted with ``git archive`` and imported beside this one, and
+    every repeat runs plain, then each Recorder, so all meet the same machine speed.
 
 Reproduce (from the repository root; about 12 minutes on a shared 2-core machine):
 
     /tmp/venv/bin/python tools/bench_recording.py --trials 1500 --repeats 5 \
         --until-seeds 0 1 2 --durable-trials 1000 --durable-repeats 3 --ablation --breakdown
     /tmp/venv/bin/python tools/bench_recording.py --json ...   # machine-readable
+    /tmp/venv/bin/python tools/bench_recording.py --repeats 9 --until-seeds \
+        --durable-repeats 0 --against 5b909ff                   # (a) and (g) only
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import io
 import json
 import os
 import platform
+import re
 import shutil
 import statistics
 import subprocess
 import sys
+import tarfile
 import time
 from pathlib import Path
 from typing import Any
@@ -78,12 +87,17 @@ def one_run(
     trials: int,
     out: Path | None,
     durable: bool | None = None,
+    recorder_cls: type = Recorder,
 ) -> dict[str, Any]:
     """One training run, recorded to ``out`` (or not, when ``out`` is None).
 
     ``durable=None`` attaches the recorder with ``runs.recorder_factory`` (what
     ``navlearn train`` does); True/False builds the same Recorder with that ``durable``.
+    ``recorder_cls`` (another commit's Recorder, see :func:`recorder_at`) is built the
+    way ``recorder_factory`` builds this one.
     """
+    if recorder_cls is not Recorder and durable is None:
+        durable = False
     w = load_world(world)
     spec = default_spec()
     config = LearnConfig(eval_every=10**9, eval_trials=1)
@@ -99,7 +113,7 @@ def one_run(
         else:
 
             def wrap(env: Any) -> Recorder:
-                rec = Recorder(
+                rec = recorder_cls(
                     env,
                     out,
                     metadata=meta,
@@ -420,6 +434,76 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
     return out
 
 
+def recorder_at(rev: str, work: Path) -> type:
+    """The Recorder of navlearn as of git revision ``rev``, imported beside this code.
+
+    ``git archive`` extracts that commit's package under ``work/packages`` as
+    ``navlearn_<rev>`` (its imports of itself renamed), so both recorders run in one
+    process against the same simulator, which is what (g) compares.
+    """
+    root = Path(__file__).resolve().parent.parent
+    git = ["git", "-C", str(root)]
+    short = subprocess.run(
+        [*git, "rev-parse", "--short", rev], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    name = f"navlearn_{short}"
+    dest = work / "packages"
+    if not (dest / name).exists():
+        tmp = dest / f"{name}.partial"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        archive = subprocess.run(
+            [*git, "archive", short, "navlearn"], capture_output=True, check=True
+        )
+        with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+            tar.extractall(tmp, filter="data")
+        for f in (tmp / "navlearn").rglob("*.py"):
+            text = re.sub(
+                r"^(\s*)(from|import) navlearn\b", rf"\1\2 {name}", f.read_text(), flags=re.M
+            )
+            f.write_text(text)
+        (tmp / "navlearn").rename(dest / name)
+        tmp.rmdir()
+    if str(dest) not in sys.path:
+        sys.path.insert(0, str(dest))
+    return importlib.import_module(f"{name}.recording").Recorder
+
+
+def against(
+    world: str, seed: int, trials: int, repeats: int, work: Path, revs: list[str]
+) -> dict[str, Any]:
+    """(g): this code's Recorder and those of ``revs``, against plain runs, in one process.
+
+    Repeat by repeat: a plain run and one recorded run with each Recorder, the order
+    rotated each repeat (a run's place in the repeat was measured to matter by a few us
+    a decision), so that every Recorder meets the same drift of machine speed.
+    """
+    variants: dict[str, type | None] = {"plain": None, "this code": Recorder}
+    variants.update({rev: recorder_at(rev, work) for rev in revs})
+    us: dict[str, list[float]] = {k: [] for k in variants}
+    path = work / "against.mcap"
+    order = list(variants.items())
+    for r in range(repeats):
+        k = r % len(order)
+        for name, cls in order[k:] + order[:k]:
+            if cls is None:
+                x = one_run(world, seed, trials, None)
+            else:
+                x = one_run(world, seed, trials, path, recorder_cls=cls)
+            us[name].append(1e6 / x["decisions_per_s"])
+    plain = statistics.median(us["plain"])
+    rows = {}
+    for name, v in us.items():
+        per_repeat = [1 - p / r for p, r in zip(us["plain"], v, strict=True)]
+        rows[name] = {
+            "us_per_decision": v,
+            "median_us_per_decision": statistics.median(v),
+            "cost": 1 - plain / statistics.median(v),
+            "cost_per_repeat_median": statistics.median(per_repeat),
+        }
+    return {"world": world, "seed": seed, "trials": trials, "repeats": repeats, "runs": rows}
+
+
 LAYOUTS = {
     # name: (compression, one chunk per episode part, per-message indexes)
     "as recorded (rewritten): zstd, episode chunks, no message index": ("zstd", True, False),
@@ -506,6 +590,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--durable-repeats", type=int, default=3, help="(d) repeats (0: skip)")
     parser.add_argument("--ablation", action="store_true", help="(e) rewrite in other layouts")
     parser.add_argument("--breakdown", action="store_true", help="(f) where the time goes")
+    parser.add_argument(
+        "--against",
+        nargs="+",
+        metavar="REV",
+        default=[],
+        help="(g) this Recorder against those of these git revisions, in one process",
+    )
     parser.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: lowest)")
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU")
     parser.add_argument(
@@ -627,6 +718,19 @@ def main(argv: list[str] | None = None) -> int:
             say(
                 f"  {r['layout']:<66} {r['bytes_per_decision']:>7.1f} "
                 f"{r['bytes_per_decision_without_attachments']:>10.1f}"
+            )
+    if args.against:
+        say(
+            f"(g) this code against {', '.join(args.against)} in one process: {args.trials} "
+            f"trials x {args.repeats} repeats"
+        )
+        g = against(args.world, args.seed, args.trials, args.repeats, args.dir, args.against)
+        out["against"] = g
+        say(f"  {'recorder':<12} {'median us/decision':>19} {'cost':>7} {'per repeat':>11}")
+        for name, r in g["runs"].items():
+            say(
+                f"  {name:<12} {r['median_us_per_decision']:>19.1f} {r['cost']:>7.1%} "
+                f"{r['cost_per_repeat_median']:>11.1%}"
             )
     if args.json:
         print(json.dumps(out, indent=2))
