@@ -7,8 +7,8 @@ so they are encoded here at once, when the episode ends: a :class:`RowTemplate` 
 pieces of one row (constant bytes, varint and double fields, raw little-endian words,
 length prefixes), :meth:`RowTemplate.encode` lays every row of an episode into one byte
 matrix with a "keep" mask (proto3 leaves out fields at their default value, and a varint
-takes 1 to 10 bytes), fills the length prefixes from the mask, and the kept bytes in
-row-major order are the concatenated rows.
+takes 1 to 10 bytes), fills the length prefixes from the fields' kept lengths, and the
+kept bytes in row-major order are the concatenated rows.
 
 The bytes are exactly what the protobuf runtime writes for the same values
 (``tests/test_pbcolumns.py`` holds them against ``SerializeToString``): fields in field
@@ -27,7 +27,8 @@ _SHIFTS = np.arange(0, 70, 7, dtype=np.uint64)  # the ten 7-bit groups of a 64-b
 # searchsorted(_THRESHOLDS, v, "right") is the bytes of varint v: 0 for 0 (left out), 1..10
 _THRESHOLDS = np.array([1 << (7 * i) for i in range(10)], dtype=np.uint64)
 _FIELD_BYTES = np.array([0, *range(2, 12)], dtype=np.float64)  # with the (1-byte) key
-_BLOCK = 512  # rows per span product: 10 spans x 30 fields x 512 rows < 262,144
+# OpenBLAS multiplies on one thread up to M N K = 65,536 x 4; the span product stays below
+_SINGLE_THREAD_MNK = 262_144
 
 
 def varint(value: int) -> bytes:
@@ -215,6 +216,7 @@ class RowTemplate:
             byte_field=np.repeat(np.arange(nv), widths),
             byte_shift=np.concatenate([_SHIFTS[:w] for w in (0, *widths)]),
             spans=member,
+            block=max(1, _SINGLE_THREAD_MNK // max(1, member.size)),
             span_fixed=np.array(span_fixed, dtype=np.float64)[:, None],
             n_short=n_short,
         )
@@ -259,9 +261,8 @@ class RowTemplate:
             # keep it under OpenBLAS's threading threshold (M N K <= 262,144), whose
             # threads would cost more on a busy core than the whole encoding
             kept = np.concatenate([_FIELD_BYTES[nbytes.T], 9.0 * present.T])
-            spans = np.concatenate(
-                [lay.spans @ kept[:, i : i + _BLOCK] for i in range(0, n, _BLOCK)], axis=1
-            )
+            b = lay.block
+            spans = np.concatenate([lay.spans @ kept[:, i : i + b] for i in range(0, n, b)], axis=1)
             spans += lay.span_fixed
             short = spans[: lay.n_short]
             if lay.n_short and short.max() >= 128:
@@ -285,5 +286,6 @@ class _Layout:
     byte_field: np.ndarray  # each varint byte: its field and 7 * its rank
     byte_shift: np.ndarray
     spans: np.ndarray  # (spans, fields) 1 where a span holds a field (varints, doubles)
+    block: int  # rows per span product, under OpenBLAS's single-thread size
     span_fixed: np.ndarray  # (spans, 1) each span's bytes other than the fields'
     n_short: int  # spans with a 1-byte length (first), then those with 8 bytes

@@ -90,7 +90,7 @@ def _random_rows(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarr
     return ints, floats
 
 
-@pytest.mark.parametrize("n", [1, 2, 7, 64, 600])  # 600: two blocks of the span product
+@pytest.mark.parametrize("n", [1, 2, 7, 64, 1100])  # 1100: blocks of the span product
 def test_decision_records_are_byte_identical_to_protobuf(n: int) -> None:
     tpl = decision_template(CHANNELS)
     ints, floats = _random_rows(np.random.default_rng(n), n)
