@@ -77,28 +77,13 @@ class EpisodeWriter(Writer):
 
     ``Writer.add_message`` costs about 3.7 us a message in Python (a record object, the
     statistics, per-message index bookkeeping); at six messages a decision that alone was
-    half the cost of a training step. :meth:`add_chunk` packs the message records of one
-    chunk with ``struct`` and keeps the library's chunk index and statistics, so the file
-    is the one ``add_message`` + ``flush`` would write, without message indexes
+    half the cost of a training step. :meth:`add_raw_chunks` writes chunks of message
+    records the Recorder packed itself (``pbcolumns``, ``struct``) and keeps the library's
+    chunk index and statistics, so the file is the one ``add_message`` + ``flush`` would
+    write, without message indexes
     (``tests/test_recording.py`` reads every file with the plain ``mcap`` reader). It
     uses the Writer's private state, so ``pyproject.toml`` pins mcap below 2.
     """
-
-    def add_chunk(self, messages: list[tuple[int, int, bytes]]) -> None:
-        """Write ``messages`` (channel id, log time ns, data) as one chunk, log time = publish time."""
-        if not messages:
-            return
-        pack = _MESSAGE_HEAD.pack
-        parts = []
-        t_min = t_max = messages[0][1]
-        for channel, t, data in messages:
-            parts.append(pack(0x05, 22 + len(data), channel, 0, t, t))
-            parts.append(data)
-            if t < t_min:
-                t_min = t
-            elif t > t_max:
-                t_max = t
-        self.add_raw_chunks([(b"".join(parts), counts_of(messages), t_min, t_max)])
 
     def add_raw_chunks(self, chunks: list[tuple[bytes, dict[int, int], int, int]]) -> None:
         """Write several chunks of packed message records at once, in one stream write.
@@ -240,14 +225,6 @@ DECISION_TOPICS = (
     m.TOPIC_ACTION,
     m.TOPIC_REWARD,
 )
-
-
-def counts_of(messages: list[tuple[int, int, bytes]]) -> dict[int, int]:
-    """Messages per channel id."""
-    counts: dict[int, int] = {}
-    for channel, _t, _data in messages:
-        counts[channel] = counts.get(channel, 0) + 1
-    return counts
 
 
 # the columns of an episode's decisions (decision_columns), as pbcolumns encodes them

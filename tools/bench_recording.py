@@ -30,7 +30,8 @@
     episode; lz4 and no compression), bytes per decision of each.
 (g) this Recorder against earlier commits' (``--against REV ...``), in one process: each
     commit's package is extracted with ``git archive`` and imported beside this one, and
-    every repeat runs plain, then each Recorder, so all meet the same machine speed.
+    every repeat runs plain and each Recorder, in an order rotated from repeat to repeat,
+    so all meet the same machine speed.
 
 Reproduce (from the repository root; about 12 minutes on a shared 2-core machine):
 
