@@ -171,6 +171,14 @@ _common_out = [
     click.option("--seed", type=int, default=0, show_default=True, help="Run seed."),
     click.option("--json", "as_json", is_flag=True, help="Print one JSON object."),
     click.option("--quiet", "-q", is_flag=True, help="No progress bar."),
+    click.option(
+        "--writer",
+        type=click.Choice(["auto", "inline", "process"]),
+        default="auto",
+        show_default=True,
+        help="Where episodes are encoded and written: in this process, in a writer "
+        "process beside it (on another core), or the latter when there are two cores.",
+    ),
 ]
 
 
@@ -237,6 +245,7 @@ def train_cmd(
     seed: int,
     as_json: bool,
     quiet: bool,
+    writer: str,
 ) -> None:
     """Learn in a world by Q-learning, recording every episode to MCAP."""
     from navlearn.learner import LearnConfig
@@ -258,6 +267,7 @@ def train_cmd(
                 force=force,
                 progress=bar,
                 should_stop=flag,
+                writer=writer,
             )
     finally:
         bar.close()
@@ -299,6 +309,7 @@ def run_cmd(
     seed: int,
     as_json: bool,
     quiet: bool,
+    writer: str,
 ) -> None:
     """Apply a fixed policy (greedy, no learning), recording every episode."""
     from navlearn.runs import graceful_stop, record_application
@@ -315,6 +326,7 @@ def run_cmd(
                 force=force,
                 progress=bar,
                 should_stop=flag,
+                writer=writer,
             )
     finally:
         bar.close()

@@ -25,7 +25,7 @@ import zlib
 from collections.abc import Sequence
 from itertools import chain
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -324,24 +324,34 @@ assert INT_COLUMNS[10:14] == ["action", "mode", "learned", "ticks"]
 assert FLOAT_COLUMNS[:4] == ["g_x", "g_h", "x", "y"]
 
 
+def episode_rows(readings: list, decisions: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
+    """An episode as two float64 matrices, all that its records are made from.
+
+    A row of ``r`` a reading (one more than the decisions: the last is where the episode
+    ended): t, visible, side, state, g_x, g_h, x, y, heading, 12 sonar ranges. A row of
+    ``d`` a decision: action, mode, learned, ticks, reward. Two ``np.fromiter`` calls:
+    this is the part of an episode's end that runs in the training process whichever
+    writer is used (:class:`Recorder`).
+    """
+    n = len(decisions)
+    rows = ((x.t, x.visible, x.side, x.state, x.g_x, x.g_h, *x.pose, *x.sonar) for x in readings)
+    r = np.fromiter(chain.from_iterable(rows), np.float64, 21 * len(readings)).reshape(-1, 21)
+    d = np.fromiter(chain.from_iterable(decisions), np.float64, 5 * n).reshape(n, 5)
+    return r, d
+
+
 def decision_columns(
-    readings: list, decisions: list[tuple], world_time: int, episode: int
+    r: np.ndarray, d: np.ndarray, world_time: int, episode: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """The (ints, floats) matrices of :data:`INT_COLUMNS`/:data:`FLOAT_COLUMNS` for one episode.
 
-    ``readings`` are the episode's :class:`navlearn.env.Reading` s (one more than the
-    decisions: the last is where the episode ended); ``decisions`` one
-    ``(action, mode, learned, ticks, reward)`` each; ``world_time`` the episode's start
+    ``r`` and ``d`` are :func:`episode_rows`' matrices; ``world_time`` the episode's start
     on the file's clock (ns). ``terminated``/``truncated`` come back 0.
 
     Few NumPy calls, each on a block of columns: they run once an episode, after 1-2 ms
     of simulation, and it is their number more than their size that costs there.
     """
-    n = len(decisions)
-    # a row a reading: t, visible, side, state, g_x, g_h, x, y, heading, 12 sonar ranges
-    rows = ((x.t, x.visible, x.side, x.state, x.g_x, x.g_h, *x.pose, *x.sonar) for x in readings)
-    r = np.fromiter(chain.from_iterable(rows), np.float64, 21 * len(readings)).reshape(-1, 21)
-    d = np.fromiter(chain.from_iterable(decisions), np.float64, 5 * n).reshape(n, 5)
+    n = len(d)
     ints = np.zeros((n, len(INT_COLUMNS)), dtype=np.int64)
     t = np.rint(r[:, 0] * NS).astype(np.int64)
     t += world_time
@@ -409,31 +419,41 @@ def episode_message(
     return b"".join(parts)
 
 
-class Recorder(gym.Wrapper):
-    """Records each decision of the wrapped environment to an MCAP file.
+class EpisodeEnd(NamedTuple):
+    """What an episode's records need beyond :func:`episode_rows`' matrices."""
 
-    The wrapped env's ``info`` must carry ``reading`` (a :class:`navlearn.env.Reading`)
-    and ``state``, as :class:`navlearn.env.NavigationEnv` and its wrappers do.
+    index: int
+    seed: int
+    outcome: int
+    terminated: bool
+    truncated: bool
+    world_time: int  # ns: the episode's start on the file's clock
+    ticks: int  # physics ticks from reset to the end
+
+
+class EpisodeFile:
+    """The file side of a recording (SPEC 5): header, channels, metadata, the initial
+    attachments and the world at the start; then a whole episode at a time; the final
+    attachments, the result and the summary at :meth:`finish`.
+
+    :class:`Recorder` drives one in its own process (``writer="inline"``) or in a writer
+    process (``writer="process"``, :mod:`navlearn.recording_process`): the same code
+    writes the same bytes either way.
     """
 
     def __init__(
         self,
-        env: gym.Env,
-        path: str | Path,
+        file: BinaryIO,
         *,
-        metadata: dict[str, Any],
-        attachments: dict[str, np.ndarray] | None = None,
-        force: bool = False,
-        durable: bool = False,
+        metadata: dict[str, str],
+        attachments: dict[str, bytes],
+        scene: bytes,
+        world: str,
         compression: str = "zstd",
+        durable: bool = False,
     ) -> None:
-        super().__init__(env)
-        self.path = Path(path)
-        if self.path.exists() and not force:
-            raise FileExistsError(f"{self.path} exists (use --force to overwrite)")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = file
         self.durable = durable
-        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
         comp = {
             "zstd": CompressionType.ZSTD,
             "lz4": CompressionType.LZ4,
@@ -442,15 +462,14 @@ class Recorder(gym.Wrapper):
         # No per-message indexes: at 7 messages a decision they would double the file
         # (16 bytes each, uncompressed). Readers find messages through the chunk indexes;
         # navlearn's own reader finds episodes by the layout below (LAYOUT).
-        self._writer = EpisodeWriter(
-            self._file,
+        self._writer = w = EpisodeWriter(
+            file,
             compression=comp[compression],
             chunk_size=1 << 22,
             index_types=IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA,
         )
-        self._writer.start(profile=PROFILE, library=f"navlearn {__version__}")
+        w.start(profile=PROFILE, library=f"navlearn {__version__}")
         LaserScan, FrameTransform, SceneUpdate = _foxglove()
-        w = self._writer
         ch = {}
         for topic, cls in (
             (m.TOPIC_WORLD, SceneUpdate),
@@ -466,13 +485,166 @@ class Recorder(gym.Wrapper):
             ch[topic] = w.register_channel(topic=topic, message_encoding="protobuf", schema_id=sid)
         self._ch = ch
         self._decision_channels = [ch[t] for t in DECISION_TOPICS]
-        meta = {k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}
+        w.add_metadata(m.METADATA_NAME, metadata)
+        for name, data in attachments.items():
+            w.add_attachment(0, 0, name, "application/x-npy", data)
+        self._template = decision_template(ch)
+        self._world_name = world
+        self._clock_ns = 0  # ns, last log time written
+        w.add_message(ch[m.TOPIC_WORLD], 0, scene, 0)
+        self.flush()
+
+    def episode(self, r: np.ndarray, d: np.ndarray, end: EpisodeEnd) -> None:
+        """Write one episode (:func:`episode_rows`' matrices): its decisions' records in
+        one chunk, its ``/episode`` message in a second, both in one write (not flushed:
+        :meth:`flush`)."""
+        n = len(d)
+        ints, floats = decision_columns(r, d, end.world_time, end.index)
+        ints[-1, _I["terminated"]] = end.terminated
+        ints[-1, _I["truncated"]] = end.truncated
+        t0, t1 = int(ints[0, _I["t0"]]), int(ints[-1, _I["t1"]])
+        sx, sy, sh = r[0, 6:9].tolist()
+        ex, ey, eh = r[-1, 6:9].tolist()
+        head = m.Episode(
+            index=end.index,
+            world=self._world_name,
+            seed=end.seed,
+            outcome=end.outcome,
+            steps=n,
+            ticks=end.ticks,
+            duration=float(r[-1, 0]),
+            start_x=sx,
+            start_y=sy,
+            start_heading=sh,
+            end_x=ex,
+            end_y=ey,
+            end_heading=eh,
+        )
+        tail = m.Episode(
+            final_state=int(r[-1, 3]), terminated=end.terminated, truncated=end.truncated
+        )
+        cols = d[:, :3].astype(np.int64).T.tolist()  # actions, modes, learned
+        states = ints[:, _I["state"]].tolist()
+        data = episode_message(head, states, *cols, d[:, 4].tolist(), tail)
+        raw = self._template.encode(ints, floats)
+        ch = self._ch[m.TOPIC_EPISODE]
+        episode = _MESSAGE_HEAD.pack(0x05, 22 + len(data), ch, 0, t1, t1) + data
+        self._writer.add_raw_chunks(
+            [
+                (raw, dict.fromkeys(self._decision_channels, n), t0, max(t0, t1)),
+                (episode, {ch: 1}, t1, t1),
+            ]
+        )
+        self._clock_ns = t1
+
+    def flush(self) -> None:
+        """Hand what was written to the operating system (and to the disk when durable)."""
+        self._writer.flush()
+        if self.durable:
+            os.fsync(self._file.fileno())
+
+    def finish(self, attachments: dict[str, bytes], result: dict[str, str] | None) -> None:
+        """The final attachments, the result metadata and the summary; closes the file."""
+        w = self._writer
+        for name, data in attachments.items():
+            w.add_attachment(self._clock_ns, self._clock_ns, name, "application/x-npy", data)
+        if result:
+            w.add_metadata(m.METADATA_NAME + ".result", result)
+        w.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+
+
+WRITERS = ("auto", "inline", "process")
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def _strings(values: dict[str, Any]) -> dict[str, str]:
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in values.items()}
+
+
+class Recorder(gym.Wrapper):
+    """Records each decision of the wrapped environment to an MCAP file.
+
+    The wrapped env's ``info`` must carry ``reading`` (a :class:`navlearn.env.Reading`)
+    and ``state``, as :class:`navlearn.env.NavigationEnv` and its wrappers do.
+
+    ``writer`` says where episodes are encoded, compressed and written:
+
+    - ``"inline"``: in this process, at the end of each episode (:class:`EpisodeFile`).
+    - ``"process"``: in a writer process beside this one
+      (:mod:`navlearn.recording_process`); this process only packs each episode into two
+      matrices and hands them over a pipe, so on a machine with a spare core recording
+      costs a fraction of what it costs inline. An episode handed over is written even
+      if this process is then killed (the writer drains the pipe, then stops; a file
+      cut off that way reads as any other). Not with ``durable`` (an fsync per episode
+      needs the episode on disk before the next starts).
+    - ``"auto"``: ``"process"`` on a POSIX system where this process may use two CPUs
+      or more and the recording is not durable, else ``"inline"``.
+
+    The file holds an exclusive ``flock`` for as long as it is being written (in either
+    writer), so ``fcntl.flock(f, LOCK_SH)`` waits for a recording to be settled.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        path: str | Path,
+        *,
+        metadata: dict[str, Any],
+        attachments: dict[str, np.ndarray] | None = None,
+        force: bool = False,
+        durable: bool = False,
+        compression: str = "zstd",
+        writer: str = "inline",
+    ) -> None:
+        super().__init__(env)
+        if writer not in WRITERS:
+            raise ValueError(f"writer must be one of {', '.join(WRITERS)}, not {writer!r}")
+        if writer == "auto":
+            spare = os.name == "posix" and usable_cpus() >= 2
+            writer = "process" if spare and not durable else "inline"
+        if writer == "process" and durable:
+            raise ValueError("a durable recording is written inline (writer='inline')")
+        if writer == "process" and os.name != "posix":
+            raise ValueError("a writer process needs a POSIX system (writer='inline')")
+        self.path = Path(path)
+        if self.path.exists() and not force:
+            raise FileExistsError(f"{self.path} exists (use --force to overwrite)")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.durable = durable
+        self.writer = writer
+        meta = _strings(metadata)
         meta.setdefault("version", __version__)
         meta["layout"] = LAYOUT
-        w.add_metadata(m.METADATA_NAME, meta)
-        for name, arr in (attachments or {}).items():
-            w.add_attachment(0, 0, name, "application/x-npy", npy_bytes(arr))
-        self._template = decision_template(ch)
+        world = self.env.unwrapped.world
+        init = {
+            "metadata": meta,
+            "attachments": {k: npy_bytes(v) for k, v in (attachments or {}).items()},
+            "scene": scene_update(world).SerializeToString(),
+            "world": world.name,
+            "compression": compression,
+            "durable": durable,
+        }
+        file = open(self.path, "wb")  # noqa: SIM115 - closed by the EpisodeFile
+        if hasattr(os, "fork"):  # POSIX: held while the file is being written
+            import fcntl
+
+            fcntl.flock(file.fileno(), fcntl.LOCK_EX)
+        if writer == "process":
+            from navlearn.recording_process import WriterProcess
+
+            self._sink: Any = WriterProcess(file, init)
+        else:
+            self._sink = EpisodeFile(file, **init)
+        self._dt = self.env.unwrapped.dt
         self._world_time = 0  # ns, start of the current episode on the file's clock
         self._clock_ns = 0  # ns, last log time written
         self._episode_index = -1
@@ -484,10 +656,11 @@ class Recorder(gym.Wrapper):
         self.episodes_written = 0
         self.decisions_written = 0
         self.finished = False
-        world = self.env.unwrapped.world
-        self._world_name = world.name
-        w.add_message(self._ch[m.TOPIC_WORLD], 0, scene_update(world).SerializeToString(), 0)
-        self._flush()
+
+    @property
+    def writer_pid(self) -> int | None:
+        """The writer process's pid (``writer="process"``), else None."""
+        return getattr(self._sink, "pid", None)
 
     # -- the learner's side channel ------------------------------------------------------
     def note(self, mode: int, learned: bool) -> None:
@@ -522,56 +695,28 @@ class Recorder(gym.Wrapper):
         return out
 
     def _end_episode(self, outcome: Outcome, terminated: bool, truncated: bool) -> None:
-        readings = self._readings
-        n = len(self._decisions)
-        ep = self._episode_index
-        ints, floats = decision_columns(readings, self._decisions, self._world_time, ep)
-        ints[-1, _I["terminated"]] = terminated
-        ints[-1, _I["truncated"]] = truncated
-        t0, t1 = int(ints[0, _I["t0"]]), int(ints[-1, _I["t1"]])
-        r0, r1 = readings[0], readings[-1]
-        sx, sy, sh = r0.pose
-        ex, ey, eh = r1.pose
-        head = m.Episode(
-            index=ep,
-            world=self._world_name,
+        r, d = episode_rows(self._readings, self._decisions)
+        last = self._readings[-1]
+        end = EpisodeEnd(
+            index=self._episode_index,
             seed=self._episode_seed,
             outcome=int(outcome),
-            steps=n,
-            ticks=int(round(r1.t / self.env.unwrapped.dt)),
-            duration=r1.t,
-            start_x=sx,
-            start_y=sy,
-            start_heading=sh,
-            end_x=ex,
-            end_y=ey,
-            end_heading=eh,
+            terminated=bool(terminated),
+            truncated=bool(truncated),
+            world_time=self._world_time,
+            ticks=int(round(last.t / self._dt)),
         )
-        tail = m.Episode(final_state=r1.state, terminated=terminated, truncated=truncated)
-        actions, modes, learned, _ticks, rewards = zip(*self._decisions, strict=True)
-        states = [x.state for x in readings[:-1]]
-        data = episode_message(head, states, actions, modes, learned, rewards, tail)
-        w = self._writer
-        raw = self._template.encode(ints, floats)
-        ch = self._ch[m.TOPIC_EPISODE]
-        episode = _MESSAGE_HEAD.pack(0x05, 22 + len(data), ch, 0, t1, t1) + data
-        w.add_raw_chunks(
-            [
-                (raw, dict.fromkeys(self._decision_channels, n), t0, max(t0, t1)),
-                (episode, {ch: 1}, t1, t1),
-            ]
-        )
+        self._sink.episode(r, d, end)
         # from here the episode is part of the file: an interrupt must not undo it in Q
         self.episodes_written += 1
-        self.decisions_written += n
-        self._clock_ns = t1
+        self.decisions_written += len(d)
+        # the file's clock: the episode's last log time, as EpisodeFile computes it
+        self._clock_ns = self._world_time + round(last.t * NS)
         self._decisions = []
         self._flush()
 
     def _flush(self) -> None:
-        self._writer.flush()
-        if self.durable:
-            os.fsync(self._file.fileno())
+        self._sink.flush()
 
     def finish(
         self, attachments: dict[str, np.ndarray] | None = None, result: dict[str, Any] | None = None
@@ -580,20 +725,10 @@ class Recorder(gym.Wrapper):
         if self.finished:
             return
         self.finished = True
-        w = self._writer
-        for name, arr in (attachments or {}).items():
-            w.add_attachment(
-                self._clock_ns, self._clock_ns, name, "application/x-npy", npy_bytes(arr)
-            )
-        if result:
-            w.add_metadata(
-                m.METADATA_NAME + ".result",
-                {k: v if isinstance(v, str) else json.dumps(v) for k, v in result.items()},
-            )
-        w.finish()
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
+        self._sink.finish(
+            {k: npy_bytes(v) for k, v in (attachments or {}).items()},
+            _strings(result) if result else None,
+        )
 
     def close(self) -> None:
         if not self.finished:

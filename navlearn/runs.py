@@ -186,6 +186,7 @@ def recorder_factory(
     v0: np.ndarray,
     force: bool,
     extra: dict[str, np.ndarray] | None = None,
+    writer: str = "inline",
 ):
     holder: list[Recorder] = []
 
@@ -196,6 +197,7 @@ def recorder_factory(
             metadata=meta,
             attachments={"q_initial.npy": q0, "visits_initial.npy": v0, **(extra or {})},
             force=force,
+            writer=writer,
         )
         holder.append(rec)
         return rec
@@ -227,8 +229,12 @@ def record_training(
     force: bool = False,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
+    writer: str = "inline",
 ) -> dict[str, Any]:
-    """Learn in a world, recording every episode to ``out``; the run's summary."""
+    """Learn in a world, recording every episode to ``out``; the run's summary.
+
+    ``writer``: where the recording is encoded and written (``Recorder``).
+    """
     w = load_world(world) if isinstance(world, str | Path) else world
     out = check_output(out, force)
     config = config or LearnConfig()
@@ -239,7 +245,7 @@ def record_training(
     meta = run_metadata(
         "learning", w, seed, config, spec, parent, trials=trials, until=until, min_trials=min_trials
     )
-    wrap, holder = recorder_factory(out, meta, q0, v0, force)
+    wrap, holder = recorder_factory(out, meta, q0, v0, force, writer=writer)
     res = train(
         w,
         spec=spec,
@@ -295,6 +301,7 @@ def record_application(
     min_trials: int = 0,
     eval_starts: bool = False,
     extra_meta: dict[str, Any] | None = None,
+    writer: str = "inline",
 ) -> dict[str, Any]:
     """Apply a fixed policy P (greedy, no learning) in a world, recorded as POLICY actions.
 
@@ -325,7 +332,7 @@ def record_application(
         rs_p=rs_p,
         **(extra_meta or {}),
     )
-    wrap, holder = recorder_factory(out, meta, pol.q, pol.visits, force)
+    wrap, holder = recorder_factory(out, meta, pol.q, pol.visits, force, writer=writer)
     res = apply_policy(
         w,
         pol.actions,

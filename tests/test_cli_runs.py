@@ -5,6 +5,7 @@ killed one (SIGKILL) leaves a salvageable one, and bad input is one line on stde
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import signal
@@ -295,23 +296,32 @@ def test_a_second_ctrl_c_while_an_episode_is_written(monkeypatch, tmp_path):
 # -- 6. interruption -------------------------------------------------------------------------------
 
 
+# name: (signal, writer, to the whole process group as a terminal's Ctrl-C is)
+STOPS = {
+    "SIGINT": (signal.SIGINT, "process", True),
+    "SIGTERM": (signal.SIGTERM, "inline", False),
+    "SIGKILL": (signal.SIGKILL, "inline", False),
+    "SIGKILL-writer-process": (signal.SIGKILL, "process", False),
+}
+
+
 @pytest.fixture(scope="module")
 def stopped(tmp_path_factory):
-    """Three long learning runs, started together; after ~2 s and some episodes, one gets
-    SIGINT, one SIGTERM and one SIGKILL."""
+    """Four long learning runs, started together; after ~2 s and some episodes, one gets
+    SIGINT (to its process group, with a writer process beside it), one SIGTERM and two
+    SIGKILL (one writing inline, one through a writer process)."""
     d = tmp_path_factory.mktemp("stop")
-    sigs = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
     procs = {}
     t0 = time.monotonic()
-    for sig in sigs:
-        out = d / f"{sig.name}.mcap"
+    for k, (name, (_sig, writer, _group)) in enumerate(STOPS.items()):
+        out = d / f"{name}.mcap"
         cmd = [*CLI, "train", "--trials", "1000000", "--eval-every", "1000000"]
-        cmd += ["--seed", str(int(sig)), "-o", str(out), "--json", "-q"]
-        procs[sig] = (out, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV))  # fmt: skip
+        cmd += ["--seed", str(k), "-o", str(out), "--json", "-q", "--writer", writer]
+        procs[name] = (out, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True))  # fmt: skip
     results = {}
     try:
-        for sig in sigs:
-            out, p = procs[sig]
+        for name, (sig, _writer, group) in STOPS.items():
+            out, p = procs[name]
             deadline = time.monotonic() + 60
             while True:  # some complete episodes on disk, and at least 2 s of running
                 assert p.poll() is None, p.communicate()
@@ -325,11 +335,16 @@ def stopped(tmp_path_factory):
                     break
                 assert time.monotonic() < deadline, "no episodes written in 60 s"
                 time.sleep(0.05)
-            p.send_signal(sig)
-        for sig in sigs:
-            out, p = procs[sig]
+            if group:
+                os.killpg(p.pid, sig)
+            else:
+                p.send_signal(sig)
+        for name in STOPS:
+            out, p = procs[name]
             stdout, stderr = p.communicate(timeout=60)
-            results[sig] = (out, p.returncode, stdout, stderr)
+            with open(out, "rb") as f:  # a writer process may still be writing: wait for it
+                fcntl.flock(f, fcntl.LOCK_SH)
+            results[name] = (out, p.returncode, stdout, stderr)
     finally:
         for _out, p in procs.values():
             if p.poll() is None:
@@ -338,9 +353,10 @@ def stopped(tmp_path_factory):
     return results
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_a_stopped_run_closes_its_recording(stopped, sig):
-    out, rc, stdout, stderr = stopped[sig]
+@pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
+def test_a_stopped_run_closes_its_recording(stopped, name):
+    out, rc, stdout, stderr = stopped[name]
+    sig = STOPS[name][0]
     assert rc == 128 + sig  # cli.py: an interrupted run exits 128 + the signal
     assert "Traceback" not in stderr
     assert "stopped early" in stderr
@@ -371,8 +387,9 @@ def test_a_stopped_run_closes_its_recording(stopped, sig):
     assert visits.sum() == s["decisions"] == rb.decisions
 
 
-def test_a_killed_run_leaves_a_salvageable_recording(stopped, tmp_path):
-    out, rc, _stdout, stderr = stopped[signal.SIGKILL]
+@pytest.mark.parametrize("name", ["SIGKILL", "SIGKILL-writer-process"])
+def test_a_killed_run_leaves_a_salvageable_recording(stopped, name, tmp_path):
+    out, rc, _stdout, stderr = stopped[name]
     assert rc == -signal.SIGKILL
     rec = open_recording(out)
     eps = list(rec.episodes())
@@ -390,6 +407,15 @@ def test_a_killed_run_leaves_a_salvageable_recording(stopped, tmp_path):
     q = reference_replay(rec.attachment("q_initial.npy"), transitions, 0.25, 0.9)
     assert np.max(np.abs(q - rb.q)) <= 1e-12
     assert q.any()
+    if STOPS[name][1] == "process":
+        # the writer outlived the run and wrote every episode it was handed: the file
+        # ends with a whole episode, not in the middle of a record
+        data = out.read_bytes()
+        at, opcodes = 8, []  # after the magic: opcode (1), length (8), body
+        while at < len(data):
+            opcodes.append(data[at])
+            at += 9 + int.from_bytes(data[at + 1 : at + 9], "little")
+        assert at == len(data) and opcodes[-1] == 0x06  # a Chunk: an episode's /episode
     # the tools say it was cut off, and it still serves as a policy
     p = navlearn("inspect", out, "--json")
     assert p.returncode == 0, p.stderr

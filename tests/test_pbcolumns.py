@@ -19,6 +19,7 @@ from navlearn.recording import (
     NS,
     decision_columns,
     decision_template,
+    episode_rows,
 )
 
 CHANNELS = {t: 3 + i for i, t in enumerate(DECISION_TOPICS)}
@@ -118,7 +119,8 @@ def test_columns_of_a_real_episode_encode_like_the_readings_say() -> None:
         decisions.append((k % 9, m.MODE_EXPLORE, k % 2 == 0, 1 + k % 3, reward))
         if term or trunc:
             break
-    ints, floats = decision_columns(readings, decisions, world_time=7 * NS, episode=12)
+    r, d = episode_rows(readings, decisions)
+    ints, floats = decision_columns(r, d, world_time=7 * NS, episode=12)
     tpl = decision_template(CHANNELS)
     raw = tpl.encode(ints, floats)
     assert raw == _reference(ints, floats)

@@ -180,13 +180,19 @@ def runs(tmp_path_factory):
     application run of the first one's policy."""
     d = tmp_path_factory.mktemp("rec")
     procs = {}
-    for name, seed in (("train", 3), ("again", 3), ("other", 4)):
+    # "train" is written by a writer process, "again" (the same run) inline: the tests
+    # below read the first; test_same_seed_same_recording holds the two to each other
+    for name, seed, writer in (
+        ("train", 3, "process"),
+        ("again", 3, "inline"),
+        ("other", 4, "auto"),
+    ):
         out = d / f"{name}.mcap"
         procs[name] = (
             out,
             subprocess.Popen(
                 [sys.executable, "-m", "navlearn.cli", "train", *BUDGET]
-                + ["--seed", str(seed), "-o", str(out), "--json", "-q"],
+                + ["--seed", str(seed), "-o", str(out), "--json", "-q", "--writer", writer],
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
                 text=True,
@@ -543,6 +549,8 @@ def test_run_from_npy_breaks_ties_to_the_lowest_action(tmp_path):
 
 
 def test_same_seed_same_recording(runs):
+    # a (writer process) and b (inline): the same seed, so the same file but for the
+    # result's wall-clock field, whichever process wrote it
     a, b, c = (runs[k][0] for k in ("train", "again", "other"))
     ma, mb, mc = (file_order_messages(p) for p in (a, b, c))
     assert len(ma) > 100
@@ -564,7 +572,8 @@ def test_same_seed_same_recording(runs):
 # -- 8. the Recorder wraps any agent -----------------------------------------------------------
 
 
-def test_recorder_wraps_a_plain_random_agent(tmp_path):
+@pytest.mark.parametrize("writer", ["inline", "process"])
+def test_recorder_wraps_a_plain_random_agent(tmp_path, writer):
     from navlearn.env import NavigationEnv
     from navlearn.messages import MODE_EXPLORE, MODE_GREEDY, MODE_POLICY
     from navlearn.recording import Recorder
@@ -576,6 +585,7 @@ def test_recorder_wraps_a_plain_random_agent(tmp_path):
         HoldAction(NavigationEnv("E1", observation="state")),
         path,
         metadata={"phase": "random-walk", "world": "E1", "seed": 5},
+        writer=writer,
     )
     rng = np.random.default_rng(5)
     expected = []  # per complete episode: its decisions as the agent saw them
@@ -717,3 +727,83 @@ def test_rerun_converts_a_recording(train, tmp_path):
     # every decision made it (plus rerun's own per-channel rows)
     for topic in ("/state", "/sensor/sonar", "/robot/pose"):
         assert rows[topic] >= summary["decisions"]
+
+
+# -- 10. the writer process ----------------------------------------------------------------------
+
+
+def _random_episodes(rec, n: int, seed: int = 0) -> None:
+    rng = np.random.default_rng(seed)
+    for episode in range(n):
+        rec.reset(seed=episode)
+        while True:
+            *_, terminated, truncated, _info = rec.step(int(rng.integers(9)))
+            if terminated or truncated:
+                break
+
+
+@pytest.mark.parametrize("writer", ["inline", "process"])
+def test_a_recording_is_locked_while_it_is_written(tmp_path, writer):
+    import fcntl
+
+    from navlearn.env import NavigationEnv
+    from navlearn.recording import Recorder
+    from navlearn.wrappers import HoldAction
+
+    path = tmp_path / "locked.mcap"
+    env = HoldAction(NavigationEnv("E1", observation="state"))
+    rec = Recorder(env, path, metadata={"phase": "x"}, writer=writer)
+    assert (rec.writer_pid is not None) == (writer == "process")
+    _random_episodes(rec, 3)
+    with open(path, "rb") as f:
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        rec.close()
+        fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)  # settled: the lock is free
+    assert len(Plain(path).episodes()) == 3
+
+
+def test_a_writer_process_that_dies_is_one_error(tmp_path):
+    import os
+    import signal
+
+    from navlearn.env import NavigationEnv
+    from navlearn.errors import RecordingError
+    from navlearn.recording import Recorder
+    from navlearn.wrappers import HoldAction
+
+    path = tmp_path / "orphan.mcap"
+    rec = Recorder(
+        HoldAction(NavigationEnv("E1", observation="state")),
+        path,
+        metadata={"phase": "x"},
+        writer="process",
+    )
+    _random_episodes(rec, 2)
+    os.kill(rec.writer_pid, signal.SIGKILL)
+    with pytest.raises(RecordingError, match="writer process failed: killed by SIGKILL"):
+        _random_episodes(rec, 50)  # the next episode handed over finds the pipe broken
+        rec.finish()
+
+
+def test_the_writer_choice(tmp_path, monkeypatch):
+    from navlearn import recording
+    from navlearn.env import NavigationEnv
+    from navlearn.recording import Recorder
+
+    def make(name: str, **kw):
+        env = NavigationEnv("E1", observation="state")
+        return Recorder(env, tmp_path / f"{name}.mcap", metadata={"phase": "x"}, **kw)
+
+    with pytest.raises(ValueError, match="writer must be one of"):
+        make("bad", writer="thread")
+    with pytest.raises(ValueError, match="durable"):
+        make("durable", writer="process", durable=True)
+    monkeypatch.setattr(recording, "usable_cpus", lambda: 1)
+    one = make("one", writer="auto")
+    monkeypatch.setattr(recording, "usable_cpus", lambda: 2)
+    two, durable = make("two", writer="auto"), make("two_durable", writer="auto", durable=True)
+    assert (one.writer, two.writer, durable.writer) == ("inline", "process", "inline")
+    for r in (one, two, durable):
+        r.close()
+    assert not (tmp_path / "bad.mcap").exists()

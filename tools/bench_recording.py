@@ -73,13 +73,21 @@ TARGET_BYTES = 150  # bytes per recorded decision
 MESSAGE_RECORD_OVERHEAD = 31
 
 
-def pin_to_one_core(cpu: int | None) -> str:
-    """Pin this process to one CPU; what was done, for the report."""
+# the CPUs a writer process (Recorder(writer="process")) is pinned to; None: as inherited
+WRITER_CPUS: set[int] | None = None
+
+
+def pin_to_one_core(cpu: int | None, writer_cpus: str) -> str:
+    """Pin this process to one CPU, and choose the writer process's CPUs (``spare``: the
+    others this process could use; ``same``: this one); what was done, for the report."""
+    global WRITER_CPUS
     if not hasattr(os, "sched_setaffinity"):
         return "not pinned (no sched_setaffinity)"
-    cpu = min(os.sched_getaffinity(0)) if cpu is None else cpu
+    allowed = os.sched_getaffinity(0)
+    cpu = min(allowed) if cpu is None else cpu
     os.sched_setaffinity(0, {cpu})
-    return f"pinned to CPU {cpu}"
+    WRITER_CPUS = (allowed - {cpu}) or {cpu} if writer_cpus == "spare" else {cpu}
+    return f"pinned to CPU {cpu}; a writer process on {sorted(WRITER_CPUS)}"
 
 
 def one_run(
@@ -89,11 +97,14 @@ def one_run(
     out: Path | None,
     durable: bool | None = None,
     recorder_cls: type = Recorder,
+    writer: str = "auto",
 ) -> dict[str, Any]:
     """One training run, recorded to ``out`` (or not, when ``out`` is None).
 
     ``durable=None`` attaches the recorder with ``runs.recorder_factory`` (what
-    ``navlearn train`` does); True/False builds the same Recorder with that ``durable``.
+    ``navlearn train`` does, with ``writer``, by default ``auto`` as there: a writer
+    process when there are two CPUs, pinned to :data:`WRITER_CPUS`); True/False builds
+    the same Recorder with that ``durable``, inline.
     ``recorder_cls`` (another commit's Recorder, see :func:`recorder_at`) is built the
     way ``recorder_factory`` builds this one.
     """
@@ -110,7 +121,13 @@ def one_run(
     if out is not None:
         meta = run_metadata("learning", w, seed, config, spec, trials=trials)
         if durable is None:
-            wrap, holder = recorder_factory(out, meta, q0, v0, force=True)
+            factory, holder = recorder_factory(out, meta, q0, v0, force=True, writer=writer)
+
+            def wrap(env: Any) -> Recorder:
+                rec = factory(env)
+                if rec.writer_pid is not None and WRITER_CPUS is not None:
+                    os.sched_setaffinity(rec.writer_pid, WRITER_CPUS)
+                return rec
         else:
 
             def wrap(env: Any) -> Recorder:
@@ -152,10 +169,12 @@ def one_run(
     }
 
 
-def overhead(world: str, seed: int, trials: int, repeats: int, work: Path) -> dict[str, Any]:
+def overhead(
+    world: str, seed: int, trials: int, repeats: int, work: Path, writer: str
+) -> dict[str, Any]:
     """(a): plain and recorded runs of the same training, interleaved."""
     one_run(world, seed, min(trials, 200), None)  # warm-up: imports, caches
-    one_run(world, seed, min(trials, 200), work / "warmup.mcap")
+    one_run(world, seed, min(trials, 200), work / "warmup.mcap", writer=writer)
     plain: list[float] = []
     rec: list[float] = []
     plain_cpu: list[float] = []
@@ -166,7 +185,7 @@ def overhead(world: str, seed: int, trials: int, repeats: int, work: Path) -> di
         # alternate which goes first, so a drift in machine speed hits both
         order = ("plain", "rec") if r % 2 == 0 else ("rec", "plain")
         for kind in order:
-            x = one_run(world, seed, trials, None if kind == "plain" else path)
+            x = one_run(world, seed, trials, None if kind == "plain" else path, writer=writer)
             (plain if kind == "plain" else rec).append(x["decisions_per_s"])
             (plain_cpu if kind == "plain" else rec_cpu).append(x["decisions_per_cpu_s"])
             decisions.add(x["decisions"])
@@ -179,6 +198,7 @@ def overhead(world: str, seed: int, trials: int, repeats: int, work: Path) -> di
         "seed": seed,
         "trials": trials,
         "repeats": repeats,
+        "writer": writer,
         "decisions": decisions.pop(),
         "plain_decisions_per_s": plain,
         "recorded_decisions_per_s": rec,
@@ -343,6 +363,7 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
         _zstd_compressor,
         decision_columns,
         decision_template,
+        episode_rows,
     )
     from navlearn.replay import open_recording
 
@@ -366,13 +387,17 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
         episodes.append((ep.index, readings, decisions))
     decisions_total = sum(len(d) for _, _, d in episodes)
     template = decision_template({t: i + 1 for i, t in enumerate(DECISION_TOPICS)})
-    columns = [decision_columns(r, d, 0, i) for i, r, d in episodes]
+    rows = [episode_rows(r, d) for _, r, d in episodes]
+    columns = [
+        decision_columns(a, b, 0, i) for (i, _, _), (a, b) in zip(episodes, rows, strict=True)
+    ]
     raws = [template.encode(a, b) for a, b in columns]
     zstd = _zstd_compressor()
 
     def columns_pass() -> None:
         for i, r, d in episodes:
-            decision_columns(r, d, 0, i)
+            a, b = episode_rows(r, d)
+            decision_columns(a, b, 0, i)
 
     def encode_pass() -> None:
         for a, b in columns:
@@ -473,24 +498,31 @@ def recorder_at(rev: str, work: Path) -> type:
 def against(
     world: str, seed: int, trials: int, repeats: int, work: Path, revs: list[str]
 ) -> dict[str, Any]:
-    """(g): this code's Recorder and those of ``revs``, against plain runs, in one process.
+    """(g): this code's Recorder (inline and with a writer process) and those of ``revs``
+    (inline), against plain runs, in one process.
 
     Repeat by repeat: a plain run and one recorded run with each Recorder, the order
     rotated each repeat (a run's place in the repeat was measured to matter by a few us
     a decision), so that every Recorder meets the same drift of machine speed.
     """
-    variants: dict[str, type | None] = {"plain": None, "this code": Recorder}
-    variants.update({rev: recorder_at(rev, work) for rev in revs})
+    variants: dict[str, tuple[type, str] | None] = {
+        "plain": None,
+        "this code, inline": (Recorder, "inline"),
+        "this code, writer process": (Recorder, "process"),
+    }
+    variants.update({rev: (recorder_at(rev, work), "inline") for rev in revs})
     us: dict[str, list[float]] = {k: [] for k in variants}
     path = work / "against.mcap"
     order = list(variants.items())
     for r in range(repeats):
         k = r % len(order)
-        for name, cls in order[k:] + order[:k]:
-            if cls is None:
+        for name, v in order[k:] + order[:k]:
+            if v is None:
                 x = one_run(world, seed, trials, None)
+            elif v[0] is Recorder:
+                x = one_run(world, seed, trials, path, writer=v[1])
             else:
-                x = one_run(world, seed, trials, path, recorder_cls=cls)
+                x = one_run(world, seed, trials, path, recorder_cls=v[0])
             us[name].append(1e6 / x["decisions_per_s"])
     plain = statistics.median(us["plain"])
     rows = {}
@@ -593,13 +625,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--breakdown", action="store_true", help="(f) where the time goes")
     parser.add_argument(
         "--against",
-        nargs="+",
+        nargs="*",
         metavar="REV",
-        default=[],
-        help="(g) this Recorder against those of these git revisions, in one process",
+        default=None,
+        help="(g) this Recorder, inline and with a writer process, against plain runs and "
+        "the Recorders of these git revisions (none: only this code's), in one process",
     )
     parser.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: lowest)")
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU")
+    parser.add_argument(
+        "--writer",
+        choices=["auto", "inline", "process"],
+        default="auto",
+        help="(a)'s Recorder writer; auto: as navlearn train resolves it before pinning",
+    )
+    parser.add_argument(
+        "--writer-cpus",
+        choices=["spare", "same"],
+        default="spare",
+        help="pin a writer process to the other CPUs (spare) or to this one (same)",
+    )
     parser.add_argument(
         "--dir", type=Path, default=Path("recordings/bench_recording"), help="where files go"
     )
@@ -608,7 +653,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.trials <= 0 or args.repeats <= 0:
         parser.error("--trials and --repeats must be positive")
     args.dir.mkdir(parents=True, exist_ok=True)
-    pinned = "not pinned (--no-pin)" if args.no_pin else pin_to_one_core(args.cpu)
+    from navlearn.recording import usable_cpus
+
+    writer = args.writer
+    if writer == "auto":  # as navlearn train decides it, on this machine before pinning
+        writer = "process" if usable_cpus() >= 2 else "inline"
+    pinned = "not pinned (--no-pin)" if args.no_pin else pin_to_one_core(args.cpu, args.writer_cpus)
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else print
     out: dict[str, Any] = {
         "machine": {
@@ -616,14 +666,15 @@ def main(argv: list[str] | None = None) -> int:
             "platform": platform.platform(),
             "cpus": os.cpu_count(),
             "cpu": pinned,
+            "writer": writer,
             "note": "2 vCPUs shared with other workers; compare within one run",
         }
     }
     say(
         f"(a) overhead: {args.world}, seed {args.seed}, {args.trials} trials x {args.repeats} "
-        f"interleaved repeats, {pinned}"
+        f"interleaved repeats, {pinned}, writer {writer}"
     )
-    a = overhead(args.world, args.seed, args.trials, args.repeats, args.dir)
+    a = overhead(args.world, args.seed, args.trials, args.repeats, args.dir, writer)
     out["overhead"] = a
     say(f"  {'run':<10} {'median decisions/s':>19} {'min..max':>17}")
     for name, key in (("plain", "plain_decisions_per_s"), ("recorded", "recorded_decisions_per_s")):
@@ -720,17 +771,17 @@ def main(argv: list[str] | None = None) -> int:
                 f"  {r['layout']:<66} {r['bytes_per_decision']:>7.1f} "
                 f"{r['bytes_per_decision_without_attachments']:>10.1f}"
             )
-    if args.against:
+    if args.against is not None:
         say(
-            f"(g) this code against {', '.join(args.against)} in one process: {args.trials} "
+            f"(g) this code against {', '.join(args.against) or 'plain'} in one process: {args.trials} "
             f"trials x {args.repeats} repeats"
         )
         g = against(args.world, args.seed, args.trials, args.repeats, args.dir, args.against)
         out["against"] = g
-        say(f"  {'recorder':<12} {'median us/decision':>19} {'cost':>7} {'per repeat':>11}")
+        say(f"  {'recorder':<26} {'median us/decision':>19} {'cost':>7} {'per repeat':>11}")
         for name, r in g["runs"].items():
             say(
-                f"  {name:<12} {r['median_us_per_decision']:>19.1f} {r['cost']:>7.1%} "
+                f"  {name:<26} {r['median_us_per_decision']:>19.1f} {r['cost']:>7.1%} "
                 f"{r['cost_per_repeat_median']:>11.1%}"
             )
     if args.json:

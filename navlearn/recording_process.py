@@ -1,0 +1,168 @@
+"""A recording's writer process: ``Recorder(writer="process")``.
+
+The training process keeps each episode's readings as it goes (a reference a step) and,
+at the episode's end, packs them into two float64 matrices
+(:func:`navlearn.recording.episode_rows`) and writes them to a pipe: one ``write`` of a
+few kilobytes. A child process (``python -m navlearn.recording_process FD``) reads the
+pipe and runs the :class:`navlearn.recording.EpisodeFile` that the inline writer runs,
+so the file is the same byte for byte; encoding, compression and the writes happen on
+another core, and their memory traffic stays out of the simulation's caches.
+
+Frames on the pipe: one byte of kind, eight of length (little-endian), then a pickle
+(written by this package's own parent process; no untrusted input): OPEN (the
+EpisodeFile's arguments), EPISODE (two matrices and an ``EpisodeEnd``), FINISH (final
+attachments and result).
+
+Interruption: the parent opens the file (so a bad path fails there, at once) and passes
+the descriptor; the child runs in its own session and ignores SIGINT and SIGTERM, so a
+Ctrl-C or a ``kill`` of the run's process group reaches only the parent, which finishes
+the file through the child as the inline writer would. If the parent dies without
+finishing (SIGKILL, a crash), the child reads to the end of the pipe, writes every
+episode it was handed, flushes and exits: the file is cut off after the last whole
+episode, as an inline recording killed between episodes is. A frame is written with
+SIGINT and SIGTERM blocked, so a signal never leaves half a frame in the pipe.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import signal
+import struct
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+
+from navlearn.errors import RecordingError
+
+OPEN, EPISODE, FINISH = 1, 2, 3
+_FRAME = struct.Struct("<BQ")
+_PIPE_BYTES = 1 << 20  # the pipe's capacity (Linux: F_SETPIPE_SZ), about 100 episodes
+_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+class WriterProcess:
+    """The parent's end: the same methods as :class:`navlearn.recording.EpisodeFile`."""
+
+    def __init__(self, file: BinaryIO, init: dict[str, Any]) -> None:
+        self.path = getattr(file, "name", "?")
+        fd = file.fileno()
+        package_root = str(Path(__file__).resolve().parent.parent)
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [package_root, env.get("PYTHONPATH")]))
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")  # the encoder's products are tiny
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "navlearn.recording_process", str(fd)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            pass_fds=(fd,),
+            start_new_session=True,
+            env=env,
+        )
+        # the child holds the file (and its lock) from here; the parent's copy goes
+        file.close()
+        assert self._proc.stdin is not None
+        self._pipe = self._proc.stdin
+        self._fd = self._pipe.fileno()
+        try:
+            import fcntl
+
+            fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, _PIPE_BYTES)
+        except (ImportError, AttributeError, OSError):
+            pass  # not Linux, or the system's limit is lower: the default pipe works
+        self._send(OPEN, init)
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    def episode(self, r: np.ndarray, d: np.ndarray, end: Any) -> None:
+        self._send(EPISODE, (r, d, end))
+
+    def flush(self) -> None:
+        """Nothing to do here: the child flushes after every episode."""
+
+    def finish(self, attachments: dict[str, bytes], result: dict[str, str] | None) -> None:
+        self._send(FINISH, {"attachments": attachments, "result": result})
+        self._pipe.close()
+        rc = self._proc.wait()
+        err = self._proc.stderr.read() if self._proc.stderr else b""
+        if rc != 0:
+            raise RecordingError(self._failure(err))
+
+    def _failure(self, err: bytes) -> str:
+        lines = err.decode(errors="replace").strip().splitlines()
+        rc = self._proc.returncode
+        if lines:
+            why = lines[-1]
+        elif rc is not None and rc < 0:
+            why = f"killed by {signal.Signals(-rc).name}"
+        else:
+            why = f"exit code {rc}"
+        return f"{self.path}: the recording's writer process failed: {why}"
+
+    def _send(self, kind: int, obj: Any) -> None:
+        data = pickle.dumps(obj, protocol=5)
+        view = memoryview(_FRAME.pack(kind, len(data)) + data)
+        blocked = hasattr(signal, "pthread_sigmask")
+        if blocked:
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
+        try:
+            while view:
+                view = view[os.write(self._fd, view) :]
+        except BrokenPipeError:
+            self._proc.wait()
+            err = self._proc.stderr.read() if self._proc.stderr else b""
+            raise RecordingError(self._failure(err)) from None
+        finally:
+            if blocked:
+                signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def serve(fd: int, pipe: BinaryIO) -> None:
+    """The child's loop: frames from ``pipe`` into the file open on ``fd``."""
+    from navlearn.recording import EpisodeFile
+
+    out = None
+    with os.fdopen(fd, "wb") as file:
+        while True:
+            head = pipe.read(_FRAME.size)
+            if len(head) < _FRAME.size:
+                break  # the parent went away between frames
+            kind, size = _FRAME.unpack(head)
+            payload = pipe.read(size)
+            if len(payload) < size:
+                break  # ... or in the middle of one (it cannot, with signals blocked)
+            obj = pickle.loads(payload)
+            if kind == OPEN:
+                out = EpisodeFile(file, **obj)
+            elif out is None:
+                raise RecordingError("the writer's pipe does not start with OPEN")
+            elif kind == EPISODE:
+                out.episode(*obj)
+                out.flush()
+            elif kind == FINISH:
+                out.finish(**obj)
+                return
+        if out is not None:
+            out.flush()  # cut off after the last whole episode, like a killed inline run
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    for s in _SIGNALS:  # the parent decides when the file ends
+        signal.signal(s, signal.SIG_IGN)
+    try:
+        serve(int(args[0]), sys.stdin.buffer)
+    except Exception as e:  # one line for the parent to report
+        print(f"{type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
