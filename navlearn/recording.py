@@ -324,6 +324,11 @@ assert INT_COLUMNS[10:14] == ["action", "mode", "learned", "ticks"]
 assert FLOAT_COLUMNS[:4] == ["g_x", "g_h", "x", "y"]
 
 
+READING_FIELDS = 21  # a row of episode_rows' r: t, visible, side, state, g_x, g_h, x, y,
+# heading, 12 sonar ranges
+DECISION_FIELDS = 5  # a row of its d: action, mode, learned, ticks, reward
+
+
 def episode_rows(readings: list, decisions: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
     """An episode as two float64 matrices, all that its records are made from.
 
@@ -335,9 +340,9 @@ def episode_rows(readings: list, decisions: list[tuple]) -> tuple[np.ndarray, np
     """
     n = len(decisions)
     rows = ((x.t, x.visible, x.side, x.state, x.g_x, x.g_h, *x.pose, *x.sonar) for x in readings)
-    r = np.fromiter(chain.from_iterable(rows), np.float64, 21 * len(readings)).reshape(-1, 21)
-    d = np.fromiter(chain.from_iterable(decisions), np.float64, 5 * n).reshape(n, 5)
-    return r, d
+    r = np.fromiter(chain.from_iterable(rows), np.float64, READING_FIELDS * len(readings))
+    d = np.fromiter(chain.from_iterable(decisions), np.float64, DECISION_FIELDS * n)
+    return r.reshape(-1, READING_FIELDS), d.reshape(n, DECISION_FIELDS)
 
 
 def decision_columns(

@@ -8,10 +8,17 @@ pipe and runs the :class:`navlearn.recording.EpisodeFile` that the inline writer
 so the file is the same byte for byte; encoding, compression and the writes happen on
 another core, and their memory traffic stays out of the simulation's caches.
 
-Frames on the pipe: one byte of kind, eight of length (little-endian), then a pickle
-(written by this package's own parent process; no untrusted input): OPEN (the
-EpisodeFile's arguments), EPISODE (two matrices and an ``EpisodeEnd``), FINISH (final
-attachments and result).
+Frames on the pipe: one byte of kind, eight of length (little-endian), then the
+payload. EPISODE: the ``EpisodeEnd`` fields and the two matrices' shapes packed with
+``struct``, then the matrices' bytes (a pickle cost twice as much, cold, at each
+episode's end). OPEN (the EpisodeFile's arguments) and FINISH (final attachments and
+result): a pickle, written by this package's own parent process (no untrusted input).
+
+The child does not wait for data inside ``read``: on this kind of virtual machine a
+``write`` to a pipe whose reader sleeps in ``read`` pays for waking it, 20-70 us (an
+inter-processor interrupt), against 3-5 us when nobody waits. So the child reads
+without blocking and, when the pipe is empty, sleeps 1 ms, doubling up to 16 ms while
+it stays empty.
 
 Interruption: the parent opens the file (so a bad path fails there, at once) and passes
 the descriptor; the child runs in its own session and ignores SIGINT and SIGTERM, so a
@@ -31,6 +38,7 @@ import signal
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -40,6 +48,9 @@ from navlearn.errors import RecordingError
 
 OPEN, EPISODE, FINISH = 1, 2, 3
 _FRAME = struct.Struct("<BQ")
+# EPISODE: index, seed, outcome, terminated, truncated, world_time, ticks, decisions
+_EPISODE = struct.Struct("<qQbBBqqq")
+_SLEEP = (0.001, 0.016)  # the child's sleep on an empty pipe: first, longest
 _PIPE_BYTES = 1 << 20  # the pipe's capacity (Linux: F_SETPIPE_SZ), about 100 episodes
 _SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
@@ -81,7 +92,8 @@ class WriterProcess:
         return self._proc.pid
 
     def episode(self, r: np.ndarray, d: np.ndarray, end: Any) -> None:
-        self._send(EPISODE, (r, d, end))
+        head = _EPISODE.pack(*end, len(d))
+        self._write(EPISODE, b"".join((head, r.tobytes(), d.tobytes())))
 
     def flush(self) -> None:
         """Nothing to do here: the child flushes after every episode."""
@@ -106,7 +118,9 @@ class WriterProcess:
         return f"{self.path}: the recording's writer process failed: {why}"
 
     def _send(self, kind: int, obj: Any) -> None:
-        data = pickle.dumps(obj, protocol=5)
+        self._write(kind, pickle.dumps(obj, protocol=5))
+
+    def _write(self, kind: int, data: bytes) -> None:
         view = memoryview(_FRAME.pack(kind, len(data)) + data)
         blocked = hasattr(signal, "pthread_sigmask")
         if blocked:
@@ -123,9 +137,41 @@ class WriterProcess:
                 signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-def serve(fd: int, pipe: BinaryIO) -> None:
-    """The child's loop: frames from ``pipe`` into the file open on ``fd``."""
-    from navlearn.recording import EpisodeFile
+class PolledPipe:
+    """The read end of a pipe, read without blocking (see the module's docstring)."""
+
+    def __init__(self, fd: int) -> None:
+        os.set_blocking(fd, False)
+        self._fd = fd
+        self._buf = bytearray()
+        self._at = 0  # where the unread bytes of _buf start
+        self._eof = False
+
+    def read(self, n: int) -> bytes:
+        """``n`` bytes, or fewer at the end of the pipe."""
+        sleep = _SLEEP[0]
+        while len(self._buf) - self._at < n and not self._eof:
+            try:
+                data = os.read(self._fd, 1 << 20)
+            except BlockingIOError:
+                time.sleep(sleep)
+                sleep = min(2 * sleep, _SLEEP[1])
+                continue
+            if not data:
+                self._eof = True
+            if self._at > (1 << 20):  # drop what was read
+                del self._buf[: self._at]
+                self._at = 0
+            self._buf += data
+            sleep = _SLEEP[0]
+        out = bytes(self._buf[self._at : self._at + n])
+        self._at += len(out)
+        return out
+
+
+def serve(fd: int, pipe: Any) -> None:
+    """The child's loop: frames from ``pipe`` (``read(n)``) into the file open on ``fd``."""
+    from navlearn.recording import DECISION_FIELDS, READING_FIELDS, EpisodeEnd, EpisodeFile
 
     out = None
     with os.fdopen(fd, "wb") as file:
@@ -137,16 +183,23 @@ def serve(fd: int, pipe: BinaryIO) -> None:
             payload = pipe.read(size)
             if len(payload) < size:
                 break  # ... or in the middle of one (it cannot, with signals blocked)
-            obj = pickle.loads(payload)
             if kind == OPEN:
-                out = EpisodeFile(file, **obj)
+                out = EpisodeFile(file, **pickle.loads(payload))
             elif out is None:
                 raise RecordingError("the writer's pipe does not start with OPEN")
             elif kind == EPISODE:
-                out.episode(*obj)
+                index, seed, outcome, term, trunc, world_time, ticks, n = _EPISODE.unpack_from(
+                    payload
+                )
+                values = np.frombuffer(payload, np.float64, offset=_EPISODE.size)
+                split = READING_FIELDS * (n + 1)
+                r = values[:split].reshape(n + 1, READING_FIELDS)
+                d = values[split:].reshape(n, DECISION_FIELDS)
+                end = EpisodeEnd(index, seed, outcome, bool(term), bool(trunc), world_time, ticks)
+                out.episode(r, d, end)
                 out.flush()
             elif kind == FINISH:
-                out.finish(**obj)
+                out.finish(**pickle.loads(payload))
                 return
         if out is not None:
             out.flush()  # cut off after the last whole episode, like a killed inline run
@@ -157,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     for s in _SIGNALS:  # the parent decides when the file ends
         signal.signal(s, signal.SIG_IGN)
     try:
-        serve(int(args[0]), sys.stdin.buffer)
+        serve(int(args[0]), PolledPipe(sys.stdin.fileno()))
     except Exception as e:  # one line for the parent to report
         print(f"{type(e).__name__}: {e}", file=sys.stderr)
         return 1
@@ -165,4 +218,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    rc = main()
+    sys.stderr.flush()
+    os._exit(rc)  # the file is closed and synced: skip the interpreter's teardown
