@@ -386,6 +386,49 @@ def _describe(describe: Callable[[dict[str, Any]], str] | None, result: dict[str
         return "done"
 
 
+@dataclass
+class Sweep:
+    """A finished sweep: its folder, its jobs' results in job order, the first job's
+    parameters (JSON-able: what the aggregates record) and the report."""
+
+    root: Path
+    results: list[dict[str, Any]]
+    params: dict[str, Any]
+    report: RunReport
+
+    def publish(
+        self,
+        name: str,
+        agg: dict[str, Any],
+        markdown: Callable[..., str],
+        command: str,
+    ) -> None:
+        """``DIR/<name>.json`` and ``DIR/<name>.md`` (with the command and job time)."""
+        write_json_atomic(self.root / f"{name}.json", agg)
+        write_text_atomic(self.root / f"{name}.md", markdown(agg, command, self.report.wall_time))
+
+
+def seed_jobs(
+    name: str,
+    fn: Callable[..., dict[str, Any]],
+    seeds: Iterable[int],
+    params: dict[str, Any],
+    options: dict[str, Any] | None = None,
+) -> list[Job]:
+    """One job a seed, ``DIR/<name>/seed_S``: ``fn(seed=S, **params, **options)``."""
+    return [Job(f"{name}/seed_{s}", fn, {"seed": s, **params}, dict(options or {})) for s in seeds]
+
+
+def adapt_configs(config: Any, learn_config: Any) -> tuple[Any, Any]:
+    """The adaptation and learning configurations, defaulted as ``navlearn adapt`` does
+    (learning evaluates on as many trials as adaptation)."""
+    from navlearn.learner import LearnConfig
+    from navlearn.sequence import AdaptConfig
+
+    config = config or AdaptConfig()
+    return config, learn_config or LearnConfig(eval_trials=config.eval_trials)
+
+
 def _sweep(
     name: str,
     jobs: list[Job],
@@ -394,7 +437,7 @@ def _sweep(
     ray_address: str | None,
     describe: Callable[[dict[str, Any]], str],
     log: Log | None,
-) -> tuple[Path, dict[str, dict[str, Any]], RunReport]:
+) -> Sweep:
     """Run a sweep's jobs; raise :class:`ExperimentIncomplete` unless every job finished."""
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
@@ -411,7 +454,8 @@ def _sweep(
         raise ExperimentIncomplete(
             "; ".join(parts) + f"; run the same command again to resume {root}", report
         )
-    return root, report.results, report
+    results = [report.results[j.key] for j in jobs]
+    return Sweep(root, results, jsonable(jobs[0].params), report)
 
 
 # ---------------------------------------------------------------------------------------
@@ -556,19 +600,6 @@ def table2_job(
         learn_config=learn_config,
         should_stop=should_stop,
     )
-
-
-def table2_jobs(
-    seeds: Iterable[int], worlds: Sequence[str], config: Any, learn_config: Any
-) -> list[Job]:
-    return [
-        Job(
-            f"table2/seed_{s}",
-            table2_job,
-            {"seed": s, "worlds": list(worlds), "config": config, "learn_config": learn_config},
-        )
-        for s in seeds
-    ]
 
 
 # what each adaptation step of ``adapt`` reports, kept per seed
@@ -742,13 +773,10 @@ def run_table2(
 ) -> dict[str, Any]:
     """Table 2 over seeds: per seed ``adapt(worlds, DIR/table2/seed_S, seed=S)``; then
     ``DIR/table2.json``, ``table2.md`` and ``table2.png``. The aggregate."""
-    from navlearn.learner import LearnConfig
-    from navlearn.sequence import AdaptConfig
-
-    config = config or AdaptConfig()
-    learn_config = learn_config or LearnConfig(eval_trials=config.eval_trials)
+    config, learn_config = adapt_configs(config, learn_config)
     seeds = list(seeds)
-    jobs = table2_jobs(seeds, worlds, config, learn_config)
+    params = {"worlds": list(worlds), "config": config, "learn_config": learn_config}
+    jobs = seed_jobs("table2", table2_job, seeds, params)
 
     def describe(t: dict[str, Any]) -> str:
         last = t["success"][-1] if t["success"] else []
@@ -760,16 +788,15 @@ def run_table2(
             + " %"
         )
 
-    root, results, report = _sweep("table2", jobs, out_dir, workers, ray_address, describe, log)
-    agg = aggregate_table2([results[j.key] for j in jobs], jsonable(jobs[0].params))
-    write_json_atomic(root / "table2.json", agg)
-    write_text_atomic(root / "table2.md", table2_markdown(agg, command, report.wall_time))
+    sweep = _sweep("table2", jobs, out_dir, workers, ray_address, describe, log)
+    agg = aggregate_table2(sweep.results, sweep.params)
+    sweep.publish("table2", agg, table2_markdown, command)
     heat = {
         **agg["mean"],
         "s_r": [None if x is None or x["mean"] is None else round(x["mean"]) for x in agg["s_r"]],
         "title": f"Table 2, mean of {len(seeds)} seed(s) [%]",
     }
-    _plot("plot_table2", plot_table2_heatmap, heat, root / "table2.png")
+    _plot("plot_table2", plot_table2_heatmap, heat, sweep.root / "table2.png")
     return agg
 
 
@@ -1016,27 +1043,16 @@ def run_transfer(
     """The transfer experiment over seeds: ``DIR/transfer/seed_S``, then ``transfer.json``,
     ``transfer.md`` and ``transfer.png`` (both learning curves of every seed). ``worlds``:
     the first world (where P1 is learned) and the second (paper: E1, E2)."""
-    from navlearn.learner import LearnConfig
-    from navlearn.sequence import AdaptConfig
-
-    config = config or AdaptConfig()
-    learn_config = learn_config or LearnConfig(eval_trials=config.eval_trials)
+    config, learn_config = adapt_configs(config, learn_config)
     seeds = list(seeds)
-    jobs = [
-        Job(
-            f"transfer/seed_{s}",
-            transfer_job,
-            {
-                "seed": s,
-                "config": config,
-                "learn_config": learn_config,
-                "scratch_trials": scratch_trials,
-                "eval_every": eval_every,
-                "worlds": list(worlds),
-            },
-        )
-        for s in seeds
-    ]
+    params = {
+        "config": config,
+        "learn_config": learn_config,
+        "scratch_trials": scratch_trials,
+        "eval_every": eval_every,
+        "worlds": list(worlds),
+    }
+    jobs = seed_jobs("transfer", transfer_job, seeds, params)
 
     def describe(r: dict[str, Any]) -> str:
         if r["method"] is None:
@@ -1046,10 +1062,9 @@ def run_transfer(
         ratio = "" if r["ratio"] is None else f" ({100 * r['ratio']:.0f} %)"
         return f"R {_pct(r['target'])} %: scratch {t1} trials, method {t2}{ratio}"
 
-    root, results, report = _sweep("transfer", jobs, out_dir, workers, ray_address, describe, log)
-    agg = aggregate_transfer([results[j.key] for j in jobs], jsonable(jobs[0].params))
-    write_json_atomic(root / "transfer.json", agg)
-    write_text_atomic(root / "transfer.md", transfer_markdown(agg, command, report.wall_time))
+    sweep = _sweep("transfer", jobs, out_dir, workers, ray_address, describe, log)
+    agg = aggregate_transfer(sweep.results, sweep.params)
+    sweep.publish("transfer", agg, transfer_markdown, command)
     curves: dict[str, list[dict[str, Any]]] = {}
     for r in agg["per_seed"]:
         if r["method"] is None:  # not relearned: no case 1, no relearning curve
@@ -1059,7 +1074,7 @@ def run_transfer(
         ]
         curves[f"case 2: P1 + relearning (seed {r['seed']})"] = r["method"]["curve"]
     if curves:
-        _plot("plot_learning_curves", plot_curves, curves, root / "transfer.png", None)
+        _plot("plot_learning_curves", plot_curves, curves, sweep.root / "transfer.png", None)
     return agg
 
 
@@ -1367,11 +1382,10 @@ def run_features(
     def describe(r: dict[str, Any]) -> str:
         return f"{r['states']} states, final {_pct(r['final'])} %"
 
-    root, results, report = _sweep("features", jobs, out_dir, workers, ray_address, describe, log)
-    agg = aggregate_features([results[j.key] for j in jobs], jsonable(jobs[0].params))
-    write_json_atomic(root / "features.json", agg)
-    write_text_atomic(root / "features.md", features_markdown(agg, command, report.wall_time))
-    plot_features(agg, root / "features.png")
+    sweep = _sweep("features", jobs, out_dir, workers, ray_address, describe, log)
+    agg = aggregate_features(sweep.results, sweep.params)
+    sweep.publish("features", agg, features_markdown, command)
+    plot_features(agg, sweep.root / "features.png")
     return agg
 
 
@@ -1648,32 +1662,21 @@ def run_baselines(
 ) -> dict[str, Any]:
     """Both baselines over seeds (``DIR/baselines/seed_S``); ``baselines.json`` and ``.md``,
     with the method's final policy beside them when ``DIR/table2`` holds the same seeds."""
-    from navlearn.learner import LearnConfig
     from navlearn.relearning import RELEARN_CONFIG
-    from navlearn.sequence import AdaptConfig
 
-    config = config or AdaptConfig()
-    learn_config = learn_config or LearnConfig(eval_trials=config.eval_trials)
+    config, learn_config = adapt_configs(config, learn_config)
     # the relearning's exploration and evaluation cadence, without its restriction
     naive_config = naive_config or replace(
         RELEARN_CONFIG, eval_every=250, eval_trials=config.eval_trials
     )
     seeds = list(seeds)
-    jobs = [
-        Job(
-            f"baselines/seed_{s}",
-            baselines_job,
-            {
-                "seed": s,
-                "worlds": list(worlds),
-                "config": config,
-                "learn_config": learn_config,
-                "naive_config": naive_config,
-            },
-            {"record": record},
-        )
-        for s in seeds
-    ]
+    params = {
+        "worlds": list(worlds),
+        "config": config,
+        "learn_config": learn_config,
+        "naive_config": naive_config,
+    }
+    jobs = seed_jobs("baselines", baselines_job, seeds, params, {"record": record})
 
     def describe(r: dict[str, Any]) -> str:
         last = r["naive"][-1]["success"]
@@ -1686,15 +1689,14 @@ def run_baselines(
             + " %"
         )
 
-    root, results, report = _sweep("baselines", jobs, out_dir, workers, ray_address, describe, log)
+    sweep = _sweep("baselines", jobs, out_dir, workers, ray_address, describe, log)
     method = []
     for s in seeds:
-        rec = read_result(root / "table2" / f"seed_{s}" / RESULT)
+        rec = read_result(sweep.root / "table2" / f"seed_{s}" / RESULT)
         if rec is None or rec["params"].get("worlds") != list(worlds):
             method = []
             break
         method.append(rec["result"])
-    agg = aggregate_baselines([results[j.key] for j in jobs], jsonable(jobs[0].params), method)
-    write_json_atomic(root / "baselines.json", agg)
-    write_text_atomic(root / "baselines.md", baselines_markdown(agg, command, report.wall_time))
+    agg = aggregate_baselines(sweep.results, sweep.params, method)
+    sweep.publish("baselines", agg, baselines_markdown, command)
     return agg
