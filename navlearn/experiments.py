@@ -400,12 +400,13 @@ class Sweep:
         self,
         name: str,
         agg: dict[str, Any],
-        markdown: Callable[..., str],
+        markdown: Callable[[dict[str, Any], str], str],
         command: str,
     ) -> None:
         """``DIR/<name>.json`` and ``DIR/<name>.md`` (with the command and job time)."""
         write_json_atomic(self.root / f"{name}.json", agg)
-        write_text_atomic(self.root / f"{name}.md", markdown(agg, command, self.report.wall_time))
+        compute = f"Compute: {self.report.wall_time:.0f} s of job time, summed over the jobs."
+        write_text_atomic(self.root / f"{name}.md", f"{markdown(agg, command)}\n{compute}\n")
 
 
 def seed_jobs(
@@ -689,7 +690,7 @@ def _paper_cell(p: str, w: str) -> float | None:
     return None
 
 
-def table2_markdown(agg: dict[str, Any], command: str = "", compute: float | None = None) -> str:
+def table2_markdown(agg: dict[str, Any], command: str = "") -> str:
     """Table 2 beside the paper's: mean ± std over seeds / paper, in percent."""
     pol, wor = agg["policies"], agg["worlds"]
     prm = agg["params"]
@@ -754,8 +755,6 @@ def table2_markdown(agg: dict[str, Any], command: str = "", compute: float | Non
             f"{a['relearned']}/{n} | {a['reached_rs_d']}/{a['relearned']} | {_pm(a['rs_c'])} | "
             f"{_pm(a['rs_d'])} | {_pm(a['final'])} | {_pm(a['trials'], 1, 0)} |"
         )
-    if compute is not None:
-        out += ["", f"Compute: {compute:.0f} s of job time, summed over the jobs."]
     return "\n".join(out) + "\n"
 
 
@@ -964,7 +963,7 @@ def _batch(agg: dict[str, Any]) -> str:
     return "/".join(str(x) for x in sorted(sizes, key=str)) or "?"
 
 
-def transfer_markdown(agg: dict[str, Any], command: str = "", compute: float | None = None) -> str:
+def transfer_markdown(agg: dict[str, Any], command: str = "") -> str:
     prm = agg["params"]
     cfg = prm.get("config", {})
     out = [
@@ -1021,8 +1020,6 @@ def transfer_markdown(agg: dict[str, Any], command: str = "", compute: float | N
         f"| ratio counting case 2's application trials too | "
         f"{_pm_pct(agg['ratio_with_application'])} | - |",
     ]
-    if compute is not None:
-        out += ["", f"Compute: {compute:.0f} s of job time, summed over the jobs."]
     return "\n".join(out) + "\n"
 
 
@@ -1241,7 +1238,7 @@ def _space_label(s: dict[str, Any]) -> str:
     return "{" + ", ".join(s["image"]) + "}"
 
 
-def features_markdown(agg: dict[str, Any], command: str = "", compute: float | None = None) -> str:
+def features_markdown(agg: dict[str, Any], command: str = "") -> str:
     prm = agg["params"]
     tm = agg["theta_min"]
     out = [
@@ -1295,8 +1292,6 @@ def features_markdown(agg: dict[str, Any], command: str = "", compute: float | N
             f"{s['range'] or 'd_none'} | {s['states']} | {_pm(s['final'])} | "
             f"{_range(s['final'])} | {_pm(s['tail_mean'])} |"
         )
-    if compute is not None:
-        out += ["", f"Compute: {compute:.0f} s of job time, summed over the jobs."]
     return "\n".join(out) + "\n"
 
 
@@ -1577,7 +1572,7 @@ def aggregate_baselines(
     }
 
 
-def baselines_markdown(agg: dict[str, Any], command: str = "", compute: float | None = None) -> str:
+def baselines_markdown(agg: dict[str, Any], command: str = "") -> str:
     wor = agg["worlds"]
     prm = agg["params"]
     cfg = prm.get("config", {})
@@ -1641,8 +1636,6 @@ def baselines_markdown(agg: dict[str, Any], command: str = "", compute: float | 
             out.append(
                 f"| {p} | {wor[i]} | {_pm(g['trials'][i], 1, 0)} | " + " | ".join(cells) + " |"
             )
-    if compute is not None:
-        out += ["", f"Compute: {compute:.0f} s of job time, summed over the jobs."]
     return "\n".join(out) + "\n"
 
 

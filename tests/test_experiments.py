@@ -208,6 +208,12 @@ def test_table2_writes_its_files_and_aggregates_every_cell(table2_dir: Path) -> 
     assert "| P2 |" in md and "(" in md  # unseen worlds in parentheses
     p1e1 = agg["success"][0][0]
     assert f"{100 * p1e1['mean']:.1f}" in md
+    # the job time of the sweep, summed over its jobs' result.json
+    jobs = [
+        json.loads((table2_dir / "table2" / f"seed_{s}" / "result.json").read_text()) for s in SEEDS
+    ]
+    compute = sum(j["wall_time"] for j in jobs)
+    assert md.rstrip().endswith(f"Compute: {compute:.0f} s of job time, summed over the jobs.")
 
 
 def test_table2_markdown_sets_the_paper_beside_ours() -> None:
