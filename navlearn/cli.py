@@ -182,6 +182,29 @@ _common_out = [
 ]
 
 
+FAILURES = ("COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
+
+
+def _outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
+    names = tuple(dict.fromkeys(v.strip().upper() for v in value.split(",") if v.strip()))
+    bad = [n for n in names if n not in FAILURES]
+    if bad or not names:
+        raise click.BadParameter(
+            f"{', '.join(bad) or value!r}: choose from {', '.join(f.lower() for f in FAILURES)}"
+        )
+    return names
+
+
+relearn_on_option = click.option(
+    "--relearn-on",
+    default="collided",
+    show_default=True,
+    callback=_outcomes,
+    help="The failures whose last k states make S_r and widen it, comma-separated: "
+    "collided (SPEC 4), timeout, out_of_field (the paper's 'states where it fails').",
+)
+
+
 def common_out(fn: Callable) -> Callable:
     for opt in reversed(_common_out):
         fn = opt(fn)
@@ -729,6 +752,7 @@ def relearn_cmd(
 @click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True)
 @click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
 @click.option("--eval-trials", type=click.IntRange(min=1), default=500, show_default=True)
+@relearn_on_option
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress messages.")
 @friendly
@@ -740,6 +764,7 @@ def adapt_cmd(
     learn_trials: int,
     relearn_trials: int,
     eval_trials: int,
+    relearn_on: tuple[str, ...],
     as_json: bool,
     quiet: bool,
 ) -> None:
@@ -753,7 +778,11 @@ def adapt_cmd(
     for w in names:
         load_world(w)  # unknown worlds fail before any work
     cfg = AdaptConfig(
-        beta=beta, learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials
+        beta=beta,
+        learn_trials=learn_trials,
+        relearn_trials=relearn_trials,
+        eval_trials=eval_trials,
+        relearn_on=relearn_on,
     )
     log = None if quiet else (lambda msg: click.echo(msg, err=True))
     with graceful_stop() as flag:
@@ -964,6 +993,7 @@ def _world_list(worlds: str) -> list[str]:
 @click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
 @click.option("--apply-trials", type=click.IntRange(min=1), default=400, show_default=True)
 @click.option("--beta", type=click.FloatRange(0, 1), default=0.5, show_default=True)
+@relearn_on_option
 @friendly
 def experiment_table2(
     output: str,
@@ -978,6 +1008,7 @@ def experiment_table2(
     relearn_trials: int,
     apply_trials: int,
     beta: float,
+    relearn_on: tuple[str, ...],
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
     from navlearn.experiments import run_table2
@@ -985,6 +1016,7 @@ def experiment_table2(
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
         apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
+        relearn_on=relearn_on,
     )  # fmt: skip
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),

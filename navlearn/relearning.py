@@ -51,7 +51,8 @@ def relearn_config(base: LearnConfig | None = None, eval_trials: int | None = No
 
 
 class NothingToRelearn(Exception):
-    """The recording holds no collision: S_r is empty."""
+    """The recording holds no episode with an outcome S_r is made from (a collision, by
+    default): S_r is empty."""
 
 
 def relearn_inputs(
@@ -119,9 +120,10 @@ def relearn(
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``.
 
-    ``widen_on``: the outcomes whose last ``k`` states widen S_r between evaluations
-    (collisions, as in the paper; adding time-outs was measured to make things worse,
-    docs/design.md). ``use_s_u``: also learn in S_u, the never-experienced states (the
+    ``s_r_from`` and ``widen_on``: the outcomes whose last ``k`` states make S_r and widen
+    it between evaluations (collisions, as SPEC 4 reads the paper; adding time-outs was
+    measured to make things worse on an early E2, docs/design.md, and is measured over
+    Table 2 in docs/REPRODUCTION.md). ``use_s_u``: also learn in S_u, the never-experienced states (the
     paper's rule; off by default: here S_u is about three quarters of the state space,
     and learning in it was measured to undo P within the first 100 trials,
     docs/design.md).
@@ -137,8 +139,9 @@ def relearn(
 
     s_r: set[int] = around(set(inp["s_r"]))
     if not s_r:
+        what = "collision" if s_r_from == ("COLLIDED",) else "/".join(s_r_from).lower()
         raise NothingToRelearn(
-            f"{rec.path}: no collision in {inp['episodes']} episodes: nothing to relearn"
+            f"{rec.path}: no {what} in {inp['episodes']} episodes: nothing to relearn"
         )
     if world is None:
         wd = rec.world_data()

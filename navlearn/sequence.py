@@ -49,6 +49,10 @@ class AdaptConfig:
     """trials of every evaluation of P_i on E_j"""
     use_s_u: bool = False
     """relearn in S_u too (the paper's rule; off: measured to undo P here, docs/design.md)"""
+    relearn_on: tuple[str, ...] = ("COLLIDED",)
+    """the outcomes whose last ``k`` states make S_r and widen it (SPEC 4: collisions;
+    the paper's words, "the states where it fails to achieve the goal", also cover
+    ``TIMEOUT`` and ``OUT_OF_FIELD``: docs/REPRODUCTION.md measures both)"""
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -173,14 +177,17 @@ def adapt(
                         k=cfg.k,
                         max_trials=cfg.relearn_trials,
                         use_s_u=cfg.use_s_u,
+                        s_r_from=tuple(cfg.relearn_on),
+                        widen_on=tuple(cfg.relearn_on),
                         seed=seed + 100 + i,
                         force=True,
                         should_stop=should_stop,
                         config=relearn_config(lcfg, cfg.eval_trials),
                     )
                 except NothingToRelearn:
-                    say(f"no collision of P{i - 1} in {w} (its failures are time-outs): "
-                        f"nothing to relearn, P{i - 1} carries over as P{i}")  # fmt: skip
+                    what = "/".join(cfg.relearn_on).lower()
+                    say(f"no {what} episode of P{i - 1} in {w}: nothing to relearn, "
+                        f"P{i - 1} carries over as P{i}")  # fmt: skip
                     rres = None
             if rres is None:
                 step.update(relearn=None, s_r=0)
