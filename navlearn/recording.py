@@ -9,7 +9,9 @@ learning.
 
 Durability: an episode's messages are buffered and written as one chunk when the episode
 ends, then flushed to the operating system (and ``fsync``-ed when ``durable=True``), so
-a killed process loses at most the episode in progress. ``q_initial.npy`` and
+a killed process loses at most the episode in progress. With ``writer="process"`` the
+episode is handed to a writer process at its end instead, which writes it even if the
+training process is then killed (:mod:`navlearn.recording_process`). ``q_initial.npy`` and
 ``visits_initial.npy`` are attached at the start, so even a cut-off file can be replayed.
 """
 
