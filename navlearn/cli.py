@@ -1034,6 +1034,7 @@ def experiment_table2(
               help="Budget of learning in E2 from scratch (case 1).")  # fmt: skip
 @click.option("--eval-every", type=click.IntRange(min=1), default=100, show_default=True,
               help="Trials between the evaluations of case 1 (as the relearning's batch).")  # fmt: skip
+@relearn_on_option
 @friendly
 def experiment_transfer(
     output: str,
@@ -1047,13 +1048,15 @@ def experiment_transfer(
     relearn_trials: int,
     scratch_trials: int,
     eval_every: int,
+    relearn_on: tuple[str, ...],
 ) -> None:
     """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %)."""
     from navlearn.experiments import run_transfer
 
     cfg = _adapt_config(
-        learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials
-    )
+        learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
+        relearn_on=relearn_on,
+    )  # fmt: skip
     _run_experiment(
         "transfer", run_transfer, as_json, quiet, out_dir=output, seeds=range(seeds), config=cfg,
         scratch_trials=scratch_trials, eval_every=eval_every, workers=workers,

@@ -271,3 +271,9 @@ def test_relearn_on_time_outs_makes_s_r_of_their_last_states(changed, tmp_path):
     assert rel.metadata["s_r_initial"] == len(timeouts)
     assert rel.metadata["widen_on"] == ["TIMEOUT"]
     assert set(timeouts) <= set(rel.attachment("relearn_states.npy").tolist())
+
+
+def test_relearn_on_takes_failures_only(tmp_path):
+    r = cli("adapt", "--worlds", "E1", "-o", tmp_path / "x", "--relearn-on", "timeout,reached")
+    assert r.exit_code == 2 and "REACHED: choose from collided, timeout, out_of_field" in r.output
+    assert not (tmp_path / "x").exists()
