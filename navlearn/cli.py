@@ -189,9 +189,8 @@ def _outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
     names = tuple(dict.fromkeys(v.strip().upper() for v in value.split(",") if v.strip()))
     bad = [n for n in names if n not in FAILURES]
     if bad or not names:
-        raise click.BadParameter(
-            f"{', '.join(bad) or value!r}: choose from {', '.join(f.lower() for f in FAILURES)}"
-        )
+        what = ", ".join(b.lower() for b in bad) or repr(value)
+        raise click.BadParameter(f"{what}: choose from {', '.join(f.lower() for f in FAILURES)}")
     return names
 
 

@@ -275,5 +275,5 @@ def test_relearn_on_time_outs_makes_s_r_of_their_last_states(changed, tmp_path):
 
 def test_relearn_on_takes_failures_only(tmp_path):
     r = cli("adapt", "--worlds", "E1", "-o", tmp_path / "x", "--relearn-on", "timeout,reached")
-    assert r.exit_code == 2 and "REACHED: choose from collided, timeout, out_of_field" in r.output
+    assert r.exit_code == 2 and "reached: choose from collided, timeout, out_of_field" in r.output
     assert not (tmp_path / "x").exists()
