@@ -935,7 +935,8 @@ def _command_line() -> str:
             parts.append(opt)
         else:
             for x in v if getattr(p, "multiple", False) else [v]:
-                parts += [opt, str(x)]
+                # a value a callback made a tuple (--relearn-on) goes back as typed: a,b
+                parts += [opt, ",".join(map(str, x)).lower() if isinstance(x, tuple) else str(x)]
     return shlex.join(parts)
 
 
