@@ -194,14 +194,23 @@ def _outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
     return names
 
 
-relearn_on_option = click.option(
-    "--relearn-on",
-    default="collided",
-    show_default=True,
-    callback=_outcomes,
-    help="The failures whose last k states make S_r and widen it, comma-separated: "
-    "collided (SPEC 4), timeout, out_of_field (the paper's 'states where it fails').",
-)
+def relearn_on_option(fn: Callable) -> Callable:
+    """--relearn-on and --widen-on: which failures make S_r, and which widen it."""
+    fn = click.option(
+        "--widen-on",
+        default=None,
+        callback=lambda c, p, v: None if v is None else _outcomes(c, p, v),
+        help="The failures of relearning episodes whose last k states widen S_r between "
+        "evaluations [default: those of --relearn-on].",
+    )(fn)
+    return click.option(
+        "--relearn-on",
+        default="collided",
+        show_default=True,
+        callback=_outcomes,
+        help="The failures whose last k states make S_r, comma-separated: collided "
+        "(SPEC 4), timeout, out_of_field (the paper's 'states where it fails').",
+    )(fn)
 
 
 def common_out(fn: Callable) -> Callable:
@@ -764,6 +773,7 @@ def adapt_cmd(
     relearn_trials: int,
     eval_trials: int,
     relearn_on: tuple[str, ...],
+    widen_on: tuple[str, ...] | None,
     as_json: bool,
     quiet: bool,
 ) -> None:
@@ -782,6 +792,7 @@ def adapt_cmd(
         relearn_trials=relearn_trials,
         eval_trials=eval_trials,
         relearn_on=relearn_on,
+        widen_on=widen_on,
     )
     log = None if quiet else (lambda msg: click.echo(msg, err=True))
     with graceful_stop() as flag:
@@ -1009,6 +1020,7 @@ def experiment_table2(
     apply_trials: int,
     beta: float,
     relearn_on: tuple[str, ...],
+    widen_on: tuple[str, ...] | None,
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
     from navlearn.experiments import run_table2
@@ -1016,7 +1028,7 @@ def experiment_table2(
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
         apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
-        relearn_on=relearn_on,
+        relearn_on=relearn_on, widen_on=widen_on,
     )  # fmt: skip
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),
@@ -1049,13 +1061,14 @@ def experiment_transfer(
     scratch_trials: int,
     eval_every: int,
     relearn_on: tuple[str, ...],
+    widen_on: tuple[str, ...] | None,
 ) -> None:
     """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %)."""
     from navlearn.experiments import run_transfer
 
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
-        relearn_on=relearn_on,
+        relearn_on=relearn_on, widen_on=widen_on,
     )  # fmt: skip
     _run_experiment(
         "transfer", run_transfer, as_json, quiet, out_dir=output, seeds=range(seeds), config=cfg,

@@ -50,9 +50,12 @@ class AdaptConfig:
     use_s_u: bool = False
     """relearn in S_u too (the paper's rule; off: measured to undo P here, docs/design.md)"""
     relearn_on: tuple[str, ...] = ("COLLIDED",)
-    """the outcomes whose last ``k`` states make S_r and widen it (SPEC 4: collisions;
-    the paper's words, "the states where it fails to achieve the goal", also cover
-    ``TIMEOUT`` and ``OUT_OF_FIELD``: docs/REPRODUCTION.md measures both)"""
+    """the outcomes whose last ``k`` states make S_r (SPEC 4: collisions; the paper's
+    words, "the states where it fails to achieve the goal", also cover ``TIMEOUT`` and
+    ``OUT_OF_FIELD``: docs/REPRODUCTION.md measures both)"""
+    widen_on: tuple[str, ...] | None = None
+    """the outcomes of relearning episodes whose last ``k`` states widen S_r between
+    evaluations (None: those of ``relearn_on``)"""
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -178,7 +181,7 @@ def adapt(
                         max_trials=cfg.relearn_trials,
                         use_s_u=cfg.use_s_u,
                         s_r_from=tuple(cfg.relearn_on),
-                        widen_on=tuple(cfg.relearn_on),
+                        widen_on=tuple(cfg.relearn_on if cfg.widen_on is None else cfg.widen_on),
                         seed=seed + 100 + i,
                         force=True,
                         should_stop=should_stop,

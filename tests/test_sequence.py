@@ -253,13 +253,14 @@ def test_a_world_file_in_the_sequence_names_its_recordings_by_its_stem(changed, 
     assert table["steps"][0]["apply"] == "02_apply_P1_my_e2.mcap"
 
 
-def test_relearn_on_time_outs_makes_s_r_of_their_last_states(changed, tmp_path):
+@pytest.mark.parametrize("widen_on", [None, ("COLLIDED",)])
+def test_relearn_on_time_outs_makes_s_r_of_their_last_states(changed, tmp_path, widen_on):
     from dataclasses import replace
 
     from navlearn.adaptation import collision_states
 
     out = tmp_path / "run"
-    cfg = replace(ACFG, relearn_on=("TIMEOUT",))
+    cfg = replace(ACFG, relearn_on=("TIMEOUT",), widen_on=widen_on)
     table, _ = run_adapt(out, ["E1", "E2"], changed["sensitive"], config=cfg)
     step = table["steps"][0]
     assert step["relearn"], step
@@ -269,7 +270,7 @@ def test_relearn_on_time_outs_makes_s_r_of_their_last_states(changed, tmp_path):
     assert timeouts and set(timeouts) != set(crashes)  # the choice makes a difference here
     rel = open_recording(out / step["relearn"])
     assert rel.metadata["s_r_initial"] == len(timeouts)
-    assert rel.metadata["widen_on"] == ["TIMEOUT"]
+    assert rel.metadata["widen_on"] == list(widen_on or ["TIMEOUT"])
     assert set(timeouts) <= set(rel.attachment("relearn_states.npy").tolist())
 
 
