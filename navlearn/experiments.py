@@ -297,6 +297,27 @@ def _parent_stop() -> Iterator[Callable[[], bool]]:
         yield flag
 
 
+# settings added after sweeps were run, at the value that gives the earlier behaviour:
+# a result.json without one was made with that value (path of keys -> value)
+ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
+    ("config", "relearn_on"): ["COLLIDED"],
+    ("config", "widen_on"): None,
+}
+
+
+def with_added_settings(params: dict[str, Any]) -> dict[str, Any]:
+    """A stored job's parameters with the settings added since at their earlier value,
+    so that a sweep made before them resumes (any other difference still refuses it)."""
+    out = json.loads(json.dumps(params))
+    for path, value in ADDED_SETTINGS.items():
+        d = out
+        for key in path[:-1]:
+            d = d.get(key) if isinstance(d, dict) else None
+        if isinstance(d, dict) and path[-1] not in d:
+            d[path[-1]] = value
+    return out
+
+
 def run_jobs(
     jobs: Sequence[Job],
     root: str | Path,
@@ -326,8 +347,9 @@ def run_jobs(
             pending.append(job)
             continue
         mine = json.dumps(jsonable(job.params), sort_keys=True)
-        if json.dumps(rec.get("params"), sort_keys=True) != mine:
-            theirs, now = rec.get("params") or {}, jsonable(job.params)
+        stored = with_added_settings(rec.get("params") or {})
+        if json.dumps(stored, sort_keys=True) != mine:
+            theirs, now = stored, jsonable(job.params)
             diff = sorted(k for k in set(theirs) | set(now) if theirs.get(k) != now.get(k))
             raise ExperimentError(
                 f"{path} was made with other settings ({', '.join(diff)}); "

@@ -165,6 +165,25 @@ def test_a_failed_job_is_reported_and_the_others_finish(tmp_path: Path) -> None:
         ex._sweep("t", jobs, tmp_path, 1, None, lambda r: "", Log())
 
 
+def echo_seed(out_dir: Path, *, seed: int, config: AdaptConfig, should_stop=None) -> dict:
+    return {"seed": seed, "k": config.k}
+
+
+def test_a_sweep_made_before_a_setting_was_added_resumes(tmp_path: Path) -> None:
+    jobs = ex.seed_jobs("t", echo_seed, [0], {"config": AdaptConfig()})
+    assert ex.run_jobs(jobs, tmp_path, workers=1, log=Log()).ran == ["t/seed_0"]
+    path = tmp_path / "t" / "seed_0" / ex.RESULT
+    rec = load(path)
+    for key in ("relearn_on", "widen_on"):  # as a result.json of an earlier navlearn
+        del rec["params"]["config"][key]
+    path.write_text(json.dumps(rec))
+    assert ex.run_jobs(jobs, tmp_path, workers=1, log=Log()).skipped == ["t/seed_0"]
+    rec["params"]["config"]["relearn_on"] = ["TIMEOUT"]  # another setting: refused
+    path.write_text(json.dumps(rec))
+    with pytest.raises(ex.ExperimentError, match=r"other settings \(config\)"):
+        ex.run_jobs(jobs, tmp_path, workers=1, log=Log())
+
+
 # --- Table 2 and the baselines, in one experiment folder ----------------------------------
 
 
