@@ -158,6 +158,15 @@ def _stopped_note(summary: dict[str, Any], flag: Any) -> None:
         )
 
 
+writer_option = click.option(
+    "--writer",
+    type=click.Choice(["auto", "inline", "process"]),
+    default="auto",
+    show_default=True,
+    help="Where episodes are encoded and written: in this process, in a writer "
+    "process beside it (on another core), or the latter when there are two cores.",
+)
+
 _common_out = [
     click.option(
         "-o",
@@ -171,14 +180,7 @@ _common_out = [
     click.option("--seed", type=int, default=0, show_default=True, help="Run seed."),
     click.option("--json", "as_json", is_flag=True, help="Print one JSON object."),
     click.option("--quiet", "-q", is_flag=True, help="No progress bar."),
-    click.option(
-        "--writer",
-        type=click.Choice(["auto", "inline", "process"]),
-        default="auto",
-        show_default=True,
-        help="Where episodes are encoded and written: in this process, in a writer "
-        "process beside it (on another core), or the latter when there are two cores.",
-    ),
+    writer_option,
 ]
 
 
@@ -674,6 +676,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@writer_option
 @friendly
 def relearn_cmd(
     recording: str,
@@ -688,6 +691,7 @@ def relearn_cmd(
     seed: int,
     as_json: bool,
     quiet: bool,
+    writer: str,
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
     from navlearn.relearning import NothingToRelearn, relearn
@@ -709,6 +713,7 @@ def relearn_cmd(
                 force=force,
                 progress=bar,
                 should_stop=flag,
+                writer=writer,
             )
     except NothingToRelearn as exc:
         bar.close()
@@ -763,6 +768,7 @@ def relearn_cmd(
 @relearn_on_option
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress messages.")
+@writer_option
 @friendly
 def adapt_cmd(
     worlds: str,
@@ -776,6 +782,7 @@ def adapt_cmd(
     widen_on: tuple[str, ...] | None,
     as_json: bool,
     quiet: bool,
+    writer: str,
 ) -> None:
     """The whole algorithm over a sequence of worlds; writes Table 2 into the run folder."""
     from navlearn.learner import LearnConfig
@@ -804,6 +811,7 @@ def adapt_cmd(
             learn_config=LearnConfig(eval_trials=eval_trials),
             log=log,
             should_stop=flag,
+            writer=writer,
         )
     if flag.requested:
         click.echo(f"navlearn: stopped; run the same command again to resume {output}", err=True)

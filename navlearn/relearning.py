@@ -117,8 +117,10 @@ def relearn(
     force: bool = False,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
+    writer: str = "inline",
 ) -> dict[str, Any]:
-    """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``.
+    """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
+    (``writer``: where the recording is encoded and written, ``recording.Recorder``).
 
     ``s_r_from`` and ``widen_on``: the outcomes whose last ``k`` states make S_r and widen
     it between evaluations (collisions, as SPEC 4 reads the paper; adding time-outs was
@@ -159,9 +161,8 @@ def relearn(
     q0 = pol.q
     v0 = inp["visits"]
     # S_u at the start travels with the file from the first byte on
-    wrap, holder = recorder_factory(
-        out, meta, q0, v0, force, {"unexperienced_states.npy": np.array(sorted(s_u), np.int64)}
-    )
+    s_u_file = {"unexperienced_states.npy": np.array(sorted(s_u), np.int64)}
+    wrap, holder = recorder_factory(out, meta, q0, v0, force, s_u_file, writer=writer)
     seq = np.random.SeedSequence(seed)
     start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
     q = to_rows(q0)

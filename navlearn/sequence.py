@@ -83,8 +83,13 @@ def adapt(
     learn_config: LearnConfig | None = None,
     log: Log | None = None,
     should_stop: Callable[[], bool] | None = None,
+    writer: str = "inline",
 ) -> dict[str, Any]:
-    """Run the adaptation algorithm over ``worlds``; Table 2 as a dict (also written)."""
+    """Run the adaptation algorithm over ``worlds``; Table 2 as a dict (also written).
+
+    ``writer``: where every phase's recording is encoded and written (``Recorder``); the
+    recordings are the same either way.
+    """
     if len(worlds) < 1:
         raise ValueError("adapt needs at least one world")
     cfg = config or AdaptConfig()
@@ -113,6 +118,7 @@ def adapt(
             ),
             config=lcfg,
             force=True,
+            writer=writer,
             should_stop=should_stop,
         )
     say(
@@ -149,6 +155,7 @@ def adapt(
                 trials=cfg.apply_trials,
                 config=lcfg,
                 force=True,
+                writer=writer,
                 monitor=mon,
                 min_trials=cfg.min_apply,
                 should_stop=should_stop,
@@ -184,6 +191,7 @@ def adapt(
                         widen_on=tuple(cfg.relearn_on if cfg.widen_on is None else cfg.widen_on),
                         seed=seed + 100 + i,
                         force=True,
+                        writer=writer,
                         should_stop=should_stop,
                         config=relearn_config(lcfg, cfg.eval_trials),
                     )
@@ -229,7 +237,9 @@ def adapt(
                 break
             ev = out / f"eval_{p['label']}_{world_slug(w)}.mcap"
             if _complete(ev) is None:
-                record_evaluation(w, out / p["file"], ev, p["label"], cfg.eval_trials, lcfg)
+                record_evaluation(
+                    w, out / p["file"], ev, p["label"], cfg.eval_trials, lcfg, writer=writer
+                )
     table = table_from_recordings(out)
     table["steps"] = steps
     table["seed"] = seed
@@ -251,6 +261,7 @@ def record_evaluation(
     label: str,
     trials: int,
     config: LearnConfig,
+    writer: str = "inline",
 ) -> dict[str, Any]:
     """P_i (``policy``, named ``label``) applied on the evaluation starts, recorded as an
     evaluation that :func:`table_from_recordings` finds."""
@@ -263,6 +274,7 @@ def record_evaluation(
         force=True,
         eval_starts=True,
         extra_meta={"purpose": "evaluation", "policy_label": label, "policy_file": policy.name},
+        writer=writer,
     )
 
 

@@ -158,6 +158,24 @@ def lineage(tmp_path_factory) -> dict:
     }
 
 
+def test_a_writer_process_writes_the_same_relearning(lineage, tmp_path):
+    from mcap.records import Attachment, Message
+    from mcap.stream_reader import StreamReader
+
+    def records(path: Path) -> list:
+        with open(path, "rb") as f:
+            keep = (Message, Attachment)
+            return [
+                (type(r).__name__, r.data) for r in StreamReader(f).records if isinstance(r, keep)
+            ]
+
+    out = tmp_path / "p2_process.mcap"
+    relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2, use_s_u=True,
+            writer="process")  # fmt: skip
+    assert records(out) == records(lineage["rel"])  # the same decisions, Q and S_r, byte for byte
+    assert plain_metadata(out)["navlearn"] == lineage["meta"]
+
+
 def test_the_relearning_recording_has_what_spec_5_lists(lineage):
     att, meta = lineage["att"], lineage["meta"]
     for name in (
