@@ -196,7 +196,7 @@ def _outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
     return names
 
 
-def relearn_on_option(fn: Callable) -> Callable:
+def s_r_options(fn: Callable) -> Callable:
     """--relearn-on and --widen-on: which failures make S_r, and which widen it."""
     fn = click.option(
         "--widen-on",
@@ -676,6 +676,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@s_r_options
 @writer_option
 @friendly
 def relearn_cmd(
@@ -691,6 +692,8 @@ def relearn_cmd(
     seed: int,
     as_json: bool,
     quiet: bool,
+    relearn_on: tuple[str, ...],
+    widen_on: tuple[str, ...] | None,
     writer: str,
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
@@ -713,6 +716,8 @@ def relearn_cmd(
                 force=force,
                 progress=bar,
                 should_stop=flag,
+                s_r_from=relearn_on,
+                widen_on=relearn_on if widen_on is None else widen_on,
                 writer=writer,
             )
     except NothingToRelearn as exc:
@@ -765,7 +770,7 @@ def relearn_cmd(
 @click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True)
 @click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
 @click.option("--eval-trials", type=click.IntRange(min=1), default=500, show_default=True)
-@relearn_on_option
+@s_r_options
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress messages.")
 @writer_option
@@ -1012,7 +1017,7 @@ def _world_list(worlds: str) -> list[str]:
 @click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
 @click.option("--apply-trials", type=click.IntRange(min=1), default=400, show_default=True)
 @click.option("--beta", type=click.FloatRange(0, 1), default=0.5, show_default=True)
-@relearn_on_option
+@s_r_options
 @friendly
 def experiment_table2(
     output: str,
@@ -1054,7 +1059,7 @@ def experiment_table2(
               help="Budget of learning in E2 from scratch (case 1).")  # fmt: skip
 @click.option("--eval-every", type=click.IntRange(min=1), default=100, show_default=True,
               help="Trials between the evaluations of case 1 (as the relearning's batch).")  # fmt: skip
-@relearn_on_option
+@s_r_options
 @friendly
 def experiment_transfer(
     output: str,

@@ -313,6 +313,18 @@ def test_a_recording_without_collisions_has_nothing_to_relearn(lineage, tmp_path
     no_traceback(r)
     assert r.exit_code == 0 and "no collision" in r.output
     assert not out.exists()
+    # its other failures make an S_r when asked for (--relearn-on, the paper's wording)
+    failed = s["outcomes"]["TIMEOUT"] + s["outcomes"]["OUT_OF_FIELD"]
+    assert failed > 0, s["outcomes"]
+    args = ["--relearn-on", "timeout,out_of_field", "--max-trials", 5, "--json", "--quiet"]
+    r = cli("relearn", src, "-o", out, *args)
+    no_traceback(r)
+    assert r.exit_code == 0, r.output + r.stderr
+    eps = list(open_recording(src).episodes())
+    expected = collision_states(eps, 3, ("TIMEOUT", "OUT_OF_FIELD"))
+    assert json.loads(r.stdout)["s_r_initial"] == len(expected) > 0
+    meta = open_recording(out).metadata
+    assert meta["widen_on"] == ["TIMEOUT", "OUT_OF_FIELD"]
 
 
 def test_a_learning_recording_is_a_one_line_error(lineage, tmp_path):
