@@ -717,7 +717,7 @@ def relearn_cmd(
                 progress=bar,
                 should_stop=flag,
                 s_r_from=relearn_on,
-                widen_on=relearn_on if widen_on is None else widen_on,
+                widen_on=widen_on,
                 writer=writer,
             )
     except NothingToRelearn as exc:

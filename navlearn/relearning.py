@@ -110,7 +110,7 @@ def relearn(
     rs_prev: float | None = None,
     seed: int = 0,
     config: LearnConfig | None = None,
-    widen_on: tuple[str, ...] = ("COLLIDED",),
+    widen_on: tuple[str, ...] | None = None,
     s_r_from: tuple[str, ...] = ("COLLIDED",),
     radius: int = 0,
     use_s_u: bool = False,
@@ -123,14 +123,16 @@ def relearn(
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
 
     ``s_r_from`` and ``widen_on``: the outcomes whose last ``k`` states make S_r and widen
-    it between evaluations (collisions, as SPEC 4 reads the paper; adding time-outs was
-    measured to make things worse on an early E2, docs/design.md, and is measured over
-    Table 2 in docs/REPRODUCTION.md). ``use_s_u``: also learn in S_u, the never-experienced states (the
-    paper's rule; off by default: here S_u is about three quarters of the state space,
-    and learning in it was measured to undo P within the first 100 trials,
-    docs/design.md).
+    it between evaluations (``widen_on=None``: those of ``s_r_from``). Collisions, as
+    SPEC 4 reads the paper; adding time-outs was measured to make things worse on an
+    early E2 (docs/design.md) and over Table 2 (docs/REPRODUCTION.md).
+
+    ``use_s_u``: also learn in S_u, the never-experienced states (the paper's rule; off
+    by default: here S_u is about three quarters of the state space, and learning in it
+    was measured to undo P within the first 100 trials, docs/design.md).
     """
     out = check_output(out, force)
+    widen_on = s_r_from if widen_on is None else widen_on
     inp = relearn_inputs(source, k, rs_prev, beta, s_r_from)
     rec = inp["recording"]
     pol = load_policy(source)

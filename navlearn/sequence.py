@@ -188,7 +188,7 @@ def adapt(
                         max_trials=cfg.relearn_trials,
                         use_s_u=cfg.use_s_u,
                         s_r_from=tuple(cfg.relearn_on),
-                        widen_on=tuple(cfg.relearn_on if cfg.widen_on is None else cfg.widen_on),
+                        widen_on=None if cfg.widen_on is None else tuple(cfg.widen_on),
                         seed=seed + 100 + i,
                         force=True,
                         writer=writer,
