@@ -497,7 +497,6 @@ class EpisodeFile:
             w.add_attachment(0, 0, name, "application/x-npy", data)
         self._template = decision_template(ch)
         self._world_name = world
-        self._clock_ns = 0  # ns, last log time written
         w.add_message(ch[m.TOPIC_WORLD], 0, scene, 0)
         self.flush()
 
@@ -542,7 +541,6 @@ class EpisodeFile:
                 (episode, {ch: 1}, t1, t1),
             ]
         )
-        self._clock_ns = t1
 
     def flush(self) -> None:
         """Hand what was written to the operating system (and to the disk when durable)."""
@@ -550,11 +548,14 @@ class EpisodeFile:
         if self.durable:
             os.fsync(self._file.fileno())
 
-    def finish(self, attachments: dict[str, bytes], result: dict[str, str] | None) -> None:
-        """The final attachments, the result metadata and the summary; closes the file."""
+    def finish(
+        self, attachments: dict[str, bytes], result: dict[str, str] | None, log_time: int
+    ) -> None:
+        """The final attachments (at ``log_time``: the last message's), the result metadata
+        and the summary; closes the file."""
         w = self._writer
         for name, data in attachments.items():
-            w.add_attachment(self._clock_ns, self._clock_ns, name, "application/x-npy", data)
+            w.add_attachment(log_time, log_time, name, "application/x-npy", data)
         if result:
             w.add_metadata(m.METADATA_NAME + ".result", result)
         w.finish()
@@ -717,7 +718,7 @@ class Recorder(gym.Wrapper):
         # from here the episode is part of the file: an interrupt must not undo it in Q
         self.episodes_written += 1
         self.decisions_written += len(d)
-        # the file's clock: the episode's last log time, as EpisodeFile computes it
+        # the file's clock: the episode's last log time (its reward's, decision_columns' t1)
         self._clock_ns = self._world_time + round(last.t * NS)
         self._decisions = []
         self._flush()
@@ -735,6 +736,7 @@ class Recorder(gym.Wrapper):
         self._sink.finish(
             {k: npy_bytes(v) for k, v in (attachments or {}).items()},
             _strings(result) if result else None,
+            self._clock_ns,
         )
 
     def close(self) -> None:

@@ -98,8 +98,10 @@ class WriterProcess:
     def flush(self) -> None:
         """Nothing to do here: the child flushes after every episode."""
 
-    def finish(self, attachments: dict[str, bytes], result: dict[str, str] | None) -> None:
-        self._send(FINISH, {"attachments": attachments, "result": result})
+    def finish(
+        self, attachments: dict[str, bytes], result: dict[str, str] | None, log_time: int
+    ) -> None:
+        self._send(FINISH, {"attachments": attachments, "result": result, "log_time": log_time})
         self._pipe.close()
         rc = self._proc.wait()
         err = self._proc.stderr.read() if self._proc.stderr else b""
