@@ -910,7 +910,7 @@ _sweep_opts = [
         "--workers",
         type=click.IntRange(min=1),
         default=None,
-        help="Local worker processes [default: the number of CPUs; 1 runs in this process].",
+        help="Local worker processes [default: the CPUs this process may use; 1 runs in this process].",
     ),
     click.option(
         "--ray",

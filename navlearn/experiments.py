@@ -329,7 +329,8 @@ def run_jobs(
 ) -> RunReport:
     """Run the unfinished ``jobs`` into ``root``; one line per finished job on ``log``.
 
-    ``workers``: processes (default ``os.cpu_count()``; 1 runs the jobs in this process).
+    ``workers``: processes (default: the CPUs this process may use,
+    ``recording.usable_cpus``, so ``taskset`` is honoured; 1 runs the jobs in this process).
     ``ray_address``: run the jobs as Ray tasks on that cluster instead ("local": start a
     local instance of ``workers`` CPUs); the folder must be on a file system the nodes share.
     A job's folder that holds a result.json made with other parameters is an error.
@@ -360,7 +361,9 @@ def run_jobs(
         report.wall_time += float(rec.get("wall_time") or 0.0)
     if report.skipped:
         say(f"{len(report.skipped)} of {len(jobs)} jobs already finished in {root}: skipped")
-    workers = max(1, min(workers or os.cpu_count() or 1, len(pending) or 1))
+    from navlearn.recording import usable_cpus
+
+    workers = max(1, min(workers or usable_cpus(), len(pending) or 1))
     total, n = len(pending), 0
     seen: set[str] = set()
     with _parent_stop() as parent_stop:

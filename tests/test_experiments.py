@@ -165,6 +165,21 @@ def test_a_failed_job_is_reported_and_the_others_finish(tmp_path: Path) -> None:
         ex._sweep("t", jobs, tmp_path, 1, None, lambda r: "", Log())
 
 
+def my_pid(out_dir: Path, *, n: int, should_stop) -> dict:
+    return {"pid": os.getpid()}
+
+
+@pytest.mark.parametrize("cpus", [1, 2])
+def test_the_default_workers_are_the_cpus_this_process_may_use(tmp_path, monkeypatch, cpus):
+    from navlearn import recording
+
+    monkeypatch.setattr(recording, "usable_cpus", lambda: cpus)  # as under taskset
+    jobs = [ex.Job(f"j{n}", my_pid, {"n": n}) for n in range(2)]
+    rep = ex.run_jobs(jobs, tmp_path, log=Log())
+    in_here = [rep.results[f"j{n}"]["pid"] == os.getpid() for n in range(2)]
+    assert in_here == [cpus == 1] * 2  # one CPU: in this process; two: a pool
+
+
 def echo_seed(out_dir: Path, *, seed: int, config: AdaptConfig, should_stop=None) -> dict:
     return {"seed": seed, "k": config.k}
 
