@@ -11,7 +11,7 @@ whole relearning is recorded (phase ``relearning``), lineage included.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -114,6 +114,7 @@ def relearn(
     s_r_from: tuple[str, ...] = ("COLLIDED",),
     radius: int = 0,
     use_s_u: bool = False,
+    protect: Iterable[int] = (),
     force: bool = False,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
@@ -130,8 +131,13 @@ def relearn(
     ``use_s_u``: also learn in S_u, the never-experienced states (the paper's rule; off
     by default: here S_u is about three quarters of the state space, and learning in it
     was measured to undo P within the first 100 trials, docs/design.md).
+
+    ``protect``: states that are never relearned, neither in S_r nor by its widening
+    (e.g. the states of P's successful paths in an earlier world, so that those paths
+    stay as they were; ``tools/aliasing_study.py`` measures what that leaves to relearn).
     """
     out = check_output(out, force)
+    protected = {int(s) for s in protect}
     widen_on = s_r_from if widen_on is None else widen_on
     inp = relearn_inputs(source, k, rs_prev, beta, s_r_from)
     rec = inp["recording"]
@@ -141,24 +147,25 @@ def relearn(
     def around(states: set[int]) -> set[int]:
         return state_neighbours(states, spec, radius) if radius else set(states)
 
-    s_r: set[int] = around(set(inp["s_r"]))
+    s_r: set[int] = around(set(inp["s_r"])) - protected
     if not s_r:
         what = "collision" if s_r_from == ("COLLIDED",) else "/".join(s_r_from).lower()
-        raise NothingToRelearn(
-            f"{rec.path}: no {what} in {inp['episodes']} episodes: nothing to relearn"
-        )
+        why = f"no {what} in {inp['episodes']} episodes"
+        if inp["s_r"]:
+            why = f"every state around its {what}s is protected"
+        raise NothingToRelearn(f"{rec.path}: {why}: nothing to relearn")
     if world is None:
         wd = rec.world_data()
         w = world_from_dict(wd, str(rec.path)) if wd else load_world(rec.world)
     else:
         w = load_world(world) if isinstance(world, str | Path) else world
     config = config or relearn_config()
-    s_u = set(int(s) for s in inp["s_u"]) if use_s_u else set()
+    s_u = set(int(s) for s in inp["s_u"]) - protected if use_s_u else set()
     meta = run_metadata(
         "relearning", w, seed, config, spec, pol,
         beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
-        radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]),
+        radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]), protected=len(protected),
     )  # fmt: skip
     q0 = pol.q
     v0 = inp["visits"]
@@ -222,7 +229,7 @@ def relearn(
             if rate >= inp["rs_d"]:
                 break
             # widen S_r with the states around the new collisions (SPEC 4 step 6)
-            new = around(set(collision_states(batch_eps, k, widen_on))) - s_r
+            new = around(set(collision_states(batch_eps, k, widen_on))) - s_r - protected
             if new:
                 s_r |= new
                 learnable |= new

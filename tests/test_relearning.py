@@ -504,3 +504,33 @@ def test_by_default_relearning_stays_inside_s_r(lineage, tmp_path):
     assert explored and explored <= s_r  # exploration and updates only in S_r
     outside = np.setdiff1d(np.arange(len(att["q_initial.npy"])), att["relearn_states.npy"])
     assert np.array_equal(att["q_final.npy"][outside], att["q_initial.npy"][outside])
+
+
+def test_protected_states_are_never_relearned(lineage, tmp_path):
+    eps = list(open_recording(lineage["app"]).episodes())
+    s_r0 = sorted(collision_states(eps, k=3))
+    assert len(s_r0) >= 2, "too few collision states: the test is vacuous"
+    protect = set(s_r0[: len(s_r0) // 2])
+    out = tmp_path / "protected.mcap"
+    rs = relearn(lineage["app"], out, max_trials=60, batch=20, config=REL_CFG, seed=2,
+                 protect=protect, use_s_u=True)  # fmt: skip
+    att = plain_attachments(out)
+    s_r = set(att["relearn_states.npy"].tolist())
+    assert rs["s_r_initial"] == len(s_r0) - len(protect)
+    assert not s_r & protect and not set(att["unexperienced_states.npy"].tolist()) & protect
+    dec, _ = plain_decisions(out)
+    p = policy_of(att["q_initial.npy"])
+    seen = [d for d in dec if d["state"] in protect]
+    assert seen, "the relearning never met a protected state: the test is vacuous"
+    for d in seen:  # P's action, no update
+        assert d["mode"] == "POLICY" and d["action"] == p[d["state"]] and not d["learned"], d
+    rows = sorted(protect)
+    assert np.array_equal(att["q_final.npy"][rows], att["q_initial.npy"][rows])
+    assert int(plain_metadata(out)["navlearn"]["protected"]) == len(protect)
+
+
+def test_protecting_every_collision_state_leaves_nothing_to_relearn(lineage, tmp_path):
+    eps = list(open_recording(lineage["app"]).episodes())
+    with pytest.raises(NothingToRelearn, match="is protected: nothing to relearn"):
+        relearn(lineage["app"], tmp_path / "none.mcap", max_trials=20, batch=20,
+                config=REL_CFG, protect=set(collision_states(eps, k=3)))  # fmt: skip

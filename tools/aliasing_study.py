@@ -1,0 +1,128 @@
+"""Where P1 fails in E2, does E1 need the same states? (issue 6: why relearning trades E1 away)
+
+For each seed folder of a ``navlearn experiment table2`` sweep, read from its recordings:
+
+- E1's path: the states of P1's successful greedy episodes in E1, taken from the
+  learning recording (``01_learn_E1.mcap``: episodes in which no action was explored,
+  i.e. after epsilon reached 0) -- what the robot itself experienced, not the
+  evaluation starts;
+- S_r of P1's application in E2 (``02_apply_P1_E2.mcap``, k = 3), from collisions only
+  (SPEC 4) and from every failure (``--relearn-on collided,timeout,out_of_field``);
+- how many S_r states lie on E1's path, and what share of the failures' last k
+  decisions were taken there.
+
+With ``--relearn`` it also relearns each seed's application with S_r from every failure
+minus E1's path (``relearning.relearn(protect=...)``, at most ``--max-trials``), and reports
+the rate reached in E2 and what P2 keeps in E1 (500 evaluation starts each).
+
+Reproduce (from the repository root; the counts take seconds, ``--relearn`` about
+5 minutes on a shared 2-core machine):
+
+    python tools/aliasing_study.py runs/table2-5seeds-fd45874/table2 --relearn
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from navlearn.adaptation import collision_states
+from navlearn.learner import evaluate
+from navlearn.messages import MODE_EXPLORE
+from navlearn.relearning import NothingToRelearn, relearn
+from navlearn.replay import open_recording
+from navlearn.runs import load_policy
+from navlearn.world import load_world
+
+EVERY_FAILURE = ("COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
+
+
+def greedy_success_states(path: Path) -> set[int]:
+    """The states of the successful episodes in which no action was explored."""
+    out: set[int] = set()
+    for ep in open_recording(path).episodes():
+        if ep.reached and not (ep.modes == MODE_EXPLORE).any():
+            out.update(int(s) for s in ep.states)
+    return out
+
+
+def tail_share(episodes: list[Any], outcomes: tuple[str, ...], states: set[int], k: int) -> float:
+    """The share of the last ``k`` decisions of the ``outcomes`` episodes taken in ``states``."""
+    tails = [int(s) for e in episodes if e.outcome in outcomes for s in e.states[-k:]]
+    return sum(s in states for s in tails) / len(tails) if tails else float("nan")
+
+
+def one(args: tuple[Path, bool, int]) -> dict[str, Any]:
+    folder, do_relearn, max_trials = args
+    path = greedy_success_states(folder / "01_learn_E1.mcap")
+    app = folder / "02_apply_P1_E2.mcap"
+    episodes = list(open_recording(app).episodes())
+    row: dict[str, Any] = {"seed": folder.name, "e1_path": len(path)}
+    for name, outcomes in (("collided", ("COLLIDED",)), ("every", EVERY_FAILURE)):
+        s_r = set(collision_states(episodes, 3, outcomes))
+        row[name] = {
+            "s_r": len(s_r),
+            "on_e1_path": len(s_r & path),
+            "tail_share_on_e1_path": tail_share(episodes, outcomes, path, 3),
+        }
+    row["rs_c"] = sum(e.reached for e in episodes) / len(episodes)
+    if do_relearn:
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                r = relearn(app, Path(tmp) / "relearn.mcap", max_trials=max_trials,
+                            s_r_from=EVERY_FAILURE, protect=path)  # fmt: skip
+            except NothingToRelearn:
+                row["relearn"] = None
+            else:
+                p2 = load_policy(Path(tmp) / "relearn.mcap")
+                row["relearn"] = {
+                    "s_r_initial": r["s_r_initial"], "s_r": r["s_r"], "rs_d": r["rs_d"],
+                    "e2": r["policy_success_rate"], "reached_rs_d": r["reached_rs_d"],
+                    "trials": r["trials"], "e1": evaluate(p2.actions, load_world("E1"))["success_rate"],
+                }  # fmt: skip
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("sweep", type=Path, help="a table2 sweep's table2/ folder (seed_S/ inside)")
+    ap.add_argument("--relearn", action="store_true")
+    ap.add_argument("--max-trials", type=int, default=2000)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    folders = sorted(p for p in a.sweep.glob("seed_*") if (p / "02_apply_P1_E2.mcap").exists())
+    if not folders:
+        ap.error(f"{a.sweep}: no seed_*/02_apply_P1_E2.mcap inside")
+    with ProcessPoolExecutor(a.workers) as pool:
+        rows = list(pool.map(one, [(f, a.relearn, a.max_trials) for f in folders]))
+    if a.json:
+        print(json.dumps(rows))
+        return
+    print("| seed | E1 path | RS_c [%] | S_r collisions (on E1 path) | share of tails | "
+          "S_r every failure (on E1 path) | share of tails |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        c, e = r["collided"], r["every"]
+        print(f"| {r['seed']} | {r['e1_path']} | {100 * r['rs_c']:.1f} | {c['s_r']} ({c['on_e1_path']}) | "
+              f"{100 * c['tail_share_on_e1_path']:.0f} % | {e['s_r']} ({e['on_e1_path']}) | "
+              f"{100 * e['tail_share_on_e1_path']:.0f} % |")  # fmt: skip
+    if a.relearn:
+        print("\n| seed | S_r off E1's path (initial -> final) | RS_d [%] | E2 handed on [%] | "
+              "reached | trials | P2 in E1 [%] |")  # fmt: skip
+        print("|---|---:|---:|---:|---|---:|---:|")
+        for r in rows:
+            x = r["relearn"]
+            if x is None:
+                print(f"| {r['seed']} | 0 (nothing to relearn) | | | | | |")
+                continue
+            print(f"| {r['seed']} | {x['s_r_initial']} -> {x['s_r']} | {100 * x['rs_d']:.1f} | "
+                  f"{100 * x['e2']:.1f} | {x['reached_rs_d']} | {x['trials']} | {100 * x['e1']:.1f} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,136 @@
+"""Other worlds for E3 and E4: how P1 fails in them, and whether they can be learned at all.
+
+Table 2's targets ask one policy to keep >= 80 % on every world, but in our E3 and E4
+a policy learned from scratch for 20,000 trials keeps only 38.5 % and 42.5 % (the
+multi-module baseline, docs/REPRODUCTION.md), and P1 fails there by time-outs, not by
+the collisions the method relearns from. This study asks whether other layouts, each one
+local change of E2 as the built-in worlds are, would do better on both counts:
+
+(a) every policy given (P1s: learning recordings of E1) applied greedily on each
+    candidate's first ``--trials`` evaluation starts: success rate and how the rest
+    ended (collisions, time-outs, exits from the field), summed over the policies;
+(b) with ``--learn-seeds``, each candidate learned from scratch as ``navlearn train
+    --until 0.9`` does (default LearnConfig, at most ``--learn-trials`` trials,
+    ``--learn-eval-trials`` evaluation starts every 500 trials): the trials it took and
+    its best and last greedy rate.
+
+Every candidate keeps E1's field, start strip, radii and time limit (``candidate_world``).
+Reproduce (from the repository root, with the P1s of a table2 sweep; about 12 minutes
+on a shared 2-core machine):
+
+    python tools/world_study.py runs/table2-5seeds-fd45874/table2/seed_*/01_learn_E1.mcap \\
+        --learn-seeds 0 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+from navlearn.learner import LearnConfig, evaluate, train
+from navlearn.runs import load_policy
+from navlearn.world import World, load_world, world_from_dict
+
+E2_OBSTACLES = [(3.0, 3.0), (3.0, 4.3)]
+
+# name -> (target, obstacles, what changes from E2)
+CANDIDATES: dict[str, tuple[tuple[float, float], list[tuple[float, float]], str]] = {
+    "E2": ((3.0, 5.3), E2_OBSTACLES, "the built-in E2 (reference)"),
+    "E3": ((2.3, 5.2), [*E2_OBSTACLES, (2.3, 4.1)], "the built-in E3: target left, guarded"),
+    "E4": ((3.8, 5.2), [*E2_OBSTACLES, (3.8, 4.1), (2.0, 3.8)], "the built-in E4"),
+    "E5": ((3.0, 5.3), [(2.4, 3.0), (3.6, 3.0), (3.0, 4.3)], "the built-in E5"),
+    "target-left": ((2.4, 5.3), E2_OBSTACLES, "target 0.6 m left, nothing added"),
+    "target-right": ((3.6, 5.3), E2_OBSTACLES, "target 0.6 m right, nothing added"),
+    "E3-unguarded": ((2.3, 5.2), E2_OBSTACLES, "E3's target, without its guard"),
+    "E3-wall-left": ((2.3, 5.2), [*E2_OBSTACLES, (1.5, 4.2)], "E3's target, obstacle beside it"),
+    "E3-flank": ((2.3, 5.2), [*E2_OBSTACLES, (1.7, 4.0)], "E3's target, obstacle left of the way"),
+    "E4-wall-right": ((3.8, 5.2), [*E2_OBSTACLES, (4.5, 4.2)], "E4's target, obstacle beside it"),
+    "E4-walls": ((3.8, 5.2), [*E2_OBSTACLES, (2.0, 3.8), (4.5, 4.2)], "E4's target, both sides"),
+    "flank-left": ((3.0, 5.3), [*E2_OBSTACLES, (2.2, 4.0)], "E2 plus one obstacle on the left"),
+    "flank-both": ((3.0, 5.3), [*E2_OBSTACLES, (2.2, 4.0), (3.8, 4.0)], "E2 plus both flanks"),
+    "second-closer": ((3.0, 5.3), [(3.0, 3.0), (3.0, 4.6)], "E2's guard 0.3 m nearer the target"),
+}
+
+
+def candidate_world(name: str) -> World:
+    """A candidate as a world: E1's field, starts and time limit, the candidate's layout."""
+    (tx, ty), obstacles, description = CANDIDATES[name]
+    d = load_world("E1").to_dict()
+    r = d["target"]["radius"]
+    d.update(name=name, description=description)
+    d["target"] = {"x": tx, "y": ty, "radius": r}
+    d["obstacles"] = [{"x": x, "y": y, "radius": r} for x, y in obstacles]
+    return world_from_dict(d, f"tools/world_study.py:{name}")
+
+
+def apply_one(args: tuple[str, str, int]) -> dict[str, Any]:
+    policy, name, trials = args
+    r = evaluate(load_policy(policy).actions, candidate_world(name), trials=trials)
+    return {"world": name, "policy": policy, **r}
+
+
+def learn_one(args: tuple[str, int, int, int]) -> dict[str, Any]:
+    name, seed, trials, eval_trials = args
+    t0 = time.perf_counter()
+    r = train(
+        candidate_world(name), seed=seed, trials=trials, until=0.9,
+        config=LearnConfig(eval_trials=eval_trials),
+    )  # fmt: skip
+    rates = [c["success_rate"] for c in r.curve]
+    return {
+        "world": name, "seed": seed, "trials": r.trials, "last": r.greedy_success_rate,
+        "best": max(rates, default=0.0), "wall_time": time.perf_counter() - t0,
+    }  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("policies", nargs="+", help="P1s: learning recordings (or .npy Q-tables)")
+    ap.add_argument("--worlds", default=",".join(CANDIDATES), help="candidates, comma-separated")
+    ap.add_argument("--trials", type=int, default=200, help="evaluation starts per policy")
+    ap.add_argument("--learn-seeds", type=int, nargs="*", default=[])
+    ap.add_argument("--learn-trials", type=int, default=10_000)
+    ap.add_argument("--learn-eval-trials", type=int, default=200)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    names = a.worlds.split(",")
+    unknown = [n for n in names if n not in CANDIDATES]
+    if unknown:
+        ap.error(f"unknown candidate {unknown[0]!r} (known: {', '.join(CANDIDATES)})")
+    with ProcessPoolExecutor(a.workers) as pool:
+        applied = list(pool.map(apply_one, [(p, n, a.trials) for n in names for p in a.policies]))
+        learned = list(
+            pool.map(
+                learn_one,
+                [(n, s, a.learn_trials, a.learn_eval_trials) for n in names for s in a.learn_seeds],
+            )  # fmt: skip
+        )
+    if a.json:
+        print(json.dumps({"applied": applied, "learned": learned}))
+        return
+    print(f"(a) P1 applied, {a.trials} starts x {len(a.policies)} policies")
+    print("| world | P1 mean [%] | per policy [%] | collided / timed out / left the field |")
+    print("|---|---:|---|---|")
+    for n in names:
+        rows = [r for r in applied if r["world"] == n]
+        rates = [100 * r["success_rate"] for r in rows]
+        fails = [
+            sum(r["outcomes"][k] for r in rows) for k in ("COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
+        ]
+        per = " / ".join(f"{x:.1f}" for x in rates)
+        print(f"| {n} | {sum(rates) / len(rates):.1f} | {per} | {' / '.join(map(str, fails))} |")
+    if learned:
+        print(f"\n(b) learned from scratch, until 90 % or {a.learn_trials} trials")
+        print("| world | seed | trials | best [%] | last [%] | wall [s] |")
+        print("|---|---:|---:|---:|---:|---:|")
+        for r in learned:
+            print(f"| {r['world']} | {r['seed']} | {r['trials']} | {100 * r['best']:.1f} | "
+                  f"{100 * r['last']:.1f} | {r['wall_time']:.0f} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
