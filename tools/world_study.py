@@ -28,6 +28,7 @@ import argparse
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 from typing import Any
 
 from navlearn.learner import LearnConfig, evaluate, train
@@ -66,6 +67,19 @@ def candidate_world(name: str) -> World:
     return world_from_dict(d, f"tools/world_study.py:{name}")
 
 
+def world_toml(w: World) -> str:
+    """A world file (the built-in worlds' format) for ``w``: ``navlearn ... --worlds FILE``."""
+    lines = [f'name = "{w.name}"', f'description = "{w.description}"',
+             f"time_limit = {w.time_limit!r}", "", "[field]",
+             f"width = {w.width!r}", f"height = {w.height!r}", "", "[target]",
+             f"x = {w.target.x!r}", f"y = {w.target.y!r}", f"radius = {w.target.radius!r}", "",
+             "[start]", f"x = {list(w.start.x)!r}", f"y = {list(w.start.y)!r}",
+             f"heading = {list(w.start.heading)!r}"]  # fmt: skip
+    for o in w.obstacles:
+        lines += ["", "[[obstacles]]", f"x = {o.x!r}", f"y = {o.y!r}", f"radius = {o.radius!r}"]
+    return "\n".join(lines) + "\n"
+
+
 def apply_one(args: tuple[str, str, int]) -> dict[str, Any]:
     policy, name, trials = args
     r = evaluate(load_policy(policy).actions, candidate_world(name), trials=trials)
@@ -88,7 +102,7 @@ def learn_one(args: tuple[str, int, int, int]) -> dict[str, Any]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("policies", nargs="+", help="P1s: learning recordings (or .npy Q-tables)")
+    ap.add_argument("policies", nargs="*", help="P1s: learning recordings (or .npy Q-tables)")
     ap.add_argument("--worlds", default=",".join(CANDIDATES), help="candidates, comma-separated")
     ap.add_argument("--trials", type=int, default=200, help="evaluation starts per policy")
     ap.add_argument("--learn-seeds", type=int, nargs="*", default=[])
@@ -96,11 +110,23 @@ def main() -> None:
     ap.add_argument("--learn-eval-trials", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--write-worlds", type=Path, metavar="DIR",
+                    help="write the candidates of --worlds as world files into DIR and stop")  # fmt: skip
     a = ap.parse_args()
     names = a.worlds.split(",")
     unknown = [n for n in names if n not in CANDIDATES]
     if unknown:
         ap.error(f"unknown candidate {unknown[0]!r} (known: {', '.join(CANDIDATES)})")
+    if a.write_worlds:
+        a.write_worlds.mkdir(parents=True, exist_ok=True)
+        for n in names:
+            path = a.write_worlds / f"{n}.toml"
+            path.write_text(world_toml(candidate_world(n)))
+            assert load_world(path).to_dict() == candidate_world(n).to_dict() | {"name": n}
+            print(path)
+        return
+    if not a.policies:
+        ap.error("give the policies (P1s) to apply")
     with ProcessPoolExecutor(a.workers) as pool:
         applied = list(pool.map(apply_one, [(p, n, a.trials) for n in names for p in a.policies]))
         learned = list(
