@@ -642,11 +642,24 @@ _STEP_KEYS = (
 )
 
 
+def _in_sequence(names: list[str], sequence: list[str] | None) -> list[str]:
+    """World names in the order of the sequence that was run (built-in names or world
+    files; tables made before ``sequence.table_from_recordings`` kept that order sorted
+    file-named worlds by name); ``names`` as they are if a world file cannot be read."""
+    from navlearn.world import load_world
+
+    try:
+        order = [load_world(w).name for w in sequence or []]
+    except (ValueError, OSError):
+        return names
+    return [w for w in order if w in names] + [w for w in names if w not in order]
+
+
 def aggregate_table2(tables: list[dict[str, Any]], params: dict[str, Any]) -> dict[str, Any]:
     """Mean, std, min and max over seeds of every cell of Table 2, of |S_r|, and RS_d reached."""
     tables = sorted(tables, key=lambda t: t["seed"])
     policies = max((t["policies"] for t in tables), key=len)
-    worlds = max((t["worlds"] for t in tables), key=len)
+    worlds = _in_sequence(max((t["worlds"] for t in tables), key=len), params.get("worlds"))
 
     def cell(t: dict[str, Any], p: str, w: str) -> float | None:
         if p not in t["policies"] or w not in t["worlds"]:
@@ -703,7 +716,13 @@ def aggregate_table2(tables: list[dict[str, Any]], params: dict[str, Any]) -> di
             "success": [[c["mean"] for c in row] for row in success],
         },
         "adaptation": adaptation,
-        "per_seed": {str(t["seed"]): {"success": t["success"], "s_r": t["s_r"]} for t in tables},
+        "per_seed": {
+            str(t["seed"]): {
+                "success": [[cell(t, p, w) for w in worlds] for p in policies],
+                "s_r": t["s_r"],
+            }
+            for t in tables
+        },
         "paper": PAPER_TABLE2,
     }
 
@@ -1534,6 +1553,13 @@ def _total(values: Iterable[int | None]) -> int | None:
     return None if any(v is None for v in vs) else sum(vs)
 
 
+def _last_row_cell(table: dict[str, Any], world: str, j: int) -> float | None:
+    """The last policy's rate on ``world`` in a Table 2 (by name; by position if the
+    table does not name it)."""
+    names = table["worlds"]
+    return table["success"][-1][names.index(world) if world in names else j]
+
+
 def aggregate_baselines(
     results: list[dict[str, Any]],
     params: dict[str, Any],
@@ -1553,7 +1579,7 @@ def aggregate_baselines(
     if method:
         ms = sorted(method, key=lambda t: t["seed"])
         systems["method"] = {
-            "final": [stats(t["success"][-1][j] for t in ms) for j in range(n)],
+            "final": [stats(_last_row_cell(t, worlds[j], j) for t in ms) for j in range(n)],
             "tables": 1,
             "q_bytes": q,
             "trials": None,

@@ -312,13 +312,28 @@ def table_from_recordings(run_dir: str | Path) -> dict[str, Any]:
     if not cells:
         raise RecordingError(f"{d}: no evaluation recordings (eval_*.mcap) found")
     labels = sorted({p for p, _ in cells}, key=lambda s: int(s[1:]))
-    order = sorted(worlds, key=lambda w: (len(w), w))
+    order = _sequence_order(d, worlds)
     return {
         "policies": labels,
         "worlds": order,
         "success": [[cells.get((p, w)) for w in order] for p in labels],
         "s_r": [s_r.get(p) for p in labels],
     }
+
+
+def _sequence_order(run_dir: Path, worlds: list[str]) -> list[str]:
+    """``worlds`` in the order the run met them: that of its numbered phase recordings
+    (``01_learn_E1``, ``02_apply_P1_E2``, ...); a world no phase names goes last."""
+    met: list[str] = []
+    numbered = [p for p in run_dir.glob("[0-9]*_*.mcap") if p.name.split("_", 1)[0].isdigit()]
+    for path in sorted(numbered, key=lambda p: int(p.name.split("_", 1)[0])):
+        try:
+            name = open_recording(path).world
+        except RecordingError:
+            continue
+        if name in worlds and name not in met:
+            met.append(name)
+    return met + sorted(w for w in worlds if w not in met)
 
 
 def write_table(table: dict[str, Any], out_dir: Path) -> None:

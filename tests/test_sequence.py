@@ -253,6 +253,32 @@ def test_a_world_file_in_the_sequence_names_its_recordings_by_its_stem(changed, 
     assert table["steps"][0]["apply"] == "02_apply_P1_my_e2.mcap"
 
 
+def test_table_2_keeps_the_order_of_the_sequence(changed, tmp_path):
+    """A world file whose name sorts before E1 is still the second world (column 2)."""
+    import navlearn
+    from navlearn.experiments import aggregate_table2
+
+    world_file = tmp_path / "second.toml"
+    text = (Path(navlearn.__file__).parent / "worlds" / "E2.toml").read_text()
+    world_file.write_text(text.replace('name = "E2"', 'name = "A2"'))
+    out = tmp_path / "run"
+    short = AdaptConfig(learn_trials=20, apply_trials=10, min_apply=5, relearn_trials=20,
+                        eval_trials=5)  # fmt: skip
+    table, _ = run_adapt(out, ["E1", str(world_file)], changed["sensitive"], config=short)
+    assert table["worlds"] == ["E1", "A2"]
+    assert table_from_recordings(out)["worlds"] == ["E1", "A2"]
+    e1 = plain_rate(out / "eval_P1_E1.mcap")
+    a2 = plain_rate(out / "eval_P1_second.mcap")
+    assert table["success"][0] == [e1, a2]
+    # a table stored in the earlier, sorted order is put back in the sequence's order
+    old = {**table, "seed": 0, "worlds": ["A2", "E1"],
+           "success": [row[::-1] for row in table["success"]]}  # fmt: skip
+    agg = aggregate_table2([old], {"worlds": ["E1", str(world_file)]})
+    assert agg["worlds"] == ["E1", "A2"]
+    assert [c["mean"] for c in agg["success"][0]] == [e1, a2]
+    assert agg["per_seed"]["0"]["success"][0] == [e1, a2]
+
+
 @pytest.mark.parametrize("widen_on", [None, ("COLLIDED",)])
 def test_relearn_on_time_outs_makes_s_r_of_their_last_states(changed, tmp_path, widen_on):
     from dataclasses import replace
