@@ -12,13 +12,15 @@ For each seed folder of a ``navlearn experiment table2`` sweep, read from its re
   decisions were taken there.
 
 With ``--relearn`` it also relearns each seed's application with S_r from every failure
-minus E1's path (``relearning.relearn(protect=...)``, at most ``--max-trials``), and reports
-the rate reached in E2 and what P2 keeps in E1 (500 evaluation starts each).
+minus E1's path (``relearning.relearn(protect=...)``; ``--no-protect``: all of it), at
+most ``--max-trials``, and reports the policy handed on in E2, the lowest evaluation on
+the way, and what that P2 keeps in E1 (500 evaluation starts each).
 
 Reproduce (from the repository root; the counts take seconds, ``--relearn`` about
 5 minutes on a shared 2-core machine):
 
     python tools/aliasing_study.py runs/table2-5seeds-fd45874/table2 --relearn
+    python tools/aliasing_study.py runs/table2-5seeds-fd45874/table2 --relearn --no-protect
 """
 
 from __future__ import annotations
@@ -56,8 +58,8 @@ def tail_share(episodes: list[Any], outcomes: tuple[str, ...], states: set[int],
     return sum(s in states for s in tails) / len(tails) if tails else float("nan")
 
 
-def one(args: tuple[Path, bool, int]) -> dict[str, Any]:
-    folder, do_relearn, max_trials = args
+def one(args: tuple[Path, bool, int, bool]) -> dict[str, Any]:
+    folder, do_relearn, max_trials, protect = args
     path = greedy_success_states(folder / "01_learn_E1.mcap")
     app = folder / "02_apply_P1_E2.mcap"
     episodes = list(open_recording(app).episodes())
@@ -74,7 +76,7 @@ def one(args: tuple[Path, bool, int]) -> dict[str, Any]:
         with tempfile.TemporaryDirectory() as tmp:
             try:
                 r = relearn(app, Path(tmp) / "relearn.mcap", max_trials=max_trials,
-                            s_r_from=EVERY_FAILURE, protect=path)  # fmt: skip
+                            s_r_from=EVERY_FAILURE, protect=path if protect else ())  # fmt: skip
             except NothingToRelearn:
                 row["relearn"] = None
             else:
@@ -83,6 +85,7 @@ def one(args: tuple[Path, bool, int]) -> dict[str, Any]:
                     "s_r_initial": r["s_r_initial"], "s_r": r["s_r"], "rs_d": r["rs_d"],
                     "e2": r["policy_success_rate"], "reached_rs_d": r["reached_rs_d"],
                     "trials": r["trials"], "e1": evaluate(p2.actions, load_world("E1"))["success_rate"],
+                    "e2_lowest": min(c["success_rate"] for c in r["curve"]),
                 }  # fmt: skip
     return row
 
@@ -92,6 +95,8 @@ def main() -> None:
     ap.add_argument("sweep", type=Path, help="a table2 sweep's table2/ folder (seed_S/ inside)")
     ap.add_argument("--relearn", action="store_true")
     ap.add_argument("--max-trials", type=int, default=2000)
+    ap.add_argument("--no-protect", action="store_true",
+                    help="relearn S_r from every failure without leaving E1's path out")  # fmt: skip
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
@@ -99,7 +104,9 @@ def main() -> None:
     if not folders:
         ap.error(f"{a.sweep}: no seed_*/02_apply_P1_E2.mcap inside")
     with ProcessPoolExecutor(a.workers) as pool:
-        rows = list(pool.map(one, [(f, a.relearn, a.max_trials) for f in folders]))
+        rows = list(
+            pool.map(one, [(f, a.relearn, a.max_trials, not a.no_protect) for f in folders])
+        )
     if a.json:
         print(json.dumps(rows))
         return
@@ -112,16 +119,17 @@ def main() -> None:
               f"{100 * c['tail_share_on_e1_path']:.0f} % | {e['s_r']} ({e['on_e1_path']}) | "
               f"{100 * e['tail_share_on_e1_path']:.0f} % |")  # fmt: skip
     if a.relearn:
-        print("\n| seed | S_r off E1's path (initial -> final) | RS_d [%] | E2 handed on [%] | "
-              "reached | trials | P2 in E1 [%] |")  # fmt: skip
-        print("|---|---:|---:|---:|---|---:|---:|")
+        what = "S_r, every failure" if a.no_protect else "S_r off E1's path"
+        print(f"\n| seed | {what} (initial -> final) | RS_d [%] | E2 handed on [%] | "
+              "lowest E2 evaluation [%] | reached | trials | P2 in E1 [%] |")  # fmt: skip
+        print("|---|---:|---:|---:|---:|---|---:|---:|")
         for r in rows:
             x = r["relearn"]
             if x is None:
-                print(f"| {r['seed']} | 0 (nothing to relearn) | | | | | |")
+                print(f"| {r['seed']} | 0 (nothing to relearn) | | | | | | |")
                 continue
             print(f"| {r['seed']} | {x['s_r_initial']} -> {x['s_r']} | {100 * x['rs_d']:.1f} | "
-                  f"{100 * x['e2']:.1f} | {x['reached_rs_d']} | {x['trials']} | {100 * x['e1']:.1f} |")  # fmt: skip
+                  f"{100 * x['e2']:.1f} | {100 * x['e2_lowest']:.1f} | {x['reached_rs_d']} | {x['trials']} | {100 * x['e1']:.1f} |")  # fmt: skip
 
 
 if __name__ == "__main__":
