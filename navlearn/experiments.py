@@ -643,13 +643,13 @@ _STEP_KEYS = (
 
 
 def _in_sequence(names: list[str], sequence: list[str] | None) -> list[str]:
-    """World names in the order of the sequence that was run (built-in names or world
-    files; tables made before ``sequence.table_from_recordings`` kept that order sorted
-    file-named worlds by name); ``names`` as they are if a world file cannot be read."""
+    """World ``names`` in the order of the ``sequence`` that was run (built-in names or
+    world files): per-seed tables made before that order was kept had them sorted by
+    name, which misplaced world files. ``names`` as they are if a file cannot be read."""
     from navlearn.world import load_world
 
     try:
-        order = [load_world(w).name for w in sequence or []]
+        order = list(dict.fromkeys(load_world(w).name for w in sequence or []))
     except (ValueError, OSError):
         return names
     return [w for w in order if w in names] + [w for w in names if w not in order]

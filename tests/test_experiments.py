@@ -545,3 +545,8 @@ def test_cli_experiment_features(tmp_path: Path) -> None:
         assert r.exit_code == 1 and "Traceback" not in r.output
         assert r.stderr.strip().splitlines()[-1].startswith("navlearn: error: ")
         assert msg in r.stderr
+
+
+def test_table2_columns_follow_the_sequence_a_world_once():
+    assert ex._in_sequence(["E1", "E2"], ["E2", "E1", "E2"]) == ["E2", "E1"]
+    assert ex._in_sequence(["E1", "E2"], ["E1", "missing/world.toml"]) == ["E1", "E2"]
