@@ -12,7 +12,8 @@ For each seed folder of a ``navlearn experiment table2`` sweep, read from its re
   decisions were taken there.
 
 With ``--relearn`` it also relearns each seed's application with S_r from every failure
-minus E1's path (``relearning.relearn(protect=...)``; ``--no-protect``: all of it), at
+minus E1's path (``relearning.relearn(protect=...)``; ``--protect-share X``: minus the
+states more than X of E1's successful episodes pass through; ``--no-protect``: all of it), at
 most ``--max-trials``, and reports the policy handed on in E2, the lowest evaluation on
 the way, and what that P2 keeps in E1 (500 evaluation starts each).
 
@@ -21,6 +22,7 @@ Reproduce (from the repository root; the counts take seconds, ``--relearn`` abou
 
     python tools/aliasing_study.py runs/table2-5seeds-fd45874/table2 --relearn
     python tools/aliasing_study.py runs/table2-5seeds-fd45874/table2 --relearn --no-protect
+    python tools/aliasing_study.py runs/table2-5seeds-fd45874/table2 --relearn --protect-share 0.05
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -43,13 +46,16 @@ from navlearn.world import load_world
 EVERY_FAILURE = ("COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
 
 
-def greedy_success_states(path: Path) -> set[int]:
-    """The states of the successful episodes in which no action was explored."""
-    out: set[int] = set()
+def greedy_success_states(path: Path, share: float = 0.0) -> set[int]:
+    """The states of the successful episodes in which no action was explored (those that
+    more than ``share`` of these episodes pass through)."""
+    counts: Counter[int] = Counter()
+    n = 0
     for ep in open_recording(path).episodes():
         if ep.reached and not (ep.modes == MODE_EXPLORE).any():
-            out.update(int(s) for s in ep.states)
-    return out
+            n += 1
+            counts.update({int(s) for s in ep.states})
+    return {s for s, c in counts.items() if c > share * n}
 
 
 def tail_share(episodes: list[Any], outcomes: tuple[str, ...], states: set[int], k: int) -> float:
@@ -58,12 +64,13 @@ def tail_share(episodes: list[Any], outcomes: tuple[str, ...], states: set[int],
     return sum(s in states for s in tails) / len(tails) if tails else float("nan")
 
 
-def one(args: tuple[Path, bool, int, bool]) -> dict[str, Any]:
-    folder, do_relearn, max_trials, protect = args
+def one(args: tuple[Path, bool, int, bool, float]) -> dict[str, Any]:
+    folder, do_relearn, max_trials, protect, share = args
     path = greedy_success_states(folder / "01_learn_E1.mcap")
+    kept = greedy_success_states(folder / "01_learn_E1.mcap", share) if share else path
     app = folder / "02_apply_P1_E2.mcap"
     episodes = list(open_recording(app).episodes())
-    row: dict[str, Any] = {"seed": folder.name, "e1_path": len(path)}
+    row: dict[str, Any] = {"seed": folder.name, "e1_path": len(path), "protected": len(kept)}
     for name, outcomes in (("collided", ("COLLIDED",)), ("every", EVERY_FAILURE)):
         s_r = set(collision_states(episodes, 3, outcomes))
         row[name] = {
@@ -76,7 +83,7 @@ def one(args: tuple[Path, bool, int, bool]) -> dict[str, Any]:
         with tempfile.TemporaryDirectory() as tmp:
             try:
                 r = relearn(app, Path(tmp) / "relearn.mcap", max_trials=max_trials,
-                            s_r_from=EVERY_FAILURE, protect=path if protect else ())  # fmt: skip
+                            s_r_from=EVERY_FAILURE, protect=kept if protect else ())  # fmt: skip
             except NothingToRelearn:
                 row["relearn"] = None
             else:
@@ -95,6 +102,13 @@ def main() -> None:
     ap.add_argument("sweep", type=Path, help="a table2 sweep's table2/ folder (seed_S/ inside)")
     ap.add_argument("--relearn", action="store_true")
     ap.add_argument("--max-trials", type=int, default=2000)
+    ap.add_argument(
+        "--protect-share",
+        type=float,
+        default=0.0,
+        metavar="X",
+        help="protect only the states more than X of E1's successes pass through",
+    )
     ap.add_argument("--no-protect", action="store_true",
                     help="relearn S_r from every failure without leaving E1's path out")  # fmt: skip
     ap.add_argument("--workers", type=int, default=2)
@@ -105,7 +119,10 @@ def main() -> None:
         ap.error(f"{a.sweep}: no seed_*/02_apply_P1_E2.mcap inside")
     with ProcessPoolExecutor(a.workers) as pool:
         rows = list(
-            pool.map(one, [(f, a.relearn, a.max_trials, not a.no_protect) for f in folders])
+            pool.map(
+                one,
+                [(f, a.relearn, a.max_trials, not a.no_protect, a.protect_share) for f in folders],
+            )
         )
     if a.json:
         print(json.dumps(rows))
