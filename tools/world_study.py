@@ -14,7 +14,8 @@ local change of E2 as the built-in worlds are, would do better on both counts:
     ``--learn-eval-trials`` evaluation starts every 500 trials): the trials it took and
     its best and last greedy rate.
 
-Every candidate keeps E1's field, start strip, radii and time limit (``candidate_world``).
+The built-in worlds are taken as shipped; every other layout keeps E2's field, start strip,
+radii and time limit (``candidate_world``).
 Reproduce (from the repository root, with the P1s of a table2 sweep; about 12 minutes
 on a shared 2-core machine):
 
@@ -35,14 +36,11 @@ from navlearn.learner import LearnConfig, evaluate, train
 from navlearn.runs import load_policy
 from navlearn.world import World, load_world, world_from_dict
 
-E2_OBSTACLES = [(3.0, 3.0), (3.0, 4.3)]
+BUILT_IN = ("E2", "E3", "E4", "E5")  # as shipped (navlearn/worlds), E2 as the reference
+E2_OBSTACLES = [(o.x, o.y) for o in load_world("E2").obstacles]
 
-# name -> (target, obstacles, what changes from E2)
-CANDIDATES: dict[str, tuple[tuple[float, float], list[tuple[float, float]], str]] = {
-    "E2": ((3.0, 5.3), E2_OBSTACLES, "the built-in E2 (reference)"),
-    "E3": ((2.3, 5.2), [*E2_OBSTACLES, (2.3, 4.1)], "the built-in E3: target left, guarded"),
-    "E4": ((3.8, 5.2), [*E2_OBSTACLES, (3.8, 4.1), (2.0, 3.8)], "the built-in E4"),
-    "E5": ((3.0, 5.3), [(2.4, 3.0), (3.6, 3.0), (3.0, 4.3)], "the built-in E5"),
+# the other layouts: name -> (target, obstacles, what changes from E2)
+LAYOUTS: dict[str, tuple[tuple[float, float], list[tuple[float, float]], str]] = {
     "target-left": ((2.4, 5.3), E2_OBSTACLES, "target 0.6 m left, nothing added"),
     "target-right": ((3.6, 5.3), E2_OBSTACLES, "target 0.6 m right, nothing added"),
     "E3-unguarded": ((2.3, 5.2), E2_OBSTACLES, "E3's target, without its guard"),
@@ -54,12 +52,16 @@ CANDIDATES: dict[str, tuple[tuple[float, float], list[tuple[float, float]], str]
     "flank-both": ((3.0, 5.3), [*E2_OBSTACLES, (2.2, 4.0), (3.8, 4.0)], "E2 plus both flanks"),
     "second-closer": ((3.0, 5.3), [(3.0, 3.0), (3.0, 4.6)], "E2's guard 0.3 m nearer the target"),
 }
+CANDIDATES = (*BUILT_IN, *LAYOUTS)
 
 
 def candidate_world(name: str) -> World:
-    """A candidate as a world: E1's field, starts and time limit, the candidate's layout."""
-    (tx, ty), obstacles, description = CANDIDATES[name]
-    d = load_world("E1").to_dict()
+    """A candidate as a world: a built-in world as it is; a layout with E2's field,
+    starts, radii and time limit."""
+    if name in BUILT_IN:
+        return load_world(name)
+    (tx, ty), obstacles, description = LAYOUTS[name]
+    d = load_world("E2").to_dict()
     r = d["target"]["radius"]
     d.update(name=name, description=description)
     d["target"] = {"x": tx, "y": ty, "radius": r}
