@@ -38,6 +38,7 @@ import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -65,11 +66,14 @@ class WriterProcess:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [package_root, env.get("PYTHONPATH")]))
         env.setdefault("OPENBLAS_NUM_THREADS", "1")  # the encoder's products are tiny
+        # the child's stderr goes to a file, not a pipe: a child that wrote more than a
+        # pipe holds while the parent is blocked writing to it would wait for ever
+        self._err = tempfile.TemporaryFile()
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "navlearn.recording_process", str(fd)],
             stdin=subprocess.PIPE,
             stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+            stderr=self._err,
             pass_fds=(fd,),
             start_new_session=True,
             env=env,
@@ -103,13 +107,14 @@ class WriterProcess:
     ) -> None:
         self._send(FINISH, {"attachments": attachments, "result": result, "log_time": log_time})
         self._pipe.close()
-        rc = self._proc.wait()
-        err = self._proc.stderr.read() if self._proc.stderr else b""
-        if rc != 0:
-            raise RecordingError(self._failure(err))
+        if self._proc.wait() != 0:
+            raise RecordingError(self._failure())
+        self._err.close()
 
-    def _failure(self, err: bytes) -> str:
-        lines = err.decode(errors="replace").strip().splitlines()
+    def _failure(self) -> str:
+        self._err.seek(0)
+        lines = self._err.read().decode(errors="replace").strip().splitlines()
+        self._err.close()
         rc = self._proc.returncode
         if lines:
             why = lines[-1]
@@ -132,8 +137,7 @@ class WriterProcess:
                 view = view[os.write(self._fd, view) :]
         except BrokenPipeError:
             self._proc.wait()
-            err = self._proc.stderr.read() if self._proc.stderr else b""
-            raise RecordingError(self._failure(err)) from None
+            raise RecordingError(self._failure()) from None
         finally:
             if blocked:
                 signal.pthread_sigmask(signal.SIG_SETMASK, old)

@@ -786,6 +786,44 @@ def test_a_writer_process_that_dies_is_one_error(tmp_path):
         rec.finish()
 
 
+def test_a_writer_process_that_writes_much_to_stderr_does_not_hang(tmp_path, monkeypatch):
+    """A child whose stderr outgrows a pipe (here 256 KiB of warnings at its start) must
+    not wait for a parent that waits for it."""
+    import os
+    import signal
+
+    from navlearn.env import NavigationEnv
+    from navlearn.recording import Recorder
+    from navlearn.wrappers import HoldAction
+
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text("import sys\nsys.stderr.write('w' * 262144)\n")
+    monkeypatch.setenv(
+        "PYTHONPATH", os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")]))
+    )
+    path = tmp_path / "chatty.mcap"
+
+    def hung(*_):
+        raise TimeoutError("the writer process hung")
+
+    old = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(60)
+    try:
+        rec = Recorder(
+            HoldAction(NavigationEnv("E1", observation="state")),
+            path,
+            metadata={"phase": "x"},
+            writer="process",
+        )
+        _random_episodes(rec, 3)
+        rec.close()
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    assert len(Plain(path).episodes()) == 3
+
+
 def test_the_writer_choice(tmp_path, monkeypatch):
     from navlearn import recording
     from navlearn.env import NavigationEnv
