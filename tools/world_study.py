@@ -84,7 +84,8 @@ def world_toml(w: World) -> str:
 
 def apply_one(args: tuple[str, str, int]) -> dict[str, Any]:
     policy, name, trials = args
-    r = evaluate(load_policy(policy).actions, candidate_world(name), trials=trials)
+    p = load_policy(policy)
+    r = evaluate(p.actions, candidate_world(name), p.spec, trials=trials)
     return {"world": name, "policy": policy, **r}
 
 
