@@ -263,6 +263,13 @@ def common_out(fn: Callable) -> Callable:
     show_default=True,
     help="Trials per evaluation.",
 )
+@click.option(
+    "--features",
+    default=None,
+    help="Learn in another state space: these features, comma-separated (e.g. "
+    "g_h,theta_min,d_diff), binned as `navlearn experiment features` bins them, under "
+    "3060 states [default: the paper's g_x,g_h,theta_min,d_min].",
+)
 @common_out
 @friendly
 def train_cmd(
@@ -273,6 +280,7 @@ def train_cmd(
     init: str | None,
     eval_every: int,
     eval_trials: int,
+    features: str | None,
     output: str,
     force: bool,
     seed: int,
@@ -285,6 +293,16 @@ def train_cmd(
     from navlearn.runs import graceful_stop, record_training
 
     config = LearnConfig(eval_every=eval_every, eval_trials=eval_trials)
+    spec = None
+    if features is not None:
+        from navlearn.quantizer import SpecError, auto_spec
+
+        if init:
+            raise UserError("--features and --init: a run from a policy learns in its space")
+        try:
+            spec = auto_spec([f.strip() for f in features.split(",") if f.strip()])
+        except SpecError as e:
+            raise UserError(f"--features: {e}") from None
     bar = ProgressBar(trials, f"train {world}", quiet)
     try:
         with graceful_stop() as flag:
@@ -296,6 +314,7 @@ def train_cmd(
                 until=until,
                 min_trials=min_trials,
                 config=config,
+                spec=spec,
                 init=init,
                 force=force,
                 progress=bar,

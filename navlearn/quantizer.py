@@ -177,6 +177,9 @@ def auto_spec(features: Sequence[str], max_states: int = 3060) -> QuantizerSpec:
     While the state count exceeds ``max_states``, the feature with the most bins loses
     one, so every space in a sweep respects the same memory constraint (paper 3.3).
     """
+    unknown = [f for f in features if f not in DEFAULT_BINS]
+    if unknown:
+        raise SpecError(f"unknown feature {unknown[0]!r} (known: {', '.join(FEATURES)})")
     bins = {f: DEFAULT_BINS[f] for f in features}
 
     def count() -> int:

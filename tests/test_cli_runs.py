@@ -246,6 +246,30 @@ def test_train_from_a_policy_and_until(trained, tmp_path):
     assert open_recording(held).metadata["min_trials"] == 50
 
 
+def test_train_in_another_state_space(trained, tmp_path):
+    from navlearn.quantizer import auto_spec
+
+    out, run = tmp_path / "gh.mcap", tmp_path / "gh_run.mcap"
+    r = cli("train", "-w", "E1", *BUDGET, "--features", "g_h, theta_min,d_diff", "-o", out, "-q")
+    assert r.exit_code == 0, r.output
+    spec = open_recording(out).spec()
+    assert spec == auto_spec(["g_h", "theta_min", "d_diff"]) and spec.n_states != 3060
+    q = open_recording(out).attachment("q_final.npy")
+    assert q.shape == (spec.n_states, 9)
+    # the policy travels with its space: run and relearn read it from the recording
+    r = cli("run", "-w", "E2", "--policy", out, "--trials", 5, "-o", run, "-q", "--json")
+    assert r.exit_code == 0, r.output
+    assert open_recording(run).spec() == spec
+    assert rebuild_faithful([out]).matches is True
+    src, _ = trained
+    bad = tmp_path / "bad.mcap"
+    msg = cli_one_line_error(cli("train", *BUDGET, "--features", "g_h,loudness", "-o", bad))
+    assert "loudness" in msg and "theta_min" in msg  # names the known ones
+    msg = cli_one_line_error(cli("train", *BUDGET, "--features", "g_h", "--init", src, "-o", bad))
+    assert "--init" in msg
+    assert not bad.exists()
+
+
 def _train_interrupted_at(monkeypatch, tmp_path, method: str, when) -> tuple[Path, dict]:
     """A short learning run in this process in which ``Recorder.<method>`` raises
     KeyboardInterrupt, as a second Ctrl-C does (``graceful_stop``), once ``when(rec)``."""
