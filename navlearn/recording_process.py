@@ -112,9 +112,12 @@ class WriterProcess:
         self._err.close()
 
     def _failure(self) -> str:
-        self._err.seek(0)
-        lines = self._err.read().decode(errors="replace").strip().splitlines()
-        self._err.close()
+        """The child's last stderr line, or how it ended (read once: the file is closed)."""
+        if not self._err.closed:
+            self._err.seek(0)
+            self._err_text = self._err.read().decode(errors="replace")
+            self._err.close()
+        lines = getattr(self, "_err_text", "").strip().splitlines()
         rc = self._proc.returncode
         if lines:
             why = lines[-1]

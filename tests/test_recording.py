@@ -784,6 +784,8 @@ def test_a_writer_process_that_dies_is_one_error(tmp_path):
     with pytest.raises(RecordingError, match="writer process failed: killed by SIGKILL"):
         _random_episodes(rec, 50)  # the next episode handed over finds the pipe broken
         rec.finish()
+    with pytest.raises(RecordingError, match="writer process failed: killed by SIGKILL"):
+        rec.finish()  # asked again, the same one line
 
 
 def test_a_writer_process_that_writes_much_to_stderr_does_not_hang(tmp_path, monkeypatch):
