@@ -88,11 +88,15 @@ def one(args: tuple[Path, bool, int, bool, float]) -> dict[str, Any]:
                 row["relearn"] = None
             else:
                 p2 = load_policy(Path(tmp) / "relearn.mcap")
+                # the Q the relearning ended with (often not the one handed on): how it fails
+                q_end = open_recording(Path(tmp) / "relearn.mcap").attachment("q_final.npy")
+                end = evaluate(q_end.argmax(axis=1), load_world("E2"), p2.spec)["outcomes"]
                 row["relearn"] = {
                     "s_r_initial": r["s_r_initial"], "s_r": r["s_r"], "rs_d": r["rs_d"],
                     "e2": r["policy_success_rate"], "reached_rs_d": r["reached_rs_d"],
                     "trials": r["trials"], "e1": evaluate(p2.actions, load_world("E1"), p2.spec)["success_rate"],
                     "e2_lowest": min(c["success_rate"] for c in r["curve"]),
+                    "final_q_in_e2": end,
                 }  # fmt: skip
     return row
 
@@ -138,15 +142,21 @@ def main() -> None:
     if a.relearn:
         what = "S_r, every failure" if a.no_protect else "S_r off E1's path"
         print(f"\n| seed | {what} (initial -> final) | RS_d [%] | E2 handed on [%] | "
-              "lowest E2 evaluation [%] | reached | trials | P2 in E1 [%] |")  # fmt: skip
-        print("|---|---:|---:|---:|---:|---|---:|---:|")
+              "lowest E2 evaluation [%] | reached | trials | P2 in E1 [%] | "
+              "the last Q in E2: reached / collided / timed out / left |")  # fmt: skip
+        print("|---|---:|---:|---:|---:|---|---:|---:|---|")
         for r in rows:
             x = r["relearn"]
             if x is None:
-                print(f"| {r['seed']} | 0 (nothing to relearn) | | | | | | |")
+                print(f"| {r['seed']} | 0 (nothing to relearn) | | | | | | | |")
                 continue
+            end = " / ".join(
+                str(x["final_q_in_e2"][k])
+                for k in ("REACHED", "COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
+            )
             print(f"| {r['seed']} | {x['s_r_initial']} -> {x['s_r']} | {100 * x['rs_d']:.1f} | "
-                  f"{100 * x['e2']:.1f} | {100 * x['e2_lowest']:.1f} | {x['reached_rs_d']} | {x['trials']} | {100 * x['e1']:.1f} |")  # fmt: skip
+                  f"{100 * x['e2']:.1f} | {100 * x['e2_lowest']:.1f} | {x['reached_rs_d']} | {x['trials']} | "
+                  f"{100 * x['e1']:.1f} | {end} |")  # fmt: skip
 
 
 if __name__ == "__main__":
