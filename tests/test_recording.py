@@ -732,6 +732,16 @@ def test_rerun_converts_a_recording(train, tmp_path):
 # -- 10. the writer process ----------------------------------------------------------------------
 
 
+def _small_recorder(path, writer: str):
+    """A Recorder over the held-action E1 env, for the tests of the writer itself."""
+    from navlearn.env import NavigationEnv
+    from navlearn.recording import Recorder
+    from navlearn.wrappers import HoldAction
+
+    env = HoldAction(NavigationEnv("E1", observation="state"))
+    return Recorder(env, path, metadata={"phase": "x"}, writer=writer)
+
+
 def _random_episodes(rec, n: int, seed: int = 0) -> None:
     rng = np.random.default_rng(seed)
     for episode in range(n):
@@ -746,13 +756,8 @@ def _random_episodes(rec, n: int, seed: int = 0) -> None:
 def test_a_recording_is_locked_while_it_is_written(tmp_path, writer):
     import fcntl
 
-    from navlearn.env import NavigationEnv
-    from navlearn.recording import Recorder
-    from navlearn.wrappers import HoldAction
-
     path = tmp_path / "locked.mcap"
-    env = HoldAction(NavigationEnv("E1", observation="state"))
-    rec = Recorder(env, path, metadata={"phase": "x"}, writer=writer)
+    rec = _small_recorder(path, writer)
     assert (rec.writer_pid is not None) == (writer == "process")
     _random_episodes(rec, 3)
     with open(path, "rb") as f:
@@ -767,18 +772,9 @@ def test_a_writer_process_that_dies_is_one_error(tmp_path):
     import os
     import signal
 
-    from navlearn.env import NavigationEnv
     from navlearn.errors import RecordingError
-    from navlearn.recording import Recorder
-    from navlearn.wrappers import HoldAction
 
-    path = tmp_path / "orphan.mcap"
-    rec = Recorder(
-        HoldAction(NavigationEnv("E1", observation="state")),
-        path,
-        metadata={"phase": "x"},
-        writer="process",
-    )
+    rec = _small_recorder(tmp_path / "orphan.mcap", "process")
     _random_episodes(rec, 2)
     os.kill(rec.writer_pid, signal.SIGKILL)
     with pytest.raises(RecordingError, match="writer process failed: killed by SIGKILL"):
@@ -794,10 +790,6 @@ def test_a_writer_process_that_writes_much_to_stderr_does_not_hang(tmp_path, mon
     import os
     import signal
 
-    from navlearn.env import NavigationEnv
-    from navlearn.recording import Recorder
-    from navlearn.wrappers import HoldAction
-
     site = tmp_path / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text("import sys\nsys.stderr.write('w' * 262144)\n")
@@ -812,12 +804,7 @@ def test_a_writer_process_that_writes_much_to_stderr_does_not_hang(tmp_path, mon
     old = signal.signal(signal.SIGALRM, hung)
     signal.alarm(60)
     try:
-        rec = Recorder(
-            HoldAction(NavigationEnv("E1", observation="state")),
-            path,
-            metadata={"phase": "x"},
-            writer="process",
-        )
+        rec = _small_recorder(path, "process")
         _random_episodes(rec, 3)
         rec.close()
     finally:
