@@ -46,16 +46,16 @@ from navlearn.world import load_world
 EVERY_FAILURE = ("COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
 
 
-def greedy_success_states(path: Path, share: float = 0.0) -> set[int]:
-    """The states of the successful episodes in which no action was explored (those that
-    more than ``share`` of these episodes pass through)."""
+def greedy_success_share(path: Path) -> dict[int, float]:
+    """Each state's share of the successful episodes in which no action was explored
+    (the states of E1's path, with how many of those episodes pass through them)."""
     counts: Counter[int] = Counter()
     n = 0
     for ep in open_recording(path).episodes():
         if ep.reached and not (ep.modes == MODE_EXPLORE).any():
             n += 1
             counts.update({int(s) for s in ep.states})
-    return {s for s, c in counts.items() if c > share * n}
+    return {s: c / n for s, c in counts.items()}
 
 
 def tail_share(episodes: list[Any], outcomes: tuple[str, ...], states: set[int], k: int) -> float:
@@ -66,8 +66,9 @@ def tail_share(episodes: list[Any], outcomes: tuple[str, ...], states: set[int],
 
 def one(args: tuple[Path, bool, int, bool, float]) -> dict[str, Any]:
     folder, do_relearn, max_trials, protect, share = args
-    path = greedy_success_states(folder / "01_learn_E1.mcap")
-    kept = greedy_success_states(folder / "01_learn_E1.mcap", share) if share else path
+    shares = greedy_success_share(folder / "01_learn_E1.mcap")
+    path = set(shares)
+    kept = {s for s, x in shares.items() if x > share}
     app = folder / "02_apply_P1_E2.mcap"
     episodes = list(open_recording(app).episodes())
     row: dict[str, Any] = {"seed": folder.name, "e1_path": len(path), "protected": len(kept)}
