@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from collections.abc import Callable
 from functools import wraps
 from typing import Any
@@ -90,14 +91,25 @@ def worlds(world: str | None, as_json: bool) -> None:
 
 
 class ProgressBar:
-    """Trials done, the current success rate and time left, on stderr (terminals only)."""
+    """Trials done, the current success rate and time left, on stderr.
+
+    On a terminal, a bar; elsewhere (a log file, a pipe) a plain line at each tenth of
+    the budget, at most one every ``LINE_EVERY`` seconds, so a redirected long run still
+    says how far it is."""
+
+    LINE_EVERY = 10.0  # seconds between lines when stderr is not a terminal
 
     def __init__(self, total: int, label: str, quiet: bool) -> None:
         self.enabled = not quiet and sys.stderr.isatty()
+        self.lines = not quiet and not self.enabled
         self.total = total
+        self.label = label
         self.rate: float | None = None
         self.done = 0
         self._bar = None
+        self._start = time.monotonic()
+        self._last_line = self._start
+        self._next_tenth = 1
         if self.enabled:
             self._bar = click.progressbar(
                 length=total,
@@ -115,6 +127,17 @@ class ProgressBar:
         if self._bar is not None:
             self._bar.update(done - self.done, done)
         self.done = done
+        if self.lines and self.total > 0 and done * 10 >= self._next_tenth * self.total:
+            self._next_tenth = done * 10 // self.total + 1
+            now = time.monotonic()
+            if now - self._last_line >= self.LINE_EVERY:
+                self._last_line = now
+                rate_text = "" if self.rate is None else f", success {self.rate:.1%}"
+                click.echo(
+                    f"{self.label}: {done}/{self.total} trials{rate_text}, "
+                    f"{now - self._start:.0f} s",
+                    err=True,
+                )
 
     def close(self) -> None:
         if self._bar is not None:

@@ -246,6 +246,31 @@ def test_train_from_a_policy_and_until(trained, tmp_path):
     assert open_recording(held).metadata["min_trials"] == 50
 
 
+def test_progress_goes_to_a_log_as_lines(monkeypatch, capsys, tmp_path):
+    """Off a terminal (stderr a file or pipe) a long run prints a line per tenth of its
+    budget, with the latest greedy rate; --quiet prints none; stdout stays the JSON."""
+    from navlearn.cli import ProgressBar
+
+    monkeypatch.setattr(ProgressBar, "LINE_EVERY", 0.0)
+    bar = ProgressBar(100, "x", quiet=False)
+    assert not bar.enabled  # pytest's stderr is no terminal
+    for done in range(1, 101):
+        bar(done, 0.5 if done == 50 else None)
+    bar.close()
+    lines = capsys.readouterr().err.splitlines()
+    assert [ln.split(" trials")[0] for ln in lines] == [f"x: {n}/100" for n in range(10, 101, 10)]
+    assert "success" not in lines[3] and all("success 50.0%" in ln for ln in lines[4:])
+    # one line when a call jumps several tenths; the command's calls come every 20 here
+    r = cli("train", "-w", "E1", *BUDGET, "-o", tmp_path / "a.mcap", "--json")
+    assert r.exit_code == 0, r.output
+    lines = r.stderr.strip().splitlines()
+    assert [ln.split(" trials")[0] for ln in lines] == ["train E1: 20/40", "train E1: 40/40"]
+    assert all(", success " in ln for ln in lines)
+    assert json.loads(r.stdout)["trials"] == 40
+    q = cli("train", "-w", "E1", *BUDGET, "-o", tmp_path / "b.mcap", "-q")
+    assert q.exit_code == 0 and q.stderr == ""
+
+
 def test_train_in_another_state_space(trained, tmp_path):
     from navlearn.quantizer import auto_spec
 
