@@ -132,10 +132,9 @@ class ProgressBar:
             now = time.monotonic()
             if now - self._last_line >= self.LINE_EVERY:
                 self._last_line = now
-                rate_text = "" if self.rate is None else f", success {self.rate:.1%}"
+                tail = "" if self.rate is None else f", success {self.rate:.1%}"
                 click.echo(
-                    f"{self.label}: {done}/{self.total} trials{rate_text}, "
-                    f"{now - self._start:.0f} s",
+                    f"{self.label}: {done}/{self.total} trials{tail}, {now - self._start:.0f} s",
                     err=True,
                 )
 
@@ -166,10 +165,6 @@ def _jsonable(x: Any) -> Any:
 def _interrupt_code(flag: Any) -> int:
     """128 + the signal that stopped the run (130 for Ctrl-C, 143 for SIGTERM)."""
     return 128 + (getattr(flag, "signal", None) or 2)
-
-
-def _rate(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:.1%}"
 
 
 def _stopped_note(summary: dict[str, Any], flag: Any) -> None:
@@ -313,7 +308,7 @@ def train_cmd(
 ) -> None:
     """Learn in a world by Q-learning, recording every episode to MCAP."""
     from navlearn.learner import LearnConfig
-    from navlearn.runs import graceful_stop, record_training
+    from navlearn.runs import graceful_stop, rate_text, record_training
 
     config = LearnConfig(eval_every=eval_every, eval_trials=eval_trials)
     spec = None
@@ -353,9 +348,9 @@ def train_cmd(
         [
             f"trained in {s['world']}: {s['trials']} trials, {s['decisions']} decisions, "
             f"{s['wall_time']:.1f} s",
-            f"  greedy success rate   {_rate(s['greedy_success_rate'])} "
+            f"  greedy success rate   {rate_text(s['greedy_success_rate'])} "
             f"({config.eval_trials} evaluation trials)",
-            f"  training episodes     {_rate(s['success_rate'])} reached",
+            f"  training episodes     {rate_text(s['success_rate'])} reached",
             f"  wrote                 {s['output']}",
         ],
     )
@@ -387,7 +382,7 @@ def run_cmd(
     writer: str,
 ) -> None:
     """Apply a fixed policy (greedy, no learning), recording every episode."""
-    from navlearn.runs import graceful_stop, record_application
+    from navlearn.runs import graceful_stop, rate_text, record_application
 
     bar = ProgressBar(trials, f"run {world}", quiet)
     try:
@@ -411,7 +406,7 @@ def run_cmd(
         as_json,
         [
             f"applied {s['policy']} in {s['world']}: {s['trials']} trials, "
-            f"success rate {_rate(s['success_rate'])}",
+            f"success rate {rate_text(s['success_rate'])}",
             "  outcomes  " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()),
             f"  wrote     {s['output']}",
         ],
@@ -598,6 +593,7 @@ def rebuild_cmd(
         return
     from navlearn.quantizer import QuantizerSpec
     from navlearn.rebuild import rebuild_offline
+    from navlearn.runs import rate_text
 
     spec = QuantizerSpec.from_json(Path(spec_path).read_text()) if spec_path else None
     r = rebuild_offline(
@@ -615,7 +611,7 @@ def rebuild_cmd(
         c = r["comparison"]
         lines.append(
             f"  greedy success on {c['world']}: offline {c['offline']:.1%}, "
-            f"online {_rate(c.get('online'))}"
+            f"online {rate_text(c.get('online'))}"
         )
     lines.append(f"  wrote {out}")
     _emit(r, as_json, lines)
@@ -740,7 +736,7 @@ def relearn_cmd(
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
     from navlearn.relearning import NothingToRelearn, relearn
-    from navlearn.runs import graceful_stop
+    from navlearn.runs import graceful_stop, rate_text
 
     bar = ProgressBar(max_trials, "relearn", quiet)
     try:
@@ -776,12 +772,12 @@ def relearn_cmd(
             f"relearned in {s['world']} from {s['source']}",
             f"  RS_p {s['rs_p']:.1%}  RS_c {s['rs_c']:.1%}  RS_d {s['rs_d']:.1%} (beta {beta})",
             f"  |S_r| {s['s_r_initial']} -> {s['s_r']}   |S_u| {s['s_u']}",
-            f"  trials {s['trials']}, final greedy success rate {_rate(s['final_success_rate'])}"
+            f"  trials {s['trials']}, final greedy success rate {rate_text(s['final_success_rate'])}"
             + ("" if s["reached_rs_d"] else "  (RS_d not reached within the budget)"),
             *(
                 [
                     f"  policy handed on: the Q after {s['policy_trials']} trials "
-                    f"({_rate(s['policy_success_rate'])}, its best evaluation)"
+                    f"({rate_text(s['policy_success_rate'])}, its best evaluation)"
                 ]
                 if s["policy"] != "q_final.npy"
                 else []
@@ -915,6 +911,11 @@ def demo_cmd(output: str, seed: int, quiet: bool, as_json: bool) -> None:
         b.close()
     if as_json:
         click.echo(json.dumps(r, default=_jsonable))
+    if r["interrupted"]:
+        kept = ", ".join(r["files"])
+        click.echo(f"navlearn: demo stopped early; kept the complete episodes in {kept}", err=True)
+        sys.exit(_interrupt_code(flag))
+    if as_json:
         return
     click.echo(f"done in {r['wall_time']:.0f} s. Wrote:")
     for f in r["files"]:

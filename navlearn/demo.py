@@ -15,7 +15,7 @@ from typing import Any
 
 from navlearn.learner import LearnConfig
 from navlearn.relearning import relearn
-from navlearn.runs import record_application, record_training
+from navlearn.runs import rate_text, record_application, record_training
 
 
 def run_demo(
@@ -29,7 +29,12 @@ def run_demo(
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[str], Any] | None = None,
 ) -> dict[str, Any]:
-    """Run the demo; what it wrote, and the figures of each step."""
+    """Run the demo; what it wrote, and the figures of each step.
+
+    When ``should_stop`` turns true (Ctrl-C, SIGTERM) the step that is running ends
+    with its complete episodes recorded and the demo goes no further: the result then
+    has ``interrupted`` true and lists only the files written so far."""
+    stop = should_stop or (lambda: False)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -45,14 +50,18 @@ def run_demo(
         "E1", files["learn"], seed=seed, trials=learn_trials, until=0.9, config=cfg, force=True,
         progress=progress("train E1", learn_trials) if progress else None, should_stop=should_stop,
     )  # fmt: skip
-    say(f"    P1: {learn['greedy_success_rate']:.1%} after {learn['trials']} trials "
+    say(f"    P1: {rate_text(learn['greedy_success_rate'])} after {learn['trials']} trials "
         f"({learn['wall_time']:.0f} s)")  # fmt: skip
+    if learn["interrupted"] or stop():
+        return _stopped(files, ["learn"], t0)
     say(f"2/5 applying P1 in E2 for {apply_trials} trials ...")
     app = record_application(
         "E2", files["learn"], files["apply"], seed=seed + 1, trials=apply_trials, force=True,
         should_stop=should_stop,
     )  # fmt: skip
     say(f"    P1 in E2: {app['success_rate']:.1%} (RS_c)")
+    if app["interrupted"] or stop():
+        return _stopped(files, ["learn", "apply"], t0)
     say("3/5 navlearn relearn: relearning around the collisions of P1 in E2 ...")
     rel = relearn(
         files["apply"], files["relearn"], seed=seed + 2, max_trials=relearn_trials, force=True,
@@ -60,14 +69,18 @@ def run_demo(
         should_stop=should_stop,
     )  # fmt: skip
     say(f"    RS_p {rel['rs_p']:.1%}, RS_c {rel['rs_c']:.1%}, RS_d {rel['rs_d']:.1%}; "
-        f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; P2: {rel['policy_success_rate'] or 0:.1%} "
+        f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; P2: {rate_text(rel['policy_success_rate'])} "
         f"after {rel['trials']} trials")  # fmt: skip
+    if rel["interrupted"] or stop():
+        return _stopped(files, ["learn", "apply", "relearn"], t0)
     say("4/5 applying P2 in E2 ...")
     chk = record_application(
         "E2", files["relearn"], files["check"], seed=seed + 1, trials=apply_trials, force=True,
         should_stop=should_stop,
     )  # fmt: skip
     say(f"    P2 in E2: {chk['success_rate']:.1%}")
+    if chk["interrupted"] or stop():
+        return _stopped(files, list(files), t0)
     say("5/5 writing rerun files and figures ...")
     from navlearn import plots
     from navlearn.viewer import view
@@ -90,4 +103,14 @@ def run_demo(
         "p2_e2": chk["success_rate"],
         "relearn": {k: rel[k] for k in ("rs_p", "rs_c", "rs_d", "s_r", "s_u", "trials")},
         "wall_time": time.perf_counter() - t0,
+        "interrupted": False,
+    }
+
+
+def _stopped(files: dict[str, Path], done: list[str], t0: float) -> dict[str, Any]:
+    """The result of a demo stopped after the steps ``done``."""
+    return {
+        "files": [str(files[k]) for k in done],
+        "wall_time": time.perf_counter() - t0,
+        "interrupted": True,
     }

@@ -51,6 +51,11 @@ class Policy:
         return greedy_policy(self.q)
 
 
+def rate_text(rate: float | None) -> str:
+    """A success rate as a percentage; "n/a" where there is none (no evaluation yet)."""
+    return "n/a" if rate is None else f"{rate:.1%}"
+
+
 def load_policy(path: str | Path) -> Policy:
     """A policy from a recording (its ``q_final.npy``, or the ``q_best.npy`` its result
     names as its policy, or rebuilt if the file was cut off) or from a ``.npy`` Q-table
