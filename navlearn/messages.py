@@ -3,8 +3,8 @@
 The schema is built at import from a ``FileDescriptorProto`` written out below, so no
 ``protoc`` step is needed; the same descriptor is embedded in every recording, so any
 protobuf-aware reader (Foxglove, rerun, ``mcap`` with ``mcap-protobuf-support``) decodes
-the messages without this package. ``PROTO_SOURCE`` is the equivalent ``.proto`` text,
-for people.
+the messages without this package. ``proto_source()`` gives the equivalent ``.proto``
+text, for people and for ``protoc`` users (a test holds it to the embedded descriptors).
 """
 
 from __future__ import annotations

@@ -244,6 +244,37 @@ def test_every_spec_topic_with_its_schema(train):
         assert dec.DESCRIPTOR.full_name == SPEC_TOPICS[topic] == schema_name
 
 
+def test_the_proto_text_is_the_schema_in_the_file(train):
+    """``messages.proto_source()`` (the .proto for people, docs/recording.md) declares
+    exactly the fields, numbers, types and labels of the descriptors a recording embeds."""
+    from google.protobuf import descriptor_pb2
+
+    from navlearn.messages import proto_source
+
+    text = proto_source()
+    F = descriptor_pb2.FieldDescriptorProto
+    seen = 0
+    plain, _ = train
+    for sch in plain.summary.schemas.values():
+        if not sch.name.startswith("navlearn."):
+            continue
+        fds = descriptor_pb2.FileDescriptorSet.FromString(sch.data)
+        (msg,) = [m for f in fds.file for m in f.message_type if f"navlearn.{m.name}" == sch.name]
+        block = text.split(f"message {msg.name} {{\n", 1)[1].split("\n}\n", 1)[0]
+        # field lines: "[repeated] type name = n;" (an enum's values are "NAME = n;")
+        declared = [ln.strip() for ln in block.splitlines() if len(ln.split()) >= 4]
+        expected = []
+        for fd in msg.field:
+            t = fd.type_name.rsplit(".", 1)[-1] if fd.type_name else (
+                F.Type.Name(fd.type)[len("TYPE_"):].lower()
+            )  # fmt: skip
+            rep = "repeated " if fd.label == F.LABEL_REPEATED else ""
+            expected.append(f"{rep}{t} {fd.name} = {fd.number};")
+        assert declared == expected, msg.name
+        seen += 1
+    assert seen == 5  # Camera, State, Action, Reward, Episode
+
+
 def test_one_message_per_decision(train):
     plain, summary = train
     counts = Counter(tp for tp, *_ in plain.messages)
