@@ -33,10 +33,24 @@ def friendly(fn: Callable) -> Callable:
 
         try:
             return fn(*args, **kwargs)
+        except OSError as exc:  # a missing input, an output that cannot be written, ...
+            raise UserError(_os_error_text(exc)) from None
         except EXPECTED as exc:
             raise UserError(str(exc)) from None
 
     return wrapper
+
+
+def _os_error_text(exc: OSError) -> str:
+    """ "path: what the system said" rather than "[Errno 20] Not a directory: 'path'"."""
+    from pathlib import Path
+
+    if isinstance(exc, FileExistsError) and exc.filename and Path(exc.filename).is_file():
+        return f"{exc.filename}: a file where a folder should be"  # mkdir of an output's folder
+    if exc.filename is not None and exc.strerror:
+        where = exc.filename if exc.filename2 is None else f"{exc.filename} -> {exc.filename2}"
+        return f"{where}: {exc.strerror}"
+    return str(exc)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

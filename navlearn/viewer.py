@@ -743,6 +743,7 @@ def view(
     stream = rr.RecordingStream(APPLICATION_ID)
     url = None
     if save is not None:
+        Path(save).parent.mkdir(parents=True, exist_ok=True)  # as every output of navlearn
         stream.save(save, default_blueprint=bp)
     elif web:
         url = stream.serve_grpc(default_blueprint=bp)

@@ -599,3 +599,36 @@ def test_a_bad_flag_is_an_error_without_traceback(tmp_path):
         assert isinstance(r.exception, SystemExit)
         assert sum(line.startswith("Error:") for line in r.stderr.splitlines()) == 1
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["run", "-w", "E2", "--policy", "{rec}", "--trials", 3, "-o", "{blocked}/x.mcap"],
+        ["rebuild", "{rec}", "-o", "{blocked}/q.npy"],
+        ["view", "{rec}", "--save", "{blocked}/x.rrd"],
+        ["plot", "curve", "{rec}", "-o", "{blocked}/c.png"],
+        ["adapt", "--learn-trials", 5, "-o", "{blocked}/seq"],
+        ["demo", "-o", "{blocked}/d"],
+        ["experiment", "table2", "--seeds", 1, "-o", "{blocked}/t"],
+    ],
+    ids=lambda c: " ".join(str(x) for x in c[:2]),
+)
+def test_an_output_under_a_file_is_one_line(trained, tmp_path, command):
+    """An output whose folder is a file (a typo such as -o p1.mcap/x) is a one-line error
+    that names the path, from every command that writes."""
+    rec, _ = trained
+    blocked = tmp_path / "notafolder"
+    blocked.write_text("a file")
+    args = [str(a).format(rec=rec, blocked=blocked) for a in command]
+    msg = cli_one_line_error(cli(*args))
+    assert str(blocked) in msg and "Errno" not in msg
+    assert blocked.read_text() == "a file"
+
+
+def test_view_save_makes_its_folder(trained, tmp_path):
+    rec, _ = trained
+    out = tmp_path / "new" / "folder" / "run.rrd"
+    r = cli("view", rec, "--save", out)
+    assert r.exit_code == 0, r.output
+    assert out.stat().st_size > 0
