@@ -42,7 +42,7 @@ def friendly(fn: Callable) -> Callable:
 
 
 def _os_error_text(exc: OSError) -> str:
-    """ "path: what the system said" rather than "[Errno 20] Not a directory: 'path'"."""
+    """An OSError as "path: what the system said", not "[Errno 20] ...: 'path'"."""
     from pathlib import Path
 
     if isinstance(exc, FileExistsError) and exc.filename and Path(exc.filename).is_file():
