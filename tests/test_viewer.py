@@ -503,3 +503,47 @@ def test_mcap_header_constants_match_the_spec() -> None:
 
     assert replay_columns._MAGIC == replay.MAGIC == b"\x89MCAP0\r\n"
     assert struct.calcsize("<BQ") == 9 and replay._MSG.size == 22
+
+
+def test_reruns_own_mcap_importer_decodes_a_recording(
+    runs: dict[str, Path], tmp_path: Path
+) -> None:
+    """`rerun mcap convert` (rerun's importer, not navlearn's viewer) reads a recording
+    through its embedded schemas: every topic, every decision, the same states, actions
+    and outcomes as navlearn's reader (SPEC 5: rerun can decode them)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "converted.rrd"
+    p = subprocess.run(
+        [sys.executable, "-m", "rerun", "mcap", "convert", str(runs["relearn"]), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "RERUN_ANALYTICS": "0"},
+        timeout=120,
+    )
+    assert p.returncode == 0, p.stderr
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, list] = collections.defaultdict(list)
+    for chunk in RrdReader(out).stream():
+        if chunk.is_empty or chunk.is_static:
+            continue
+        b = chunk.to_record_batch()
+        col = next((n for n in b.schema.names if n.endswith(":message")), None)
+        if col is not None:
+            times = b.column("message_log_time").cast("int64").to_pylist()
+            rows[chunk.entity_path] += zip(times, b.column(col).to_pylist(), strict=True)
+    msgs = {topic: [m[0] for _t, m in sorted(r, key=lambda x: x[0])] for topic, r in rows.items()}
+    eps = list(open_recording(runs["relearn"]).episodes())
+    n = sum(e.steps for e in eps)
+    assert {t: len(v) for t, v in msgs.items() if t != "/world"} == {
+        "/sensor/sonar": n, "/sensor/camera": n, "/state": n, "/action": n, "/reward": n,
+        "/episode": len(eps),
+    }  # fmt: skip
+    assert [s["index"] for s in msgs["/state"]] == [int(s) for e in eps for s in e.states]
+    assert [a["index"] for a in msgs["/action"]] == [int(a) for e in eps for a in e.actions]
+    modes = [a["mode"]["name"] for a in msgs["/action"]]
+    assert modes == [m.MODES[k] for e in eps for k in e.modes]
+    assert {"POLICY", "EXPLORE"} <= set(modes)  # a relearning run has both
+    assert [x["outcome"]["name"] for x in msgs["/episode"]] == [e.outcome for e in eps]
