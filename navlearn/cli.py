@@ -12,6 +12,7 @@ import sys
 import time
 from collections.abc import Callable
 from functools import wraps
+from pathlib import Path
 from typing import Any
 
 import click
@@ -43,8 +44,6 @@ def friendly(fn: Callable) -> Callable:
 
 def _os_error_text(exc: OSError) -> str:
     """An OSError as "path: what the system said", not "[Errno 20] ...: 'path'"."""
-    from pathlib import Path
-
     if isinstance(exc, FileExistsError) and exc.filename and Path(exc.filename).is_file():
         return f"{exc.filename}: a file where a folder should be"  # mkdir of an output's folder
     if exc.filename is not None and exc.strerror:
@@ -550,8 +549,6 @@ def rebuild_cmd(
     as_json: bool,
 ) -> None:
     """Rebuild the Q-table from recordings alone (faithful replay, or --offline batch)."""
-    from pathlib import Path
-
     import numpy as np
 
     from navlearn.errors import RecordingError
@@ -690,9 +687,10 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 @click.option(
     "-o",
     "--output",
-    required=True,
+    default=None,
     type=click.Path(dir_okay=False),
-    help="The relearning recording to write (.mcap).",
+    help="The relearning recording to write (.mcap) [default: beside RECORDING, named "
+    "after it: p1_e2.mcap -> p1_e2_relearned.mcap].",
 )
 @click.option(
     "--beta",
@@ -733,7 +731,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 @friendly
 def relearn_cmd(
     recording: str,
-    output: str,
+    output: str | None,
     beta: float,
     k: int,
     max_trials: int,
@@ -752,6 +750,9 @@ def relearn_cmd(
     from navlearn.relearning import NothingToRelearn, relearn
     from navlearn.runs import graceful_stop, rate_text
 
+    if output is None:
+        src = Path(recording)
+        output = str(src.with_name(f"{src.stem}_relearned.mcap"))
     bar = ProgressBar(max_trials, "relearn", quiet)
     try:
         with graceful_stop() as flag:
@@ -1030,8 +1031,6 @@ def _run_experiment(
     **kw: Any,
 ) -> None:
     """Call one ``navlearn.experiments.run_*``; print its report; stopped: exit 130."""
-    from pathlib import Path
-
     from navlearn.experiments import ExperimentError, ExperimentIncomplete
     from navlearn.world import load_world
 
@@ -1301,9 +1300,6 @@ def view_cmd(
     as_json: bool,
 ) -> None:
     """Show recordings in the rerun viewer (several side by side), or save them as .rrd."""
-    import time
-    from pathlib import Path
-
     from navlearn.viewer import view
 
     if save and web:

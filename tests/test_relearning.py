@@ -534,3 +534,21 @@ def test_protecting_every_collision_state_leaves_nothing_to_relearn(lineage, tmp
     with pytest.raises(NothingToRelearn, match="is protected: nothing to relearn"):
         relearn(lineage["app"], tmp_path / "none.mcap", max_trials=20, batch=20,
                 config=REL_CFG, protect=set(collision_states(eps, k=3)))  # fmt: skip
+
+
+def test_relearn_without_an_output_writes_beside_its_recording(lineage, tmp_path):
+    """`navlearn relearn p1_e2.mcap`, the mission's command as typed: the relearning lands
+    beside it as p1_e2_relearned.mcap, made from it; a second run asks for --force."""
+    import shutil
+
+    src = tmp_path / "p1_e2.mcap"
+    shutil.copy(lineage["app"], src)
+    r = cli("relearn", src, "--max-trials", 5, "--json", "--quiet")
+    no_traceback(r)
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "p1_e2_relearned.mcap"
+    assert json.loads(r.stdout)["output"] == str(out)
+    rec = open_recording(out)
+    assert rec.phase == "relearning" and rec.metadata["parent"] == "p1_e2.mcap"
+    line = one_line_error(cli("relearn", src, "--max-trials", 5, "--quiet"))
+    assert "p1_e2_relearned.mcap exists" in line
