@@ -18,12 +18,17 @@ class PlotError(ValueError):
     """Input that cannot be plotted (a table of the wrong shape, a run without a curve...)."""
 
 
+class ViewerError(RuntimeError):
+    """The rerun viewer cannot be started (none installed where we look, no display...)."""
+
+
 EXPECTED: tuple[type[BaseException], ...] = (
     WorldError,
     SpecError,
     RecordingError,
     PolicyError,
     PlotError,
+    ViewerError,
     FileExistsError,
     FileNotFoundError,
     IsADirectoryError,

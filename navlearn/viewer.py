@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from navlearn.errors import RecordingError
+from navlearn.errors import RecordingError, ViewerError
 from navlearn.replay import Episode, Recording, open_recording
 from navlearn.sensors import N_SONAR, SONAR_ANGLES
 from navlearn.world import ROBOT_RADIUS
@@ -704,6 +704,34 @@ def _panel(rrb: Any, prefix: str, name: str) -> Any:
     )
 
 
+NO_VIEWER_HINT = "save the run with --save FILE.rrd, or serve it with --web"
+
+
+def spawn_viewer(rr: Any, stream: Any, blueprint: Any) -> None:
+    """Start a rerun viewer for ``stream``: the ``rerun`` on PATH, else the one that
+    rerun-sdk installed beside this Python (a venv used without activating it, where
+    rerun's own lookup fails with a traceback)."""
+    import os
+    import shutil
+    import sys
+
+    if sys.platform.startswith("linux") and not any(
+        os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")
+    ):
+        raise ViewerError(
+            f"no display to open the rerun viewer on (DISPLAY unset); {NO_VIEWER_HINT}"
+        )
+    beside = str(Path(sys.executable).parent)
+    exe = shutil.which("rerun") or shutil.which("rerun", path=beside)
+    if exe is None:
+        raise ViewerError(f"no rerun viewer on PATH or in {beside}; {NO_VIEWER_HINT}")
+    try:
+        rr.spawn(executable_path=exe, default_blueprint=blueprint, recording=stream)
+    except RuntimeError as exc:
+        first = (str(exc).strip().splitlines() or ["no reason given"])[0]
+        raise ViewerError(f"the rerun viewer did not start ({first}); {NO_VIEWER_HINT}") from None
+
+
 def view(
     paths: Sequence[str | Path] | str | Path,
     episodes: slice | None = None,
@@ -749,7 +777,7 @@ def view(
         url = stream.serve_grpc(default_blueprint=bp)
         rr.serve_web_viewer(connect_to=url)
     else:
-        stream.spawn(default_blueprint=bp)
+        spawn_viewer(rr, stream, bp)
     t0 = time.perf_counter()
     try:
         stats = [
@@ -757,9 +785,16 @@ def view(
             for p, r in zip(prefixes, recs, strict=True)
         ]
     finally:
-        stream.flush()
+        lost: RuntimeError | None = None
+        try:
+            stream.flush()
+        except RuntimeError as exc:  # a spawned viewer that died (no GPU, closed at once...)
+            lost = exc
         if save is not None:
             stream.disconnect()
+    if lost is not None:
+        first = (str(lost).strip().splitlines() or ["no reason given"])[0]
+        raise ViewerError(f"the rerun viewer stopped answering ({first}); {NO_VIEWER_HINT}")
     return {
         "recordings": [s.__dict__ for s in stats],
         "prefixes": prefixes,

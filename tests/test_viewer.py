@@ -547,3 +547,70 @@ def test_reruns_own_mcap_importer_decodes_a_recording(
     assert modes == [m.MODES[k] for e in eps for k in e.modes]
     assert {"POLICY", "EXPLORE"} <= set(modes)  # a relearning run has both
     assert [x["outcome"]["name"] for x in msgs["/episode"]] == [e.outcome for e in eps]
+
+
+# -- spawning a viewer: every path checked without starting one ------------------------------
+
+
+@pytest.fixture
+def no_viewer_started(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
+    """rerun.spawn replaced by a recorder of its arguments: nothing is started."""
+    import rerun as rr
+
+    calls: list[dict] = []
+    monkeypatch.setattr(rr, "spawn", lambda **kw: calls.append(kw))
+    return calls
+
+
+def test_no_display_is_one_line_and_starts_nothing(
+    runs: dict[str, Path], monkeypatch: pytest.MonkeyPatch, no_viewer_started: list[dict]
+) -> None:
+    monkeypatch.setattr("sys.platform", "linux")
+    for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(var, raising=False)
+    r = CliRunner().invoke(main, ["view", str(runs["train"])])
+    assert r.exit_code == 1 and isinstance(r.exception, SystemExit)
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith("navlearn: error: no display") and "--save" in line
+    assert no_viewer_started == []
+
+
+def test_the_viewer_is_found_beside_python_when_not_on_path(
+    runs: dict[str, Path], monkeypatch: pytest.MonkeyPatch, no_viewer_started: list[dict]
+) -> None:
+    """A venv used without activating it: rerun's own lookup (PATH only) fails there."""
+    import shutil
+    import sys
+
+    from navlearn.errors import ViewerError
+
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setenv("PATH", "/nonexistent")
+    beside = Path(sys.executable).parent
+    assert shutil.which("rerun", path=str(beside)), "rerun-sdk installs `rerun` beside python"
+    s = viewer.view([runs["train"]], spawn=True)
+    assert s["decisions"] > 0
+    (call,) = no_viewer_started
+    assert Path(call["executable_path"]).parent == beside
+    monkeypatch.setattr(shutil, "which", lambda *a, **k: None)
+    with pytest.raises(ViewerError, match="no rerun viewer on PATH"):
+        viewer.view([runs["train"]], spawn=True)
+
+
+def test_a_viewer_that_dies_is_one_line(
+    runs: dict[str, Path], monkeypatch: pytest.MonkeyPatch, no_viewer_started: list[dict]
+) -> None:
+    import rerun as rr
+
+    def lost(self, *a, **k):
+        raise RuntimeError("gRPC has been unable to connect for 6s\nmore detail")
+
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setattr(rr.RecordingStream, "flush", lost)
+    r = CliRunner().invoke(main, ["view", str(runs["train"])])
+    (line,) = r.stderr.strip().splitlines()
+    assert line == (
+        "navlearn: error: the rerun viewer stopped answering (gRPC has been unable to connect "
+        "for 6s); save the run with --save FILE.rrd, or serve it with --web"
+    )
+    assert r.exit_code == 1 and len(no_viewer_started) == 1
