@@ -1319,7 +1319,7 @@ def view_cmd(
     lines.append(f"  sent to {where} in {s['seconds']:.1f} s")
     _emit(s, as_json, lines)
     if web:
-        click.echo("serving the web viewer; Ctrl-C to stop", err=True)
+        click.echo(f"serving the web viewer: open {s['web_url']} (Ctrl-C to stop)", err=True)
         try:
             while True:
                 time.sleep(3600)

@@ -704,6 +704,17 @@ def _panel(rrb: Any, prefix: str, name: str) -> Any:
     )
 
 
+WEB_PORT = 9090  # rerun's default port for the web viewer's page
+
+
+def web_viewer_url(grpc_url: str) -> str:
+    """The page to open in a browser for a served stream (the web viewer on WEB_PORT,
+    told where the data is)."""
+    from urllib.parse import quote
+
+    return f"http://localhost:{WEB_PORT}/?url={quote(grpc_url, safe=':/')}"
+
+
 NO_VIEWER_HINT = "save the run with --save FILE.rrd, or serve it with --web"
 
 
@@ -775,7 +786,7 @@ def view(
         stream.save(save, default_blueprint=bp)
     elif web:
         url = stream.serve_grpc(default_blueprint=bp)
-        rr.serve_web_viewer(connect_to=url)
+        rr.serve_web_viewer(web_port=WEB_PORT, connect_to=url)
     else:
         spawn_viewer(rr, stream, bp)
     t0 = time.perf_counter()
@@ -804,5 +815,6 @@ def view(
         "seconds": time.perf_counter() - t0,
         "save": None if save is None else str(save),
         "url": url,
+        "web_url": None if url is None else web_viewer_url(url),
         "stream": stream if save is None else None,
     }

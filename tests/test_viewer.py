@@ -614,3 +614,14 @@ def test_a_viewer_that_dies_is_one_line(
         "for 6s); save the run with --save FILE.rrd, or serve it with --web"
     )
     assert r.exit_code == 1 and len(no_viewer_started) == 1
+
+
+def test_the_web_viewer_page_is_told_where_the_stream_is() -> None:
+    """The page `view --web` prints: rerun's web viewer with the gRPC address as ?url=,
+    its '+' escaped (a bare '+' in a query string reads as a space)."""
+    from urllib.parse import parse_qs, urlsplit
+
+    grpc = "rerun+http://127.0.0.1:9876/proxy"
+    page = urlsplit(viewer.web_viewer_url(grpc))
+    assert (page.scheme, page.port) == ("http", viewer.WEB_PORT)
+    assert parse_qs(page.query) == {"url": [grpc]}
