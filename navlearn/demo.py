@@ -69,8 +69,8 @@ def run_demo(
         should_stop=should_stop,
     )  # fmt: skip
     say(f"    RS_p {rel['rs_p']:.1%}, RS_c {rel['rs_c']:.1%}, RS_d {rel['rs_d']:.1%}; "
-        f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; P2: {rate_text(rel['policy_success_rate'])} "
-        f"after {rel['trials']} trials")  # fmt: skip
+        f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; {rel['trials']} trials")  # fmt: skip
+    say(f"    P2: {_handed_on(rel)}")
     if rel["interrupted"] or stop():
         return _stopped(files, ["learn", "apply", "relearn"], t0)
     say("4/5 applying P2 in E2 ...")
@@ -105,6 +105,16 @@ def run_demo(
         "wall_time": time.perf_counter() - t0,
         "interrupted": False,
     }
+
+
+def _handed_on(rel: dict[str, Any]) -> str:
+    """Which policy the relearning hands on, in words (it keeps the best it evaluated)."""
+    rate = rate_text(rel["policy_success_rate"])
+    if rel["reached_rs_d"]:
+        return f"{rate}, RS_d reached after {rel['policy_trials']} trials"
+    if rel["policy"] == "q_initial.npy":
+        return f"P1 itself ({rate}): no evaluation beat it, RS_d not reached"
+    return f"{rate}, the best evaluation (after {rel['policy_trials']} trials); RS_d not reached"
 
 
 def _stopped(files: dict[str, Path], done: list[str], t0: float) -> dict[str, Any]:

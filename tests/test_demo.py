@@ -46,7 +46,12 @@ def test_the_demo_writes_the_whole_loop(demo):
     handed_on = load_policy(out / f"{STEPS[2]}.mcap")
     for ep in applied.episodes():
         assert np.array_equal(ep.actions, handed_on.actions[ep.states])
-    assert len(r["said"]) == 9 and r["said"][-1].startswith("5/5")
+    assert len(r["said"]) == 10 and r["said"][-1].startswith("5/5")
+    # the P2 line names the policy the relearning recording says it handed on
+    handed = open_recording(out / f"{STEPS[2]}.mcap").result
+    p2_line = next(x for x in r["said"] if x.strip().startswith("P2:"))
+    assert ("P1 itself" in p2_line) == (handed["policy"] == "q_initial.npy")
+    assert ("RS_d reached" in p2_line) == handed["reached_rs_d"]
 
 
 def test_the_demo_reports_its_recordings_figures(demo):
