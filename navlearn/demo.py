@@ -23,7 +23,7 @@ def run_demo(
     *,
     seed: int = 0,
     learn_trials: int = 8000,
-    apply_trials: int = 300,
+    apply_trials: int = 500,
     relearn_trials: int = 3000,
     say: Callable[[str], None] = print,
     should_stop: Callable[[], bool] | None = None,
@@ -56,7 +56,7 @@ def run_demo(
         return _stopped(files, ["learn"], t0)
     say(f"2/5 applying P1 in E2 for {apply_trials} trials ...")
     app = record_application(
-        "E2", files["learn"], files["apply"], seed=seed + 1, trials=apply_trials, force=True,
+        "E2", files["learn"], files["apply"], seed=seed, trials=apply_trials, force=True,
         should_stop=should_stop,
     )  # fmt: skip
     say(f"    P1 in E2: {app['success_rate']:.1%} (RS_c)")
@@ -64,7 +64,7 @@ def run_demo(
         return _stopped(files, ["learn", "apply"], t0)
     say("3/5 navlearn relearn: relearning around the collisions of P1 in E2 ...")
     rel = relearn(
-        files["apply"], files["relearn"], seed=seed + 2, max_trials=relearn_trials, force=True,
+        files["apply"], files["relearn"], seed=seed, max_trials=relearn_trials, force=True,
         progress=progress("relearn E2", relearn_trials) if progress else None,
         should_stop=should_stop,
     )  # fmt: skip
@@ -75,7 +75,7 @@ def run_demo(
         return _stopped(files, ["learn", "apply", "relearn"], t0)
     say("4/5 applying P2 in E2 ...")
     chk = record_application(
-        "E2", files["relearn"], files["check"], seed=seed + 1, trials=apply_trials, force=True,
+        "E2", files["relearn"], files["check"], seed=seed, trials=apply_trials, force=True,
         should_stop=should_stop,
     )  # fmt: skip
     say(f"    P2 in E2: {chk['success_rate']:.1%}")
