@@ -13,7 +13,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from navlearn.learner import LearnConfig
 from navlearn.relearning import relearn
 from navlearn.runs import rate_text, record_application, record_training
 
@@ -44,10 +43,9 @@ def run_demo(
         "relearn": out / "demo_3_relearn_E2.mcap",
         "check": out / "demo_4_apply_P2_E2.mcap",
     }
-    cfg = LearnConfig(eval_every=500, eval_trials=300)
     say(f"1/5 learning in E1 until a 90 % greedy success rate (at most {learn_trials} trials) ...")
     learn = record_training(
-        "E1", files["learn"], seed=seed, trials=learn_trials, until=0.9, config=cfg, force=True,
+        "E1", files["learn"], seed=seed, trials=learn_trials, until=0.9, force=True,
         progress=progress("train E1", learn_trials) if progress else None, should_stop=should_stop,
     )  # fmt: skip
     say(f"    P1: {rate_text(learn['greedy_success_rate'])} after {learn['trials']} trials "
