@@ -122,3 +122,27 @@ def test_a_stopped_demo_command_exits_as_interrupted(tmp_path, monkeypatch):
         f"{tmp_path / (STEPS[0] + '.mcap')}"
     )
     assert "done in" not in r.stdout
+
+
+def test_the_demo_is_the_readme_loop(demo, tmp_path):
+    """Typing the README's loop (train --until 0.9, run, relearn) with the demo's budgets
+    gives the demo's recordings: the same Q-tables at every step, the same figures."""
+    out, r = demo
+    p1, app, p2 = tmp_path / "p1.mcap", tmp_path / "p1_e2.mcap", tmp_path / "p2.mcap"
+    steps = [
+        ["train", "--world", "E1", "--until", 0.9, "--trials", TINY["learn_trials"], "-o", p1],
+        ["run", "--world", "E2", "--policy", p1, "--trials", TINY["apply_trials"], "-o", app],
+        ["relearn", app, "--max-trials", TINY["relearn_trials"], "-o", p2],
+    ]
+    from click.testing import CliRunner
+
+    from navlearn.cli import main
+
+    for args in steps:
+        res = CliRunner().invoke(main, [str(a) for a in [*args, "-q"]])
+        assert res.exit_code == 0, res.output
+    for mine, theirs in zip((p1, app, p2), STEPS[:3], strict=True):
+        a, b = open_recording(mine), open_recording(out / f"{theirs}.mcap")
+        for name in ("q_initial.npy", "q_final.npy"):
+            assert np.array_equal(a.attachment(name), b.attachment(name)), (theirs, name)
+    assert _reached(app) == r["p1_e2"]
