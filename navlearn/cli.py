@@ -859,18 +859,34 @@ def adapt_cmd(
         relearn_on=relearn_on,
         widen_on=widen_on,
     )
-    log = None if quiet else (lambda msg: click.echo(msg, err=True))
-    with graceful_stop() as flag:
-        table = adapt(
-            names,
-            output,
-            seed=seed,
-            config=cfg,
-            learn_config=LearnConfig(eval_trials=eval_trials),
-            log=log,
-            should_stop=flag,
-            writer=writer,
-        )
+    bars: list[ProgressBar] = []
+
+    def progress(label: str, total: int) -> ProgressBar:
+        bars.append(ProgressBar(total, label, quiet))
+        return bars[-1]
+
+    def log(msg: str) -> None:
+        for b in bars:  # a phase's bar ends before the next line
+            b.close()
+        if not quiet:
+            click.echo(msg, err=True)
+
+    try:
+        with graceful_stop() as flag:
+            table = adapt(
+                names,
+                output,
+                seed=seed,
+                config=cfg,
+                learn_config=LearnConfig(eval_trials=eval_trials),
+                log=log,
+                should_stop=flag,
+                writer=writer,
+                progress=progress,
+            )
+    finally:
+        for b in bars:
+            b.close()
     if flag.requested:
         click.echo(f"navlearn: stopped; run the same command again to resume {output}", err=True)
     _emit(table, as_json, [table_markdown(table), f"wrote {output}/table2.md and table2.json"])

@@ -388,6 +388,8 @@ def apply_policy(
                 break
     except KeyboardInterrupt:
         interrupted = True
+    if progress and done % 20:  # the count it ended at (a monitor's stop, a Ctrl-C)
+        progress(done, outcomes["REACHED"] / done)
     return {
         "trials": done,
         "success_rate": outcomes["REACHED"] / done if done else 0.0,

@@ -18,7 +18,7 @@ from typing import Any
 
 from navlearn.adaptation import ChangeMonitor
 from navlearn.errors import RecordingError
-from navlearn.learner import LearnConfig
+from navlearn.learner import LearnConfig, Progress
 from navlearn.relearning import NothingToRelearn, relearn, relearn_config
 from navlearn.replay import open_recording
 from navlearn.runs import load_policy, record_application, record_training
@@ -72,6 +72,7 @@ def _complete(path: Path) -> dict[str, Any] | None:
 
 
 Log = Callable[[str], None]
+ProgressFactory = Callable[[str, int], Progress]
 
 
 def adapt(
@@ -84,11 +85,13 @@ def adapt(
     log: Log | None = None,
     should_stop: Callable[[], bool] | None = None,
     writer: str = "inline",
+    progress: ProgressFactory | None = None,
 ) -> dict[str, Any]:
     """Run the adaptation algorithm over ``worlds``; Table 2 as a dict (also written).
 
     ``writer``: where every phase's recording is encoded and written (``Recorder``); the
-    recordings are the same either way.
+    recordings are the same either way. ``progress(label, trials)``, when given, makes the
+    progress callback of each learning, application and relearning phase.
     """
     if len(worlds) < 1:
         raise ValueError("adapt needs at least one world")
@@ -101,6 +104,9 @@ def adapt(
 
     def stopped() -> bool:
         return bool(should_stop and should_stop())
+
+    def bar(label: str, trials: int) -> Progress | None:
+        return progress(label, trials) if progress else None
 
     # 1-2: learn in the first world until RS or the budget
     first = out / f"01_learn_{world_slug(worlds[0])}.mcap"
@@ -120,6 +126,7 @@ def adapt(
             force=True,
             writer=writer,
             should_stop=should_stop,
+            progress=bar(f"learn {worlds[0]}", cfg.learn_trials),
         )
     say(
         f"P1 from {worlds[0]}: greedy {res['greedy_success_rate']:.1%} after {res['trials']} trials"
@@ -159,6 +166,7 @@ def adapt(
                 monitor=mon,
                 min_trials=cfg.min_apply,
                 should_stop=should_stop,
+                progress=bar(f"apply P{i - 1} in {w}", cfg.apply_trials),
             )
         step: dict[str, Any] = {
             "world": w,
@@ -194,6 +202,7 @@ def adapt(
                         writer=writer,
                         should_stop=should_stop,
                         config=relearn_config(lcfg, cfg.eval_trials),
+                        progress=bar(f"relearn {w}", cfg.relearn_trials),
                     )
                 except NothingToRelearn:
                     what = "/".join(cfg.relearn_on).lower()

@@ -304,3 +304,41 @@ def test_relearn_on_takes_failures_only(tmp_path):
     r = cli("adapt", "--worlds", "E1", "-o", tmp_path / "x", "--relearn-on", "timeout,reached")
     assert r.exit_code == 2 and "reached: choose from collided, timeout, out_of_field" in r.output
     assert not (tmp_path / "x").exists()
+
+
+def test_every_phase_reports_progress(changed, tmp_path):
+    """adapt(progress=...) makes one progress callback per learning, application and
+    relearning phase, labelled, with the phase's budget; the last count each one hears is
+    the number of trials its recording holds."""
+    totals: dict[str, int] = {}
+    calls: dict[str, list] = {}
+
+    def factory(label: str, total: int):
+        totals[label], calls[label] = total, []
+        return lambda done, _rate: calls[label].append(done)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sequence, "ChangeMonitor", changed["sensitive"])
+        adapt(["E1", "E2"], tmp_path, config=ACFG, learn_config=LCFG, progress=factory)
+    assert totals == {
+        "learn E1": ACFG.learn_trials,
+        "apply P1 in E2": ACFG.apply_trials,
+        "relearn E2": ACFG.relearn_trials,
+    }
+    files = {"learn E1": "01_learn_E1", "apply P1 in E2": "02_apply_P1_E2"}
+    files["relearn E2"] = "03_relearn_E2"
+    for label, name in files.items():
+        n = len(plain_outcomes(tmp_path / f"{name}.mcap"))
+        assert calls[label][-1] == n, label
+        assert calls[label] == sorted(calls[label])  # counts only go up
+
+
+def test_adapt_prints_progress_lines_in_a_log(tmp_path, monkeypatch):
+    from navlearn.cli import ProgressBar
+
+    monkeypatch.setattr(ProgressBar, "LINE_EVERY", 0.0)
+    r = cli("adapt", "--worlds", "E1", "-o", tmp_path / "run", "--learn-trials", 40,
+            "--eval-trials", 20)  # fmt: skip
+    assert r.exit_code == 0, r.output
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("learn E1: ")]
+    assert lines and lines[-1].startswith("learn E1: 40/40 trials")
