@@ -805,6 +805,8 @@ def view(
             stream.disconnect()
     if lost is not None:
         first = (str(lost).strip().splitlines() or ["no reason given"])[0]
+        if save is not None:
+            raise ViewerError(f"{save}: writing the .rrd failed ({first})")
         raise ViewerError(f"the rerun viewer stopped answering ({first}); {NO_VIEWER_HINT}")
     return {
         "recordings": [s.__dict__ for s in stats],
