@@ -625,3 +625,21 @@ def test_the_web_viewer_page_is_told_where_the_stream_is() -> None:
     page = urlsplit(viewer.web_viewer_url(grpc))
     assert (page.scheme, page.port) == ("http", viewer.WEB_PORT)
     assert parse_qs(page.query) == {"url": [grpc]}
+
+
+def test_a_save_that_fails_names_the_file(
+    runs: dict[str, Path], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import rerun as rr
+
+    def full(self, *a, **k):
+        raise RuntimeError("No space left on device (os error 28)")
+
+    monkeypatch.setattr(rr.RecordingStream, "flush", full)
+    out = tmp_path / "x.rrd"
+    r = CliRunner().invoke(main, ["view", str(runs["train"]), "--save", str(out)])
+    (line,) = r.stderr.strip().splitlines()
+    assert (
+        line
+        == f"navlearn: error: {out}: writing the .rrd failed (No space left on device (os error 28))"
+    )
