@@ -245,6 +245,27 @@ def _pool(
                     fut.cancel()
 
 
+_RAY_HINT = "(start a cluster with `ray start --head`, or use --ray local)"
+
+
+def _check_ray_address(address: str, timeout: float = 5.0) -> None:
+    """Fail in seconds, with one line, when nothing listens at a ``host:port`` (or
+    ``ray://host:port``) address: ``ray.init`` would retry for minutes, printing warnings."""
+    import socket
+
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto", a cluster name...: Ray's own lookup
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout).close()
+    except OSError as exc:
+        why = exc.strerror or type(exc).__name__
+        raise ExperimentError(
+            f"--ray {address}: no Ray cluster answers there ({why}) {_RAY_HINT}"
+        ) from None
+
+
 def _ray(
     pending: list[Job], root: str, workers: int, address: str, stop: Callable[[], bool]
 ) -> Iterator[Outcome]:
@@ -259,7 +280,12 @@ def _ray(
         if address == "local":  # a fresh single-machine instance (tests, one big box)
             ray.init(address="local", num_cpus=workers, include_dashboard=False)
         else:
-            ray.init(address=address)
+            _check_ray_address(address)
+            try:
+                ray.init(address=address)
+            except ConnectionError as exc:  # "auto" with no cluster here, a refused address
+                why = "no running Ray instance on this machine" if address == "auto" else exc
+                raise ExperimentError(f"--ray {address}: {why} {_RAY_HINT}") from None
         started = True
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(execute)

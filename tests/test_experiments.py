@@ -496,6 +496,30 @@ def test_features_on_ray_equal_one_process(features_serial: Path, tmp_path: Path
     assert not list(tmp_path.rglob("*.mcap"))
 
 
+def test_a_ray_address_where_nothing_listens_fails_in_seconds(tmp_path: Path) -> None:
+    """ray.init would retry such an address for minutes; the sweep says so in one line."""
+    import socket
+    import time
+
+    from click.testing import CliRunner
+
+    from navlearn.cli import main
+
+    pytest.importorskip("ray")
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    args = ["experiment", "features", "-o", tmp_path, "--seeds", 1, "--ray", f"127.0.0.1:{port}"]
+    r = CliRunner().invoke(main, [str(a) for a in args])
+    assert time.monotonic() - t0 < 60  # not a speed target: Ray alone retries for minutes
+    assert r.exit_code == 1 and isinstance(r.exception, SystemExit)
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith(f"navlearn: error: --ray 127.0.0.1:{port}: no Ray cluster answers")
+    for other in ("auto", "local", "ray-cluster-name"):  # left to Ray's own lookup
+        assert ex._check_ray_address(other) is None
+
+
 # --- the command line -----------------------------------------------------------------------
 
 
