@@ -492,10 +492,16 @@ def _sweep(
 ) -> Sweep:
     """Run a sweep's jobs; raise :class:`ExperimentIncomplete` unless every job finished."""
     root = Path(out_dir)
+    made = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
-    report = run_jobs(
-        jobs, root, workers=workers, ray_address=ray_address, describe=describe, log=log
-    )
+    try:
+        report = run_jobs(
+            jobs, root, workers=workers, ray_address=ray_address, describe=describe, log=log
+        )
+    except ExperimentError:  # e.g. no Ray cluster: leave no empty folder behind
+        if made and not any(root.iterdir()):
+            root.rmdir()
+        raise
     if not report.complete:
         done = len(report.results)
         parts = [f"{name}: {done} of {len(jobs)} jobs finished"]

@@ -510,12 +510,14 @@ def test_a_ray_address_where_nothing_listens_fails_in_seconds(tmp_path: Path) ->
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     t0 = time.monotonic()
-    args = ["experiment", "features", "-o", tmp_path, "--seeds", 1, "--ray", f"127.0.0.1:{port}"]
+    out = tmp_path / "sweep"
+    args = ["experiment", "features", "-o", out, "--seeds", 1, "--ray", f"127.0.0.1:{port}"]
     r = CliRunner().invoke(main, [str(a) for a in args])
     assert time.monotonic() - t0 < 60  # not a speed target: Ray alone retries for minutes
     assert r.exit_code == 1 and isinstance(r.exception, SystemExit)
     (line,) = r.stderr.strip().splitlines()
     assert line.startswith(f"navlearn: error: --ray 127.0.0.1:{port}: no Ray cluster answers")
+    assert not out.exists()  # nothing ran: no empty sweep folder left behind
     for other in ("auto", "local", "ray-cluster-name"):  # left to Ray's own lookup
         assert ex._check_ray_address(other) is None
 
