@@ -157,6 +157,27 @@ class ProgressBar:
             self._bar = None
 
 
+class PhaseBars:
+    """The progress bars of a run made of phases (adapt, demo): ``progress(label, total)``
+    makes each phase's bar, and ``echo`` ends the open bar before a line is written."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.bars: list[ProgressBar] = []
+
+    def progress(self, label: str, total: int) -> ProgressBar:
+        self.bars.append(ProgressBar(total, label, self.quiet))
+        return self.bars[-1]
+
+    def close(self) -> None:
+        for b in self.bars:
+            b.close()
+
+    def echo(self, msg: str, err: bool = True) -> None:
+        self.close()
+        click.echo(msg, err=err)
+
+
 def _emit(summary: dict[str, Any], as_json: bool, lines: list[str]) -> None:
     if as_json:
         click.echo(json.dumps(summary, default=_jsonable))
@@ -604,7 +625,6 @@ def rebuild_cmd(
         return
     from navlearn.quantizer import QuantizerSpec
     from navlearn.rebuild import rebuild_offline
-    from navlearn.runs import rate_text
 
     spec = QuantizerSpec.from_json(Path(spec_path).read_text()) if spec_path else None
     r = rebuild_offline(
@@ -618,7 +638,9 @@ def rebuild_cmd(
         f"last change {r['last_change']:.3g}" + ("" if r["converged"] else " (not converged)"),
         f"  state space  {r['spec']} ({r['states']} states)",
     ]
-    if "comparison" in r:
+    if "comparison" in r:  # evaluated in a world, so the learner is loaded anyway
+        from navlearn.runs import rate_text
+
         c = r["comparison"]
         lines.append(
             f"  greedy success on {c['world']}: offline {c['offline']:.1%}, "
@@ -859,18 +881,7 @@ def adapt_cmd(
         relearn_on=relearn_on,
         widen_on=widen_on,
     )
-    bars: list[ProgressBar] = []
-
-    def progress(label: str, total: int) -> ProgressBar:
-        bars.append(ProgressBar(total, label, quiet))
-        return bars[-1]
-
-    def log(msg: str) -> None:
-        for b in bars:  # a phase's bar ends before the next line
-            b.close()
-        if not quiet:
-            click.echo(msg, err=True)
-
+    bars = PhaseBars(quiet)
     try:
         with graceful_stop() as flag:
             table = adapt(
@@ -879,14 +890,13 @@ def adapt_cmd(
                 seed=seed,
                 config=cfg,
                 learn_config=LearnConfig(eval_trials=eval_trials),
-                log=log,
+                log=None if quiet else bars.echo,
                 should_stop=flag,
                 writer=writer,
-                progress=progress,
+                progress=bars.progress,
             )
     finally:
-        for b in bars:
-            b.close()
+        bars.close()
     if flag.requested:
         click.echo(f"navlearn: stopped; run the same command again to resume {output}", err=True)
     _emit(table, as_json, [table_markdown(table), f"wrote {output}/table2.md and table2.json"])
@@ -924,22 +934,18 @@ def demo_cmd(output: str, seed: int, quiet: bool, as_json: bool) -> None:
     from navlearn.demo import run_demo
     from navlearn.runs import graceful_stop
 
-    bars: list[ProgressBar] = []
-
-    def progress(label: str, total: int) -> ProgressBar:
-        bar = ProgressBar(total, label, quiet)
-        bars.append(bar)
-        return bar
-
-    def say(msg: str) -> None:
-        for b in bars:
-            b.close()
-        click.echo(msg, err=as_json)
-
-    with graceful_stop() as flag:
-        r = run_demo(output, seed=seed, say=say, should_stop=flag, progress=progress)
-    for b in bars:
-        b.close()
+    bars = PhaseBars(quiet)
+    try:
+        with graceful_stop() as flag:
+            r = run_demo(
+                output,
+                seed=seed,
+                say=lambda msg: bars.echo(msg, err=as_json),
+                should_stop=flag,
+                progress=bars.progress,
+            )
+    finally:
+        bars.close()
     if as_json:
         click.echo(json.dumps(r, default=_jsonable))
     if r["interrupted"]:
