@@ -69,6 +69,7 @@ class WriterProcess:
         # the child's stderr goes to a file, not a pipe: a child that wrote more than a
         # pipe holds while the parent is blocked writing to it would wait for ever
         self._err = tempfile.TemporaryFile()
+        self._err_text = ""  # its text, once read
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "navlearn.recording_process", str(fd)],
             stdin=subprocess.PIPE,
@@ -117,7 +118,7 @@ class WriterProcess:
             self._err.seek(0)
             self._err_text = self._err.read().decode(errors="replace")
             self._err.close()
-        lines = getattr(self, "_err_text", "").strip().splitlines()
+        lines = self._err_text.strip().splitlines()
         rc = self._proc.returncode
         if lines:
             why = lines[-1]
