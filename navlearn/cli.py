@@ -178,6 +178,14 @@ class PhaseBars:
         click.echo(msg, err=err)
 
 
+def _noise_label(noise: dict[str, float], note: str | None = None) -> str:
+    """A run's noise for a line of output, with the mismatch note where there is one."""
+    from navlearn.noise import NoiseSpec
+
+    label = NoiseSpec.from_dict(noise).label
+    return f"{label} ({note})" if note else label
+
+
 def _emit(summary: dict[str, Any], as_json: bool, lines: list[str]) -> None:
     if as_json:
         click.echo(json.dumps(summary, default=_jsonable))
@@ -218,6 +226,38 @@ writer_option = click.option(
     help="Where episodes are encoded and written: in this process, in a writer "
     "process beside it (on another core), or the latter when there are two cores.",
 )
+
+
+def _noise_value(_ctx: Any, _param: Any, value: str | None) -> str | None:
+    """--noise checked as it is read (a bad file or key is one line); kept as typed."""
+    from navlearn.noise import NoiseError, resolve_noise
+
+    if value is not None:
+        try:
+            resolve_noise(value)
+        except NoiseError as exc:
+            raise click.BadParameter(str(exc)) from None
+    return value
+
+
+def noise_option(default_text: str) -> Callable:
+    """--noise off|default|FILE; ``default_text`` says what no --noise means here."""
+    return click.option(
+        "--noise",
+        default=None,
+        metavar="off|default|FILE",
+        callback=_noise_value,
+        help="The robot's noise: off (the deterministic simulator), default, or a TOML "
+        f"file with a [noise] table (docs/noise.md) [default: {default_text}].",
+    )
+
+
+def _noise(value: str | None) -> Any:
+    """A checked --noise value as a NoiseSpec (None: not given)."""
+    from navlearn.noise import resolve_noise
+
+    return resolve_noise(value)
+
 
 _common_out = [
     click.option(
@@ -322,6 +362,7 @@ def common_out(fn: Callable) -> Callable:
     "g_h,theta_min,d_diff), binned as `navlearn experiment features` bins them, under "
     "3060 states [default: the paper's g_x,g_h,theta_min,d_min].",
 )
+@noise_option("the world's own: its [noise] table, else default")
 @common_out
 @friendly
 def train_cmd(
@@ -333,6 +374,7 @@ def train_cmd(
     eval_every: int,
     eval_trials: int,
     features: str | None,
+    noise: str | None,
     output: str,
     force: bool,
     seed: int,
@@ -344,7 +386,7 @@ def train_cmd(
     from navlearn.learner import LearnConfig
     from navlearn.runs import graceful_stop, rate_text, record_training
 
-    config = LearnConfig(eval_every=eval_every, eval_trials=eval_trials)
+    config = LearnConfig(eval_every=eval_every, eval_trials=eval_trials, noise=_noise(noise))
     spec = None
     if features is not None:
         from navlearn.quantizer import SpecError, auto_spec
@@ -382,6 +424,7 @@ def train_cmd(
         [
             f"trained in {s['world']}: {s['trials']} trials, {s['decisions']} decisions, "
             f"{s['wall_time']:.1f} s",
+            f"  noise                 {_noise_label(s['noise'])}",
             f"  greedy success rate   {rate_text(s['greedy_success_rate'])} "
             f"({config.eval_trials} evaluation trials)",
             f"  training episodes     {rate_text(s['success_rate'])} reached",
@@ -402,12 +445,14 @@ def train_cmd(
     help="A recording (its q_final.npy) or a .npy Q-table.",
 )
 @click.option("--trials", type=click.IntRange(min=1), default=500, show_default=True)
+@noise_option("that of the policy's recording; for a .npy, the world's own")
 @common_out
 @friendly
 def run_cmd(
     world: str,
     policy: str,
     trials: int,
+    noise: str | None,
     output: str,
     force: bool,
     seed: int,
@@ -416,6 +461,7 @@ def run_cmd(
     writer: str,
 ) -> None:
     """Apply a fixed policy (greedy, no learning), recording every episode."""
+    from navlearn.learner import LearnConfig
     from navlearn.runs import graceful_stop, rate_text, record_application
 
     bar = ProgressBar(trials, f"run {world}", quiet)
@@ -427,6 +473,7 @@ def run_cmd(
                 output,
                 seed=seed,
                 trials=trials,
+                config=LearnConfig(noise=_noise(noise)),
                 force=force,
                 progress=bar,
                 should_stop=flag,
@@ -441,6 +488,7 @@ def run_cmd(
         [
             f"applied {s['policy']} in {s['world']}: {s['trials']} trials, "
             f"success rate {rate_text(s['success_rate'])}",
+            f"  noise     {_noise_label(s['noise'], s.get('noise_note'))}",
             "  outcomes  " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()),
             f"  wrote     {s['output']}",
         ],
@@ -454,10 +502,13 @@ def run_cmd(
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @friendly
 def inspect_cmd(recording: str, as_json: bool) -> None:
-    """Channels, episodes, outcomes, success rate, phase, world and lineage of a recording."""
+    """Channels, episodes, outcomes, success rate, phase, world, noise and lineage of a
+    recording."""
     from navlearn.replay import open_recording
+    from navlearn.runs import recorded_noise
 
     rec = open_recording(recording)
+    noise = recorded_noise(rec.metadata)
     scan = rec.scan()
     n = scan["episodes"]
     outcomes = {
@@ -479,6 +530,7 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
         "lineage": rec.metadata.get("lineage", []),
         "quantizer": rec.spec().label,
         "states": rec.spec().n_states,
+        "noise": None if noise is None else noise.to_dict(),
         "result": rec.result,
     }
     for k in ("rs_p", "rs_c", "rs_d", "beta"):
@@ -491,6 +543,7 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
         f"{summary['success_rate']:.1%}",
         "  outcomes     " + ", ".join(f"{k} {v}" for k, v in outcomes.items()),
         f"  state space  {summary['quantizer']} ({summary['states']} states)",
+        f"  noise        {'unknown' if noise is None else noise.label}",
         "  channels",
         *[f"    {t:<16} {c:>9}" for t, c in scan["channels"].items()],
         "  attachments  " + (", ".join(rec.attachment_names) or "none"),
@@ -748,6 +801,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@noise_option("that of RECORDING")
 @s_r_options
 @writer_option
 @friendly
@@ -764,6 +818,7 @@ def relearn_cmd(
     seed: int,
     as_json: bool,
     quiet: bool,
+    noise: str | None,
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
     writer: str,
@@ -794,6 +849,7 @@ def relearn_cmd(
                 s_r_from=relearn_on,
                 widen_on=widen_on,
                 writer=writer,
+                noise=_noise(noise),
             )
     except NothingToRelearn as exc:
         bar.close()
@@ -807,6 +863,7 @@ def relearn_cmd(
         as_json,
         [
             f"relearned in {s['world']} from {s['source']}",
+            f"  noise {_noise_label(s['noise'], s.get('noise_note'))}",
             f"  RS_p {s['rs_p']:.1%}  RS_c {s['rs_c']:.1%}  RS_d {s['rs_d']:.1%} (beta {beta})",
             f"  |S_r| {s['s_r_initial']} -> {s['s_r']}   |S_u| {s['s_u']}",
             f"  trials {s['trials']}, final greedy success rate {rate_text(s['final_success_rate'])}"
@@ -848,6 +905,7 @@ def relearn_cmd(
 @s_r_options
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress messages.")
+@noise_option("the first world's own: its [noise] table, else default")
 @writer_option
 @friendly
 def adapt_cmd(
@@ -862,6 +920,7 @@ def adapt_cmd(
     widen_on: tuple[str, ...] | None,
     as_json: bool,
     quiet: bool,
+    noise: str | None,
     writer: str,
 ) -> None:
     """The whole algorithm over a sequence of worlds; writes Table 2 into the run folder."""
@@ -889,7 +948,7 @@ def adapt_cmd(
                 output,
                 seed=seed,
                 config=cfg,
-                learn_config=LearnConfig(eval_trials=eval_trials),
+                learn_config=LearnConfig(eval_trials=eval_trials, noise=_noise(noise)),
                 log=None if quiet else bars.echo,
                 should_stop=flag,
                 writer=writer,
@@ -928,8 +987,9 @@ def table_cmd(run_dir: str, as_json: bool) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object at the end.")
+@noise_option("E1's own: default")
 @friendly
-def demo_cmd(output: str, seed: int, quiet: bool, as_json: bool) -> None:
+def demo_cmd(output: str, seed: int, quiet: bool, as_json: bool, noise: str | None) -> None:
     """The whole loop on the built-in worlds: learn, apply, relearn, view, plot."""
     from navlearn.demo import run_demo
     from navlearn.runs import graceful_stop
@@ -943,6 +1003,7 @@ def demo_cmd(output: str, seed: int, quiet: bool, as_json: bool) -> None:
                 say=lambda msg: bars.echo(msg, err=as_json),
                 should_stop=flag,
                 progress=bars.progress,
+                noise=_noise(noise),
             )
     finally:
         bars.close()
@@ -1009,6 +1070,7 @@ _sweep_opts = [
     ),
     click.option("--json", "as_json", is_flag=True, help="Print the aggregate as JSON."),
     click.option("--quiet", "-q", is_flag=True, help="No line per finished job."),
+    noise_option("default"),
 ]
 
 
@@ -1081,6 +1143,14 @@ def _adapt_config(**kw: Any) -> Any:
     return AdaptConfig(**{k: v for k, v in kw.items() if v is not None})
 
 
+def _sweep_learn_config(eval_trials: int, noise: str | None, **kw: Any) -> Any:
+    """The learner's settings of a sweep: its evaluation and its noise (default: default)."""
+    from navlearn.learner import LearnConfig
+    from navlearn.noise import DEFAULT
+
+    return LearnConfig(eval_trials=eval_trials, noise=_noise(noise) or DEFAULT, **kw)
+
+
 def _world_list(worlds: str) -> list[str]:
     names = [w.strip() for w in worlds.split(",") if w.strip()]
     if not names:
@@ -1105,6 +1175,7 @@ def experiment_table2(
     eval_trials: int,
     as_json: bool,
     quiet: bool,
+    noise: str | None,
     worlds: str,
     learn_trials: int,
     relearn_trials: int,
@@ -1124,6 +1195,7 @@ def experiment_table2(
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),
         worlds=_world_list(worlds), config=cfg, workers=workers, ray_address=ray_address,
+        learn_config=_sweep_learn_config(eval_trials, noise),
     )  # fmt: skip
 
 
@@ -1147,6 +1219,7 @@ def experiment_transfer(
     eval_trials: int,
     as_json: bool,
     quiet: bool,
+    noise: str | None,
     learn_trials: int,
     relearn_trials: int,
     scratch_trials: int,
@@ -1164,7 +1237,7 @@ def experiment_transfer(
     _run_experiment(
         "transfer", run_transfer, as_json, quiet, out_dir=output, seeds=range(seeds), config=cfg,
         scratch_trials=scratch_trials, eval_every=eval_every, workers=workers,
-        ray_address=ray_address,
+        ray_address=ray_address, learn_config=_sweep_learn_config(eval_trials, noise),
     )  # fmt: skip
 
 
@@ -1203,6 +1276,7 @@ def experiment_features(
     eval_trials: int,
     as_json: bool,
     quiet: bool,
+    noise: str | None,
     trials: int,
     world: str,
     max_states: int,
@@ -1220,7 +1294,6 @@ def experiment_features(
         feature_spaces,
         run_features,
     )
-    from navlearn.learner import LearnConfig
 
     img_names = {"+".join(s): s for s in IMAGE_SETS}
     for v in images:
@@ -1234,7 +1307,7 @@ def experiment_features(
     _run_experiment(
         "features", run_features, as_json, quiet, out_dir=output, seeds=range(seeds),
         spaces=spaces, world=world, check_worlds=(world,), trials=trials, max_states=max_states,
-        learn_config=LearnConfig(eval_every=eval_every, eval_trials=eval_trials),
+        learn_config=_sweep_learn_config(eval_trials, noise, eval_every=eval_every),
         record=not no_record, workers=workers, ray_address=ray_address,
     )  # fmt: skip
 
@@ -1256,6 +1329,7 @@ def experiment_baselines(
     eval_trials: int,
     as_json: bool,
     quiet: bool,
+    noise: str | None,
     worlds: str,
     learn_trials: int,
     relearn_trials: int,
@@ -1270,7 +1344,7 @@ def experiment_baselines(
     _run_experiment(
         "baselines", run_baselines, as_json, quiet, out_dir=output, seeds=range(seeds),
         worlds=_world_list(worlds), config=cfg, record=not no_record, workers=workers,
-        ray_address=ray_address,
+        ray_address=ray_address, learn_config=_sweep_learn_config(eval_trials, noise),
     )  # fmt: skip
 
 

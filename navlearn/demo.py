@@ -13,6 +13,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from navlearn.learner import LearnConfig
+from navlearn.noise import NoiseSpec
 from navlearn.relearning import relearn
 from navlearn.runs import rate_text, record_application, record_training
 
@@ -27,12 +29,16 @@ def run_demo(
     say: Callable[[str], None] = print,
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[str], Any] | None = None,
+    noise: NoiseSpec | None = None,
 ) -> dict[str, Any]:
     """Run the demo; what it wrote, and the figures of each step.
 
     When ``should_stop`` turns true (Ctrl-C, SIGTERM) the step that is running ends
     with its complete episodes recorded and the demo goes no further: the result then
-    has ``interrupted`` true and lists only the files written so far."""
+    has ``interrupted`` true and lists only the files written so far.
+
+    ``noise``: the robot's noise in every step (None: E1's own, the default); the later
+    steps take it from the recordings they start from, as the commands do."""
     stop = should_stop or (lambda: False)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -46,10 +52,11 @@ def run_demo(
     say(f"1/5 learning in E1 until a 90 % greedy success rate (at most {learn_trials} trials) ...")
     learn = record_training(
         "E1", files["learn"], seed=seed, trials=learn_trials, until=0.9, force=True,
+        config=LearnConfig(noise=noise),
         progress=progress("train E1", learn_trials) if progress else None, should_stop=should_stop,
     )  # fmt: skip
     say(f"    P1: {rate_text(learn['greedy_success_rate'])} after {learn['trials']} trials "
-        f"({learn['wall_time']:.0f} s)")  # fmt: skip
+        f"({learn['wall_time']:.0f} s; noise {NoiseSpec.from_dict(learn['noise']).label})")  # fmt: skip
     if learn["interrupted"] or stop():
         return _stopped(files, ["learn"], t0)
     say(f"2/5 applying P1 in E2 for {apply_trials} trials ...")

@@ -19,6 +19,19 @@ backward). 0 drives straight ahead, 4 stops, 8 backs up; see ``navlearn.robot.AC
 ``observation="state"``: the discrete state, ``Discrete(n)``, of the quantiser spec
 (``quantizer=``; the paper's 3060 states by default).
 
+Both are what the robot *senses*: with noise (``noise=``, below) the sonar ranges and the
+camera features carry it, and the state is quantised from them. ``info["reading"].pose``
+is the true pose.
+
+## Noise
+``noise=`` takes ``"off"``, ``"default"``, a noise file, a dict or a
+:class:`navlearn.noise.NoiseSpec`; None (the default) keeps the world's own (a world file's
+``[noise]`` table, else ``navlearn.noise.DEFAULT``). Every draw comes from
+``self.np_random``: its first draw after ``reset`` seeds the episode's noise generator,
+which draws the noise in blocks of sensing periods (:func:`navlearn.noise.draw_block`),
+so ``reset(seed=s)`` and the same actions give the same readings, and
+:func:`navlearn.noise.episode_noise` gives any period's noise from the seed alone.
+
 ## Rewards
 1 on touching the target, else 0.
 
@@ -47,9 +60,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from navlearn.noise import BLOCK, NoiseBlock, NoiseSpec, draw_block, resolve_noise
 from navlearn.quantizer import Quantizer, QuantizerSpec, default_spec
 from navlearn.robot import N_ACTIONS, Outcome, Robot
-from navlearn.sensors import N_SONAR, SONAR_MAX_RANGE, SensorGeometry, camera, sonar_ranges
+from navlearn.sensors import N_SONAR, SONAR_MAX_RANGE, SensorGeometry, sense
 from navlearn.world import World, load_world
 
 DEFAULT_DT = 0.2  # seconds per sensing period (SPEC 1)
@@ -81,12 +95,19 @@ class NavigationEnv(gym.Env):
         quantizer: QuantizerSpec | None = None,
         dt: float = DEFAULT_DT,
         render_mode: str | None = None,
+        noise: str | Path | NoiseSpec | dict | None = None,
     ) -> None:
         if observation not in ("raw", "state"):
             raise ValueError(f"observation must be 'raw' or 'state', got {observation!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.world = world if isinstance(world, World) else load_world(world)
+        w = world if isinstance(world, World) else load_world(world)
+        self.world = w.with_noise(resolve_noise(noise))
+        self.noise: NoiseSpec = self.world.noise
+        self._noisy = self.noise.enabled
+        self._block: NoiseBlock | None = None  # the noise of the current block of periods
+        self._block_start = 0  # the sensing period of the block's first row
+        self._noise_rng: np.random.Generator | None = None  # the episode's noise generator
         self.observation_mode = observation
         self.spec_q = quantizer or default_spec()
         self.quantizer = Quantizer(self.spec_q)
@@ -112,11 +133,24 @@ class NavigationEnv(gym.Env):
         self._steps = 0
         self.reading: Reading | None = None
 
+    def _noise_row(self, k: int) -> int:
+        """The row of sensing period ``k`` in the current block, drawing the next block."""
+        row = k - self._block_start
+        if row >= BLOCK:
+            self._block = draw_block(self.noise, self._noise_rng)
+            self._block_start = k
+            row = 0
+        return row
+
     def sense(self) -> Reading:
-        """Read the sonar ring and the camera at the robot's current pose."""
+        """Read the sonar ring and the camera at the robot's current pose (as sensed)."""
         x, y, h = self.robot.pose
-        ranges = tuple(sonar_ranges(self._geom, x, y, h))
-        vis, g_x, g_h, side = camera(self._geom, x, y, h)
+        if self._noisy:
+            row = self._noise_row(self._steps)
+            reading = sense(self._geom, x, y, h, self._block.sonar[row], self._block.camera[row])
+        else:
+            reading = sense(self._geom, x, y, h)
+        ranges, vis, g_x, g_h, side = reading
         state = self.quantizer.index(ranges, vis, g_x, g_h, side)
         return Reading(self._steps * self.dt, (x, y, h), ranges, vis, g_x, g_h, side, state)
 
@@ -132,6 +166,9 @@ class NavigationEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         super().reset(seed=seed)
+        # the episode's noise comes from a generator of its own, seeded by the first draw
+        # after the reset, so that it does not depend on how the start pose was drawn
+        noise_seed = int(self.np_random.integers(2**63)) if self._noisy else 0
         pose = (options or {}).get("pose")
         if pose is None:
             for _ in range(1000):
@@ -143,13 +180,21 @@ class NavigationEnv(gym.Env):
             raise ValueError(f"start pose ({x:.3f}, {y:.3f}) touches an object or leaves the field")
         self.robot.place(x, y, math.remainder(h, 2 * math.pi))
         self._steps = 0
+        if self._noisy:  # the episode's noise (navlearn.noise.episode_noise draws the same)
+            self._noise_rng = np.random.default_rng(noise_seed)
+            self._block = draw_block(self.noise, self._noise_rng)
+            self._block_start = 0
         self.reading = r = self.sense()
         return self._observe(r), {"state": r.state, "outcome": Outcome.NONE, "t": 0.0, "reading": r}
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         if self.reading is None:
             raise RuntimeError("call reset() before step()")
-        outcome = self.robot.step(int(action), self.dt)
+        if self._noisy:
+            row = self._noise_row(self._steps)
+            outcome = self.robot.step(int(action), self.dt, self._block.wheel[row])
+        else:
+            outcome = self.robot.step(int(action), self.dt)
         self._steps += 1
         self.reading = r = self.sense()
         terminated = outcome != Outcome.NONE

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from navlearn.noise import NoiseError
 from navlearn.quantizer import SpecError
 from navlearn.world import WorldError
 
@@ -24,6 +25,7 @@ class ViewerError(RuntimeError):
 
 EXPECTED: tuple[type[BaseException], ...] = (
     WorldError,
+    NoiseError,
     SpecError,
     RecordingError,
     PolicyError,

@@ -42,6 +42,9 @@ from typing import Any
 
 import numpy as np
 
+from navlearn.noise import DEFAULT as DEFAULT_NOISE
+from navlearn.noise import OFF as OFF_NOISE
+
 RESULT = "result.json"
 WORLDS = ("E1", "E2", "E3", "E4", "E5")
 
@@ -328,6 +331,8 @@ def _parent_stop() -> Iterator[Callable[[], bool]]:
 ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("config", "relearn_on"): ["COLLIDED"],
     ("config", "widen_on"): None,
+    # sweeps from before noise (issue 7) ran the deterministic simulator
+    ("learn_config", "noise"): OFF_NOISE.to_dict(),
 }
 
 
@@ -478,7 +483,10 @@ def adapt_configs(config: Any, learn_config: Any) -> tuple[Any, Any]:
     from navlearn.sequence import AdaptConfig
 
     config = config or AdaptConfig()
-    return config, learn_config or LearnConfig(eval_trials=config.eval_trials)
+    learn_config = learn_config or LearnConfig(eval_trials=config.eval_trials)
+    if learn_config.noise is None:  # a sweep says its noise: the default unless given
+        learn_config = replace(learn_config, noise=DEFAULT_NOISE)
+    return config, learn_config
 
 
 def _sweep(
@@ -1428,6 +1436,8 @@ def run_features(
     from navlearn.quantizer import auto_spec
 
     learn_config = learn_config or LearnConfig()
+    if learn_config.noise is None:  # a sweep says its noise: the default unless given
+        learn_config = replace(learn_config, noise=DEFAULT_NOISE)
     spaces = list(spaces) if spaces is not None else feature_spaces()
     for sp in spaces:
         auto_spec(space_features(sp), max_states=max_states)  # a bad space fails before any work

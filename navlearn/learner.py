@@ -26,6 +26,7 @@ import numpy as np
 
 from navlearn import messages as msg
 from navlearn.env import DEFAULT_DT, NavigationEnv
+from navlearn.noise import NoiseSpec
 from navlearn.qlearning import epsilon_greedy, greedy_action, td_update, to_array, to_rows
 from navlearn.quantizer import QuantizerSpec, default_spec
 from navlearn.robot import Outcome
@@ -66,6 +67,8 @@ class LearnConfig:
     """trials per greedy evaluation (SPEC 3: 500)"""
     eval_seed: int = EVAL_SEED
     """seed of the fixed evaluation starts"""
+    noise: NoiseSpec | None = None
+    """the robot's noise (navlearn.noise); None: the world's own"""
 
     def epsilon(self, trial: int) -> float:
         if self.epsilon_decay_trials <= 0:
@@ -86,7 +89,9 @@ class LearnConfig:
 
 def make_env(world: World, spec: QuantizerSpec, config: LearnConfig) -> Any:
     """The environment stack a learner acts on: state observations, held actions."""
-    env = NavigationEnv(world, observation="state", quantizer=spec, dt=config.dt)
+    env = NavigationEnv(
+        world, observation="state", quantizer=spec, dt=config.dt, noise=config.noise
+    )
     return HoldAction(env, config.max_hold) if config.hold else env
 
 
@@ -137,13 +142,16 @@ def run_episode(
     taken: list[tuple[int, int]] = []
     committed = recorder.episodes_written if recorder is not None else -1
     n = 0
+    pending: tuple[int, int, bool] | None = None  # the decision whose step is running
     try:
         while True:
             a, mode, learned = act(s)
             states.append(s)
             if note is not None:
                 note(mode, learned)
+            pending = (s, a, learned)
             s2, r, terminated, truncated, info = env.step(a)
+            pending = None
             if learned:
                 undo.append((s, a, q[s][a]))
                 td_update(q, s, a, r, s2, terminated, alpha, gamma)
@@ -156,13 +164,33 @@ def run_episode(
             s = s2
     except BaseException:
         if recorder is not None and recorder.episodes_written > committed:
-            agent.updates += len(undo)  # the recorder already holds this episode: keep it
+            # the recorder already holds this episode (the interrupt came while it was
+            # being written): keep it, with the update of its last decision, which the
+            # interrupt came before
+            if pending is not None:
+                ps, pa, plearned = pending
+                r, s2, terminated = recorder.last_step
+                if plearned:
+                    td_update(q, ps, pa, r, s2, terminated, alpha, gamma)
+                    undo.append((ps, pa, 0.0))
+                visits[ps][pa] += 1
+            agent.updates += len(undo)
             raise
         for s_, a_, old in reversed(undo):
             q[s_][a_] = old
         for s_, a_ in taken:
             visits[s_][a_] -= 1
         raise
+
+
+def evaluation_seeds(seed: int, n: int) -> list[int]:
+    """The episode seeds of the ``n`` evaluation starts of ``seed`` (their noise, SPEC 3).
+
+    Two policies evaluated on the same starts meet the same noise too. The first ``k``
+    of ``n`` seeds are those of ``evaluation_seeds(seed, k)``.
+    """
+    words = np.random.SeedSequence([seed, 1]).generate_state(n, np.uint64)
+    return [int(w >> np.uint64(1)) for w in words]  # below 2**63, as a recording stores
 
 
 def evaluate(
@@ -177,12 +205,14 @@ def evaluate(
     config = config or LearnConfig()
     spec = spec or default_spec()
     n = config.eval_trials if trials is None else trials
-    starts = world.sample_starts(config.eval_seed if seed is None else seed, n)
+    eval_seed = config.eval_seed if seed is None else seed
+    starts = world.sample_starts(eval_seed, n)
+    seeds = evaluation_seeds(eval_seed, n)
     env = make_env(world, spec, config)
     p = [int(a) for a in policy]
     counts = {o.name: 0 for o in Outcome if o != Outcome.NONE}
-    for pose in starts:
-        s, _ = env.reset(options={"pose": pose})
+    for pose, episode_seed in zip(starts, seeds, strict=True):
+        s, _ = env.reset(seed=episode_seed, options={"pose": pose})
         while True:
             s, _, terminated, truncated, info = env.step(p[s])
             if terminated or truncated:
@@ -367,18 +397,20 @@ def apply_policy(
     done = decisions = 0
     interrupted = False
     fixed = world.sample_starts(config.eval_seed, trials) if eval_starts else None
+    fixed_seeds = evaluation_seeds(config.eval_seed, trials) if eval_starts else None
     try:
         for i in range(trials):
             if should_stop is not None and should_stop():
                 interrupted = True
                 break
-            if fixed is not None:
-                pose = fixed[i]
+            episode_seed = int(seed_rng.integers(2**63))
+            if fixed is not None:  # the evaluation's starts and noise
+                pose, episode_seed = fixed[i], fixed_seeds[i]
             else:
                 pose = world.sample_start(start_rng)
                 while not world.pose_is_free(pose[0], pose[1]):
                     pose = world.sample_start(start_rng)
-            res = run_episode(outer, agent, pose, int(seed_rng.integers(2**63)), recorder)
+            res = run_episode(outer, agent, pose, episode_seed, recorder)
             outcomes[res.outcome.name] += 1
             done += 1
             decisions += res.decisions

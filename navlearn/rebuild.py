@@ -152,8 +152,9 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
 
 def _transitions(paths: Sequence[str | Path], spec: Any = None) -> tuple[list[tuple], Any, dict]:
     """All recorded decisions as (s, a, r, s', terminal), states re-quantised under ``spec``."""
+    from navlearn.noise import episode_noise
     from navlearn.quantizer import Quantizer
-    from navlearn.sensors import SensorGeometry, camera, sonar_ranges
+    from navlearn.sensors import SensorGeometry, sense
     from navlearn.world import world_from_dict
 
     out: list[tuple] = []
@@ -176,7 +177,9 @@ def _transitions(paths: Sequence[str | Path], spec: Any = None) -> tuple[list[tu
         wd = rec.world_data()
         if not wd:
             raise RecordingError(f"{rec.path}: no world in its metadata: cannot re-quantise")
-        geom = SensorGeometry.of(world_from_dict(wd, str(rec.path)))
+        world = world_from_dict(wd, str(rec.path))
+        geom = SensorGeometry.of(world)
+        noise = world.noise  # as it was recorded (the run's noise, navlearn.runs)
         for ep in rec.episodes(sensors=True):
             if ep.steps == 0:
                 continue
@@ -187,9 +190,10 @@ def _transitions(paths: Sequence[str | Path], spec: Any = None) -> tuple[list[tu
                 )
                 for i in range(ep.steps)
             ]
-            x, y, h = ep.end_pose  # the final reading is a function of the final pose
-            vis, gx, gh, side = camera(geom, x, y, h)
-            states.append(qz.index(sonar_ranges(geom, x, y, h), vis, gx, gh, side))
+            # the final reading is not on the sensor topics: it is a function of the final
+            # pose and of the noise of the episode's last period, which its seed gives
+            rows = episode_noise(noise, ep.seed, ep.ticks) if noise.enabled else (None, None)
+            states.append(qz.index(*sense(geom, *ep.end_pose, *rows)))
             term = ep.terminals.tolist()
             acts, rews = ep.actions.tolist(), ep.rewards.tolist()
             out.extend(

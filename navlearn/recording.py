@@ -663,6 +663,7 @@ class Recorder(gym.Wrapper):
         self._learned = False
         self.episodes_written = 0
         self.decisions_written = 0
+        self.last_step: tuple[float, int, bool] = (0.0, 0, False)  # reward, s', terminated
         self.finished = False
 
     @property
@@ -699,6 +700,8 @@ class Recorder(gym.Wrapper):
         self._readings.append(info["reading"])
         self._decisions.append((action, self._mode, self._learned, info.get("ticks", 1), out[1]))
         if out[2] or out[3]:
+            # what the learner needs of the last decision should the writing be interrupted
+            self.last_step = (out[1], info["state"], bool(out[2]))
             self._end_episode(info["outcome"], out[2], out[3])
         return out
 

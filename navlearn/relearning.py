@@ -26,9 +26,10 @@ from navlearn.adaptation import (
 )
 from navlearn.errors import RecordingError
 from navlearn.learner import Agent, LearnConfig, Progress, evaluate, make_env, run_episode
+from navlearn.noise import NoiseSpec
 from navlearn.qlearning import greedy_action, to_array, to_rows
 from navlearn.replay import open_recording
-from navlearn.runs import check_output, load_policy, recorder_factory, run_metadata
+from navlearn.runs import check_output, load_policy, noise_note, recorder_factory, run_metadata
 from navlearn.world import World, load_world, world_from_dict
 
 # exploration inside S_r and S_u while relearning (ours; docs/design.md)
@@ -47,6 +48,7 @@ def relearn_config(base: LearnConfig | None = None, eval_trials: int | None = No
         dt=b.dt,
         eval_seed=b.eval_seed,
         eval_trials=eval_trials if eval_trials is not None else b.eval_trials,
+        noise=b.noise,
     )
 
 
@@ -119,9 +121,13 @@ def relearn(
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
     writer: str = "inline",
+    noise: NoiseSpec | None = None,
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
+
+    ``noise``: the robot's noise while relearning (None: that of the recording, as its
+    world was recorded, or ``config.noise`` where the config sets one).
 
     ``s_r_from`` and ``widen_on``: the outcomes whose last ``k`` states make S_r and widen
     it between evaluations (``widen_on=None``: those of ``s_r_from``). Collisions, as
@@ -160,6 +166,8 @@ def relearn(
     else:
         w = load_world(world) if isinstance(world, str | Path) else world
     config = config or relearn_config()
+    if noise is not None:
+        config = replace(config, noise=noise)
     s_u = set(int(s) for s in inp["s_u"]) - protected if use_s_u else set()
     meta = run_metadata(
         "relearning", w, seed, config, spec, pol,
@@ -245,6 +253,8 @@ def relearn(
         "output": str(out),
         "phase": "relearning",
         "world": w.name,
+        "noise": meta["noise"],
+        "noise_note": noise_note(meta["noise"], pol),
         "source": str(rec.path),
         "rs_p": inp["rs_p"],
         "rs_c": inp["rs_c"],

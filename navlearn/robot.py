@@ -10,6 +10,7 @@ robot's shape is a sensor shape: contact is reported, never resolved).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from enum import IntEnum
 
 import pymunk
@@ -78,10 +79,17 @@ class Robot:
         p = self.body.position
         return p.x, p.y, self.body.angle
 
-    def step(self, action: int, dt: float) -> Outcome:
-        """Drive with ``action`` for ``dt`` seconds; the contact outcome (NONE if none)."""
+    def step(self, action: int, dt: float, slip: Sequence[float] | None = None) -> Outcome:
+        """Drive with ``action`` for ``dt`` seconds; the contact outcome (NONE if none).
+
+        ``slip``: the (left, right) factors the wheels' speeds are multiplied by over this
+        period (wheel noise, :mod:`navlearn.noise`); None drives them exactly.
+        """
         lw, rw = ACTIONS[action]
         v_l, v_r = lw * WHEEL_SPEED, rw * WHEEL_SPEED
+        if slip is not None:
+            v_l *= slip[0]
+            v_r *= slip[1]
         v = 0.5 * (v_l + v_r)  # m/s forward
         w = (v_r - v_l) / TREAD  # rad/s counter-clockwise
         heading = self.body.angle

@@ -11,7 +11,7 @@ from __future__ import annotations
 import signal
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,7 @@ import numpy as np
 from navlearn import __version__
 from navlearn.errors import PolicyError, RecordingError
 from navlearn.learner import LearnConfig, Progress, apply_policy, train
+from navlearn.noise import OFF, NoiseSpec
 from navlearn.qlearning import greedy_policy, new_q, new_visits
 from navlearn.quantizer import QuantizerSpec, default_spec
 from navlearn.recording import Recorder, sha256_file
@@ -49,6 +50,25 @@ class Policy:
     @property
     def actions(self) -> np.ndarray:
         return greedy_policy(self.q)
+
+
+def recorded_noise(metadata: dict[str, Any]) -> NoiseSpec | None:
+    """The noise a recording was made with (None for no recording: a .npy policy); a
+    recording from before noise existed had none."""
+    if not metadata:
+        return None
+    data = metadata.get("noise")
+    return OFF if data is None else NoiseSpec.from_dict(data)
+
+
+def noise_note(used: dict[str, Any], policy: Policy) -> str | None:
+    """A line saying that a run's noise differs from that of the recording its policy
+    comes from (allowed: a mismatch given on purpose), or None."""
+    theirs = recorded_noise(policy.metadata)
+    ours = NoiseSpec.from_dict(used)
+    if theirs is None or theirs == ours:
+        return None
+    return f"{policy.source.name} was recorded with noise {theirs.label}"
 
 
 def rate_text(rate: float | None) -> str:
@@ -114,11 +134,13 @@ def run_metadata(
     **extra: Any,
 ) -> dict[str, Any]:
     """The ``navlearn`` metadata record of a recording (SPEC 5)."""
+    noise = world.noise if config.noise is None else config.noise
     meta: dict[str, Any] = {
         "version": __version__,
         "phase": phase,
         "world": world.name,
-        "world_data": world.to_dict(),
+        "world_data": world.with_noise(noise).to_dict(),
+        "noise": noise.to_dict(),
         "seed": seed,
         "alpha": config.alpha,
         "gamma": config.gamma,
@@ -271,6 +293,7 @@ def record_training(
         "output": str(out),
         "phase": "learning",
         "world": w.name,
+        "noise": meta["noise"],
         "seed": seed,
         "trials": res.trials,
         "episodes": rec.episodes_written,
@@ -325,6 +348,9 @@ def record_application(
     out = check_output(out, force)
     config = config or LearnConfig()
     pol = policy if isinstance(policy, Policy) else load_policy(policy)
+    if config.noise is None and recorded_noise(pol.metadata) is not None:
+        # the noise of the recording P comes from, unless asked for another
+        config = replace(config, noise=recorded_noise(pol.metadata))
     rs_p = pol.success_rate
     meta = run_metadata(
         "application",
@@ -358,6 +384,7 @@ def record_application(
         "output": str(out),
         "phase": "application",
         "world": w.name,
+        "noise": meta["noise"],
         "seed": seed,
         "policy": str(pol.source),
         "trials": res["trials"],
@@ -368,6 +395,7 @@ def record_application(
         "wall_time": res["wall_time"],
         "interrupted": res["interrupted"],
     }
+    summary["noise_note"] = noise_note(meta["noise"], pol)
     if monitor is not None:
         summary["change_detected"] = monitor.changed
         summary["detected_at"] = monitor.alarm_at

@@ -59,8 +59,18 @@ class SensorGeometry:
         )
 
 
-def sonar_ranges(geom: SensorGeometry, x: float, y: float, heading: float) -> list[float]:
+def sonar_ranges(
+    geom: SensorGeometry,
+    x: float,
+    y: float,
+    heading: float,
+    noise: list[float] | None = None,
+) -> list[float]:
     """The 12 sonar ranges (metres) of a robot at (x, y) facing ``heading`` (rad).
+
+    ``noise`` (12 offsets, metres; ``inf`` for a missed echo, :mod:`navlearn.noise`) is
+    added to every reading that has an echo before the clip to 0..3 m; a reading without
+    an echo stays at the maximum range, and a robot inside an object reads 0 everywhere.
 
     Exact: the nearest point of a disc inside a cone is the disc's nearest point when its
     bearing lies inside the cone, and otherwise lies on the cone edge nearest that bearing.
@@ -93,8 +103,15 @@ def sonar_ranges(geom: SensorGeometry, x: float, y: float, heading: float) -> li
             if dist < near[i]:
                 near[i] = dist
     out = []
-    for v in near:
+    if noise is None:
+        for v in near:
+            v -= ROBOT_RADIUS
+            out.append(0.0 if v < 0.0 else (SONAR_MAX_RANGE if v > SONAR_MAX_RANGE else v))
+        return out
+    for v, n in zip(near, noise, strict=True):
         v -= ROBOT_RADIUS
+        if v < SONAR_MAX_RANGE:  # an echo: the noise applies
+            v += n
         out.append(0.0 if v < 0.0 else (SONAR_MAX_RANGE if v > SONAR_MAX_RANGE else v))
     return out
 
@@ -128,6 +145,32 @@ def camera(
     g_x = -math.tan(rel) / math.tan(CAMERA_HALF_FOV)  # image x grows to the right
     g_h = min(1.0, CAMERA_FOCAL * TARGET_HEIGHT / (2.0 * CAMERA_HALF_HEIGHT * depth))
     return True, g_x, g_h, side
+
+
+def sense(
+    geom: SensorGeometry,
+    x: float,
+    y: float,
+    heading: float,
+    sonar_noise: list[float] | None = None,
+    camera_noise: list[float] | None = None,
+) -> tuple[tuple[float, ...], bool, float, float, int]:
+    """What the robot senses at a pose: (12 ranges, visible, g_x, g_h, side).
+
+    ``sonar_noise`` and ``camera_noise`` are a period's rows of a
+    :class:`navlearn.noise.NoiseBlock` (None: exact). A camera that misses the target
+    reports it hidden, on the side it lies; a seen target's g_x and g_h get the offsets,
+    clipped to their ranges.
+    """
+    ranges = tuple(sonar_ranges(geom, x, y, heading, sonar_noise))
+    vis, g_x, g_h, side = camera(geom, x, y, heading)
+    if vis and camera_noise is not None:
+        dx, dh, missed = camera_noise
+        if missed:
+            return ranges, False, 0.0, 0.0, side
+        g_x = min(1.0, max(-1.0, g_x + dx))
+        g_h = min(1.0, max(0.0, g_h + dh))
+    return ranges, vis, g_x, g_h, side
 
 
 def _segment_hits_circle(

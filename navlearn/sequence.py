@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +22,7 @@ from navlearn.learner import LearnConfig, Progress
 from navlearn.relearning import NothingToRelearn, relearn, relearn_config
 from navlearn.replay import open_recording
 from navlearn.runs import load_policy, record_application, record_training
+from navlearn.world import load_world
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,8 @@ def adapt(
         raise ValueError("adapt needs at least one world")
     cfg = config or AdaptConfig()
     lcfg = learn_config or LearnConfig()
+    if lcfg.noise is None:  # one noise for the whole sequence: the first world's
+        lcfg = replace(lcfg, noise=load_world(worlds[0]).noise)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     say = log or (lambda _msg: None)

@@ -25,6 +25,10 @@ user's world is any file in the same format::
     y = [0.4, 1.0]             # metres
     heading = [45.0, 135.0]    # degrees, counter-clockwise from +x (90 = facing +y)
 
+    [noise]                    # optional: how noisy the robot is (navlearn.noise);
+    wheel = 0.1                # a file without it gets navlearn.noise.DEFAULT, and
+    sonar = 0.02               # keys left out are 0 (no noise of that kind)
+
 A file with an error is refused with a :class:`WorldError` whose message names the file,
 the field and the problem.
 """
@@ -33,12 +37,14 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from navlearn.noise import DEFAULT, OFF, NoiseError, NoiseSpec
 
 OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (SPEC 1)
 ROBOT_RADIUS = 0.2  # metres (SPEC 1)
@@ -80,6 +86,11 @@ class World:
     time_limit: float = 60.0  # seconds per trial
     description: str = ""
     source: str = ""  # the file the world was read from
+    noise: NoiseSpec = DEFAULT  # how noisy the robot is here (navlearn.noise)
+
+    def with_noise(self, noise: NoiseSpec | None) -> World:
+        """This world with another noise (None: as it is)."""
+        return self if noise is None or noise == self.noise else replace(self, noise=noise)
 
     def sample_start(self, rng: np.random.Generator) -> tuple[float, float, float]:
         """One start pose (x m, y m, heading rad) drawn uniformly from the start region."""
@@ -116,10 +127,20 @@ class World:
                 "y": list(self.start.y),
                 "heading": list(self.start.heading),
             },
+            "noise": self.noise.to_dict(),
         }
 
 
-_TOP_KEYS = {"name", "description", "time_limit", "field", "target", "obstacles", "start"}
+_TOP_KEYS = {
+    "name",
+    "description",
+    "time_limit",
+    "field",
+    "target",
+    "obstacles",
+    "start",
+    "noise",
+}
 
 
 def _number(where: str, value: Any, fail) -> float:
@@ -159,8 +180,13 @@ def _interval(where: str, value: Any, fail) -> tuple[float, float]:
     return lo, hi
 
 
-def parse_world(data: dict[str, Any], source: str = "<world>") -> World:
-    """Validate plain data (a parsed TOML file) and build the :class:`World`."""
+def parse_world(
+    data: dict[str, Any], source: str = "<world>", default_noise: NoiseSpec = DEFAULT
+) -> World:
+    """Validate plain data (a parsed TOML file) and build the :class:`World`.
+
+    A world without a ``noise`` table gets ``default_noise``.
+    """
 
     def fail(where: str, problem: str):
         raise WorldError(f"{source}: {where}: {problem}")
@@ -207,7 +233,15 @@ def parse_world(data: dict[str, Any], source: str = "<world>") -> World:
     description = data.get("description", "")
     if not isinstance(description, str):
         fail("description", "must be a string")
-    return World(name, width, height, target, obstacles, start, time_limit, description, source)
+    noise = default_noise
+    if "noise" in data:
+        try:
+            noise = NoiseSpec.from_dict(data["noise"])
+        except NoiseError as exc:  # its message names the key: "noise.KEY: problem"
+            raise WorldError(f"{source}: {exc}") from None
+    return World(
+        name, width, height, target, obstacles, start, time_limit, description, source, noise
+    )
 
 
 def load_world(name_or_path: str | Path) -> World:
@@ -237,7 +271,10 @@ def _from_text(text: str, source: str) -> World:
 
 
 def world_from_dict(data: dict[str, Any], source: str = "<recording>") -> World:
-    """Rebuild a world from :meth:`World.to_dict` output (as stored in a recording)."""
+    """Rebuild a world from :meth:`World.to_dict` output (as stored in a recording).
+
+    A stored world without ``noise`` was recorded before noise existed: it had none.
+    """
     d = dict(data)
     d.pop("source", None)
-    return parse_world(d, source)
+    return parse_world(d, source, default_noise=OFF)

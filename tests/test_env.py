@@ -34,6 +34,7 @@ def test_constants_are_spec_1() -> None:
 
 
 def _make(**kwargs: Any) -> NavigationEnv:
+    """The env as gym.make gives it; the exact-geometry tests ask for noise="off"."""
     env = gym.make(navlearn.ENV_ID, **kwargs)
     assert isinstance(env.unwrapped, NavigationEnv)
     return env.unwrapped
@@ -100,7 +101,7 @@ def test_observation_spaces() -> None:
 
 
 def test_raw_observation_is_the_reading() -> None:
-    env = _make(world="E1")
+    env = _make(world="E1", noise="off")
     obs, info = env.reset(options={"pose": (2.5, 1.5, 1.2)})
     r = info["reading"]
     geom = SensorGeometry.of(env.world)
@@ -137,7 +138,7 @@ def _same(a: Any, b: Any) -> bool:
 def test_seeded_determinism(observation: str) -> None:
     # forward-heavy random actions end episodes quickly, so the trace spans several resets
     rng = np.random.default_rng(1234)
-    actions = rng.choice(9, size=400, p=[0.5] + [0.5 / 8] * 8)
+    actions = rng.choice(9, size=800, p=[0.5] + [0.5 / 8] * 8)
     runs = [
         _run(gym.make(navlearn.ENV_ID, world="E4", observation=observation), 99, actions)
         for _ in range(2)
@@ -197,7 +198,7 @@ def _drive(
 
 
 def test_reaching_the_target() -> None:
-    env = _make(world="E1")  # target (3, 5.3)
+    env = _make(world="E1", noise="off")  # target (3, 5.3)
     start_y = 4.01
     steps = _drive(env, (3.0, start_y, math.pi / 2), action=0)
     expected = math.ceil((5.3 - TOUCH - start_y) / STEP)
@@ -212,7 +213,7 @@ def test_reaching_the_target() -> None:
 
 
 def test_colliding_with_an_obstacle() -> None:
-    env = _make(world="E1")  # obstacle (3, 3)
+    env = _make(world="E1", noise="off")  # obstacle (3, 3)
     start_y = 1.53
     steps = _drive(env, (3.0, start_y, math.pi / 2), action=0)
     assert len(steps) == math.ceil((3.0 - TOUCH - start_y) / STEP)
@@ -223,13 +224,13 @@ def test_colliding_with_an_obstacle() -> None:
 
 
 def test_backing_into_an_obstacle_collides_too() -> None:
-    env = _make(world="E1")
+    env = _make(world="E1", noise="off")
     steps = _drive(env, (3.0, 1.53, -math.pi / 2), action=8)  # both wheels backward
     assert steps[-1][1][4]["outcome"] == Outcome.COLLIDED
 
 
 def test_leaving_the_field() -> None:
-    env = _make(world="E1")
+    env = _make(world="E1", noise="off")
     start_y = 1.03
     steps = _drive(env, (1.0, start_y, -math.pi / 2), action=0)
     assert len(steps) == math.ceil(start_y / STEP)
@@ -240,7 +241,7 @@ def test_leaving_the_field() -> None:
 
 
 def test_standing_still_times_out() -> None:
-    env = _make(world="E2")
+    env = _make(world="E2", noise="off")
     pose = (2.0, 1.0, 0.7)
     steps = _drive(env, pose, action=4)
     assert len(steps) == round(env.world.time_limit / env.dt) == env.max_steps == 300
@@ -253,7 +254,7 @@ def test_standing_still_times_out() -> None:
 
 
 def test_motion_follows_the_differential_drive_arc() -> None:
-    env = _make(world="E1")
+    env = _make(world="E1", noise="off")
     dt = env.dt
     for action, (lw, rw) in enumerate(ACTIONS):
         x, y, h = 2.0, 1.5, 0.4

@@ -54,7 +54,12 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     assert a["outcomes"]["COLLIDED"], "no seed gave a collision of P1 in E2"
     rel = d / "p2_e2.mcap"
     cfg = relearn_config(LearnConfig(eval_every=10, eval_trials=10))
-    relearn(app, rel, max_trials=20, batch=10, config=cfg, seed=2)
+    for seed in range(2, 12):  # a relearning that meets S_r, so it has both kinds of mode
+        relearn(app, rel, max_trials=20, batch=10, config=cfg, seed=seed, force=True)
+        modes = {int(k) for e in open_recording(rel).episodes() for k in e.modes}
+        if modes - {m.MODE_POLICY}:
+            break
+    assert modes - {m.MODE_POLICY}, "no seed's relearning met a state of S_r"
     return {"train": train, "app": app, "relearn": rel}
 
 

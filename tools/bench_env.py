@@ -33,12 +33,20 @@ TARGET_RATIO = 0.15
 
 
 def _candidates(world: str) -> dict[str, Callable[[], gym.Env]]:
+    # noise "default" is what a user gets; "off" is the deterministic simulator, and the
+    # ratio of the two is what the noise costs (issue 7's target: at most 15 %)
     return {
         "navlearn gym.make(observation='state')": lambda: gym.make(
             navlearn.ENV_ID, world=world, observation="state"
         ),
+        "navlearn gym.make(observation='state', noise='off')": lambda: gym.make(
+            navlearn.ENV_ID, world=world, observation="state", noise="off"
+        ),
         "navlearn NavigationEnv(observation='state')": lambda: NavigationEnv(
             world=world, observation="state"
+        ),
+        "navlearn NavigationEnv(observation='state', noise='off')": lambda: NavigationEnv(
+            world=world, observation="state", noise="off"
         ),
         "navlearn NavigationEnv(observation='raw')": lambda: NavigationEnv(
             world=world, observation="raw"
