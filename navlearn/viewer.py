@@ -13,10 +13,12 @@ recording):
 | ``P/world/target``, ``.../obstacles`` | Points2D with radii (static) | circles, metres |
 | ``P/world/robot`` | Points2D | one per decision: x, y; colour = action mode |
 | ``P/world/robot/heading`` | Arrows2D | one per decision: the heading |
-| ``P/world/sonar`` | LineStrips2D | one per decision: 12 rays from the robot's surface |
+| ``P/world/sonar`` | LineStrips2D | one per decision: 12 rays from the robot's surface, as sensed |
+| ``P/world/sonar_true`` | LineStrips2D | with noise: the true ranges beside them (exact, from the pose) |
 | ``P/world/trajectory`` | LineStrips2D | one per episode, at its start, coloured by outcome |
 | ``P/world/collisions`` | Points2D | one per COLLIDED episode, at its end pose |
 | ``P/camera`` | Scalars x3 | g_x, g_h, visible |
+| ``P/sonar`` | Scalars x2 | with noise: the nearest range as sensed and as it truly was |
 | ``P/state`` | Scalars | the discrete state index |
 | ``P/action`` | Scalars x2 | action index (0-8), mode (1 POLICY, 2 GREEDY, 3 EXPLORE) |
 | ``P/reward`` | Scalars x2 | reward, learned (1 when a Q-update was applied) |
@@ -54,7 +56,7 @@ import numpy as np
 
 from navlearn.errors import RecordingError, ViewerError
 from navlearn.replay import Episode, Recording, open_recording
-from navlearn.sensors import N_SONAR, SONAR_ANGLES
+from navlearn.sensors import N_SONAR, SONAR_ANGLES, SensorGeometry, sonar_ranges
 from navlearn.world import ROBOT_RADIUS
 
 APPLICATION_ID = "navlearn"
@@ -82,6 +84,7 @@ MODE_COLORS = np.array(
     dtype=np.uint8,
 )
 SONAR_COLOR = (120, 170, 255, 160)
+SONAR_TRUE_COLOR = (90, 90, 90, 110)  # the true ranges, under the sensed ones
 UNLEARNED = 9  # greedy-action class of a state whose Q-row is all zero
 
 
@@ -308,6 +311,11 @@ def _log_world(rr: Any, stream: Any, prefix: str, world: Any) -> None:
         static=True,
     )
     stream.log(
+        _path(prefix, "world/sonar_true"),
+        rr.LineStrips2D.from_fields(colors=[SONAR_TRUE_COLOR], radii=[0.004], draw_order=34.0),
+        static=True,
+    )
+    stream.log(
         _path(prefix, "world/collisions"),
         rr.Points2D.from_fields(radii=[0.06], colors=[OUTCOME_COLORS["COLLIDED"]], draw_order=45.0),
         static=True,
@@ -318,6 +326,7 @@ def _log_series_styles(rr: Any, stream: Any, prefix: str, relearn: bool) -> None
     """Series names and styles, static."""
     for name, names in (
         ("camera", ["g_x", "g_h", "visible"]),
+        ("sonar", ["nearest range, sensed [m]", "nearest range, true [m]"]),
         ("state", ["state"]),
         ("action", ["action", "mode"]),
         ("reward", ["reward", "learned"]),
@@ -427,8 +436,12 @@ def _concat(eps: list[Episode], name: str) -> np.ndarray:
 class _RecordingLogger:
     """Logs one recording's episodes under its prefix, a batch of episodes at a time."""
 
-    def __init__(self, rr: Any, stream: Any, prefix: str, rec: Recording, stride: int):
+    def __init__(
+        self, rr: Any, stream: Any, prefix: str, rec: Recording, stride: int, world: Any
+    ) -> None:
         self.rr, self.stream, self.prefix, self.rec, self.stride = rr, stream, prefix, rec, stride
+        # with noise, the true ranges are drawn beside the sensed ones (from the true pose)
+        self.geom = SensorGeometry.of(world) if world.noise.enabled else None
         sr = _attachment(rec, "relearn_states.npy")
         self.sr = None if sr is None else np.asarray(sr, np.int64).ravel()
         self.in_sr = None
@@ -497,6 +510,26 @@ class _RecordingLogger:
             columns=rr.LineStrips2D.columns(strips=strips).partition(np.full(n, N_SONAR)),
             strict=True,
         )
+        if self.geom is not None:
+            sensed = _concat(eps, "sonar")[keep]
+            true = np.array([sonar_ranges(self.geom, *p) for p in pose.tolist()])
+            rays = sonar_rays(pose, true).reshape(-1, 2)
+            send(
+                _path(p, "world/sonar_true"),
+                indexes=idx,
+                columns=rr.LineStrips2D.columns(
+                    strips=_strips(rays, np.full(n * N_SONAR, 2))
+                ).partition(np.full(n, N_SONAR)),
+                strict=True,
+            )
+            send(
+                _path(p, "sonar"),
+                indexes=idx,
+                columns=rr.Scalars.columns(
+                    scalars=np.stack([sensed.min(axis=1), true.min(axis=1)], axis=1)
+                ),
+                strict=True,
+            )
         cam = _concat(eps, "camera")[keep]
         state = _concat(eps, "states")[keep]
         series = {
@@ -623,8 +656,9 @@ def _log_recording(
     from navlearn.world import world_from_dict
 
     stats = RecordingStats(str(rec.path), prefix)
-    _log_world(rr, stream, prefix, world_from_dict(rec.world_data() or {}, str(rec.path)))
-    log = _RecordingLogger(rr, stream, prefix, rec, stride)
+    world = world_from_dict(rec.world_data() or {}, str(rec.path))
+    _log_world(rr, stream, prefix, world)
+    log = _RecordingLogger(rr, stream, prefix, rec, stride, world)
     _log_series_styles(rr, stream, prefix, log.sr is not None)
     start = (episodes.start or 0) if episodes is not None else 0
     stop = episodes.stop if episodes is not None else None
@@ -680,6 +714,7 @@ def _panel(rrb: Any, prefix: str, name: str) -> Any:
     top = rrb.Spatial2DView(name=f"{title}top view", origin=root, contents=[at("world/**")])
     series = [
         rrb.TimeSeriesView(name=f"{title}camera", origin=at("camera")),
+        rrb.TimeSeriesView(name=f"{title}sonar: sensed and true", origin=at("sonar")),
         rrb.TimeSeriesView(
             name=f"{title}state", origin=at("state"), contents=[at("state"), at("relearn/**")]
         ),

@@ -20,6 +20,7 @@ from navlearn import replay_columns, viewer
 from navlearn.cli import main
 from navlearn.errors import RecordingError
 from navlearn.learner import LearnConfig
+from navlearn.noise import OFF
 from navlearn.quantizer import default_spec
 from navlearn.relearning import relearn, relearn_config
 from navlearn.replay import open_recording
@@ -307,6 +308,34 @@ class Rrd:
 def _view(paths: list[Path], out: Path, **kw) -> tuple[dict, Rrd]:
     s = viewer.view(paths, save=out, spawn=False, **kw)
     return s, Rrd(out)
+
+
+def test_view_draws_the_true_sonar_beside_the_sensed(runs: dict[str, Path], tmp_path: Path):
+    """A noisy recording (the default) shows the true ranges, exact from the pose, beside
+    the sensed ones; a recording made with noise off has nothing to show beside them."""
+    from navlearn.sensors import SensorGeometry, sonar_ranges
+    from navlearn.world import world_from_dict
+
+    rec = open_recording(runs["train"])
+    world = world_from_dict(rec.world_data())
+    assert world.noise.enabled
+    _, rrd = _view([runs["train"]], tmp_path / "noisy.rrd")
+    eps = list(rec.episodes(sensors=True))
+    pose = np.vstack([e.pose for e in eps])
+    sensed = np.vstack([e.sonar for e in eps])
+    geom = SensorGeometry.of(world)
+    true = np.array([sonar_ranges(geom, *p) for p in pose.tolist()])
+    rays = np.array(rrd.column("/world/sonar_true", "LineStrips2D:strips"), dtype=np.float64)
+    length = np.linalg.norm(rays[:, :, 1] - rays[:, :, 0], axis=-1)
+    assert np.allclose(length, true, atol=2e-6)
+    assert not np.allclose(true, sensed, atol=1e-4)  # the noise is there to be seen
+    near = np.array(rrd.column("/sonar", "Scalars:scalars"))
+    assert np.allclose(near, np.stack([sensed.min(1), true.min(1)], axis=1))
+    quiet = tmp_path / "quiet.mcap"
+    record_training("E1", quiet, trials=3, config=LearnConfig(eval_every=10**6, noise=OFF))
+    _, rrd = _view([quiet], tmp_path / "quiet.rrd")
+    assert rrd.rows("/world/sonar") > 0
+    assert rrd.rows("/world/sonar_true") == rrd.rows("/sonar") == 0
 
 
 def test_view_matches_the_recording(runs: dict[str, Path], tmp_path: Path) -> None:

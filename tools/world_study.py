@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from navlearn.learner import LearnConfig, evaluate, train
+from navlearn.noise import resolve_noise
 from navlearn.runs import load_policy
 from navlearn.world import World, load_world, world_from_dict
 
@@ -51,6 +52,23 @@ LAYOUTS: dict[str, tuple[tuple[float, float], list[tuple[float, float]], str]] =
     "flank-left": ((3.0, 5.3), [*E2_OBSTACLES, (2.2, 4.0)], "E2 plus one obstacle on the left"),
     "flank-both": ((3.0, 5.3), [*E2_OBSTACLES, (2.2, 4.0), (3.8, 4.0)], "E2 plus both flanks"),
     "second-closer": ((3.0, 5.3), [(3.0, 3.0), (3.0, 4.6)], "E2's guard 0.3 m nearer the target"),
+    # issue 7's calibration under noise: how far the target moves sets how hard it is
+    **{
+        f"left-{d}": ((3.0 - d, 5.3), E2_OBSTACLES, f"target {d} m left, nothing added")
+        for d in (0.3, 0.45, 0.6, 0.8)
+    },
+    **{
+        f"right-{d}": ((3.0 + d, 5.3), E2_OBSTACLES, f"target {d} m right, nothing added")
+        for d in (0.3, 0.45, 0.6)
+    },
+    **{
+        f"right-{d}-wall": (
+            (3.0 + d, 5.3),
+            [*E2_OBSTACLES, (3.0 + d + 0.8, 4.6)],
+            f"target {d} m right, an obstacle beside it",
+        )
+        for d in (0.3, 0.45, 0.6)
+    },
 }
 CANDIDATES = (*BUILT_IN, *LAYOUTS)
 
@@ -82,19 +100,20 @@ def world_toml(w: World) -> str:
     return "\n".join(lines) + "\n"
 
 
-def apply_one(args: tuple[str, str, int]) -> dict[str, Any]:
-    policy, name, trials = args
+def apply_one(args: tuple[str, str, int, str | None]) -> dict[str, Any]:
+    policy, name, trials, noise = args
     p = load_policy(policy)
-    r = evaluate(p.actions, candidate_world(name), p.spec, trials=trials)
+    config = LearnConfig(noise=resolve_noise(noise))
+    r = evaluate(p.actions, candidate_world(name), p.spec, config, trials=trials)
     return {"world": name, "policy": policy, **r}
 
 
-def learn_one(args: tuple[str, int, int, int]) -> dict[str, Any]:
-    name, seed, trials, eval_trials = args
+def learn_one(args: tuple[str, int, int, int, str | None]) -> dict[str, Any]:
+    name, seed, trials, eval_trials, noise = args
     t0 = time.perf_counter()
     r = train(
         candidate_world(name), seed=seed, trials=trials, until=0.9,
-        config=LearnConfig(eval_trials=eval_trials),
+        config=LearnConfig(eval_trials=eval_trials, noise=resolve_noise(noise)),
     )  # fmt: skip
     rates = [c["success_rate"] for c in r.curve]
     return {
@@ -112,6 +131,9 @@ def main() -> None:
     ap.add_argument("--learn-trials", type=int, default=10_000)
     ap.add_argument("--learn-eval-trials", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--noise", default=None, help="off, default or a file [default: the worlds' own]"
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--write-worlds", type=Path, metavar="DIR",
                     help="write the candidates of --worlds as world files into DIR and stop")  # fmt: skip
@@ -131,11 +153,17 @@ def main() -> None:
     if not a.policies:
         ap.error("give the policies (P1s) to apply")
     with ProcessPoolExecutor(a.workers) as pool:
-        applied = list(pool.map(apply_one, [(p, n, a.trials) for n in names for p in a.policies]))
+        applied = list(
+            pool.map(apply_one, [(p, n, a.trials, a.noise) for n in names for p in a.policies])
+        )
         learned = list(
             pool.map(
                 learn_one,
-                [(n, s, a.learn_trials, a.learn_eval_trials) for n in names for s in a.learn_seeds],
+                [
+                    (n, s, a.learn_trials, a.learn_eval_trials, a.noise)
+                    for n in names
+                    for s in a.learn_seeds
+                ],
             )  # fmt: skip
         )
     if a.json:
