@@ -64,10 +64,10 @@ def main() -> None:
 @friendly
 def worlds(world: str | None, as_json: bool) -> None:
     """List the built-in worlds, or describe WORLD (a built-in name or a world file)."""
-    from navlearn.world import BUILTIN_WORLDS, load_world
+    from navlearn.world import BUILTIN_WORLDS, EARLIER_WORLDS, load_world
 
     if world is None:
-        rows = [load_world(n) for n in BUILTIN_WORLDS]
+        rows = [load_world(n) for n in BUILTIN_WORLDS + EARLIER_WORLDS]
         if as_json:
             click.echo(
                 json.dumps(
@@ -82,9 +82,9 @@ def worlds(world: str | None, as_json: bool) -> None:
                 )
             )
             return
-        click.echo(f"{'world':<6} {'obstacles':>9}  description")
+        click.echo(f"{'world':<10} {'obstacles':>9}  description")
         for w in rows:
-            click.echo(f"{w.name:<6} {len(w.obstacles):>9}  {w.description}")
+            click.echo(f"{w.name:<10} {len(w.obstacles):>9}  {w.description}")
         return
     w = load_world(world)
     if as_json:

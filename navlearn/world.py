@@ -48,7 +48,9 @@ from navlearn.noise import DEFAULT, OFF, NoiseError, NoiseSpec
 
 OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (SPEC 1)
 ROBOT_RADIUS = 0.2  # metres (SPEC 1)
-BUILTIN_WORLDS = ("E1", "E2", "E3", "E4", "E5")
+BUILTIN_WORLDS = ("E1", "E2", "E3", "E4", "E5")  # the paper's sequence
+# earlier layouts, by name too: E3 and E4 as they were before issue 7 recalibrated them
+EARLIER_WORLDS = ("E3-guarded", "E4-guarded")
 
 
 class WorldError(ValueError):
@@ -245,9 +247,10 @@ def parse_world(
 
 
 def load_world(name_or_path: str | Path) -> World:
-    """A built-in world by name (``"E1"``..``"E5"``) or a world file by path."""
+    """A built-in world by name (``"E1"``..``"E5"``, or an earlier layout of
+    ``EARLIER_WORLDS``) or a world file by path."""
     text_name = str(name_or_path)
-    if text_name in BUILTIN_WORLDS:
+    if text_name in BUILTIN_WORLDS + EARLIER_WORLDS:
         ref = resources.files("navlearn") / "worlds" / f"{text_name}.toml"
         return _from_text(ref.read_text(encoding="utf-8"), f"{text_name}.toml")
     path = Path(name_or_path)

@@ -13,8 +13,10 @@ from click.testing import CliRunner
 from navlearn.cli import main
 from navlearn.world import (
     BUILTIN_WORLDS,
+    EARLIER_WORLDS,
     OBJECT_RADIUS,
     ROBOT_RADIUS,
+    Circle,
     World,
     WorldError,
     load_world,
@@ -238,13 +240,26 @@ def test_cli_lists_builtin_worlds(builtin_worlds: dict[str, World]) -> None:
     result = CliRunner().invoke(main, ["worlds"])
     assert result.exit_code == 0, result.output
     lines = result.output.strip().splitlines()
-    assert len(lines) == 1 + len(BUILTIN_WORLDS)
-    for line, (name, w) in zip(lines[1:], builtin_worlds.items(), strict=True):
+    assert len(lines) == 1 + len(BUILTIN_WORLDS) + len(EARLIER_WORLDS)
+    listed = {**builtin_worlds, **{n: load_world(n) for n in EARLIER_WORLDS}}
+    for line, (name, w) in zip(lines[1:], listed.items(), strict=True):
         assert line.split()[:2] == [name, str(len(w.obstacles))]
     as_json = json.loads(CliRunner().invoke(main, ["worlds", "--json"]).output)
     assert [(d["name"], d["obstacles"]) for d in as_json] == [
-        (n, len(w.obstacles)) for n, w in builtin_worlds.items()
+        (n, len(w.obstacles)) for n, w in listed.items()
     ]
+
+
+def test_the_earlier_layouts_load_by_name() -> None:
+    """E3 and E4 as they were before issue 7's recalibration: every earlier figure can
+    be re-run (with --noise off) by naming them."""
+    for name in EARLIER_WORLDS:
+        w = load_world(name)
+        assert w.name == name and "kept to re-run earlier figures" in w.description
+    assert load_world("E3-guarded").target == Circle(2.3, 5.2)
+    assert Circle(2.3, 4.1) in load_world("E3-guarded").obstacles
+    assert load_world("E4-guarded").target == Circle(3.8, 5.2)
+    assert len(load_world("E4-guarded").obstacles) == 4
 
 
 def test_cli_describes_one_world(builtin_worlds: dict[str, World]) -> None:

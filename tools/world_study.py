@@ -69,6 +69,28 @@ LAYOUTS: dict[str, tuple[tuple[float, float], list[tuple[float, float]], str]] =
         )
         for d in (0.3, 0.45, 0.6)
     },
+    **{
+        f"left-0.6-guard-{g}": (
+            (2.4, 5.3),
+            [*E2_OBSTACLES, (2.4 - g, 4.4)],
+            f"target 0.6 m left, a new obstacle {g} m left of its way in",
+        )
+        for g in (0.5, 0.7, 0.9)
+    },
+    **{
+        f"right-{d}-two": (
+            (3.0 + d, 5.3),
+            [*E2_OBSTACLES, (3.0 + d + 0.8, 4.6), (1.8, 4.0)],
+            f"target {d} m right, two more obstacles",
+        )
+        for d in (0.15, 0.3)
+    },
+    "right-0.15": ((3.15, 5.3), E2_OBSTACLES, "target 0.15 m right, nothing added"),
+    "right-0.15-wall": (
+        (3.15, 5.3),
+        [*E2_OBSTACLES, (3.95, 4.6)],
+        "target 0.15 m right, an obstacle beside it",
+    ),
 }
 CANDIDATES = (*BUILT_IN, *LAYOUTS)
 
