@@ -1,13 +1,19 @@
 """The command line: parse, build a config, call one library function, print.
 
 Heavy imports (pymunk, mcap, rerun, matplotlib) happen inside the commands that need them.
-Every expected failure (bad file, unknown world, bad flag) is one line on stderr and a
-non-zero exit code, never a traceback.
+Every command ends in one of three ways (docs/design.md, "Hostile input"), and
+:class:`Main` enforces it for all of them: success; a one-line ``navlearn: error: WHAT:
+WHY`` on stderr with a non-zero exit code; or, on SIGINT/SIGTERM, exit 130/143 with a
+line saying what was kept. Never a traceback (``NAVLEARN_TRACEBACK=1`` shows one for an
+unexpected error), and a closed stdout pipe ends quietly.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -18,11 +24,91 @@ from typing import Any
 import click
 
 
+def _printable(text: str) -> str:
+    from navlearn.validate import printable
+
+    return "\n".join(printable(line) for line in text.split("\n"))
+
+
 class UserError(click.ClickException):
     """An expected failure: printed as one line, exit code 1."""
 
     def show(self, file: Any = None) -> None:
-        click.echo(f"navlearn: error: {self.format_message()}", err=True)
+        click.echo(f"navlearn: error: {_printable(self.format_message())}", err=True)
+
+
+class Finite(click.FloatRange):
+    """A click.FloatRange that also refuses NaN and infinities (NaN passes every bound)."""
+
+    name = "finite float range"
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> Any:
+        rv = super().convert(value, param, ctx)
+        if not math.isfinite(rv):
+            self.fail(f"{rv} is not a finite number.", param, ctx)
+        return rv
+
+
+SEED = click.IntRange(0, 2**63 - 1)  # numpy seeds and the recordings' uint64 fields
+
+
+class Main(click.Group):
+    """The ``navlearn`` group: the one place where every command's ending is decided."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except (click.exceptions.Exit, click.ClickException, click.Abort, SystemExit):
+            raise
+        except KeyboardInterrupt:
+            # a Ctrl-C outside a run's own stop handling (imports, reading, writing)
+            click.echo("\nnavlearn: stopped", err=True)
+            raise click.exceptions.Exit(130) from None
+        except BrokenPipeError:
+            _quiet_pipe()
+            raise click.exceptions.Exit(141) from None
+        except OSError as exc:
+            raise UserError(_os_error_text(exc)) from None
+        except RecursionError:
+            raise UserError("input nested too deeply to read") from None
+        except MemoryError:
+            raise UserError("out of memory (an input far larger than it should be?)") from None
+        except Exception as exc:  # noqa: BLE001 - the rule: never a traceback
+            from navlearn.errors import EXPECTED
+
+            if isinstance(exc, EXPECTED):
+                raise UserError(str(exc)) from None
+            if os.environ.get("NAVLEARN_TRACEBACK"):
+                raise
+            name = ctx.invoked_subcommand or "navlearn"
+            raise UserError(
+                f"{name}: internal error: {type(exc).__name__}: {exc} "
+                "(NAVLEARN_TRACEBACK=1 shows where)"
+            ) from None
+
+    def main(self, *args: Any, **kwargs: Any) -> Any:
+        # the package's import may have made Ctrl-C quiet (navlearn/__init__.py): from
+        # here on KeyboardInterrupt is handled above
+        import navlearn
+
+        quiet = getattr(navlearn, "_quiet_stop", None)
+        if quiet is not None and signal.getsignal(signal.SIGINT) is quiet:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        try:
+            return super().main(*args, **kwargs)
+        except BrokenPipeError:  # click's own echo of a usage error or of --help
+            _quiet_pipe()
+            sys.exit(141)
+
+
+def _quiet_pipe() -> None:
+    """A closed stdout: stop writing to it, without Python's complaint at exit."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
 
 
 def friendly(fn: Callable) -> Callable:
@@ -34,6 +120,8 @@ def friendly(fn: Callable) -> Callable:
 
         try:
             return fn(*args, **kwargs)
+        except BrokenPipeError:
+            raise  # a closed stdout: Main ends quietly
         except OSError as exc:  # a missing input, an output that cannot be written, ...
             raise UserError(_os_error_text(exc)) from None
         except EXPECTED as exc:
@@ -52,7 +140,7 @@ def _os_error_text(exc: OSError) -> str:
     return str(exc)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=Main, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="navlearn")
 def main() -> None:
     """navlearn: learn, record, replay and adapt robot navigation policies (Minato & Asada)."""
@@ -84,13 +172,13 @@ def worlds(world: str | None, as_json: bool) -> None:
             return
         click.echo(f"{'world':<6} {'obstacles':>9}  description")
         for w in rows:
-            click.echo(f"{w.name:<6} {len(w.obstacles):>9}  {w.description}")
+            click.echo(_printable(f"{w.name:<6} {len(w.obstacles):>9}  {w.description}"))
         return
     w = load_world(world)
     if as_json:
         click.echo(json.dumps(w.to_dict()))
         return
-    click.echo(f"world {w.name}: {w.description}")
+    click.echo(_printable(f"world {w.name}: {w.description}"))
     click.echo(f"  field      {w.width} x {w.height} m, time limit {w.time_limit} s")
     click.echo(f"  target     ({w.target.x}, {w.target.y}) r={w.target.radius} m")
     click.echo(f"  obstacles  {len(w.obstacles)}")
@@ -182,8 +270,8 @@ def _emit(summary: dict[str, Any], as_json: bool, lines: list[str]) -> None:
     if as_json:
         click.echo(json.dumps(summary, default=_jsonable))
     else:
-        for line in lines:
-            click.echo(line)
+        for line in lines:  # names and paths from files: control characters escaped
+            click.echo(_printable(line))
 
 
 def _jsonable(x: Any) -> Any:
@@ -229,7 +317,7 @@ _common_out = [
         help="The recording to write (.mcap).",
     ),
     click.option("--force", is_flag=True, help="Overwrite an existing recording."),
-    click.option("--seed", type=int, default=0, show_default=True, help="Run seed."),
+    click.option("--seed", type=SEED, default=0, show_default=True, help="Run seed."),
     click.option("--json", "as_json", is_flag=True, help="Print one JSON object."),
     click.option("--quiet", "-q", is_flag=True, help="No progress bar."),
     writer_option,
@@ -282,7 +370,7 @@ def common_out(fn: Callable) -> Callable:
 )
 @click.option(
     "--until",
-    type=click.FloatRange(0, 1),
+    type=Finite(0, 1),
     default=None,
     help="Stop at the first evaluation with this greedy success rate.",
 )
@@ -475,6 +563,7 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
         "channels": scan["channels"],
         "attachments": rec.attachment_names,
         "truncated": rec.truncated,
+        "damaged_chunks": scan["damaged_chunks"],
         "parent": rec.metadata.get("parent"),
         "lineage": rec.metadata.get("lineage", []),
         "quantizer": rec.spec().label,
@@ -495,6 +584,12 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
         *[f"    {t:<16} {c:>9}" for t, c in scan["channels"].items()],
         "  attachments  " + (", ".join(rec.attachment_names) or "none"),
     ]
+    if scan["damaged_chunks"]:
+        lines.insert(
+            1,
+            f"  DAMAGED: {scan['damaged_chunks']} decision chunk(s) failed their check; their "
+            "sensor rows are lost, their episodes stand",
+        )
     if summary["lineage"]:
         lines.append(
             "  lineage      "
@@ -524,19 +619,19 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
 )
 @click.option(
     "--alpha",
-    type=click.FloatRange(0, 1, min_open=True),
+    type=Finite(0, 1, min_open=True),
     default=None,
     help="Batch mode: learning rate (default: the recording's).",
 )
 @click.option(
     "--gamma",
-    type=click.FloatRange(0, 1),
+    type=Finite(0, 1),
     default=None,
     help="Batch mode: discount (default: the recording's).",
 )
 @click.option(
     "--tol",
-    type=click.FloatRange(min=0, min_open=True),
+    type=Finite(min=0, min_open=True),
     default=1e-9,
     show_default=True,
     help="Batch mode: stop when a sweep changes no value by more than this.",
@@ -574,10 +669,11 @@ def rebuild_cmd(
 
     from navlearn.errors import RecordingError
     from navlearn.rebuild import rebuild_faithful
+    from navlearn.validate import input_files, output_path
 
-    out = Path(output)
-    if out.exists() and not force:
-        raise UserError(f"{out} exists (use --force to overwrite)")
+    # np.save adds .npy to a name without it: check the path it really writes
+    out = Path(output if output.endswith(".npy") else output + ".npy")
+    out = output_path(out, force, input_files(*recordings, spec_path, eval_world))
     if not offline:
         if spec_path or alpha is not None or gamma is not None:
             raise UserError("--spec, --alpha and --gamma go with --offline")
@@ -670,13 +766,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
     rec = open_recording(recording)
     eps = list(rec.episodes())
     s_r = collision_states(eps, k)
-    visits = rec.attachment("visits_final.npy")
-    if visits is None:
-        import numpy as np
-
-        visits = np.array(rec.attachment("visits_initial.npy"), dtype=np.int64)
-        for e in eps:
-            np.add.at(visits, (e.states, e.actions), 1)
+    visits = rec.visits(eps)
     s_u = unexperienced_states(visits)
     qz = Quantizer(rec.spec())
     summary = {
@@ -716,7 +806,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 )
 @click.option(
     "--beta",
-    type=click.FloatRange(0, 1),
+    type=Finite(0, 1),
     default=0.5,
     show_default=True,
     help="Adaptability rate: RS_d = RS_c + beta (RS_p - RS_c).",
@@ -732,7 +822,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 @click.option("--world", default=None, help="Relearn in this world (default: the recording's).")
 @click.option(
     "--rs-prev",
-    type=click.FloatRange(0, 1),
+    type=Finite(0, 1),
     default=None,
     help="RS_p, when the lineage does not hold it.",
 )
@@ -745,7 +835,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
     "default, docs/design.md).",
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing recording.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=SEED, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @s_r_options
@@ -840,8 +930,8 @@ def relearn_cmd(
     type=click.Path(file_okay=False),
     help="The run folder (resumed if it exists).",
 )
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--beta", type=click.FloatRange(0, 1), default=0.5, show_default=True)
+@click.option("--seed", type=SEED, default=0, show_default=True)
+@click.option("--beta", type=Finite(0, 1), default=0.5, show_default=True)
 @click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True)
 @click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
 @click.option("--eval-trials", type=click.IntRange(min=1), default=500, show_default=True)
@@ -870,7 +960,7 @@ def adapt_cmd(
     from navlearn.sequence import AdaptConfig, adapt, table_markdown
     from navlearn.world import load_world
 
-    names = [w.strip() for w in worlds.split(",") if w.strip()]
+    names = _world_list(worlds)
     for w in names:
         load_world(w)  # unknown worlds fail before any work
     cfg = AdaptConfig(
@@ -925,15 +1015,22 @@ def table_cmd(run_dir: str, as_json: bool) -> None:
     type=click.Path(file_okay=False),
     help="Folder for the demo's files.",
 )
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=SEED, default=0, show_default=True)
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object at the end.")
+@click.option("--force", is_flag=True, help="Overwrite the files of an earlier demo.")
 @friendly
-def demo_cmd(output: str, seed: int, quiet: bool, as_json: bool) -> None:
+def demo_cmd(output: str, seed: int, quiet: bool, as_json: bool, force: bool) -> None:
     """The whole loop on the built-in worlds: learn, apply, relearn, view, plot."""
-    from navlearn.demo import run_demo
+    from navlearn.demo import DEMO_FILES, run_demo
     from navlearn.runs import graceful_stop
 
+    there = [f for f in DEMO_FILES if (Path(output) / f).exists()]
+    if there and not force:
+        raise UserError(
+            f"{Path(output) / there[0]} exists, from an earlier demo (use --force to overwrite"
+            + (f" it and {len(there) - 1} more)" if len(there) > 1 else " it)")
+        )
     bars = PhaseBars(quiet)
     try:
         with graceful_stop() as flag:
@@ -1094,7 +1191,7 @@ def _world_list(worlds: str) -> list[str]:
 @click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True)
 @click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
 @click.option("--apply-trials", type=click.IntRange(min=1), default=400, show_default=True)
-@click.option("--beta", type=click.FloatRange(0, 1), default=0.5, show_default=True)
+@click.option("--beta", type=Finite(0, 1), default=0.5, show_default=True)
 @s_r_options
 @friendly
 def experiment_table2(
@@ -1280,6 +1377,10 @@ def experiment_baselines(
 def _episode_slice(value: str | None) -> Any:
     from navlearn.viewer import parse_episodes
 
+    if value is not None and not value.strip():
+        raise UserError(
+            "--episodes: empty; give START:STOP, START:, :STOP or N (leave it out for all)"
+        )
     try:
         return parse_episodes(value)
     except ValueError as exc:
@@ -1327,8 +1428,10 @@ def view_cmd(
     if save and web:
         raise UserError("--save and --web exclude each other")
     sel = _episode_slice(episodes)
-    if save and Path(save).exists() and not force:
-        raise FileExistsError(f"{save} exists (use --force to overwrite)")
+    if save:
+        from navlearn.validate import input_files, output_path
+
+        output_path(save, force, input_files(*recordings))
     s = view(list(recordings), episodes=sel, stride=stride, save=save, web=web, spawn=True)
     stream = s.pop("stream")  # keeps a web viewer's server alive while we wait
     where = save or s["url"] or "the rerun viewer"
@@ -1358,6 +1461,14 @@ def plot_group() -> None:
 _plot_out = click.option(
     "-o", "--output", required=True, type=click.Path(dir_okay=False), help="The PNG to write."
 )
+_plot_force = click.option("--force", is_flag=True, help="Overwrite an existing PNG.")
+
+
+def _plot_output(output: str, force: bool, inputs: tuple[str, ...]) -> None:
+    """A PNG that is none of the inputs, and not an existing file without --force."""
+    from navlearn.validate import input_files, output_path
+
+    output_path(output, force, input_files(*inputs))
 
 
 @plot_group.command("trajectories")
@@ -1366,11 +1477,15 @@ _plot_out = click.option(
 @click.option(
     "--episodes", default=None, metavar="START:STOP", help="Episodes to draw (default all)."
 )
+@_plot_force
 @friendly
-def plot_trajectories_cmd(recordings: tuple[str, ...], output: str, episodes: str | None) -> None:
+def plot_trajectories_cmd(
+    recordings: tuple[str, ...], output: str, episodes: str | None, force: bool
+) -> None:
     """Trajectories coloured by outcome, one panel per recording (paper Figure 6)."""
     from navlearn.plots import plot_trajectories
 
+    _plot_output(output, force, recordings)
     s = plot_trajectories(list(recordings), output, episodes=_episode_slice(episodes))
     click.echo(f"wrote {output}: {s['panels']} panels, {s['episodes']} trajectories")
 
@@ -1378,11 +1493,13 @@ def plot_trajectories_cmd(recordings: tuple[str, ...], output: str, episodes: st
 @plot_group.command("curve")
 @click.argument("recordings", nargs=-1, required=True, type=click.Path())
 @_plot_out
+@_plot_force
 @friendly
-def plot_curve_cmd(recordings: tuple[str, ...], output: str) -> None:
+def plot_curve_cmd(recordings: tuple[str, ...], output: str, force: bool) -> None:
     """Greedy success rate against trials, from training recordings' results."""
     from navlearn.plots import curves_from_recordings, plot_learning_curves
 
+    _plot_output(output, force, recordings)
     s = plot_learning_curves(curves_from_recordings(list(recordings)), output)
     click.echo(f"wrote {output}: {s['lines']} curves")
 
@@ -1390,11 +1507,14 @@ def plot_curve_cmd(recordings: tuple[str, ...], output: str) -> None:
 @plot_group.command("table2")
 @click.argument("table", type=click.Path())
 @_plot_out
+@_plot_force
 @friendly
-def plot_table2_cmd(table: str, output: str) -> None:
+def plot_table2_cmd(table: str, output: str, force: bool) -> None:
     """Success rates of policies P_i on worlds E_j as a heat map (paper Table 2)."""
     from navlearn.plots import load_table, plot_table2
 
+    tables = (table, str(Path(table) / "table2.json")) if Path(table).is_dir() else (table,)
+    _plot_output(output, force, tables)
     s = plot_table2(load_table(table), output)
     click.echo(f"wrote {output}: {s['rows']} policies x {s['columns']} worlds")
 

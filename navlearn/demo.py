@@ -16,6 +16,19 @@ from typing import Any
 from navlearn.relearning import relearn
 from navlearn.runs import rate_text, record_application, record_training
 
+# the files run_demo writes into its folder (the command refuses to overwrite them
+# without --force)
+DEMO_FILES = (
+    "demo_1_learn_E1.mcap",
+    "demo_2_apply_P1_E2.mcap",
+    "demo_3_relearn_E2.mcap",
+    "demo_4_apply_P2_E2.mcap",
+    "demo_P1_vs_P2_in_E2.rrd",
+    "demo_learning_E1.rrd",
+    "demo_trajectories.png",
+    "demo_learning_curves.png",
+)
+
 
 def run_demo(
     out_dir: str | Path = "recordings",
@@ -38,10 +51,8 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     files: dict[str, Path] = {
-        "learn": out / "demo_1_learn_E1.mcap",
-        "apply": out / "demo_2_apply_P1_E2.mcap",
-        "relearn": out / "demo_3_relearn_E2.mcap",
-        "check": out / "demo_4_apply_P2_E2.mcap",
+        k: out / name
+        for k, name in zip(("learn", "apply", "relearn", "check"), DEMO_FILES[:4], strict=True)
     }
     say(f"1/5 learning in E1 until a 90 % greedy success rate (at most {learn_trials} trials) ...")
     learn = record_training(
@@ -83,13 +94,13 @@ def run_demo(
     from navlearn import plots
     from navlearn.viewer import view
 
-    rrd_runs = out / "demo_P1_vs_P2_in_E2.rrd"
-    rrd_learn = out / "demo_learning_E1.rrd"
+    rrd_runs = out / DEMO_FILES[4]
+    rrd_learn = out / DEMO_FILES[5]
     view([files["apply"], files["check"]], save=rrd_runs, spawn=False)
     view([files["learn"]], save=rrd_learn, spawn=False, stride=1)
-    traj = out / "demo_trajectories.png"
+    traj = out / DEMO_FILES[6]
     plots.plot_trajectories([files["apply"], files["check"]], traj)
-    curve = out / "demo_learning_curves.png"
+    curve = out / DEMO_FILES[7]
     plots.plot_learning_curves(
         {"learning in E1 (P1)": learn["curve"], "relearning in E2 (P2)": rel["curve"]}, curve
     )

@@ -18,6 +18,10 @@ class PlotError(ValueError):
     """Input that cannot be plotted (a table of the wrong shape, a run without a curve...)."""
 
 
+class OutputError(ValueError):
+    """An output that must not be written (it names one of the command's inputs)."""
+
+
 class ViewerError(RuntimeError):
     """The rerun viewer cannot be started (none installed where we look, no display...)."""
 
@@ -28,6 +32,7 @@ EXPECTED: tuple[type[BaseException], ...] = (
     RecordingError,
     PolicyError,
     PlotError,
+    OutputError,
     ViewerError,
     FileExistsError,
     FileNotFoundError,

@@ -106,7 +106,7 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
         upd = 0
         # a relearning that hands on an earlier Q (relearning.relearn): the lineage goes on
         # from the Q after its first policy_episodes episodes
-        handed_on = rec.result.get("policy", "q_final.npy") != "q_final.npy"
+        handed_on = rec.policy_name != "q_final.npy"
         policy_at = int(rec.result.get("policy_episodes", -1)) if handed_on else -1
         # policy_episodes 0: P itself was handed on (q_initial.npy)
         snapshot = [row[:] for row in q_rows] if policy_at == 0 else None
@@ -137,7 +137,7 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
                     if firsts else "an entry never updated"
                 )  # fmt: skip
         if handed_on:
-            qp = rec.attachment(rec.result["policy"])
+            qp = rec.attachment(rec.policy_name)
             if snapshot is None or qp is None:
                 info["policy_matches"] = None
             else:

@@ -22,6 +22,7 @@ import io
 import json
 import math
 import os
+import signal
 import struct
 import zlib
 from collections.abc import Sequence
@@ -42,6 +43,7 @@ from navlearn.robot import Outcome
 from navlearn.world import World
 
 NS = 1_000_000_000  # nanoseconds per second
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 PROFILE = "navlearn"
 # Each episode is two chunks: its decisions (log times t0 < t1), then its /episode message
 # alone (start time == end time). A reader that only needs episodes reads the second kind.
@@ -641,11 +643,24 @@ class Recorder(gym.Wrapper):
             "compression": compression,
             "durable": durable,
         }
-        file = open(self.path, "wb")  # noqa: SIM115 - closed by the EpisodeFile
+        # opened without truncating, locked, then emptied: a second run aimed at a file
+        # being written is refused before it can cut the first one's episodes away
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT, 0o666)
+        file = os.fdopen(fd, "wb")  # noqa: SIM115 - closed by the EpisodeFile
         if hasattr(os, "fork"):  # POSIX: held while the file is being written
             import fcntl
 
-            fcntl.flock(file.fileno(), fcntl.LOCK_EX)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                file.close()
+                from navlearn.errors import RecordingError
+
+                raise RecordingError(
+                    f"{self.path}: another process is writing this recording; "
+                    "wait for it or write somewhere else"
+                ) from None
+        os.ftruncate(fd, 0)
         if writer == "process":
             from navlearn.recording_process import WriterProcess
 
@@ -703,6 +718,18 @@ class Recorder(gym.Wrapper):
         return out
 
     def _end_episode(self, outcome: Outcome, terminated: bool, truncated: bool) -> None:
+        # a second Ctrl-C (runs.graceful_stop) waits until the episode is written and
+        # counted: it must neither cut a chunk nor roll back an episode the file holds
+        masked = hasattr(signal, "pthread_sigmask")
+        if masked:
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            self._write_episode(outcome, terminated, truncated)
+        finally:
+            if masked:
+                signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+    def _write_episode(self, outcome: Outcome, terminated: bool, truncated: bool) -> None:
         r, d = episode_rows(self._readings, self._decisions)
         last = self._readings[-1]
         end = EpisodeEnd(

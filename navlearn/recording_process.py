@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import select
 import signal
 import struct
 import subprocess
@@ -54,6 +55,14 @@ _EPISODE = struct.Struct("<qQbBBqqq")
 _SLEEP = (0.001, 0.016)  # the child's sleep on an empty pipe: first, longest
 _PIPE_BYTES = 1 << 20  # the pipe's capacity (Linux: F_SETPIPE_SZ), about 100 episodes
 _SIGNALS = {signal.SIGINT, signal.SIGTERM}
+# A writer that takes nothing from a full pipe for this long is stuck (stopped, or
+# blocked on a dead disk): it is killed and the file left as it is, cut after the last
+# episode it wrote (readable like any cut-off recording). With a stop signal pending
+# the wait is shorter, so a second Ctrl-C never waits on a stuck writer. Finishing
+# (final tables, fsync) may take longer. NAVLEARN_WRITER_TIMEOUT overrides the first.
+STUCK_AFTER = float(os.environ.get("NAVLEARN_WRITER_TIMEOUT", "10"))  # seconds
+STUCK_AFTER_SIGNAL = min(2.0, STUCK_AFTER)  # seconds
+FINISH_WITHIN = 3 * STUCK_AFTER  # seconds
 
 
 class WriterProcess:
@@ -84,6 +93,7 @@ class WriterProcess:
         assert self._proc.stdin is not None
         self._pipe = self._proc.stdin
         self._fd = self._pipe.fileno()
+        os.set_blocking(self._fd, False)  # a full pipe is waited on with a time limit
         try:
             import fcntl
 
@@ -108,9 +118,22 @@ class WriterProcess:
     ) -> None:
         self._send(FINISH, {"attachments": attachments, "result": result, "log_time": log_time})
         self._pipe.close()
-        if self._proc.wait() != 0:
+        try:
+            rc = self._proc.wait(timeout=FINISH_WITHIN)
+        except subprocess.TimeoutExpired:
+            self._stop_stuck(f"did not finish the file within {FINISH_WITHIN:g} s")
+        if rc != 0:
             raise RecordingError(self._failure())
         self._err.close()
+
+    def _stop_stuck(self, why: str) -> None:
+        """Kill a writer that stopped answering; the file stays as it wrote it."""
+        self._proc.kill()
+        self._proc.wait()
+        raise RecordingError(
+            f"{self.path}: the recording's writer process {why}; stopped it (the file "
+            "holds the episodes it wrote, cut off after the last)"
+        )
 
     def _failure(self) -> str:
         """The child's last stderr line, or how it ended (read once: the file is closed)."""
@@ -137,8 +160,17 @@ class WriterProcess:
         if blocked:
             old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
         try:
+            since = time.monotonic()  # the last progress
             while view:
-                view = view[os.write(self._fd, view) :]
+                try:
+                    view = view[os.write(self._fd, view) :]
+                    since = time.monotonic()
+                except BlockingIOError:
+                    waited = time.monotonic() - since
+                    pending = blocked and bool(signal.sigpending() & _SIGNALS)
+                    if waited > (STUCK_AFTER_SIGNAL if pending else STUCK_AFTER):
+                        self._stop_stuck(f"took nothing from its pipe for {waited:.0f} s")
+                    select.select([], [self._fd], [], 0.25)
         except BrokenPipeError:
             self._proc.wait()
             raise RecordingError(self._failure()) from None

@@ -80,11 +80,7 @@ def relearn_inputs(
     s_r = collision_states(episodes, k, outcomes)
     # S_u: states never experienced in any world so far, the application included
     # (docs/design.md: counting only the training visits made relearning fail)
-    visits = rec.attachment("visits_final.npy")
-    if visits is None:  # cut off: the initial visits plus what the episodes show
-        visits = np.array(rec.attachment("visits_initial.npy"), dtype=np.int64)
-        for e in episodes:
-            np.add.at(visits, (e.states, e.actions), 1)
+    visits = rec.visits(episodes)  # cut off: the initial visits plus what the episodes show
     return {
         "recording": rec,
         "episodes": len(episodes),
@@ -136,7 +132,7 @@ def relearn(
     (e.g. the states of P's successful paths in an earlier world, so that those paths
     stay as they were; ``tools/aliasing_study.py`` measures what that leaves to relearn).
     """
-    out = check_output(out, force)
+    out = check_output(out, force, (source, world))
     protected = {int(s) for s in protect}
     widen_on = s_r_from if widen_on is None else widen_on
     inp = relearn_inputs(source, k, rs_prev, beta, s_r_from)

@@ -15,8 +15,8 @@ Q-table decompresses one small chunk per episode and skips the sensor data. With
 
 from __future__ import annotations
 
-import io
 import json
+import math
 import struct
 import zlib
 from collections.abc import Iterator
@@ -32,7 +32,10 @@ from navlearn.errors import RecordingError
 MAGIC = b"\x89MCAP0\r\n"
 # MCAP opcodes (mcap spec)
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
-OP_CHUNK, OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 0x06, 0x09, 0x0C, 0x0F
+OP_CHUNK, OP_MESSAGE_INDEX, OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 0x06, 0x07, 0x09, 0x0C, 0x0F
+# the Header's library as navlearn's writer sets it: only such a file is trusted to keep
+# LAYOUT (a file rewritten by another MCAP writer says that writer's name)
+LIBRARY_PREFIX = "navlearn "
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _REC = struct.Struct("<BQ")  # opcode, length
 _MSG = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
@@ -66,6 +69,8 @@ class Episode:
     pose: np.ndarray | None = None  # (steps, 3) x m, y m, heading rad
     sonar: np.ndarray | None = None  # (steps, 12) metres
     camera: np.ndarray | None = None  # (steps, 4) visible, g_x, g_h, side
+    # True when some of its sensor rows were in a damaged chunk (those rows are NaN)
+    sensors_lost: bool = False
 
     @property
     def reached(self) -> bool:
@@ -90,12 +95,17 @@ class Recording:
     attachment_names: list[str] = field(default_factory=list)
     truncated: bool = False
     channel_counts: dict[str, int] = field(default_factory=dict)
+    library: str = ""  # the Header's library: which program wrote the file
     # every attachment's bytes by name (the last of each name), read in one walk of the
     # file at the first look-up: a few tables of a few hundred KB
     _attachments: dict[str, bytes] | None = field(default=None, repr=False, compare=False)
     # False once the batch sensor decoder (replay_columns) handed a read over to the
     # message-by-message one
     fast_sensors: bool = True
+    # decision chunks that failed their check (their sensor rows are lost, their
+    # episodes stand: an episode's columns travel in its /episode message)
+    damaged: int = 0
+    _spec: Any = field(default=None, repr=False, compare=False)
 
     @property
     def phase(self) -> str:
@@ -105,31 +115,67 @@ class Recording:
     def world(self) -> str:
         return str(self.metadata.get("world", ""))
 
-    def spec(self):
-        """The quantiser spec the recording was made with."""
-        from navlearn.quantizer import QuantizerSpec, default_spec
+    @property
+    def policy_name(self) -> str:
+        """The attachment holding the policy this recording hands on: a relearning's
+        result names it (``q_best.npy``, ``q_initial.npy``); otherwise ``q_final.npy``."""
+        name = self.result.get("policy", "q_final.npy")
+        return name if self.phase == "relearning" else "q_final.npy"
 
-        raw = self.metadata.get("quantizer")
-        if raw is None:
-            return default_spec()
-        return QuantizerSpec.from_dict(raw)
+    @property
+    def layout_known(self) -> bool:
+        """Whether the metadata says the file keeps navlearn's chunk layout (LAYOUT)."""
+        return self.metadata.get("layout") == "episode-chunks-v1"
+
+    def spec(self):
+        """The quantiser spec the recording was made with (checked once, at open)."""
+        if self._spec is None:
+            from navlearn.quantizer import QuantizerSpec, SpecError, default_spec
+
+            raw = self.metadata.get("quantizer")
+            try:
+                self._spec = default_spec() if raw is None else QuantizerSpec.from_dict(raw)
+            except SpecError as exc:
+                raise RecordingError(f"{self.path}: metadata quantizer: {exc}") from None
+        return self._spec
 
     def world_data(self) -> dict[str, Any] | None:
         return self.metadata.get("world_data")
 
     def attachment(self, name: str) -> np.ndarray | None:
-        """A ``.npy`` attachment by name (the last one of that name), or None."""
+        """A ``.npy`` attachment by name (the last one of that name), or None.
+
+        Checked at this boundary (:mod:`navlearn.validate`): ``q_*.npy`` is a finite float
+        (n_states, 9) table, ``visits_*.npy`` non-negative integer counts of that shape,
+        ``*_states.npy`` states of the space; any other name is a plain numeric array."""
+        from navlearn import validate
+
         if self._attachments is None:
             self._attachments = dict(_scan_attachments(self.path))
         found = self._attachments.get(name)
         if found is None:
             return None
-        try:
-            return np.load(io.BytesIO(found), allow_pickle=False)
-        except ValueError as exc:
-            raise RecordingError(
-                f"{self.path}: attachment {name} is not a .npy array: {exc}"
-            ) from None
+        where = f"{self.path}: attachment {name}"
+        a = validate.load_npy(found, where)
+        if name.startswith("q_"):
+            return validate.q_table(a, self.spec().n_states, where)
+        if name.startswith("visits_"):
+            return validate.visit_table(a, self.spec().n_states, where)
+        if name.endswith("_states.npy"):
+            return validate.state_list(a, self.spec().n_states, where)
+        return a
+
+    def visits(self, episodes: list[Episode]) -> np.ndarray:
+        """The visit counts at the end: ``visits_final.npy``, or (a file cut off before
+        it) ``visits_initial.npy`` (zeros if that is cut off too) plus ``episodes``."""
+        v = self.attachment("visits_final.npy")
+        if v is not None:
+            return v
+        v = self.attachment("visits_initial.npy")
+        v = np.zeros((self.spec().n_states, 9), np.int64) if v is None else v.copy()
+        for e in episodes:
+            np.add.at(v, (e.states, e.actions), 1)
+        return v
 
     def episodes(
         self, sensors: bool = False, start: int = 0, stop: int | None = None, fast: bool = True
@@ -151,20 +197,31 @@ class Recording:
         counts: dict[str, int] = {}
         outcomes: dict[str, int] = {}
         n_ep = decisions = 0
-        for kind, payload in _walk(self.path, lambda c: True, want_messages=True):
+        n_states = self.spec().n_states
+        damaged = 0
+        walk = _walk(self.path, lambda c: True, want_messages=True, layout=self.layout_known)
+        for kind, payload in walk:
             if kind == "message":
-                topic, _t, data = payload
+                topic, t, data = payload
                 counts[topic] = counts.get(topic, 0) + 1
                 if topic == m.TOPIC_EPISODE:
-                    e = m.Episode.FromString(data)
-                    name = m.OUTCOMES[e.outcome]
-                    outcomes[name] = outcomes.get(name, 0) + 1
+                    e = decode_episode(data, t, n_states, f"{self.path}: /episode {n_ep}")
+                    outcomes[e.outcome] = outcomes.get(e.outcome, 0) + 1
                     n_ep += 1
                     decisions += e.steps
             elif kind == "truncated":
                 self.truncated = True
+            elif kind == "damaged":
+                damaged += 1
         self.channel_counts = counts
-        return {"channels": counts, "episodes": n_ep, "decisions": decisions, "outcomes": outcomes}
+        self.damaged = damaged
+        return {
+            "channels": counts,
+            "episodes": n_ep,
+            "decisions": decisions,
+            "outcomes": outcomes,
+            "damaged_chunks": damaged,
+        }
 
 
 def open_recording(path: str | Path) -> Recording:
@@ -181,60 +238,89 @@ def open_recording(path: str | Path) -> Recording:
         head = f.read(len(MAGIC))
     if head != MAGIC[: len(head)] or len(head) < len(MAGIC):
         raise RecordingError(f"{p}: not an MCAP file")
-    meta: dict[str, Any] | None = None
+    from navlearn import validate
+
+    metas: list[dict[str, str]] = []
     result: dict[str, Any] = {}
     names: list[str] = []
     truncated = False
+    library = ""
     for kind, payload in _walk(p, lambda c: False, want_messages=False):
         if kind == "metadata":
             name, data = payload
-            if name == m.METADATA_NAME and meta is None:
-                meta = data
+            if name == m.METADATA_NAME:
+                metas.append(data)
             elif name == m.METADATA_NAME + ".result":
                 result = data
         elif kind == "attachment":
             names.append(payload[0])
         elif kind == "truncated":
             truncated = True
-    if meta is None:
+        elif kind == "header":
+            library = payload[1]
+    if not metas:
         raise RecordingError(
             f"{p}: an MCAP file but not a navlearn recording (no 'navlearn' metadata)"
         )
-    return Recording(p, _decode_meta(meta), _decode_meta(result), names, truncated)
+    if len(metas) > 1:  # e.g. `mcap merge` of two recordings: their episodes interleave
+        raise RecordingError(
+            f"{p}: holds {len(metas)} 'navlearn' metadata records, so it merges several "
+            "recordings; navlearn reads one recording per file (split it by time first)"
+        )
+    meta, res = _decode_meta(metas[0], p, "metadata"), _decode_meta(result, p, "result")
+    validate.metadata(meta, validate.METADATA_TYPES, f"{p}: metadata")
+    validate.metadata(res, validate.RESULT_TYPES, f"{p}: result")
+    rec = Recording(p, meta, res, names, truncated, library=library)
+    if rec.policy_name not in validate.POLICY_NAMES:
+        raise RecordingError(
+            f"{p}: result: policy must be one of {', '.join(validate.POLICY_NAMES)}, "
+            f"got {rec.policy_name!r}"
+        )
+    rec.spec()  # a bad quantiser spec fails here, named
+    return rec
 
 
-def _decode_meta(data: dict[str, str]) -> dict[str, Any]:
+def _decode_meta(data: dict[str, str], path: Path, what: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in data.items():
         try:
             out[k] = json.loads(v)
         except (json.JSONDecodeError, TypeError):
             out[k] = v
+        except RecursionError:
+            raise RecordingError(f"{path}: {what} {k}: JSON nested too deeply") from None
     return out
 
 
 def _iter_episodes(
     rec: Recording, sensors: bool, start: int, stop: int | None
 ) -> Iterator[Episode]:
-    layout_known = rec.metadata.get("layout") == "episode-chunks-v1"
-    if sensors or not layout_known:
+    if sensors:
         want = lambda c: True  # noqa: E731 - every chunk
     else:
         want = lambda c: c[0] == c[1]  # noqa: E731 - single-instant chunks: episodes, world
     pending: dict[str, list] = _new_pending() if sensors else {}
     pos = 0
-    for kind, payload in _walk(rec.path, want, want_messages=True):
-        if kind == "truncated":
-            rec.truncated = True
-            continue
+    n_states = rec.spec().n_states
+    channels: dict[int, str] = {}
+    damaged = 0
+    walk = _walk(rec.path, want, True, layout=rec.layout_known, channels=channels)
+    for kind, payload in walk:
         if kind != "message":
+            if kind == "truncated":
+                rec.truncated = True
+            elif kind == "damaged":
+                damaged += 1
+                rec.damaged = max(rec.damaged, damaged)
+                if sensors:
+                    pending["lost"] = True
             continue
         topic, t, data = payload
         if topic == m.TOPIC_EPISODE:
             if pos >= start and (stop is None or pos < stop):
-                ep = episode_from_message(m.Episode.FromString(data), t)
+                ep = decode_episode(data, t, n_states, f"{rec.path}: /episode {pos}")
                 if sensors:
-                    _attach_sensors(ep, pending)
+                    _attach_sensors(ep, pending, rec, channels)
                 yield ep
             pos += 1
             if sensors:
@@ -242,12 +328,56 @@ def _iter_episodes(
             if stop is not None and pos >= stop:
                 return
         elif sensors and topic in _SENSOR_TOPICS and pos >= start:
-            _collect_sensor(pending, topic, t, data)
+            _collect_sensor(pending, topic, t, data, rec.path)
+    if pos == 0 and m.TOPIC_EPISODE not in channels.values():
+        _no_episode_topic(rec, channels)
 
 
-def episode_from_message(e: Any, t: int) -> Episode:
-    """An Episode from a decoded ``/episode`` message logged at ``t`` (ns)."""
+def _no_episode_topic(rec: Recording, channels: dict[int, str]) -> None:
+    """A file whose decisions are there but not its /episode messages: filtered."""
+    if set(channels.values()) & {m.TOPIC_STATE, m.TOPIC_ACTION, m.TOPIC_REWARD}:
+        raise RecordingError(
+            f"{rec.path}: no /episode channel (filtered out by another tool?): navlearn "
+            "reads episodes from their /episode messages"
+        )
+
+
+def decode_episode(data: bytes, t: int, n_states: int, where: str) -> Episode:
+    """An /episode message's bytes as an :class:`Episode`, checked (:class:`RecordingError`
+    naming the record): navlearn's protobuf, an outcome, columns of ``steps`` values,
+    states of the space and actions 0..8."""
+    try:
+        e = m.Episode.FromString(data)
+    except Exception as exc:  # noqa: BLE001 - protobuf's DecodeError and friends
+        raise RecordingError(f"{where}: not a navlearn Episode message ({exc})") from None
+    return episode_from_message(e, t, n_states, where)
+
+
+_U64_VIEW = np.dtype(np.uint64)
+
+
+def episode_from_message(e: Any, t: int, n_states: int | None = None, where: str = "") -> Episode:
+    """An Episode from a decoded ``/episode`` message logged at ``t`` (ns); with
+    ``n_states``, its columns are checked against the space (:func:`decode_episode`)."""
     states = np.array(e.states, dtype=np.int64)
+    actions = np.array(e.actions, dtype=np.int64)
+    rewards = np.array(e.rewards, dtype=np.float64)
+    n = e.steps
+    if n_states is not None:
+        # one reduction a column (as uint64 a negative value is huge): this runs once an
+        # episode in a rebuild, whose speed it must not cost (docs/design.md)
+        if not 0 < e.outcome < len(m.OUTCOMES):
+            raise RecordingError(f"{where}: outcome {e.outcome} is not one of navlearn's")
+        if not (len(states) == len(actions) == len(e.modes) == len(e.learned) == len(rewards) == n):
+            raise RecordingError(f"{where}: its decision columns do not hold {n} values each")
+        if n and (
+            states.view(_U64_VIEW).max() >= n_states
+            or actions.view(_U64_VIEW).max() >= 9
+            or not math.isfinite(rewards.sum())
+        ):
+            raise RecordingError(f"{where}: a state, action or reward out of range")
+        if not 0 <= e.final_state < n_states:
+            raise RecordingError(f"{where}: final state {e.final_state} out of range")
     nxt = np.empty_like(states)
     if len(states):
         nxt[:-1] = states[1:]
@@ -256,17 +386,17 @@ def episode_from_message(e: Any, t: int) -> Episode:
         index=e.index,
         world=e.world,
         seed=e.seed,
-        outcome=m.OUTCOMES[e.outcome],
-        steps=e.steps,
+        outcome=m.OUTCOMES[e.outcome] if 0 <= e.outcome < len(m.OUTCOMES) else "?",
+        steps=n,
         ticks=e.ticks,
         duration=e.duration,
         start_pose=(e.start_x, e.start_y, e.start_heading),
         end_pose=(e.end_x, e.end_y, e.end_heading),
         states=states,
-        actions=np.array(e.actions, dtype=np.int64),
+        actions=actions,
         modes=np.array(e.modes, dtype=np.int64),
         learned=np.array(e.learned, dtype=bool),
-        rewards=np.array(e.rewards, dtype=np.float64),
+        rewards=rewards,
         next_states=nxt,
         terminated=e.terminated,
         truncated=e.truncated,
@@ -274,8 +404,8 @@ def episode_from_message(e: Any, t: int) -> Episode:
     )
 
 
-def _new_pending() -> dict[str, list]:
-    return {"t": [], "pose": [], "sonar": [], "camera": []}
+def _new_pending() -> dict[str, Any]:
+    return {"t": [], "pose": [], "sonar": [], "camera": [], "lost": False}
 
 
 _SENSOR_TOPICS = frozenset((m.TOPIC_SONAR, m.TOPIC_POSE, m.TOPIC_CAMERA))
@@ -292,7 +422,16 @@ def _foxglove_classes() -> dict[str, Any]:
     return _FOX
 
 
-def _collect_sensor(pending: dict[str, list], topic: str, t: int, data: bytes) -> None:
+def _collect_sensor(pending: dict[str, Any], topic: str, t: int, data: bytes, path: Any) -> None:
+    try:
+        _collect(pending, topic, t, data)
+    except Exception as exc:  # noqa: BLE001 - protobuf's DecodeError and friends
+        raise RecordingError(
+            f"{path}: a {topic} message at {t} ns does not decode ({exc})"
+        ) from None
+
+
+def _collect(pending: dict[str, Any], topic: str, t: int, data: bytes) -> None:
     if topic == m.TOPIC_SONAR:
         pending["sonar"].append(list(_foxglove_classes()["LaserScan"].FromString(data).ranges))
         pending["t"].append(t)
@@ -305,14 +444,39 @@ def _collect_sensor(pending: dict[str, list], topic: str, t: int, data: bytes) -
         pending["camera"].append((float(c.visible), c.g_x, c.g_h, float(c.side)))
 
 
-def _attach_sensors(ep: Episode, pending: dict[str, list]) -> None:
+def _attach_sensors(
+    ep: Episode, pending: dict[str, Any], rec: Recording, channels: dict[int, str]
+) -> None:
     n = ep.steps
+    if n and m.TOPIC_SONAR not in channels.values():
+        raise RecordingError(
+            f"{rec.path}: no {m.TOPIC_SONAR} channel (filtered out by another tool?): "
+            "this command needs the sensor topics"
+        )
     # the episode's decisions are the last n of what its chunks held (n may be 0)
-    take = slice(len(pending["t"]) - n, None)
+    take = slice(max(len(pending["t"]) - n, 0), None)
     ep.t = np.array(pending["t"][take], dtype=np.float64) / 1e9
     ep.pose = np.array(pending["pose"][take], dtype=np.float64).reshape(-1, 3)
     ep.sonar = np.array(pending["sonar"][take], dtype=np.float64).reshape(-1, 12)
     ep.camera = np.array(pending["camera"][take], dtype=np.float64).reshape(-1, 4)
+    pad_sensors(ep, pending["lost"])
+
+
+def pad_sensors(ep: Episode, lost: bool) -> None:
+    """Give every sensor column ``steps`` rows: rows lost with a damaged chunk (or missing
+    from a filtered file) become NaN at the front, their times the episode's end."""
+    n = ep.steps
+    cols = {"pose": 3, "sonar": 12, "camera": 4}
+    short = lost or len(ep.t) != n or any(len(getattr(ep, c)) != n for c in cols)
+    if not short:
+        return
+    ep.sensors_lost = True
+    end = ep.end_time_ns / 1e9
+    t = ep.t[max(len(ep.t) - n, 0) :]
+    ep.t = np.concatenate([np.full(n - len(t), end), t])
+    for c, w in cols.items():
+        a = getattr(ep, c)[max(len(getattr(ep, c)) - n, 0) :]
+        setattr(ep, c, np.concatenate([np.full((n - len(a), w), np.nan), a]))
 
 
 # -- a minimal streaming MCAP record walker --------------------------------------------
@@ -321,11 +485,49 @@ def _attach_sensors(ep: Episode, pending: dict[str, list]) -> None:
 # which is what makes reading a million decisions fast. It stops cleanly at a cut.
 
 
-def _walk(path: Path, want_chunk, want_messages: bool) -> Iterator[tuple[str, Any]]:
+class _Layout:
+    """What the walk knows of the chunk layout (LAYOUT): trusted only when the metadata
+    claims it and navlearn's writer wrote the file (its Header's library); then every
+    decision chunk (spanning time) must be followed by a single-instant chunk at its end
+    time that holds the episode's /episode message. A file where that fails is walked
+    again from the chunk in question as any MCAP file (every chunk read)."""
+
+    def __init__(self, claimed: bool) -> None:
+        self.claimed = claimed
+        self.trusted = False
+        self.header_seen = False
+        # after a decision chunk: (its end time, its offset, whether it was skipped)
+        self.expect: tuple[int, int, bool] | None = None
+
+    def broken(self, f: Any) -> list[tuple[str, Any]]:
+        """Stop trusting; go back to a skipped decision chunk (it may hold episodes)."""
+        _t, offset, skipped = self.expect or (0, 0, False)
+        self.trusted = False
+        self.expect = None
+        if skipped:
+            f.seek(offset)
+            return [("layout", None)]
+        return []
+
+
+def _walk(
+    path: Path,
+    want_chunk,
+    want_messages: bool,
+    layout: bool = False,
+    channels: dict[int, str] | None = None,
+) -> Iterator[tuple[str, Any]]:
     """Yield ("metadata", (name, dict)), ("attachment", (name, bytes)),
-    ("message", (topic, log_time, data)) and, at a cut, ("truncated", None)."""
-    channels: dict[int, str] = {}
+    ("message", (topic, log_time, data)), ("damaged", offset) for a decision chunk that
+    failed its check (the walk goes on: its episode's columns are in the next chunk),
+    ("layout", None) where the walk stopped trusting the layout and, at a cut or a
+    damaged record that may hold episodes, ("truncated", None).
+
+    ``want_chunk((start, end))`` says which chunks a trusted layout needs decoded; with
+    an untrusted one every chunk is (any may hold /episode messages)."""
+    channels = {} if channels is None else channels
     size = path.stat().st_size
+    state = _Layout(layout)
     with open(path, "rb") as f:
         if f.read(8) != MAGIC:
             yield "truncated", None
@@ -333,7 +535,9 @@ def _walk(path: Path, want_chunk, want_messages: bool) -> Iterator[tuple[str, An
         complete = False
         while True:
             try:
-                items, done = _next_record(f, size, channels, want_chunk, want_messages)
+                items, done = _next_record(f, size, channels, want_chunk, want_messages, state)
+            except RecordingError:
+                raise
             except (struct.error, UnicodeDecodeError, ValueError, OverflowError, MemoryError):
                 break  # a damaged record: everything from here on is lost
             yield from items
@@ -345,7 +549,12 @@ def _walk(path: Path, want_chunk, want_messages: bool) -> Iterator[tuple[str, An
 
 
 def _next_record(
-    f: Any, size: int, channels: dict[int, str], want_chunk: Any, want_messages: bool
+    f: Any,
+    size: int,
+    channels: dict[int, str],
+    want_chunk: Any,
+    want_messages: bool,
+    layout: _Layout,
 ) -> tuple[list[tuple[str, Any]], bool | None]:
     """Read one record: what it yields, and None to go on, True at an intact end of
     file (footer and closing magic), False at a cut."""
@@ -353,24 +562,45 @@ def _next_record(
     if len(head) < 9:
         return [], False
     op, length = _REC.unpack(head)
-    if f.tell() + length > size:
+    at = f.tell()
+    if at + length > size:
         return [], False
+    if layout.expect is not None and op not in (OP_CHUNK, OP_MESSAGE_INDEX):
+        return layout.broken(f), None  # something else after a decision chunk
     if op == OP_CHUNK:
         t0, t1, usize, crc = _CHUNK_HEAD.unpack(f.read(28))
-        if not want_messages or not want_chunk((t0, t1)):
-            f.seek(length - 28, 1)
+        expect = layout.expect
+        if expect is not None:
+            if t0 != t1 or t0 != expect[0]:
+                out = layout.broken(f)
+                if out:
+                    return out, None
+            else:
+                layout.expect = None
+        decision = layout.trusted and t0 != t1
+        wanted = want_messages and (want_chunk((t0, t1)) or not layout.trusted)
+        if decision:
+            layout.expect = (t1, at - 9, not wanted)
+        if not wanted:
+            f.seek(at + length)
             return [], None
-        rest = f.read(length - 28)
-        clen = _U32.unpack_from(rest, 0)[0]
-        compression = rest[4 : 4 + clen].decode()
-        (rlen,) = _U64.unpack_from(rest, 4 + clen)
-        raw = rest[12 + clen : 12 + clen + rlen]
-        data = _decompress(compression, raw, usize)
-        if data is None or (crc and zlib.crc32(data) != crc):
-            return [], False  # a damaged chunk: treat as the cut
-        return list(_chunk_messages(data, channels)), None
+        messages = _read_chunk(f, at, length, usize, crc, channels)
+        if messages is None:  # damaged: a decision chunk's sensors are lost, else the cut
+            f.seek(at + length)
+            return ([("damaged", at - 9)], None) if decision else ([], False)
+        if expect is not None and layout.expect is None and layout.trusted:
+            if not any(t == t0 and topic == m.TOPIC_EPISODE for _k, (topic, t, _d) in messages):
+                layout.expect = expect
+                return layout.broken(f), None
+        return messages, None
     body = f.read(length)
-    if op == OP_CHANNEL:
+    if op == OP_HEADER and not layout.header_seen:
+        layout.header_seen = True
+        profile, end = _string(body, 0)
+        library, _ = _string(body, end)
+        layout.trusted = layout.claimed and library.startswith(LIBRARY_PREFIX)
+        return [("header", (profile, library))], None
+    elif op == OP_CHANNEL:
         _register_channel(body, channels)
     elif op == OP_MESSAGE and want_messages:
         cid, _seq, t, _pt = _MSG.unpack_from(body, 0)
@@ -383,6 +613,51 @@ def _next_record(
     elif op == OP_FOOTER:
         return [], f.read(8) == MAGIC
     return [], None
+
+
+def _read_chunk(
+    f: Any, at: int, length: int, usize: int, crc: int, channels: dict[int, str]
+) -> list[tuple[str, Any]] | None:
+    """The messages of the chunk whose body starts at ``at``; None if it is damaged."""
+    try:
+        rest = f.read(length - 28)
+        clen = _U32.unpack_from(rest, 0)[0]
+        compression = rest[4 : 4 + clen].decode()
+        (rlen,) = _U64.unpack_from(rest, 4 + clen)
+        if 12 + clen + rlen > len(rest):
+            return None
+        if compression not in ("", "zstd") and not _have_lz4(compression):
+            raise RecordingError(
+                f"{f.name}: a chunk compressed with {compression!r}; install the lz4 "
+                "package (pip install lz4) to read it"
+                if compression == "lz4"
+                else f"{f.name}: a chunk compressed with {compression!r}, which navlearn "
+                "does not read (zstd, lz4 or none)"
+            )
+        data = _decompress(compression, rest[12 + clen : 12 + clen + rlen], usize)
+        if data is None or (crc and zlib.crc32(data) != crc):
+            return None
+        snapshot = dict(channels)
+        try:
+            return list(_chunk_messages(data, channels))
+        except (struct.error, UnicodeDecodeError, ValueError):
+            channels.clear()
+            channels.update(snapshot)
+            return None
+    except (struct.error, UnicodeDecodeError, ValueError, OverflowError, MemoryError) as exc:
+        if isinstance(exc, RecordingError):
+            raise
+        return None
+
+
+def _have_lz4(compression: str) -> bool:
+    if compression != "lz4":
+        return False
+    try:
+        import lz4.frame  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 _ZSTD: list[Any] = []

@@ -31,12 +31,14 @@ from navlearn.replay import (  # the record layout, as the message-by-message re
     _SENSOR_TOPICS,
     _U32,
     _U64,
+    LIBRARY_PREFIX,
     Episode,
     Recording,
     _chunk_messages,
     _decompress,
     _register_channel,
-    episode_from_message,
+    decode_episode,
+    pad_sensors,
 )
 from navlearn.replay import MAGIC as _MAGIC
 from navlearn.replay import OP_CHANNEL as _OP_CHANNEL
@@ -274,12 +276,20 @@ def _decode_sensors(datas: list[bytes], channels: dict[int, str]) -> list[_Senso
     ]
 
 
-def _episode(data: bytes, t: int) -> Episode:
+def _episode(data: bytes, t: int, n_states: int, where: str) -> Episode:
     """An /episode message as the public reader's Episode (no sensor columns yet)."""
-    return episode_from_message(m.Episode.FromString(data), t)
+    return decode_episode(data, t, n_states, where)
+
+
+_LOST = _Sensors(np.zeros(0, np.int64), np.zeros((0, 12)), np.zeros((0, 3)), np.zeros((0, 4)))
 
 
 def _attach(ep: Episode, pending: list[_Sensors]) -> None:
+    _attach_rows(ep, pending)
+    pad_sensors(ep, any(s is _LOST for s in pending))
+
+
+def _attach_rows(ep: Episode, pending: list[_Sensors]) -> None:
     """The last ``steps`` sensor rows pending since the previous episode, as in replay."""
     n = ep.steps
     if len(pending) == 1:
@@ -312,6 +322,11 @@ def _fast_reader(
     size, pos, first = 0, 0, start
     path = rec.path
     total = path.stat().st_size
+    if not (rec.layout_known and rec.library.startswith(LIBRARY_PREFIX)):
+        raise Unsupported("not navlearn's own chunk layout (rewritten by another program?)")
+    n_states = rec.spec().n_states
+    expect: int | None = None  # after a decision chunk: the end time the next must have
+    damaged = 0
 
     def batch() -> list[Episode]:
         sensors = _decode_sensors(datas, channels) if datas else []
@@ -319,11 +334,15 @@ def _fast_reader(
         for kind, item in items:
             if kind == 0:
                 pending.append(sensors[item])
+            elif kind == 2:
+                pending.append(_LOST)
             else:
-                ep = _episode(item[1], item[0])
+                ep = _episode(item[1], item[0], n_states, f"{path}: /episode {item[2]}")
                 _attach(ep, pending)
                 out.append(ep)
                 pending = []
+        if m.TOPIC_SONAR not in channels.values() and any(e.steps for e in out):
+            raise Unsupported("no sonar channel")  # the public reader says so in its words
         return out
 
     with open(path, "rb") as f:
@@ -339,6 +358,8 @@ def _fast_reader(
                 at = f.tell()
                 if at + length > total:
                     break
+                if expect is not None and op not in (_OP_CHUNK, 0x07):  # 0x07: message index
+                    raise Unsupported("a decision chunk not followed by its episode's chunk")
                 if op != _OP_CHUNK:
                     body = f.read(length)
                     if op == _OP_FOOTER:
@@ -350,32 +371,49 @@ def _fast_reader(
                         raise Unsupported("a message outside any chunk")
                     continue
                 t0, t1, usize, crc = _CHUNK_HEAD.unpack(f.read(28))
+                if expect is not None and (t0 != t1 or t0 != expect):
+                    raise Unsupported("a decision chunk not followed by its episode's chunk")
+                following, expect = expect, (t1 if t0 != t1 else None)
                 if t0 != t1 and pos < start:
                     f.seek(at + length)  # the decisions of an episode before the first wanted
                     continue
                 body = f.read(length - 28)
-                (clen,) = _U32.unpack_from(body, 0)
-                (rlen,) = _U64.unpack_from(body, 4 + clen)
-                compression = body[4 : 4 + clen].decode()
-                if compression not in _COMPRESSIONS:
-                    raise Unsupported(f"compression {compression!r}")
-                data = _decompress(compression, body[12 + clen : 12 + clen + rlen], usize)
-                if data is None:
-                    break  # any decoder failure is a damaged chunk: the cut
-                if crc and zlib.crc32(data) != crc:
-                    break  # a damaged chunk: the cut
+                data = None
+                try:
+                    (clen,) = _U32.unpack_from(body, 0)
+                    (rlen,) = _U64.unpack_from(body, 4 + clen)
+                    compression = body[4 : 4 + clen].decode()
+                    if compression not in _COMPRESSIONS:
+                        raise Unsupported(f"compression {compression!r}")
+                    if 12 + clen + rlen <= len(body):
+                        data = _decompress(compression, body[12 + clen : 12 + clen + rlen], usize)
+                    if data is not None and crc and zlib.crc32(data) != crc:
+                        data = None
+                except (struct.error, UnicodeDecodeError, ValueError, OverflowError):
+                    data = None
+                if data is None:  # a damaged chunk (replay._walk's rule)
+                    if t0 == t1:
+                        break  # it may hold episodes: the cut
+                    items.append((2, None))  # its sensor rows are lost; the episode stands
+                    damaged += 1
+                    rec.damaged = max(rec.damaged, damaged)
+                    continue
                 if t0 != t1:
                     items.append((0, len(datas)))
                     datas.append(data)
                     size += len(data)
                     continue
                 messages = _small_chunk_messages(data, channels)
+                if following is not None and not any(
+                    tp == m.TOPIC_EPISODE and t == t0 for tp, t, _d in messages
+                ):
+                    raise Unsupported("a decision chunk not followed by its episode's chunk")
             except (struct.error, UnicodeDecodeError, ValueError, OverflowError, MemoryError):
                 break  # a damaged record: everything from here on is lost, as in replay
             for topic, t, msg in messages:
                 if topic == m.TOPIC_EPISODE:
                     if pos >= start:
-                        items.append((1, (t, msg)))
+                        items.append((1, (t, msg, pos)))
                     else:
                         items.clear()
                         datas.clear()

@@ -63,24 +63,19 @@ def load_policy(path: str | Path) -> Policy:
     p = Path(path)
     if not p.exists():
         raise PolicyError(f"{p}: no such policy file")
+    if p.is_dir():
+        raise PolicyError(f"{p}: a folder, not a policy file")
     if p.suffix == ".npy":
-        try:
-            q = np.load(p, allow_pickle=False)
-        except Exception as exc:  # noqa: BLE001 - np.load raises many kinds on bad bytes
+        from navlearn.validate import load_npy_file, q_table
+
+        q = load_npy_file(p, str(p), PolicyError)
+        if q.ndim == 2 and q.shape[1] == 9 and q.shape[0] != default_spec().n_states:
             raise PolicyError(
-                f"{p}: not a NumPy .npy Q-table ({type(exc).__name__}: {exc})"
-            ) from None
-        if not isinstance(q, np.ndarray):
-            raise PolicyError(f"{p}: an .npz archive, not a .npy Q-table")
-        if q.ndim != 2 or q.shape[1] != 9 or not np.issubdtype(q.dtype, np.floating):
-            raise PolicyError(
-                f"{p}: a Q-table must be a float array of shape (states, 9), got {q.dtype} {q.shape}"
+                f"{p}: {q.shape[0]} states, but the default state space has "
+                f"{default_spec().n_states}"
             )
         spec = default_spec()
-        if q.shape[0] != spec.n_states:
-            raise PolicyError(
-                f"{p}: {q.shape[0]} states, but the default state space has {spec.n_states}"
-            )
+        q = q_table(q, spec.n_states, str(p), PolicyError)
         return Policy(q.astype(np.float64), new_visits(q.shape[0]), spec, p, sha256_file(p), {}, {})
     from navlearn.replay import open_recording
 
@@ -90,7 +85,7 @@ def load_policy(path: str | Path) -> Policy:
         raise PolicyError(f"unusable policy: {exc}") from None
     spec = rec.spec()
     # a relearning may hand on an earlier, better evaluated Q (relearning.relearn)
-    q = rec.attachment(rec.result.get("policy", "q_final.npy"))
+    q = rec.attachment(rec.policy_name)
     visits = rec.attachment("visits_final.npy")
     if q is None:  # cut off before it was closed: rebuild from what it holds
         from navlearn.rebuild import rebuild_faithful
@@ -167,11 +162,14 @@ class StopFlag:
 
 @contextmanager
 def graceful_stop() -> Iterator[StopFlag]:
-    """Turn the first SIGINT/SIGTERM into a request to stop; a second SIGINT aborts."""
+    """Turn the first SIGINT/SIGTERM into a request to stop (after the trial in progress);
+    a second one, of either kind, raises KeyboardInterrupt where the run is."""
     flag = StopFlag()
 
     def handler(signum: int, frame: Any) -> None:
-        if flag.requested and signum == signal.SIGINT:
+        if flag.requested:
+            # the second SIGINT or SIGTERM: end the episode in progress now (the loops
+            # roll it back and close the file with the complete episodes)
             raise KeyboardInterrupt
         flag.requested = True
         flag.signal = signum
@@ -210,14 +208,12 @@ def recorder_factory(
     return wrap, holder
 
 
-def check_output(out: str | Path, force: bool) -> Path:
-    """The output path, refusing to overwrite an existing recording without ``force``."""
-    p = Path(out)
-    if p.exists() and not force:
-        raise FileExistsError(f"{p} exists (use --force to overwrite)")
-    if p.exists() and p.is_dir():
-        raise IsADirectoryError(f"{p} is a directory")
-    return p
+def check_output(out: str | Path, force: bool, inputs: tuple[Any, ...] = ()) -> Path:
+    """The output path, refusing to overwrite an existing recording without ``force``
+    and, even with it, any of ``inputs`` (policies, world files: same path or inode)."""
+    from navlearn.validate import input_files, output_path
+
+    return output_path(out, force, input_files(*(i for i in inputs if isinstance(i, str | Path))))
 
 
 def record_training(
@@ -241,7 +237,7 @@ def record_training(
     ``writer``: where the recording is encoded and written (``Recorder``).
     """
     w = load_world(world) if isinstance(world, str | Path) else world
-    out = check_output(out, force)
+    out = check_output(out, force, (world, init))
     config = config or LearnConfig()
     parent = load_policy(init) if init else None
     spec = parent.spec if parent else (spec or default_spec())
@@ -322,7 +318,8 @@ def record_application(
             return monitor.update(res.outcome == Outcome.REACHED) and monitor.trials >= min_trials
 
     w = load_world(world) if isinstance(world, str | Path) else world
-    out = check_output(out, force)
+    src = policy.source if isinstance(policy, Policy) else policy
+    out = check_output(out, force, (world, src))
     config = config or LearnConfig()
     pol = policy if isinstance(policy, Policy) else load_policy(policy)
     rs_p = pol.success_rate

@@ -783,7 +783,11 @@ def view(
     url = None
     if save is not None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)  # as every output of navlearn
-        stream.save(save, default_blueprint=bp)
+        try:
+            stream.save(save, default_blueprint=bp)
+        except RuntimeError as exc:  # rerun's own error for a file it cannot open
+            first = (str(exc).strip().splitlines() or ["no reason given"])[0]
+            raise ViewerError(f"{save}: cannot write the .rrd ({first})") from None
     elif web:
         url = stream.serve_grpc(default_blueprint=bp)
         rr.serve_web_viewer(web_port=WEB_PORT, connect_to=url)

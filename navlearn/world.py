@@ -43,6 +43,14 @@ import numpy as np
 OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (SPEC 1)
 ROBOT_RADIUS = 0.2  # metres (SPEC 1)
 BUILTIN_WORLDS = ("E1", "E2", "E3", "E4", "E5")
+# Caps (docs/design.md, "Hostile input"): an episode of a looping policy lasts the whole
+# time limit, so an hour of simulated time (18,000 sensing periods) bounds every trial's
+# time and memory; a field and an obstacle count far beyond any layout we study bound
+# the sensors' work per step and a world file's size.
+MAX_TIME_LIMIT = 3600.0  # seconds of simulated time per trial
+MAX_OBSTACLES = 256
+MAX_FIELD = 1000.0  # metres, width and height
+MAX_WORLD_BYTES = 1 << 20  # a world file; E1..E5 are under 1 kB
 
 
 class WorldError(ValueError):
@@ -172,14 +180,20 @@ def parse_world(data: dict[str, Any], source: str = "<world>") -> World:
     time_limit = _number("time_limit", data.get("time_limit", 60.0), fail)
     if time_limit <= 0:
         fail("time_limit", f"must be positive, got {time_limit}")
+    if time_limit > MAX_TIME_LIMIT:
+        fail("time_limit", f"at most {MAX_TIME_LIMIT:g} s of simulated time, got {time_limit:g}")
     field = _table("field", data["field"], {"width", "height"}, {"width", "height"}, fail)
     width, height = (_number(f"field.{k}", field[k], fail) for k in ("width", "height"))
     if width <= 0 or height <= 0:
         fail("field", f"width and height must be positive, got {width} x {height}")
+    if width > MAX_FIELD or height > MAX_FIELD:
+        fail("field", f"at most {MAX_FIELD:g} m a side, got {width:g} x {height:g}")
     target = _circle("target", data["target"], fail)
     raw_obstacles = data.get("obstacles", [])
     if not isinstance(raw_obstacles, list):
         fail("obstacles", "must be an array of tables ([[obstacles]])")
+    if len(raw_obstacles) > MAX_OBSTACLES:
+        fail("obstacles", f"at most {MAX_OBSTACLES}, got {len(raw_obstacles)}")
     obstacles = tuple(_circle(f"obstacles[{i}]", o, fail) for i, o in enumerate(raw_obstacles))
     st = _table("start", data["start"], {"x", "y", "heading"}, {"x", "y", "heading"}, fail)
     start = StartRegion(
@@ -221,8 +235,14 @@ def load_world(name_or_path: str | Path) -> World:
         raise WorldError(
             f"{text_name}: no such world (built-in worlds: {', '.join(BUILTIN_WORLDS)})"
         )
+    if path.is_dir():
+        raise WorldError(f"{path}: a folder, not a world file")
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            raw = f.read(MAX_WORLD_BYTES + 1)
+        if len(raw) > MAX_WORLD_BYTES:
+            raise WorldError(f"{path}: over {MAX_WORLD_BYTES} bytes; not a world file")
+        text = raw.decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise WorldError(f"{path}: cannot read: {exc}") from None
     return _from_text(text, str(path))
@@ -233,11 +253,15 @@ def _from_text(text: str, source: str) -> World:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise WorldError(f"{source}: syntax: {exc}") from None
+    except RecursionError:  # tomllib recurses once per level of nesting
+        raise WorldError(f"{source}: syntax: nested too deeply") from None
     return parse_world(data, source)
 
 
 def world_from_dict(data: dict[str, Any], source: str = "<recording>") -> World:
     """Rebuild a world from :meth:`World.to_dict` output (as stored in a recording)."""
+    if not isinstance(data, dict):
+        raise WorldError(f"{source}: world_data must be a table, got {type(data).__name__}")
     d = dict(data)
     d.pop("source", None)
     return parse_world(d, source)

@@ -1,0 +1,256 @@
+"""Checks at the boundary: what a file or a value must be before the rest of navlearn
+trusts it (docs/design.md, "Hostile input").
+
+Every check raises one of :mod:`navlearn.errors`' expected errors with a message that
+names the file and the record, key or field, so the command line prints it as one line.
+From here on the code may trust what it was given: a Q-table is a finite float array of
+shape (n_states, 9), visit counts are non-negative integers of the same shape, a state
+list holds states of the space, and an ``.npy`` attachment was refused before NumPy
+allocated anything its header claimed beyond what the bytes hold.
+"""
+
+from __future__ import annotations
+
+import ast
+import io
+import math
+import os
+import struct
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from navlearn.errors import OutputError, RecordingError
+
+N_ACTIONS = 9
+
+# -- .npy bytes ----------------------------------------------------------------------
+
+
+def _npy_header(data: bytes) -> tuple[tuple[int, ...], np.dtype, bool, int]:
+    """(shape, dtype, fortran_order, header end) of ``.npy`` bytes; ValueError if bad.
+
+    Parsed by hand (the header is a Python literal) so that no shape it claims is ever
+    handed to NumPy before it is checked against the bytes."""
+    if len(data) < 10 or data[:6] != b"\x93NUMPY":
+        raise ValueError("no .npy magic")
+    major = data[6]
+    if major == 1:
+        (hlen,), at = struct.unpack_from("<H", data, 8), 10
+    elif major in (2, 3):
+        if len(data) < 12:
+            raise ValueError("a cut header")
+        (hlen,), at = struct.unpack_from("<I", data, 8), 12
+    else:
+        raise ValueError(f"unknown .npy format version {major}")
+    if hlen > 1 << 16 or at + hlen > len(data):
+        raise ValueError("a header longer than the file")
+    try:
+        head = ast.literal_eval(data[at : at + hlen].decode("utf-8" if major == 3 else "latin1"))
+    except (ValueError, SyntaxError, MemoryError, RecursionError, UnicodeDecodeError):
+        raise ValueError("a header that is not a Python literal") from None
+    if not isinstance(head, dict) or set(head) != {"descr", "fortran_order", "shape"}:
+        raise ValueError("a header without exactly descr, fortran_order and shape")
+    shape, fortran = head["shape"], head["fortran_order"]
+    if not isinstance(shape, tuple) or not all(
+        isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape
+    ):
+        raise ValueError(f"shape {shape!r} is not a tuple of sizes")
+    if len(shape) > 32 or not isinstance(fortran, bool):
+        raise ValueError("a malformed header")
+    if not isinstance(head["descr"], str):
+        raise ValueError("a structured dtype (navlearn's tables are plain arrays)")
+    try:
+        dtype = np.dtype(head["descr"])
+    except (TypeError, ValueError):
+        raise ValueError(f"dtype {head['descr']!r} is not a NumPy dtype") from None
+    return shape, dtype, fortran, at + hlen
+
+
+def load_npy_file(path: str | Path, where: str, error: type[Exception] = RecordingError):
+    """The array in an ``.npy`` file, checked as :func:`load_npy` checks bytes, before
+    more than its header is read."""
+    with open(path, "rb") as f:
+        head = f.read(12 + (1 << 16))
+        size = os.fstat(f.fileno()).st_size
+    try:
+        shape, dtype, _fortran, start = _npy_header(head)
+    except ValueError as exc:
+        raise error(f"{where}: not a .npy array: {exc}") from None
+    _check_npy(shape, dtype, size - start, where, error)
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise error(f"{where}: not a .npy array: {exc}") from None
+
+
+def _check_npy(shape: tuple[int, ...], dtype: np.dtype, have: int, where: str, error: type) -> None:
+    if dtype.hasobject or dtype.kind not in "biuf":
+        raise error(f"{where}: dtype {dtype} (navlearn's tables are numbers)")
+    need = math.prod(shape) * dtype.itemsize
+    if need != have:
+        raise error(
+            f"{where}: its header claims shape {shape} of {dtype} ({need} bytes) "
+            f"but {have} bytes follow it"
+        )
+
+
+def load_npy(data: bytes, where: str) -> np.ndarray:
+    """The array in ``.npy`` bytes, refused (:class:`RecordingError`) when the header is
+    malformed, names an object or structured dtype, or claims more bytes than follow it."""
+    try:
+        shape, dtype, _fortran, start = _npy_header(data)
+    except ValueError as exc:
+        raise RecordingError(f"{where}: not a .npy array: {exc}") from None
+    _check_npy(shape, dtype, len(data) - start, where, RecordingError)
+    try:
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise RecordingError(f"{where}: not a .npy array: {exc}") from None
+
+
+# -- tables --------------------------------------------------------------------------
+
+
+def q_table(q: Any, n_states: int, where: str, error: type[Exception] = RecordingError):
+    """``q`` as float64 (n_states, 9), or ``error``: not a float array of that shape, or
+    not finite (a NaN Q-value has no greedy action)."""
+    if not isinstance(q, np.ndarray) or q.dtype.kind != "f" or q.shape != (n_states, N_ACTIONS):
+        got = f"{q.dtype} {q.shape}" if isinstance(q, np.ndarray) else type(q).__name__
+        raise error(f"{where}: a Q-table must be a float array of shape ({n_states}, 9), got {got}")
+    if not np.isfinite(q).all():
+        bad = np.argwhere(~np.isfinite(q))[0].tolist()
+        raise error(f"{where}: Q-values must be finite, Q{tuple(bad)} is {q[tuple(bad)]}")
+    return q.astype(np.float64, copy=False)
+
+
+def visit_table(v: Any, n_states: int, where: str) -> np.ndarray:
+    """``v`` as int64 (n_states, 9) counts, or :class:`RecordingError`."""
+    if not isinstance(v, np.ndarray) or v.shape != (n_states, N_ACTIONS):
+        got = v.shape if isinstance(v, np.ndarray) else type(v).__name__
+        raise RecordingError(f"{where}: visit counts must have shape ({n_states}, 9), got {got}")
+    if v.dtype.kind not in "biu":
+        raise RecordingError(f"{where}: visit counts must be integers, got {v.dtype}")
+    if v.size and v.min() < 0:
+        raise RecordingError(f"{where}: visit counts must be >= 0, got {v.min()}")
+    return v.astype(np.int64, copy=False)
+
+
+def state_list(s: Any, n_states: int, where: str) -> np.ndarray:
+    """``s`` as an int64 vector of states in 0..n_states-1, or :class:`RecordingError`."""
+    if not isinstance(s, np.ndarray) or s.ndim != 1 or s.dtype.kind not in "iu":
+        got = f"{s.dtype} {s.shape}" if isinstance(s, np.ndarray) else type(s).__name__
+        raise RecordingError(f"{where}: a state list must be a 1-D integer array, got {got}")
+    if s.size and (s.min() < 0 or s.max() >= n_states):
+        raise RecordingError(f"{where}: states must lie in 0..{n_states - 1}")
+    return s.astype(np.int64, copy=False)
+
+
+# -- metadata ------------------------------------------------------------------------
+
+_NUMBER = (int, float)
+# the navlearn metadata record's keys that navlearn reads, and what their JSON must be
+METADATA_TYPES: dict[str, tuple[type, ...]] = {
+    "version": (str,),
+    "phase": (str,),
+    "world": (str,),
+    "layout": (str,),
+    "world_data": (dict,),
+    "seed": (int,),
+    "alpha": _NUMBER,
+    "gamma": _NUMBER,
+    "beta": (*_NUMBER, type(None)),
+    "epsilon": (dict,),
+    "quantizer": (dict,),
+    "config": (dict,),
+    "parent": (str,),
+    "parent_sha256": (str,),
+    "lineage": (list,),
+    "rs_p": (*_NUMBER, type(None)),
+    "rs_c": (*_NUMBER, type(None)),
+    "rs_d": (*_NUMBER, type(None)),
+}
+RESULT_TYPES: dict[str, tuple[type, ...]] = {
+    "policy": (str,),
+    "policy_episodes": (int,),
+    "policy_success_rate": (*_NUMBER, type(None)),
+    "final_success_rate": (*_NUMBER, type(None)),
+    "greedy_success_rate": (*_NUMBER, type(None)),
+    "curve": (list,),
+}
+POLICY_NAMES = ("q_final.npy", "q_best.npy", "q_initial.npy")
+
+
+def _kind(t: tuple[type, ...]) -> str:
+    names = {dict: "a JSON object", list: "a JSON array", str: "a string", int: "an integer"}
+    names.update({float: "a number", type(None): "null"})
+    return " or ".join(dict.fromkeys(names[x] for x in t if not (x is int and float in t)))
+
+
+def metadata(values: dict[str, Any], types: dict[str, tuple[type, ...]], where: str) -> None:
+    """Check the decoded values of a metadata record against ``types``."""
+    for key, want in types.items():
+        if key not in values:
+            continue
+        v = values[key]
+        ok = isinstance(v, want) and not (isinstance(v, bool) and bool not in want)
+        if ok and isinstance(v, float) and not math.isfinite(v):
+            ok = False
+        if not ok:
+            text = repr(v)
+            text = text if len(text) <= 40 else text[:37] + "..."
+            raise RecordingError(f"{where}: {key} must be {_kind(want)}, got {text}")
+    if types is METADATA_TYPES:
+        for i, item in enumerate(values.get("lineage", [])):
+            if not isinstance(item, dict):
+                raise RecordingError(f"{where}: lineage[{i}] must be a JSON object")
+        for k in ("config", "epsilon"):
+            for name, v in values.get(k, {}).items():
+                if isinstance(v, float) and not math.isfinite(v):
+                    raise RecordingError(f"{where}: {k}.{name} must be finite, got {v}")
+
+
+# -- outputs -------------------------------------------------------------------------
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether two paths name one file: the same real path, or the same inode (a hard link)."""
+    try:
+        if os.path.realpath(a) == os.path.realpath(b):
+            return True
+        sa, sb = os.stat(a), os.stat(b)
+    except (OSError, ValueError):
+        return False
+    return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
+
+
+def output_path(out: str | Path, force: bool, inputs: Iterable[str | Path | None] = ()) -> Path:
+    """``out``, refused when it names one of ``inputs`` (``force`` never allows that),
+    when it is a folder, or when it exists and ``force`` is not given."""
+    p = Path(out)
+    for i in inputs:
+        if i is not None and same_file(p, i):
+            raise OutputError(f"{p}: is an input of this command ({i}); write somewhere else")
+    if p.is_dir():
+        raise IsADirectoryError(f"{p} is a directory")
+    if p.exists() and not force:
+        raise FileExistsError(f"{p} exists (use --force to overwrite)")
+    return p
+
+
+def input_files(*values: str | Path | None) -> list[Path]:
+    """The values that name existing files (a world may be a built-in name, not a file)."""
+    return [Path(v) for v in values if v is not None and Path(v).is_file()]
+
+
+# -- text ----------------------------------------------------------------------------
+
+
+def printable(text: Any) -> str:
+    """``text`` with control characters escaped, safe to print to a terminal."""
+    s = str(text)
+    if s.isprintable():
+        return s
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in s)
