@@ -34,7 +34,10 @@ class UserError(click.ClickException):
     """An expected failure: printed as one line, exit code 1."""
 
     def show(self, file: Any = None) -> None:
-        click.echo(f"navlearn: error: {_printable(self.format_message())}", err=True)
+        from navlearn.validate import printable
+
+        # one line, whatever a name or a path in it holds
+        click.echo(f"navlearn: error: {printable(self.format_message())}", err=True)
 
 
 class Finite(click.FloatRange):

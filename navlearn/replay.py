@@ -280,9 +280,14 @@ def open_recording(path: str | Path) -> Recording:
     return rec
 
 
+MAX_METADATA_VALUE = 1 << 20  # bytes of one metadata value's JSON; ours are a few KB
+
+
 def _decode_meta(data: dict[str, str], path: Path, what: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in data.items():
+        if len(v) > MAX_METADATA_VALUE:
+            raise RecordingError(f"{path}: {what} {k}: {len(v)} bytes, more than any it holds")
         try:
             out[k] = json.loads(v)
         except (json.JSONDecodeError, TypeError):
@@ -672,14 +677,27 @@ def _zstd() -> Any:
     return _ZSTD[0]
 
 
+# A chunk may not claim to grow more than this when decompressed, nor beyond a size
+# no writer uses (navlearn's are tens of KB, the mcap library's default 1 MB): a
+# "compression bomb" is a damaged chunk, not gigabytes of memory (docs/design.md).
+MAX_CHUNK_BYTES = 256 << 20
+MAX_CHUNK_RATIO = 1000
+
+
 def _decompress(compression: str, raw: bytes, usize: int) -> bytes | None:
+    if usize > MAX_CHUNK_BYTES or usize > MAX_CHUNK_RATIO * len(raw) + 4096:
+        return None
     try:
         if compression == "zstd":
+            import zstandard
+
+            if zstandard.frame_content_size(raw) not in (usize, -1):
+                return None  # the frame claims another size than the chunk
             return _zstd().decompress(raw, max_output_size=usize)
         if compression == "lz4":
             import lz4.frame
 
-            return lz4.frame.decompress(raw)
+            return lz4.frame.LZ4FrameDecompressor().decompress(raw, max_length=usize)
         if compression == "":
             return raw
     except Exception:  # noqa: BLE001 - any decoder failure is a damaged chunk
@@ -717,6 +735,8 @@ def _register_channel(body: bytes, channels: dict[int, str]) -> None:
 def _parse_metadata(body: bytes) -> tuple[str, dict[str, str]]:
     name, at = _string(body, 0)
     (nbytes,) = _U32.unpack_from(body, at)
+    if nbytes > 16 << 20:  # navlearn's are a few KB: millions of pairs would be GBs of dict
+        raise ValueError("a metadata record too large")
     at += 4
     stop = at + nbytes
     out: dict[str, str] = {}
