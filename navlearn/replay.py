@@ -205,7 +205,7 @@ class Recording:
                 topic, t, data = payload
                 counts[topic] = counts.get(topic, 0) + 1
                 if topic == m.TOPIC_EPISODE:
-                    e = decode_episode(data, t, n_states, f"{self.path}: /episode {n_ep}")
+                    e = decode_episode(data, t, n_states, (self.path, n_ep))
                     outcomes[e.outcome] = outcomes.get(e.outcome, 0) + 1
                     n_ep += 1
                     decisions += e.steps
@@ -310,6 +310,13 @@ def _iter_episodes(
     channels: dict[int, str] = {}
     damaged = 0
     walk = _walk(rec.path, want, True, layout=rec.layout_known, channels=channels)
+    batch: list[Episode] = []  # decoded, not yet checked (check_columns) nor yielded
+    first = 0  # the position of batch[0]
+
+    def checked() -> list[Episode]:
+        check_columns(batch, n_states, lambda i: f"{rec.path}: /episode {first + i}")
+        return batch
+
     for kind, payload in walk:
         if kind != "message":
             if kind == "truncated":
@@ -323,17 +330,23 @@ def _iter_episodes(
         topic, t, data = payload
         if topic == m.TOPIC_EPISODE:
             if pos >= start and (stop is None or pos < stop):
-                ep = decode_episode(data, t, n_states, f"{rec.path}: /episode {pos}")
+                ep = decode_episode(data, t, n_states, (rec.path, pos))
                 if sensors:
                     _attach_sensors(ep, pending, rec, channels)
-                yield ep
+                if not batch:
+                    first = pos
+                batch.append(ep)
+                if len(batch) >= CHECK_BATCH or sensors:
+                    yield from checked()
+                    batch = []
             pos += 1
             if sensors:
                 pending = _new_pending()
             if stop is not None and pos >= stop:
-                return
+                break
         elif sensors and topic in _SENSOR_TOPICS and pos >= start:
             _collect_sensor(pending, topic, t, data, rec.path)
+    yield from checked()
     if pos == 0 and m.TOPIC_EPISODE not in channels.values():
         _no_episode_topic(rec, channels)
 
@@ -347,42 +360,68 @@ def _no_episode_topic(rec: Recording, channels: dict[int, str]) -> None:
         )
 
 
-def decode_episode(data: bytes, t: int, n_states: int, where: str) -> Episode:
-    """An /episode message's bytes as an :class:`Episode`, checked (:class:`RecordingError`
-    naming the record): navlearn's protobuf, an outcome, columns of ``steps`` values,
-    states of the space and actions 0..8."""
+def check_columns(eps: list[Episode], n_states: int, where: Any) -> None:
+    """States of the space, actions 0..8 and finite rewards in every episode of ``eps``
+    (:class:`RecordingError` naming the first bad one, ``where(i)``).
+
+    One reduction a column over the whole batch, as uint64 so that a negative value is a
+    huge one: per episode, three small reductions cost a rebuild 4-8 % (docs/design.md)."""
+    if not eps:
+        return
+    s = np.concatenate([e.states for e in eps]).view(_U64_VIEW)
+    a = np.concatenate([e.actions for e in eps]).view(_U64_VIEW)
+    r = np.concatenate([e.rewards for e in eps])
+    if s.size and (
+        np.maximum.reduce(s) >= n_states
+        or np.maximum.reduce(a) >= 9
+        or not math.isfinite(np.add.reduce(r))
+    ):
+        for i, e in enumerate(eps):
+            if e.steps and (
+                e.states.view(_U64_VIEW).max() >= n_states
+                or e.actions.view(_U64_VIEW).max() >= 9
+                or not np.isfinite(e.rewards).all()
+            ):
+                raise RecordingError(f"{where(i)}: a state, action or reward out of range")
+
+
+CHECK_BATCH = 64  # episodes checked at once by check_columns
+
+
+def decode_episode(data: bytes, t: int, n_states: int, where: Any) -> Episode:
+    """An /episode message's bytes as an :class:`Episode` (:class:`RecordingError` naming
+    the record): navlearn's protobuf, an outcome, columns of ``steps`` values and a final
+    state of the space; :func:`check_columns` checks its columns' values."""
     try:
         e = m.Episode.FromString(data)
     except Exception as exc:  # noqa: BLE001 - protobuf's DecodeError and friends
-        raise RecordingError(f"{where}: not a navlearn Episode message ({exc})") from None
+        raise RecordingError(f"{_where(where)}: not a navlearn Episode message ({exc})") from None
     return episode_from_message(e, t, n_states, where)
+
+
+def _where(where: Any) -> str:
+    """A record's name: given as text, or as (path, position) of an /episode message,
+    formatted only for an error (it is passed once an episode)."""
+    return where if isinstance(where, str) else f"{where[0]}: /episode {where[1]}"
 
 
 _U64_VIEW = np.dtype(np.uint64)
 
 
-def episode_from_message(e: Any, t: int, n_states: int | None = None, where: str = "") -> Episode:
+def episode_from_message(e: Any, t: int, n_states: int | None = None, where: Any = "") -> Episode:
     """An Episode from a decoded ``/episode`` message logged at ``t`` (ns); with
     ``n_states``, its columns are checked against the space (:func:`decode_episode`)."""
     states = np.array(e.states, dtype=np.int64)
     actions = np.array(e.actions, dtype=np.int64)
     rewards = np.array(e.rewards, dtype=np.float64)
     n = e.steps
-    if n_states is not None:
-        # one reduction a column (as uint64 a negative value is huge): this runs once an
-        # episode in a rebuild, whose speed it must not cost (docs/design.md)
+    if n_states is not None:  # the scalar checks; check_columns checks the arrays
         if not 0 < e.outcome < len(m.OUTCOMES):
-            raise RecordingError(f"{where}: outcome {e.outcome} is not one of navlearn's")
+            raise RecordingError(f"{_where(where)}: outcome {e.outcome} is not one of navlearn's")
         if not (len(states) == len(actions) == len(e.modes) == len(e.learned) == len(rewards) == n):
-            raise RecordingError(f"{where}: its decision columns do not hold {n} values each")
-        if n and (
-            states.view(_U64_VIEW).max() >= n_states
-            or actions.view(_U64_VIEW).max() >= 9
-            or not math.isfinite(rewards.sum())
-        ):
-            raise RecordingError(f"{where}: a state, action or reward out of range")
+            raise RecordingError(f"{_where(where)}: decision columns do not hold {n} values each")
         if not 0 <= e.final_state < n_states:
-            raise RecordingError(f"{where}: final state {e.final_state} out of range")
+            raise RecordingError(f"{_where(where)}: final state {e.final_state} out of range")
     nxt = np.empty_like(states)
     if len(states):
         nxt[:-1] = states[1:]
@@ -594,7 +633,9 @@ def _next_record(
             f.seek(at + length)
             return ([("damaged", at - 9)], None) if decision else ([], False)
         if expect is not None and layout.expect is None and layout.trusted:
-            if not any(t == t0 and topic == m.TOPIC_EPISODE for _k, (topic, t, _d) in messages):
+            # its first message must be the episode's (in our layout it is the only one)
+            first = messages[0][1] if messages else None
+            if first is None or first[0] != m.TOPIC_EPISODE or first[1] != t0:
                 layout.expect = expect
                 return layout.broken(f), None
         return messages, None
@@ -642,13 +683,7 @@ def _read_chunk(
         data = _decompress(compression, rest[12 + clen : 12 + clen + rlen], usize)
         if data is None or (crc and zlib.crc32(data) != crc):
             return None
-        snapshot = dict(channels)
-        try:
-            return list(_chunk_messages(data, channels))
-        except (struct.error, UnicodeDecodeError, ValueError):
-            channels.clear()
-            channels.update(snapshot)
-            return None
+        return list(_chunk_messages(data, channels))
     except (struct.error, UnicodeDecodeError, ValueError, OverflowError, MemoryError) as exc:
         if isinstance(exc, RecordingError):
             raise
@@ -673,7 +708,7 @@ def _zstd() -> Any:
     if not _ZSTD:
         import zstandard
 
-        _ZSTD.append(zstandard.ZstdDecompressor())
+        _ZSTD.extend((zstandard.ZstdDecompressor(), zstandard.frame_content_size))
     return _ZSTD[0]
 
 
@@ -689,11 +724,10 @@ def _decompress(compression: str, raw: bytes, usize: int) -> bytes | None:
         return None
     try:
         if compression == "zstd":
-            import zstandard
-
-            if zstandard.frame_content_size(raw) not in (usize, -1):
+            zstd = _zstd()
+            if _ZSTD[1](raw) not in (usize, -1):
                 return None  # the frame claims another size than the chunk
-            return _zstd().decompress(raw, max_output_size=usize)
+            return zstd.decompress(raw, max_output_size=usize)
         if compression == "lz4":
             import lz4.frame
 

@@ -37,6 +37,7 @@ from navlearn.replay import (  # the record layout, as the message-by-message re
     _chunk_messages,
     _decompress,
     _register_channel,
+    check_columns,
     decode_episode,
     pad_sensors,
 )
@@ -276,7 +277,7 @@ def _decode_sensors(datas: list[bytes], channels: dict[int, str]) -> list[_Senso
     ]
 
 
-def _episode(data: bytes, t: int, n_states: int, where: str) -> Episode:
+def _episode(data: bytes, t: int, n_states: int, where: Any) -> Episode:
     """An /episode message as the public reader's Episode (no sensor columns yet)."""
     return decode_episode(data, t, n_states, where)
 
@@ -337,10 +338,12 @@ def _fast_reader(
             elif kind == 2:
                 pending.append(_LOST)
             else:
-                ep = _episode(item[1], item[0], n_states, f"{path}: /episode {item[2]}")
+                ep = _episode(item[1], item[0], n_states, (path, item[2]))
                 _attach(ep, pending)
                 out.append(ep)
                 pending = []
+        firsts = [item[2] for kind, item in items if kind == 1]
+        check_columns(out, n_states, lambda i: f"{path}: /episode {firsts[i]}")
         if m.TOPIC_SONAR not in channels.values() and any(e.steps for e in out):
             raise Unsupported("no sonar channel")  # the public reader says so in its words
         return out

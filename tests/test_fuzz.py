@@ -96,7 +96,11 @@ hostile_numbers = st.one_of(
     st.integers(min_value=-(10**30), max_value=10**30),
 )
 scalars = st.one_of(
-    hostile_numbers, st.booleans(), st.text(max_size=8), st.just([]), st.just({"a": 1})
+    hostile_numbers,
+    st.booleans(),
+    st.text(max_size=8),
+    st.builds(list),
+    st.builds(lambda: {"a": 1}),
 )
 
 
