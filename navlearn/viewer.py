@@ -512,7 +512,10 @@ class _RecordingLogger:
         )
         if self.geom is not None:
             sensed = _concat(eps, "sonar")[keep]
-            true = np.array([sonar_ranges(self.geom, *p) for p in pose.tolist()])
+            # a damaged chunk's rows have no pose (NaN): nothing to draw there either
+            true = np.full_like(sensed, np.nan)
+            for i in np.flatnonzero(np.isfinite(pose).all(axis=1)).tolist():
+                true[i] = sonar_ranges(self.geom, *pose[i].tolist())
             rays = sonar_rays(pose, true).reshape(-1, 2)
             send(
                 _path(p, "world/sonar_true"),
@@ -818,7 +821,11 @@ def view(
     url = None
     if save is not None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)  # as every output of navlearn
-        stream.save(save, default_blueprint=bp)
+        try:
+            stream.save(save, default_blueprint=bp)
+        except RuntimeError as exc:  # rerun's own error for a file it cannot open
+            first = (str(exc).strip().splitlines() or ["no reason given"])[0]
+            raise ViewerError(f"{save}: cannot write the .rrd ({first})") from None
     elif web:
         url = stream.serve_grpc(default_blueprint=bp)
         rr.serve_web_viewer(web_port=WEB_PORT, connect_to=url)
