@@ -1274,6 +1274,47 @@ def experiment_baselines(
     )  # fmt: skip
 
 
+# -- repack and export (issue 17): recordings for other readers ----------------------
+
+
+@main.command("repack")
+@click.argument("recording", type=click.Path())
+@click.option(
+    "-o", "--output", required=True, type=click.Path(dir_okay=False), help="The file to write."
+)
+@click.option(
+    "--compact",
+    is_flag=True,
+    help="Without MCAP message indexes: about half the bytes, but MCAP's indexed readers "
+    "(@mcap/core, so Foxglove; the C++ library) refuse it.",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@friendly
+def repack_cmd(recording: str, output: str, compact: bool, force: bool, as_json: bool) -> None:
+    """Rewrite a recording with message indexes (or --compact, without); a cut-off file
+    becomes a complete one holding its complete episodes (salvaged)."""
+    from navlearn.repack import repack
+
+    r = repack(recording, output, message_indexes=not compact, force=force)
+    what = "salvaged" if r.truncated else "repacked"
+    _emit(
+        r.__dict__,
+        as_json,
+        [
+            f"{r.source}: {what} {r.episodes} episodes ({r.messages} messages, {r.chunks} chunks)"
+            + (
+                f"; cut off at byte {r.cut_at}, {r.dropped_chunks} chunk(s) of an unfinished "
+                "episode dropped"
+                if r.truncated
+                else ""
+            ),
+            f"  wrote {r.output}: {r.bytes_out} bytes (from {r.bytes_in}), "
+            + ("with message indexes" if r.message_indexes else "compact, no message indexes"),
+        ],
+    )
+
+
 # -- view and plot (issue 5): readers of recordings -------------------------------------
 
 

@@ -224,7 +224,13 @@ class RowTemplate:
         return out
 
     def encode(self, ints: np.ndarray, floats: np.ndarray) -> bytes:
-        """The rows of ``ints`` (n, int columns) and ``floats`` (n, float columns), concatenated.
+        """The rows of ``ints`` (n, int columns) and ``floats`` (n, float columns), concatenated."""
+        return self.encode_with_lengths(ints, floats)[0]
+
+    def encode_with_lengths(self, ints: np.ndarray, floats: np.ndarray) -> tuple[bytes, np.ndarray]:
+        """:meth:`encode`'s bytes, and the values of the 8-byte length prefixes (the MCAP
+        record lengths), (n, spans) int64 in the order the spans were begun: from them a
+        record's offset in the rows is a cumulative sum (the MCAP message index).
 
         About thirty NumPy calls whatever the number of rows: in a training run they run
         once an episode, cold, and their number is what costs (a 2-D fancy assignment
@@ -233,7 +239,7 @@ class RowTemplate:
         """
         n = len(ints)
         if n == 0:
-            return b""
+            return b"", np.zeros((0, 0), np.int64)
         # the varint columns, then the raw 8-byte ones, in one gather
         g = ints.take(self._columns("int"), axis=1).astype("<i8", copy=False)
         nv = len(self._columns("varint"))
@@ -268,14 +274,17 @@ class RowTemplate:
             if lay.n_short and short.max() >= 128:
                 raise ValueError("a sub-message of 128 bytes or more")
             values.append(short.T.astype(np.uint8))
-            values.append(np.ascontiguousarray(spans[lay.n_short :].T, "<i8").view(np.uint8))
+            long = np.ascontiguousarray(spans[lay.n_short :].T, "<i8")
+            values.append(long.view(np.uint8))
+        else:
+            long = np.zeros((n, 0), np.int64)
         row = np.repeat(lay.row[None, :], n, axis=0)
         row[:, lay.write_at] = np.concatenate(values, axis=1)
         keep = np.ones(row.shape, dtype=bool)
         keep[:, lay.keep_at] = np.concatenate(
             [nbytes != 0, present, shifted != 0, np.repeat(present, 8, axis=1)], axis=1
         )
-        return row[keep].tobytes()
+        return row[keep].tobytes(), long
 
 
 @dataclass

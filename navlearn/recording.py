@@ -51,6 +51,20 @@ LAYOUT = "episode-chunks-v1"
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, times
 # Chunk: opcode, record length, start and end time, uncompressed size and crc, len(compression)
 _CHUNK_HEAD = struct.Struct("<BQQQQII")
+# MessageIndex: opcode, record length, channel id, byte length of its (log time, offset) pairs
+_INDEX_HEAD = struct.Struct("<BQHI")
+
+
+class RawChunk(NamedTuple):
+    """A chunk of message records packed by the caller, for :meth:`EpisodeWriter.add_raw_chunks`."""
+
+    raw: bytes  # message records, uncompressed
+    counts: dict[int, int]  # messages per channel id
+    t_min: int  # least and greatest log time, ns
+    t_max: int
+    # per channel id, its messages' (log time, offset in raw) as a (k, 2) uint64 array,
+    # in log-time order; None: no message index (the compact layout)
+    index: list[tuple[int, np.ndarray]] | None = None
 
 
 _ZSTD: list[Any] = []
@@ -80,18 +94,20 @@ class EpisodeWriter(Writer):
     ``Writer.add_message`` costs about 3.7 us a message in Python (a record object, the
     statistics, per-message index bookkeeping); at six messages a decision that alone was
     half the cost of a training step. :meth:`add_raw_chunks` writes chunks of message
-    records the Recorder packed itself (``pbcolumns``, ``struct``) and keeps the library's
-    chunk index and statistics, so the file is the one ``add_message`` + ``flush`` would
-    write, without message indexes
-    (``tests/test_recording.py`` reads every file with the plain ``mcap`` reader). It
-    uses the Writer's private state, so ``pyproject.toml`` pins mcap below 2.
+    records the Recorder packed itself (``pbcolumns``, ``struct``), each followed by its
+    message indexes when it is given them, and keeps the library's chunk index and
+    statistics, so the file is the one ``add_message`` + ``flush`` would write
+    (``tests/test_recording.py`` reads every file with the plain ``mcap`` reader, and
+    ``tests/test_js_readers.py`` with ``@mcap/core``'s indexed reader). It uses the
+    Writer's private state, so ``pyproject.toml`` pins mcap below 2.
     """
 
-    def add_raw_chunks(self, chunks: list[tuple[bytes, dict[int, int], int, int]]) -> None:
+    def add_raw_chunks(self, chunks: list[RawChunk]) -> None:
         """Write several chunks of packed message records at once, in one stream write.
 
-        Each is ``(raw, counts, t_min, t_max)``: message records already packed, the
-        number of messages of each channel id in them, their least and greatest log time.
+        Each is a :class:`RawChunk`: message records already packed, the number of
+        messages of each channel id in them, their least and greatest log time, and the
+        chunk's message index (or None: a chunk without one, the compact layout).
         """
         # whatever add_message left pending goes first (without flushing the OS buffer)
         self._Writer__finalize_chunk()  # type: ignore[attr-defined]
@@ -101,7 +117,7 @@ class EpisodeWriter(Writer):
         stream = self._Writer__stream  # type: ignore[attr-defined]
         start = stream.tell()
         records = []
-        for raw, counts, t_min, t_max in chunks:
+        for raw, counts, t_min, t_max, index in chunks:
             for channel, k in counts.items():
                 stats.channel_message_counts[channel] += k
             if stats.message_count == 0:
@@ -132,20 +148,27 @@ class EpisodeWriter(Writer):
             )
             record = b"".join((head, name, struct.pack("<Q", len(data)), data))
             records.append(record)
+            offsets: dict[int, int] = {}
+            at = start + len(record)  # the message index records follow the chunk
+            for channel, entries in index or ():
+                offsets[channel] = at
+                body = entries.astype("<u8", copy=False).tobytes()
+                records.append(_INDEX_HEAD.pack(0x07, 6 + len(body), channel, len(body)) + body)
+                at += _INDEX_HEAD.size + len(body)
             self._Writer__chunk_indices.append(  # type: ignore[attr-defined]
                 ChunkIndex(
                     message_start_time=t_min,
                     message_end_time=t_max,
                     chunk_start_offset=start,
                     chunk_length=len(record),
-                    message_index_offsets={},
-                    message_index_length=0,
+                    message_index_offsets=offsets,
+                    message_index_length=at - start - len(record),
                     compression=name.decode(),
                     compressed_size=len(data),
                     uncompressed_size=len(raw),
                 )
             )
-            start += len(record)
+            start = at
         out = b"".join(records)
         if self._Writer__enable_data_crcs:  # type: ignore[attr-defined]
             self._Writer__data_section_crc = zlib.crc32(  # type: ignore[attr-defined]
@@ -458,22 +481,25 @@ class EpisodeFile:
         world: str,
         compression: str = "zstd",
         durable: bool = False,
+        message_indexes: bool = True,
     ) -> None:
         self._file = file
         self.durable = durable
+        self.message_indexes = message_indexes
         comp = {
             "zstd": CompressionType.ZSTD,
             "lz4": CompressionType.LZ4,
             "none": CompressionType.NONE,
         }
-        # No per-message indexes: at 7 messages a decision they would double the file
-        # (16 bytes each, uncompressed). Readers find messages through the chunk indexes;
-        # navlearn's own reader finds episodes by the layout below (LAYOUT).
+        # Message indexes (16 bytes a message, uncompressed: about twice the file) are what
+        # MCAP's indexed readers need (@mcap/core, which Foxglove uses, and the C++ one);
+        # without them (the compact layout) only readers that walk whole chunks read the
+        # file (docs/recording.md). navlearn's own reader finds episodes by LAYOUT either way.
+        index_types = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA
+        if message_indexes:
+            index_types |= IndexType.MESSAGE
         self._writer = w = EpisodeWriter(
-            file,
-            compression=comp[compression],
-            chunk_size=1 << 22,
-            index_types=IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA,
+            file, compression=comp[compression], chunk_size=1 << 22, index_types=index_types
         )
         w.start(profile=PROFILE, library=f"navlearn {__version__}")
         LaserScan, FrameTransform, SceneUpdate = _foxglove()
@@ -532,15 +558,35 @@ class EpisodeFile:
         cols = d[:, :3].astype(np.int64).T.tolist()  # actions, modes, learned
         states = ints[:, _I["state"]].tolist()
         data = episode_message(head, states, *cols, d[:, 4].tolist(), tail)
-        raw = self._template.encode(ints, floats)
+        raw, lengths = self._template.encode_with_lengths(ints, floats)
         ch = self._ch[m.TOPIC_EPISODE]
         episode = _MESSAGE_HEAD.pack(0x05, 22 + len(data), ch, 0, t1, t1) + data
-        self._writer.add_raw_chunks(
-            [
-                (raw, dict.fromkeys(self._decision_channels, n), t0, max(t0, t1)),
-                (episode, {ch: 1}, t1, t1),
-            ]
-        )
+        counts = dict.fromkeys(self._decision_channels, n)
+        if self.message_indexes:
+            decisions = RawChunk(raw, counts, t0, max(t0, t1), self._index(ints, lengths))
+            last = RawChunk(episode, {ch: 1}, t1, t1, [(ch, np.array([[t1, 0]], np.uint64))])
+        else:
+            decisions = RawChunk(raw, counts, t0, max(t0, t1))
+            last = RawChunk(episode, {ch: 1}, t1, t1)
+        self._writer.add_raw_chunks([decisions, last])
+
+    def _index(self, ints: np.ndarray, lengths: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """A decision chunk's message index: per topic, each message's (log time, offset).
+
+        ``lengths`` are the (n, 6) record lengths the encoder wrote (the MCAP record's
+        length field, so a record is 9 bytes more), in the order of DECISION_TOPICS."""
+        size = lengths.reshape(-1) + 9
+        offsets = (np.cumsum(size) - size).reshape(lengths.shape)
+        t0, t1 = ints[:, _I["t0"]], ints[:, _I["t1"]]
+        out = []
+        for k, (topic, channel) in enumerate(
+            zip(DECISION_TOPICS, self._decision_channels, strict=True)
+        ):
+            entries = np.empty((len(ints), 2), np.uint64)
+            entries[:, 0] = t1 if topic == m.TOPIC_REWARD else t0
+            entries[:, 1] = offsets[:, k]
+            out.append((channel, entries))
+        return out
 
     def flush(self) -> None:
         """Hand what was written to the operating system (and to the disk when durable)."""
@@ -597,6 +643,11 @@ class Recorder(gym.Wrapper):
     - ``"auto"``: ``"process"`` on a POSIX system where this process may use two CPUs
       or more and the recording is not durable, else ``"inline"``.
 
+    ``message_indexes=False`` writes the compact layout: no MCAP message indexes, about
+    half the bytes, but MCAP's indexed readers (``@mcap/core``, so Foxglove; the C++
+    library's) refuse it; navlearn, the ``mcap`` Python library and rerun's importer read
+    it (docs/recording.md). ``navlearn repack`` converts between the two.
+
     The file holds an exclusive ``flock`` for as long as it is being written (in either
     writer), so ``fcntl.flock(f, LOCK_SH)`` waits for a recording to be settled.
     """
@@ -612,6 +663,7 @@ class Recorder(gym.Wrapper):
         durable: bool = False,
         compression: str = "zstd",
         writer: str = "inline",
+        message_indexes: bool = True,
     ) -> None:
         super().__init__(env)
         if writer not in WRITERS:
@@ -640,6 +692,7 @@ class Recorder(gym.Wrapper):
             "world": world.name,
             "compression": compression,
             "durable": durable,
+            "message_indexes": message_indexes,
         }
         file = open(self.path, "wb")  # noqa: SIM115 - closed by the EpisodeFile
         if hasattr(os, "fork"):  # POSIX: held while the file is being written

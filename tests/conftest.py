@@ -49,3 +49,34 @@ def write_toml(tmp_path: Path) -> Callable[..., Path]:
         return path
 
     return write
+
+
+@pytest.fixture(scope="session")
+def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Every kind of recording navlearn writes, tiny: a training run in E1, its policy
+    applied in E2 (with a collision), and the relearning run made from that application."""
+    from navlearn.learner import LearnConfig
+    from navlearn.relearning import relearn, relearn_config
+    from navlearn.runs import record_application, record_training
+
+    d = tmp_path_factory.mktemp("small_runs")
+    train = d / "train_e1.mcap"
+    record_training(
+        world="E1", out=train, trials=30, config=LearnConfig(eval_every=15, eval_trials=10)
+    )
+    app = d / "p1_e2.mcap"
+    for seed in range(20):  # a P1 that collides in E2, so that S_r is not empty
+        a = record_application("E2", train, app, trials=12, seed=seed, force=True)
+        if a["outcomes"]["COLLIDED"]:
+            break
+    assert a["outcomes"]["COLLIDED"], "no seed gave a collision of P1 in E2"
+    rel = d / "p2_e2.mcap"
+    relearn(
+        app,
+        rel,
+        max_trials=20,
+        batch=10,
+        config=relearn_config(LearnConfig(eval_every=10, eval_trials=10)),
+        seed=2,
+    )
+    return {"train": train, "app": app, "relearn": rel}
