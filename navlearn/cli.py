@@ -1315,6 +1315,56 @@ def repack_cmd(recording: str, output: str, compact: bool, force: bool, as_json:
     )
 
 
+@main.command("export")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path())
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="The Parquet file to write: one row per decision.",
+)
+@click.option(
+    "--episodes-table",
+    "episodes_output",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Also write this Parquet file: one row per episode.",
+)
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@friendly
+def export_cmd(
+    recordings: tuple[str, ...],
+    output: str,
+    episodes_output: str | None,
+    force: bool,
+    as_json: bool,
+) -> None:
+    """Decisions (and episodes) of recordings as Parquet, for pandas, polars or DuckDB."""
+    from navlearn.export import export_parquet
+
+    r = export_parquet(list(recordings), output, episodes_output=episodes_output, force=force)
+    summary = {
+        "output": r.output,
+        "episodes_output": r.episodes_output,
+        "decisions": r.decisions,
+        "episodes": r.episodes,
+        "row_groups": r.row_groups,
+        "seconds": r.seconds,
+        "recordings": [s.__dict__ for s in r.recordings],
+    }
+    lines = [
+        f"{s.file}: {s.episodes} episodes, {s.decisions} decisions"
+        + ("  (CUT OFF: exported the complete episodes)" if s.truncated else "")
+        for s in r.recordings
+    ]
+    lines.append(f"  wrote {r.output} ({r.decisions} rows, {r.row_groups} row groups)")
+    if r.episodes_output:
+        lines.append(f"  wrote {r.episodes_output} ({r.episodes} rows)")
+    _emit(summary, as_json, lines)
+
+
 # -- view and plot (issue 5): readers of recordings -------------------------------------
 
 

@@ -146,6 +146,18 @@ class Recording:
         else:
             yield from _iter_episodes(self, sensors, start, stop)
 
+    def to_arrow(self):
+        """Every decision as a ``pyarrow.Table``, one row each (:mod:`navlearn.export`)."""
+        from navlearn.export import to_arrow
+
+        return to_arrow(self)
+
+    def episodes_table(self):
+        """Every complete episode as a ``pyarrow.Table``, one row each (:mod:`navlearn.export`)."""
+        from navlearn.export import episodes_table
+
+        return episodes_table(self)
+
     def scan(self) -> dict[str, Any]:
         """One pass over the whole file: message counts per topic, episodes, truncation."""
         counts: dict[str, int] = {}

@@ -45,6 +45,7 @@ Reproduce (from the repository root; about 12 minutes on a shared 2-core machine
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import io
 import json
@@ -109,7 +110,7 @@ def one_run(
     way ``recorder_factory`` builds this one.
     """
     if recorder_cls is not Recorder and durable is None:
-        durable = False
+        durable = False  # another commit's Recorder, or this one with other options
     w = load_world(world)
     spec = default_spec()
     config = LearnConfig(eval_every=10**9, eval_trials=1)
@@ -139,6 +140,8 @@ def one_run(
                     force=True,
                     durable=durable,
                 )
+                if getattr(rec, "writer_pid", None) is not None and WRITER_CPUS is not None:
+                    os.sched_setaffinity(rec.writer_pid, WRITER_CPUS)
                 holder.append(rec)
                 return rec
 
@@ -505,10 +508,19 @@ def against(
     rotated each repeat (a run's place in the repeat was measured to matter by a few us
     a decision), so that every Recorder meets the same drift of machine speed.
     """
-    variants: dict[str, tuple[type, str] | None] = {
+    variants: dict[str, tuple[Any, str] | None] = {
         "plain": None,
         "this code, inline": (Recorder, "inline"),
         "this code, writer process": (Recorder, "process"),
+        # the compact layout (no message indexes, issue 17), with the same code
+        "this code, compact, inline": (
+            functools.partial(Recorder, message_indexes=False, writer="inline"),
+            "inline",
+        ),
+        "this code, compact, writer process": (
+            functools.partial(Recorder, message_indexes=False, writer="process"),
+            "process",
+        ),
     }
     variants.update({rev: (recorder_at(rev, work), "inline") for rev in revs})
     us: dict[str, list[float]] = {k: [] for k in variants}
@@ -729,13 +741,27 @@ def main(argv: list[str] | None = None) -> int:
         )
         files += [Path(r["file"]) for r in c["runs"]]
 
-    say("(b) bytes per decision (zstd, default layout)")
-    out["sizes"] = [sizes(p) for p in files]
-    say(f"  {'file':<28} {'decisions':>10} {'B/dec':>7} {'B/dec -att':>10} {'zstd x':>7}")
+    say("(b) bytes per decision (zstd, default layout; compact: the same file repacked without")
+    say("    message indexes, navlearn repack --compact)")
+    from navlearn.repack import repack
+
+    out["sizes"] = []
+    for p in files:
+        s = sizes(p)
+        twin = p.with_name(p.stem + "_compact.mcap")
+        repack(p, twin, message_indexes=False, force=True)
+        s["compact"] = {k: v for k, v in sizes(twin).items() if k != "per_topic"}
+        out["sizes"].append(s)
+    say(
+        f"  {'file':<28} {'decisions':>10} {'B/dec':>7} {'B/dec -att':>10} {'zstd x':>7}"
+        f" {'compact B/dec':>13} {'-att':>7}"
+    )
     for s in out["sizes"]:
+        c = s["compact"]
         say(
             f"  {Path(s['file']).name:<28} {s['decisions']:>10,} {s['bytes_per_decision']:>7.1f} "
             f"{s['bytes_per_decision_without_attachments']:>10.1f} {s['compression_ratio']:>7.2f}"
+            f" {c['bytes_per_decision']:>13.1f} {c['bytes_per_decision_without_attachments']:>7.1f}"
         )
     big = max(out["sizes"], key=lambda s: s["decisions"])
     say(
