@@ -27,13 +27,16 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from navlearn import __version__
+from navlearn import __version__, indexed_columns
 from navlearn import messages as m
 from navlearn.errors import RecordingError
+from navlearn.indexed_columns import ColumnBatch
 from navlearn.replay import Episode, Recording, open_recording
+from navlearn.replay_columns import Unsupported
 from navlearn.sensors import N_SONAR
 
-ROWS_PER_GROUP = 1 << 17  # decisions per record batch / Parquet row group (~20 MB in memory)
+ROWS_PER_GROUP = 1 << 16  # decisions per record batch / Parquet row group
+BYTES_PER_DECISION = 450  # uncompressed decision-chunk bytes of a decision (recording.md)
 METADATA_KEY = b"navlearn"
 SCHEMA_VERSION = 1  # of the columns below; raised when a column changes
 
@@ -41,7 +44,7 @@ _MODE = pa.dictionary(pa.int8(), pa.string())
 _OUTCOME = pa.dictionary(pa.int8(), pa.string())
 _NAME = pa.dictionary(pa.int32(), pa.string())
 MODE_NAMES = [n.removeprefix("MODE_") for n in m.MODES]  # by code: UNSPECIFIED, POLICY, ...
-OUTCOME_NAMES = [n.removeprefix("OUTCOME_") for n in m.OUTCOMES]
+OUTCOME_NAMES = list(m.OUTCOMES)  # by code: OUTCOME_UNSPECIFIED, REACHED, ...
 
 DECISION_SCHEMA = pa.schema(
     [
@@ -124,97 +127,147 @@ class ExportResult:
         return sum(r.episodes for r in self.recordings)
 
 
-def _dictionary(codes: np.ndarray, names: list[str], index: pa.DataType) -> pa.Array:
+_NUMPY = {
+    pa.int8(): np.int8,
+    pa.int32(): np.int32,
+    pa.uint64(): np.uint64,
+    pa.float32(): np.float32,
+    pa.float64(): np.float64,
+}
+
+
+def _array(values: Any, type: pa.DataType) -> pa.Array:
+    """A NumPy column as an Arrow array, without a copy where the dtype is already right.
+
+    ``pa.array`` would do, but its first call imports pandas when pandas is installed
+    (about a second), which is most of the time of a small export."""
+    if type == pa.bool_():
+        v = np.asarray(values, bool)
+        bits = np.packbits(v, bitorder="little")
+        return pa.Array.from_buffers(pa.bool_(), len(v), [None, pa.py_buffer(bits)])
+    v = np.ascontiguousarray(values, _NUMPY[type])
+    return pa.Array.from_buffers(type, len(v), [None, pa.py_buffer(v)])
+
+
+def _strings(values: Sequence[str]) -> pa.Array:
+    """A string array (see :func:`_array`)."""
+    data = [v.encode() for v in values]
+    offsets = np.zeros(len(data) + 1, np.int32)
+    np.cumsum([len(d) for d in data], out=offsets[1:])
+    buffers = [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))]
+    return pa.Array.from_buffers(pa.string(), len(data), buffers)
+
+
+def _dictionary(codes: Any, names: Sequence[str], index: pa.DataType) -> pa.Array:
     """A dictionary array over all of ``names`` (so every batch has the same dictionary)."""
-    return pa.DictionaryArray.from_arrays(
-        pa.array(codes, index), pa.array(names, pa.string()), safe=False
+    return pa.DictionaryArray.from_arrays(_array(codes, index), _strings(names), safe=False)
+
+
+def _from_episodes(eps: list[Episode]) -> ColumnBatch:
+    """Episodes (with their sensor columns, or without: no per-decision sensor rows) as
+    one :class:`ColumnBatch`, the form the fast reader gives."""
+    k = len(eps)
+    steps = np.fromiter((e.steps for e in eps), np.int64, k)
+
+    def cat(name: str, dtype: Any, shape: tuple[int, ...] = ()) -> np.ndarray:
+        parts = [getattr(e, name) for e in eps]
+        if any(p is None for p in parts) or not parts:
+            return np.zeros((0, *shape), dtype)
+        return np.concatenate(parts).astype(dtype, copy=False)
+
+    def col(f: Any, dtype: Any) -> np.ndarray:
+        return np.fromiter((f(e) for e in eps), dtype, k)
+
+    n = int(steps.sum())
+    ends = np.cumsum(steps)
+    return ColumnBatch(
+        t=cat("t", np.float64),
+        episode_row=np.repeat(np.arange(k), steps),
+        step=(np.arange(n) - np.repeat(ends - steps, steps)).astype(np.int32),
+        state=cat("states", np.int64),
+        action=cat("actions", np.int64),
+        mode=cat("modes", np.int64),
+        learned=cat("learned", bool),
+        reward=cat("rewards", np.float64),
+        next_state=cat("next_states", np.int64),
+        pose=cat("pose", np.float64, (3,)),
+        sonar=cat("sonar", np.float64, (N_SONAR,)),
+        camera=cat("camera", np.float64, (4,)),
+        index=col(lambda e: e.index, np.int64),
+        world=[e.world for e in eps],
+        seed=col(lambda e: e.seed, np.uint64),
+        outcome=col(lambda e: m.OUTCOMES.index(e.outcome), np.int64),
+        steps=steps,
+        ticks=col(lambda e: e.ticks, np.int64),
+        duration=col(lambda e: e.duration, np.float64),
+        start_pose=np.array([e.start_pose for e in eps], np.float64).reshape(-1, 3),
+        end_pose=np.array([e.end_pose for e in eps], np.float64).reshape(-1, 3),
+        terminated=col(lambda e: e.terminated, bool),
+        truncated=col(lambda e: e.truncated, bool),
     )
 
 
-def _concat(eps: list[Episode], name: str) -> np.ndarray:
-    parts = [getattr(e, name) for e in eps]
-    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+def _name_column(name: str, n: int) -> pa.Array:
+    return pa.DictionaryArray.from_arrays(
+        _array(np.zeros(n, np.int32), pa.int32()), _strings([name])
+    )
 
 
-def _decisions_batch(name: str, eps: list[Episode]) -> pa.RecordBatch:
-    """The decisions of ``eps`` (with sensors) as one record batch of DECISION_SCHEMA."""
-    steps = np.fromiter((e.steps for e in eps), np.int64, len(eps))
-    n = int(steps.sum())
-    ends = np.cumsum(steps)
-    starts = ends - steps
-    step = np.arange(n, dtype=np.int32) - np.repeat(starts, steps).astype(np.int32)
-    last = np.zeros(n, bool)
-    last[ends[steps > 0] - 1] = True
-
-    def per_episode(values: Sequence[Any], dtype: Any) -> np.ndarray:
-        return np.repeat(np.asarray(values, dtype=dtype), steps)
-
-    term = per_episode([e.terminated for e in eps], bool) & last
-    trunc = per_episode([e.truncated for e in eps], bool) & last
-    outcome = per_episode([OUTCOME_NAMES.index(e.outcome) for e in eps], np.int8)
-    pose = _concat(eps, "pose")
-    sonar = _concat(eps, "sonar").astype(np.float32)
-    cam = _concat(eps, "camera")
-    modes = _concat(eps, "modes")
-    if n and (modes.min() < 0 or modes.max() >= len(MODE_NAMES)):
+def _decisions_batch(name: str, c: ColumnBatch) -> pa.RecordBatch:
+    """The decisions of a batch as one record batch of DECISION_SCHEMA."""
+    n = c.decisions
+    if n and (c.mode.min() < 0 or c.mode.max() >= len(MODE_NAMES)):
         raise RecordingError(f"{name}: an action mode outside {MODE_NAMES}")
+    if len(c.outcome) and (c.outcome.min() < 0 or c.outcome.max() >= len(OUTCOME_NAMES)):
+        raise RecordingError(f"{name}: an outcome outside {OUTCOME_NAMES}")
+    last = np.zeros(n, bool)
+    has = c.steps > 0
+    last[np.cumsum(c.steps)[has] - 1] = True
+    row = c.episode_row
+    sonar = c.sonar.astype(np.float32)
     columns = [
-        pa.DictionaryArray.from_arrays(
-            pa.array(np.zeros(n, np.int32)), pa.array([name]), safe=False
-        ),
-        pa.array(per_episode([e.index for e in eps], np.int32)),
-        pa.array(step),
-        pa.array(_concat(eps, "t")),
-        pa.array(_concat(eps, "states").astype(np.int32)),
-        pa.array(_concat(eps, "actions").astype(np.int8)),
-        _dictionary(modes.astype(np.int8), MODE_NAMES, pa.int8()),
-        pa.array(_concat(eps, "learned")),
-        pa.array(_concat(eps, "rewards")),
-        pa.array(_concat(eps, "next_states").astype(np.int32)),
-        pa.array(term),
-        pa.array(trunc),
-        pa.array(np.ascontiguousarray(pose[:, 0])),
-        pa.array(np.ascontiguousarray(pose[:, 1])),
-        pa.array(np.ascontiguousarray(pose[:, 2])),
-        *[pa.array(np.ascontiguousarray(sonar[:, i])) for i in range(N_SONAR)],
-        pa.array(cam[:, 0] != 0),
-        pa.array(np.ascontiguousarray(cam[:, 1])),
-        pa.array(np.ascontiguousarray(cam[:, 2])),
-        pa.array(cam[:, 3].astype(np.int8)),
-        _dictionary(outcome, OUTCOME_NAMES, pa.int8()),
-        pa.array(per_episode([e.seed for e in eps], np.uint64)),
-        pa.array(np.repeat(steps.astype(np.int32), steps)),
+        _name_column(name, n),
+        _array(c.index[row], pa.int32()),
+        _array(c.step, pa.int32()),
+        _array(c.t, pa.float64()),
+        _array(c.state, pa.int32()),
+        _array(c.action, pa.int8()),
+        _dictionary(c.mode, MODE_NAMES, pa.int8()),
+        _array(c.learned, pa.bool_()),
+        _array(c.reward, pa.float64()),
+        _array(c.next_state, pa.int32()),
+        _array(c.terminated[row] & last, pa.bool_()),
+        _array(c.truncated[row] & last, pa.bool_()),
+        *[_array(c.pose[:, i], pa.float64()) for i in range(3)],
+        *[_array(sonar[:, i], pa.float32()) for i in range(N_SONAR)],
+        _array(c.camera[:, 0] != 0, pa.bool_()),
+        _array(c.camera[:, 1], pa.float64()),
+        _array(c.camera[:, 2], pa.float64()),
+        _array(c.camera[:, 3], pa.int8()),
+        _dictionary(c.outcome[row], OUTCOME_NAMES, pa.int8()),
+        _array(c.seed[row], pa.uint64()),
+        _array(c.steps[row], pa.int32()),
     ]
     return pa.RecordBatch.from_arrays(columns, schema=DECISION_SCHEMA)
 
 
-def _episodes_batch(name: str, phase: str, eps: list[Episode]) -> pa.RecordBatch:
-    """``eps`` as one record batch of EPISODE_SCHEMA."""
-    k = len(eps)
-
-    def col(f: Any, dtype: Any) -> pa.Array:
-        return pa.array(np.fromiter((f(e) for e in eps), dtype, k))
-
+def _episodes_batch(name: str, phase: str, c: ColumnBatch) -> pa.RecordBatch:
+    """The episodes of a batch as one record batch of EPISODE_SCHEMA."""
+    k = len(c.index)
     columns = [
-        pa.DictionaryArray.from_arrays(
-            pa.array(np.zeros(k, np.int32)), pa.array([name]), safe=False
-        ),
-        col(lambda e: e.index, np.int32),
-        pa.array([e.world for e in eps], pa.string()),
-        col(lambda e: e.seed, np.uint64),
-        _dictionary(
-            np.fromiter((OUTCOME_NAMES.index(e.outcome) for e in eps), np.int8, k),
-            OUTCOME_NAMES,
-            pa.int8(),
-        ),
-        col(lambda e: e.steps, np.int32),
-        col(lambda e: e.ticks, np.int32),
-        col(lambda e: e.duration, np.float64),
-        *[col(lambda e, i=i: e.start_pose[i], np.float64) for i in range(3)],
-        *[col(lambda e, i=i: e.end_pose[i], np.float64) for i in range(3)],
-        col(lambda e: e.terminated, bool),
-        col(lambda e: e.truncated, bool),
-        pa.array([phase] * k, pa.string()),
+        _name_column(name, k),
+        _array(c.index, pa.int32()),
+        _strings(c.world),
+        _array(c.seed, pa.uint64()),
+        _dictionary(c.outcome, OUTCOME_NAMES, pa.int8()),
+        _array(c.steps, pa.int32()),
+        _array(c.ticks, pa.int32()),
+        _array(c.duration, pa.float64()),
+        *[_array(c.start_pose[:, i], pa.float64()) for i in range(3)],
+        *[_array(c.end_pose[:, i], pa.float64()) for i in range(3)],
+        _array(c.terminated, pa.bool_()),
+        _array(c.truncated, pa.bool_()),
+        _strings([phase] * k),
     ]
     return pa.RecordBatch.from_arrays(columns, schema=EPISODE_SCHEMA)
 
@@ -238,6 +291,35 @@ def file_metadata(entries: list[dict[str, Any]]) -> dict[bytes, bytes]:
     return {METADATA_KEY: json.dumps(doc).encode()}
 
 
+def column_batches(
+    rec: Recording, rows: int = ROWS_PER_GROUP, fast: bool = True
+) -> Iterator[ColumnBatch]:
+    """The decisions of ``rec`` as :class:`ColumnBatch` es of whole episodes, about
+    ``rows`` decisions each: through the message indexes (:mod:`navlearn.indexed_columns`)
+    where the file has them, else (``fast=False``, the compact layout, another writer's
+    layout) through ``Recording.episodes(sensors=True)``, from the first episode the
+    fast reader did not give."""
+    done = 0
+    if fast:
+        try:
+            for c in indexed_columns.column_batches(rec, batch_bytes=rows * BYTES_PER_DECISION):
+                yield c
+                done += len(c.index)
+            return
+        except Unsupported:
+            pass
+    queue: list[Episode] = []
+    queued = 0
+    for ep in rec.episodes(sensors=True, start=done):
+        queue.append(ep)
+        queued += ep.steps
+        if queued >= rows:
+            yield _from_episodes(queue)
+            queue, queued = [], 0
+    if queue:
+        yield _from_episodes(queue)
+
+
 def decision_batches(
     rec: Recording,
     stats: ExportStats | None = None,
@@ -248,26 +330,12 @@ def decision_batches(
     in the recording's order; the episodes' rows go to ``episodes_out`` when given."""
     name = rec.path.name
     stats = stats if stats is not None else ExportStats(str(rec.path))
-    queue: list[Episode] = []
-    queued = 0
-
-    def flush() -> pa.RecordBatch:
-        nonlocal queue, queued
-        batch = _decisions_batch(name, queue)
+    for c in column_batches(rec, rows):
+        stats.episodes += len(c.index)
+        stats.decisions += c.decisions
         if episodes_out is not None:
-            episodes_out.append(_episodes_batch(name, rec.phase, queue))
-        queue, queued = [], 0
-        return batch
-
-    for ep in rec.episodes(sensors=True):
-        queue.append(ep)
-        queued += ep.steps
-        stats.episodes += 1
-        stats.decisions += ep.steps
-        if queued >= rows:
-            yield flush()
-    if queue:
-        yield flush()
+            episodes_out.append(_episodes_batch(name, rec.phase, c))
+        yield _decisions_batch(name, c)
     stats.truncated = rec.truncated
 
 
@@ -286,10 +354,10 @@ def episodes_table(rec: Recording) -> pa.Table:
     for ep in rec.episodes():
         queue.append(ep)
         if len(queue) >= ROWS_PER_GROUP:
-            batches.append(_episodes_batch(rec.path.name, rec.phase, queue))
+            batches.append(_episodes_batch(rec.path.name, rec.phase, _from_episodes(queue)))
             queue = []
     if queue:
-        batches.append(_episodes_batch(rec.path.name, rec.phase, queue))
+        batches.append(_episodes_batch(rec.path.name, rec.phase, _from_episodes(queue)))
     meta = file_metadata([recording_metadata(rec)])
     return pa.Table.from_batches(batches, EPISODE_SCHEMA).replace_schema_metadata(meta)
 

@@ -197,7 +197,9 @@ def open_recording(path: str | Path) -> Recording:
     result: dict[str, Any] = {}
     names: list[str] = []
     truncated = False
-    for kind, payload in _walk(p, lambda c: False, want_messages=False):
+    # a complete file lists its metadata and attachments in its summary: a few reads
+    # instead of a walk over every record (with message indexes, nine an episode)
+    for kind, payload in _summary_items(p, size) or _walk(p, lambda c: False, want_messages=False):
         if kind == "metadata":
             name, data = payload
             if name == m.METADATA_NAME and meta is None:
@@ -473,6 +475,68 @@ def _parse_attachment(body: bytes) -> tuple[str, bytes]:
 
 
 def _scan_attachments(path: Path) -> Iterator[tuple[str, bytes]]:
-    for kind, payload in _walk(path, lambda c: False, want_messages=False):
+    items = _summary_items(path, path.stat().st_size, attachments=True)
+    for kind, payload in items or _walk(path, lambda c: False, want_messages=False):
         if kind == "attachment":
             yield payload
+
+
+OP_ATTACHMENT_INDEX, OP_METADATA_INDEX = 0x0A, 0x0D
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, crc
+
+
+def _summary_items(
+    path: Path, size: int, attachments: bool = False
+) -> list[tuple[str, Any]] | None:
+    """("metadata", (name, dict)) and ("attachment", (name, bytes or b"")) of a complete
+    file, found through its summary's metadata and attachment indexes (an attachment's
+    bytes only with ``attachments``); None where there is no usable summary (a cut-off
+    file, or one written without those indexes): then the caller walks the file."""
+    tail = _FOOTER.size + len(MAGIC)
+    if size < len(MAGIC) + tail:
+        return None
+    try:
+        with open(path, "rb") as f:
+            f.seek(size - tail)
+            end = f.read(tail)
+            op, length, start, _offsets, _crc = _FOOTER.unpack_from(end, 0)
+            if op != OP_FOOTER or length != 20 or end[_FOOTER.size :] != MAGIC:
+                return None
+            if not len(MAGIC) <= start < size - tail:
+                return None
+            f.seek(start)
+            summary = f.read(size - tail - start)
+            found: list[tuple[int, int, str]] = []  # (offset, length, kind)
+            at = 0
+            while at + 9 <= len(summary):
+                rop, rlen = _REC.unpack_from(summary, at)
+                body = summary[at + 9 : at + 9 + rlen]
+                if len(body) < rlen:
+                    return None
+                if rop in (OP_ATTACHMENT_INDEX, OP_METADATA_INDEX):
+                    off, ln = struct.unpack_from("<QQ", body, 0)
+                    if off + ln > start or ln < 9:
+                        return None
+                    found.append(
+                        (off, ln, "attachment" if rop == OP_ATTACHMENT_INDEX else "metadata")
+                    )
+                at += 9 + rlen
+            if not any(k == "metadata" for *_, k in found):
+                return None
+            out: list[tuple[str, Any]] = []
+            for off, ln, kind in sorted(found):
+                f.seek(off)
+                rec = f.read(ln)
+                want = OP_ATTACHMENT if kind == "attachment" else OP_METADATA
+                if len(rec) < ln or rec[0] != want:
+                    return None
+                if kind == "metadata":
+                    out.append(("metadata", _parse_metadata(rec[9:])))
+                elif attachments:
+                    out.append(("attachment", _parse_attachment(rec[9:])))
+                else:
+                    name, _ = _string(rec, 9 + 16)
+                    out.append(("attachment", (name, b"")))
+            return out
+    except (OSError, struct.error, UnicodeDecodeError, ValueError):
+        return None

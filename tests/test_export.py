@@ -230,3 +230,53 @@ def test_bad_inputs_and_outputs_are_one_line_errors(small_runs, tmp_path):
     assert code == 1 and "not an MCAP file" in text and "Traceback" not in text
     assert not (tmp_path / "d.parquet").exists()
     assert not list(tmp_path.glob(".*export*")), "no temporary file left"
+
+
+def _same_batches(a: list, b: list) -> None:
+    fields = [f for f in vars(a[0]) if f != "world"] if a else []
+    ca = {f: np.concatenate([getattr(x, f) for x in a]) for f in fields}
+    cb = {f: np.concatenate([getattr(x, f) for x in b]) for f in fields}
+    for f in fields:
+        if f == "episode_row":
+            continue  # rows within a batch; the batches differ in size
+        if f == "pose":
+            np.testing.assert_allclose(ca[f], cb[f], rtol=0, atol=1e-12, err_msg=f)
+        else:
+            np.testing.assert_array_equal(ca[f], cb[f], err_msg=f)
+
+
+@pytest.mark.parametrize("name", ["train", "app", "relearn"])
+def test_the_indexed_reader_gives_what_the_episode_reader_gives(small_runs, name, tmp_path):
+    from navlearn.indexed_columns import column_batches
+
+    rec = open_recording(small_runs[name])
+    fast = list(column_batches(rec, batch_bytes=20_000))  # several batches
+    assert len(fast) > 1
+    slow = list(export.column_batches(open_recording(small_runs[name]), fast=False))
+    _same_batches(fast, slow)
+    # a file cut half way: the same complete episodes, and cut off
+    from mcap.reader import make_reader
+
+    data = small_runs[name].read_bytes()
+    with open(small_runs[name], "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: (chunks[0].chunk_start_offset + chunks[-1].chunk_start_offset) // 2])
+    rec = open_recording(cut)
+    fast = list(column_batches(rec))
+    assert rec.truncated and 0 < sum(len(c.index) for c in fast) < len(chunks) // 2
+    _same_batches(fast, list(export.column_batches(open_recording(cut), fast=False)))
+
+
+def test_the_compact_layout_is_exported_through_the_episode_reader(small_runs, tmp_path):
+    from navlearn.indexed_columns import column_batches
+    from navlearn.repack import repack
+    from navlearn.replay_columns import Unsupported
+
+    compact = tmp_path / "compact.mcap"
+    repack(small_runs["app"], compact, message_indexes=False)
+    with pytest.raises(Unsupported, match="compact"):
+        next(column_batches(open_recording(compact)))
+    a = export.to_arrow(open_recording(compact))
+    b = export.to_arrow(open_recording(small_runs["app"]))
+    assert a.drop(["recording"]).equals(b.drop(["recording"]))

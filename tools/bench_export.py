@@ -1,0 +1,205 @@
+"""Export throughput: decisions per second and peak memory of ``navlearn export`` (issue 17),
+beside ``view --save`` on the same file.
+
+The recording is ``tools/bench_view.py``'s synthetic one (40 E1 episodes sensed by the
+real environment, replayed through the real Recorder until it holds at least
+``--decisions``), or ``--input``. Each repeat runs ``export_parquet`` (decisions and the
+episodes table) end to end in a fresh process, so peak memory (``ru_maxrss``) is per
+repeat; wall time, CPU time and memory are medians over the repeats. ``--view`` times
+``view(..., save=out.rrd)`` on the same file, as ``bench_view.py`` does.
+
+    python tools/bench_export.py                              # 1,000,000 decisions, 3 repeats
+    python tools/bench_export.py --input big.mcap --repeats 5 --view --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+TARGET_DECISIONS_PER_S = 1_000_000
+TARGET_PEAK_MB = 500
+
+
+def _child(recording: str, out: str) -> None:
+    """One timed export in this process; prints JSON (seconds, cpu, decisions, peak RSS)."""
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = time.perf_counter()
+    from navlearn.export import export_parquet
+
+    r = export_parquet([recording], out, episodes_output=out + ".episodes", force=True)
+    dt = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    print(
+        json.dumps(
+            {
+                "seconds": dt,
+                "cpu_seconds": (after.ru_utime + after.ru_stime)
+                - (before.ru_utime + before.ru_stime),
+                "decisions": r.decisions,
+                "episodes": r.episodes,
+                "row_groups": r.row_groups,
+                "parquet_bytes": os.path.getsize(out),
+                "peak_rss_mb": after.ru_maxrss / 1024,
+            }
+        )
+    )
+
+
+def _split(recording: str, out: str) -> None:
+    """The two halves of an export timed apart (CPU seconds): decoding the recording into
+    columns (navlearn.indexed_columns), then the columns into Parquet row groups."""
+    import pyarrow.parquet as pq
+
+    from navlearn import export
+    from navlearn.replay import open_recording
+
+    rec = open_recording(recording)
+    c0 = time.process_time()
+    batches = list(export.column_batches(rec))
+    c1 = time.process_time()
+    with pq.ParquetWriter(out, export.DECISION_SCHEMA, compression="zstd") as w:
+        for c in batches:
+            w.write_batch(export._decisions_batch(rec.path.name, c))
+    c2 = time.process_time()
+    n = sum(c.decisions for c in batches)
+    print(json.dumps({"decisions": n, "decode_cpu_s": c1 - c0, "write_cpu_s": c2 - c1}))
+
+
+def run_once(recording: Path, out: Path, kind: str = "--child") -> dict[str, Any]:
+    """Time one export in a fresh interpreter (the import of navlearn.export included)."""
+    cmd = [sys.executable, __file__, kind, str(recording), str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--decisions", type=int, default=1_000_000, help="size of the synthetic file")
+    ap.add_argument("--input", type=Path, help="use this recording instead of a synthetic one")
+    ap.add_argument("--keep", type=Path, help="write the synthetic recording here and keep it")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--view", action="store_true", help="time view --save on the same file too")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--split-child", nargs=2, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        _child(*args.child)
+        return
+    if args.split_child:
+        _split(*args.split_child)
+        return
+    sys.path.insert(0, str(Path(__file__).parent))
+    import bench_view
+
+    say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else print
+    with tempfile.TemporaryDirectory(prefix="bench_export_") as tmp:
+        work = Path(tmp)
+        if args.input:
+            rec = args.input
+        else:
+            rec = args.keep or work / "synthetic.mcap"
+            t0 = time.perf_counter()
+            n = bench_view.write_synthetic(rec, args.decisions)
+            say(f"wrote {rec}: {n:,} decisions in {time.perf_counter() - t0:.0f} s")
+        rows = []
+        for k in range(args.repeats):
+            load = os.getloadavg()[0]
+            r = run_once(rec, work / "out.parquet")
+            r["load"] = load
+            rows.append(r)
+            say(
+                f"  export {k + 1}: {r['seconds']:.2f} s, {r['decisions'] / r['seconds']:,.0f} "
+                f"decisions/s, CPU {r['cpu_seconds']:.2f} s, peak {r['peak_rss_mb']:.0f} MB "
+                f"(load {load:.1f})"
+            )
+        split = []
+        for _ in range(args.repeats):
+            r = run_once(rec, work / "split.parquet", "--split-child")
+            split.append(r)
+            say(
+                f"  decode {r['decisions'] / r['decode_cpu_s']:,.0f} decisions per CPU-s, "
+                f"columns to Parquet {r['decisions'] / r['write_cpu_s']:,.0f} per CPU-s"
+            )
+        view_rows = []
+        if args.view:
+            for k in range(args.repeats):
+                load = os.getloadavg()[0]
+                r = bench_view.run_once(rec, work / "out.rrd", 1)
+                r["load"] = load
+                view_rows.append(r)
+                say(
+                    f"  view --save {k + 1}: {r['seconds']:.2f} s, "
+                    f"{r['decisions'] / r['seconds']:,.0f} decisions/s, CPU {r['cpu_seconds']:.2f}"
+                    f" s, peak {r['peak_rss_mb']:.0f} MB (load {load:.1f})"
+                )
+
+    def summary(rs: list[dict[str, Any]]) -> dict[str, Any]:
+        sec = statistics.median(r["seconds"] for r in rs)
+        cpu = statistics.median(r["cpu_seconds"] for r in rs)
+        n = rs[0]["decisions"]
+        return {
+            "decisions": n,
+            "median_seconds": sec,
+            "decisions_per_s": n / sec,
+            "median_cpu_seconds": cpu,
+            "decisions_per_cpu_s": n / cpu,
+            "median_peak_rss_mb": statistics.median(r["peak_rss_mb"] for r in rs),
+            "max_peak_rss_mb": max(r["peak_rss_mb"] for r in rs),
+            "load": [r["load"] for r in rs],
+            "repeats": rs,
+        }
+
+    out = {
+        "machine": {
+            "python": sys.version.split()[0],
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+        },
+        "recording": str(rec),
+        "export": summary(rows),
+    }
+    n = split[0]["decisions"]
+    out["split"] = {
+        "decode_decisions_per_cpu_s": n / statistics.median(r["decode_cpu_s"] for r in split),
+        "write_decisions_per_cpu_s": n / statistics.median(r["write_cpu_s"] for r in split),
+        "repeats": split,
+    }
+    if view_rows:
+        out["view_save"] = summary(view_rows)
+    e = out["export"]
+    speed = "met" if e["decisions_per_s"] >= TARGET_DECISIONS_PER_S else "MISSED"
+    memory = "met" if e["max_peak_rss_mb"] < TARGET_PEAK_MB else "MISSED"
+    say(
+        f"export: {e['decisions_per_s']:,.0f} decisions/s (target {TARGET_DECISIONS_PER_S:,}: "
+        f"{speed}), {e['decisions_per_cpu_s']:,.0f} per CPU-s, peak {e['max_peak_rss_mb']:.0f} MB "
+        f"(target < {TARGET_PEAK_MB}: {memory})"
+    )
+    sp = out["split"]
+    say(
+        f"  of which: decoding {sp['decode_decisions_per_cpu_s']:,.0f} decisions per CPU-s, "
+        f"columns to Parquet {sp['write_decisions_per_cpu_s']:,.0f} per CPU-s"
+    )
+    if view_rows:
+        v = out["view_save"]
+        say(
+            f"view --save: {v['decisions_per_s']:,.0f} decisions/s, "
+            f"{v['decisions_per_cpu_s']:,.0f} per CPU-s, peak {v['max_peak_rss_mb']:.0f} MB"
+        )
+    if args.json:
+        print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
