@@ -1400,6 +1400,25 @@ def _episode_slice(value: str | None) -> Any:
     help="Write an .rrd file (open it later with `rerun FILE`) instead of a viewer.",
 )
 @click.option("--web", is_flag=True, help="Serve a web viewer instead of the native one.")
+@click.option(
+    "--web-port",
+    type=click.IntRange(1, 65535),
+    default=9090,
+    show_default=True,
+    help="With --web: the port of the viewer's page.",
+)
+@click.option(
+    "--grpc-port",
+    type=click.IntRange(1, 65535),
+    default=9876,
+    show_default=True,
+    help="With --web: the port the data is served on.",
+)
+@click.option(
+    "--no-browser",
+    is_flag=True,
+    help="With --web: do not ask the system to open the page (it does where there is a display).",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing --save file.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @friendly
@@ -1409,18 +1428,36 @@ def view_cmd(
     stride: int,
     save: str | None,
     web: bool,
+    web_port: int,
+    grpc_port: int,
+    no_browser: bool,
     force: bool,
     as_json: bool,
 ) -> None:
     """Show recordings in the rerun viewer (several side by side), or save them as .rrd."""
+    import os
+
     from navlearn.viewer import view
 
     if save and web:
         raise UserError("--save and --web exclude each other")
+    if web and web_port == grpc_port:
+        raise UserError("--web-port and --grpc-port must differ")
     sel = _episode_slice(episodes)
     if save and Path(save).exists() and not force:
         raise FileExistsError(f"{save} exists (use --force to overwrite)")
-    s = view(list(recordings), episodes=sel, stride=stride, save=save, web=web, spawn=True)
+    display = any(os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
+    s = view(
+        list(recordings),
+        episodes=sel,
+        stride=stride,
+        save=save,
+        web=web,
+        spawn=True,
+        web_port=web_port,
+        grpc_port=grpc_port,
+        open_browser=not no_browser and (display or not sys.platform.startswith("linux")),
+    )
     stream = s.pop("stream")  # keeps a web viewer's server alive while we wait
     where = save or s["url"] or "the rerun viewer"
     lines = [

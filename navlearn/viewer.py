@@ -82,6 +82,7 @@ MODE_COLORS = np.array(
     dtype=np.uint8,
 )
 SONAR_COLOR = (120, 170, 255, 160)
+START_COLOR = (70, 130, 230, 255)  # the start region's outline and label
 UNLEARNED = 9  # greedy-action class of a state whose Q-row is all zero
 
 
@@ -271,7 +272,18 @@ def _log_world(rr: Any, stream: Any, prefix: str, world: Any) -> None:
         rr.Boxes2D(
             mins=[[s.x[0], s.y[0]]],
             sizes=[[s.x[1] - s.x[0], s.y[1] - s.y[0]]],
-            colors=[(70, 130, 230, 90)],
+            colors=[START_COLOR],
+        ),
+        static=True,
+    )
+    # the box's own label is placed without the y-flip above, on top of the target's
+    # label (seen in a browser): a point label below the box instead
+    stream.log(
+        _path(prefix, "world/start_label"),
+        rr.Points2D(
+            [[(s.x[0] + s.x[1]) / 2, s.y[0] - 0.15]],
+            radii=[0.001],
+            colors=[START_COLOR],
             labels=["start"],
         ),
         static=True,
@@ -644,25 +656,50 @@ def _log_recording(
     return stats
 
 
-def blueprint(prefixes: Sequence[str], names: Sequence[str] | None = None) -> Any:
-    """The default layout: the top view large, the time series beside it."""
+FIELD_MARGIN = 0.4  # metres shown around the field in the top views
+
+
+def blueprint(
+    prefixes: Sequence[str],
+    names: Sequence[str] | None = None,
+    fields: Sequence[tuple[float, float]] | None = None,
+) -> Any:
+    """The default layout: the top view large, the time series beside it; one column per
+    recording when there are several. ``fields`` (width, height in metres, one per
+    recording) frame the top views on the field rather than on whatever the sonar rays
+    reach."""
     import rerun.blueprint as rrb
 
     names = list(names or prefixes)
+    fields = list(fields or [None] * len(prefixes))  # type: ignore[list-item]
     panels = [
-        _panel(rrb, p, n if len(prefixes) > 1 else "") for p, n in zip(prefixes, names, strict=True)
+        _panel(rrb, p, n if len(prefixes) > 1 else "", f)
+        for p, n, f in zip(prefixes, names, fields, strict=True)
     ]
     root = panels[0] if len(panels) == 1 else rrb.Horizontal(*panels)
-    return rrb.Blueprint(root, rrb.TimePanel(timeline="sim_time"), collapse_panels=False)
+    # The side panels (sources, blueprint tree, selection) took a third of the window in
+    # a browser; they stay a click away. Following, the time cursor ends at the end of
+    # the data, where "all trajectories so far" shows them all.
+    return rrb.Blueprint(
+        root,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline="sim_time", play_state="following"),
+    )
 
 
-def _panel(rrb: Any, prefix: str, name: str) -> Any:
+def _panel(rrb: Any, prefix: str, name: str, field: tuple[float, float] | None = None) -> Any:
     """One recording's views."""
     root = _path(prefix) if prefix else "/"
     at = (lambda s: f"{root.rstrip('/')}/{s}") if prefix else (lambda s: f"/{s}")
     title = f"{name}: " if name else ""
     every = rrb.TimeRangeBoundary.infinite()
     upto = rrb.TimeRangeBoundary.cursor_relative()
+    bounds = None
+    if field is not None:  # after the y-flip the field spans [0, w] x [0, h] as well
+        w, h = field
+        m = FIELD_MARGIN
+        bounds = rrb.VisualBounds2D(x_range=[-m, w + m], y_range=[-m, h + m])
     history = rrb.Spatial2DView(
         name=f"{title}all trajectories and collisions so far",
         origin=root,
@@ -670,22 +707,31 @@ def _panel(rrb: Any, prefix: str, name: str) -> Any:
             at("world"),
             at("world/field"),
             at("world/start_region"),
+            at("world/start_label"),
             at("world/target"),
             at("world/obstacles"),
             at("world/trajectory"),
             at("world/collisions"),
         ],
         time_ranges=[rrb.VisibleTimeRange(t, start=every, end=upto) for t in TIMELINES],
+        visual_bounds=bounds,
     )
-    top = rrb.Spatial2DView(name=f"{title}top view", origin=root, contents=[at("world/**")])
+    top = rrb.Spatial2DView(
+        name=f"{title}top view", origin=root, contents=[at("world/**")], visual_bounds=bounds
+    )
+    # the whole recording on the x axis: a window that follows the cursor showed nothing
+    # once the cursor was past the end of one of two recordings side by side
+    whole = rrb.TimeAxis(view_range=rrb.TimeRange(start=every, end=every))
+
+    def plot(label: str, origin: str, **kw: Any) -> Any:
+        return rrb.TimeSeriesView(name=f"{title}{label}", origin=at(origin), axis_x=whole, **kw)
+
     series = [
-        rrb.TimeSeriesView(name=f"{title}camera", origin=at("camera")),
-        rrb.TimeSeriesView(
-            name=f"{title}state", origin=at("state"), contents=[at("state"), at("relearn/**")]
-        ),
-        rrb.TimeSeriesView(name=f"{title}action and mode", origin=at("action")),
-        rrb.TimeSeriesView(name=f"{title}reward", origin=at("reward")),
-        rrb.TimeSeriesView(name=f"{title}episodes", origin=at("episodes")),
+        plot("camera", "camera"),
+        plot("state", "state", contents=[at("state"), at("relearn/**")]),
+        plot("action and mode", "action"),
+        plot("reward", "reward"),
+        plot("episodes", "episodes"),
     ]
     extra = rrb.Tabs(
         history,
@@ -707,12 +753,12 @@ def _panel(rrb: Any, prefix: str, name: str) -> Any:
 WEB_PORT = 9090  # rerun's default port for the web viewer's page
 
 
-def web_viewer_url(grpc_url: str) -> str:
-    """The page to open in a browser for a served stream (the web viewer on WEB_PORT,
+def web_viewer_url(grpc_url: str, web_port: int = WEB_PORT) -> str:
+    """The page to open in a browser for a served stream (the web viewer on ``web_port``,
     told where the data is)."""
     from urllib.parse import quote
 
-    return f"http://localhost:{WEB_PORT}/?url={quote(grpc_url, safe=':/')}"
+    return f"http://localhost:{web_port}/?url={quote(grpc_url, safe=':/')}"
 
 
 NO_VIEWER_HINT = "save the run with --save FILE.rrd, or serve it with --web"
@@ -753,13 +799,18 @@ def view(
     *,
     batch: int = BATCH_DECISIONS,
     fast: bool = True,
+    web_port: int = WEB_PORT,
+    grpc_port: int | None = None,
+    open_browser: bool = False,
 ) -> dict[str, Any]:
     """Show recordings in rerun: into ``save`` (an .rrd), a web viewer, or a spawned viewer.
 
     ``episodes`` selects episodes by position in each recording (``slice(0, 20)``),
     ``stride`` logs the decisions whose global index is a multiple of it. Returns what was
     logged per recording and in all, and under ``stream`` the open RecordingStream of a
-    web viewer or spawned viewer (a web viewer's server lives as long as it does).
+    web viewer or spawned viewer (a web viewer's server lives as long as it does). A web
+    viewer's page is served on ``web_port`` and its data on ``grpc_port`` (None: rerun's
+    default, 9876); ``open_browser`` asks the system to open the page.
     """
     if isinstance(paths, str | Path):
         paths = [paths]
@@ -778,15 +829,19 @@ def view(
     import rerun as rr
 
     prefixes = entity_prefixes([r.path for r in recs])
-    bp = blueprint(prefixes, prefixes)
+    from navlearn.world import world_from_dict
+
+    worlds = [world_from_dict(r.world_data() or {}, str(r.path)) for r in recs]
+    fields = [(w.width, w.height) for w in worlds]
+    bp = blueprint(prefixes, prefixes, fields)
     stream = rr.RecordingStream(APPLICATION_ID)
     url = None
     if save is not None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)  # as every output of navlearn
         stream.save(save, default_blueprint=bp)
     elif web:
-        url = stream.serve_grpc(default_blueprint=bp)
-        rr.serve_web_viewer(web_port=WEB_PORT, connect_to=url)
+        url = stream.serve_grpc(grpc_port=grpc_port, default_blueprint=bp)
+        rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=url)
     else:
         spawn_viewer(rr, stream, bp)
     t0 = time.perf_counter()
@@ -817,6 +872,6 @@ def view(
         "seconds": time.perf_counter() - t0,
         "save": None if save is None else str(save),
         "url": url,
-        "web_url": None if url is None else web_viewer_url(url),
+        "web_url": None if url is None else web_viewer_url(url, web_port),
         "stream": stream if save is None else None,
     }
