@@ -480,6 +480,7 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
         "quantizer": rec.spec().label,
         "states": rec.spec().n_states,
         "result": rec.result,
+        "repack": rec.repack or None,
     }
     for k in ("rs_p", "rs_c", "rs_d", "beta"):
         if k in rec.metadata:
@@ -495,6 +496,12 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
         *[f"    {t:<16} {c:>9}" for t, c in scan["channels"].items()],
         "  attachments  " + (", ".join(rec.attachment_names) or "none"),
     ]
+    if rec.repack:
+        cut = rec.repack.get("source_truncated") == "true"
+        lines.append(
+            f"  repacked     from {rec.repack.get('source')}"
+            + (" (cut off: its complete episodes, salvaged)" if cut else "")
+        )
     if summary["lineage"]:
         lines.append(
             "  lineage      "

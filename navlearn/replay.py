@@ -96,6 +96,9 @@ class Recording:
     # False once the batch sensor decoder (replay_columns) handed a read over to the
     # message-by-message one
     fast_sensors: bool = True
+    # the navlearn.repack metadata of a file written by `navlearn repack` (its source,
+    # whether that was cut off), else empty
+    repack: dict[str, Any] = field(default_factory=dict)
 
     @property
     def phase(self) -> str:
@@ -197,6 +200,7 @@ def open_recording(path: str | Path) -> Recording:
     result: dict[str, Any] = {}
     names: list[str] = []
     truncated = False
+    repack: dict[str, str] = {}
     # a complete file lists its metadata and attachments in its summary: a few reads
     # instead of a walk over every record (with message indexes, nine an episode)
     for kind, payload in _summary_items(p, size) or _walk(p, lambda c: False, want_messages=False):
@@ -206,6 +210,8 @@ def open_recording(path: str | Path) -> Recording:
                 meta = data
             elif name == m.METADATA_NAME + ".result":
                 result = data
+            elif name == m.METADATA_NAME + ".repack":
+                repack = data
         elif kind == "attachment":
             names.append(payload[0])
         elif kind == "truncated":
@@ -214,7 +220,9 @@ def open_recording(path: str | Path) -> Recording:
         raise RecordingError(
             f"{p}: an MCAP file but not a navlearn recording (no 'navlearn' metadata)"
         )
-    return Recording(p, _decode_meta(meta), _decode_meta(result), names, truncated)
+    rec = Recording(p, _decode_meta(meta), _decode_meta(result), names, truncated)
+    rec.repack = dict(repack)
+    return rec
 
 
 def _decode_meta(data: dict[str, str]) -> dict[str, Any]:

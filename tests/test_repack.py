@@ -114,6 +114,9 @@ def test_repack_salvages_a_cut_off_file(small_runs, tmp_path, cut):
     meta = {m.name: m.metadata for m in make_reader(open(out, "rb")).iter_metadata()}
     assert meta["navlearn.repack"]["source_truncated"] == "true"
     assert meta["navlearn.repack"]["source"] == "cut.mcap"
+    r = CliRunner().invoke(main, ["inspect", str(out)])
+    assert "repacked     from cut.mcap (cut off: its complete episodes, salvaged)" in r.output
+    assert "CUT OFF" not in r.output
 
 
 def test_repack_refuses_its_input_an_existing_output_and_a_non_recording(small_runs, tmp_path):
