@@ -326,23 +326,39 @@ def _log_world(rr: Any, stream: Any, prefix: str, world: Any) -> None:
     )
 
 
+# series colours, the same in every recording's column (rerun picks them by entity path
+# otherwise, so g_x was green beside one recording and blue beside the other)
+SERIES_FIRST, SERIES_SECOND, SERIES_THIRD = (31, 119, 180), (148, 103, 189), (120, 120, 120)
+
+
 def _log_series_styles(rr: Any, stream: Any, prefix: str, relearn: bool) -> None:
     """Series names and styles, static."""
-    for name, names in (
-        ("camera", ["g_x", "g_h", "visible"]),
-        ("state", ["state"]),
-        ("action", ["action", "mode"]),
-        ("reward", ["reward", "learned"]),
-        ("episodes/success_rate", ["success (running)", f"success (last {SUCCESS_WINDOW})"]),
+    first, second, third = SERIES_FIRST, SERIES_SECOND, SERIES_THIRD
+    for name, names, colors in (
+        ("camera", ["g_x", "g_h", "visible"], [first, second, third]),
+        ("state", ["state"], [first]),
+        ("action", ["action", "mode"], [first, second]),
+        ("reward", ["reward", "learned"], [first, third]),
+        (
+            "episodes/success_rate",
+            ["success (running)", f"success (last {SUCCESS_WINDOW})"],
+            [first, second],
+        ),
     ):
-        stream.log(_path(prefix, name), rr.SeriesLines(names=names), static=True)
+        stream.log(_path(prefix, name), rr.SeriesLines(names=names, colors=colors), static=True)
     stream.log(
         _path(prefix, "episodes/outcome"),
-        rr.SeriesPoints(names=["outcome (1 reached, 2 collided, 3 timeout, 4 out)"]),
+        rr.SeriesPoints(
+            names=["outcome (1 reached, 2 collided, 3 timeout, 4 out)"], colors=[third]
+        ),
         static=True,
     )
     if relearn:
-        stream.log(_path(prefix, "relearn/in_s_r"), rr.SeriesLines(names=["in S_r"]), static=True)
+        stream.log(
+            _path(prefix, "relearn/in_s_r"),
+            rr.SeriesLines(names=["in S_r"], colors=[(230, 60, 200)]),  # S_r as in q/relearn_states
+            static=True,
+        )
 
 
 def _attachment(rec: Recording, name: str) -> np.ndarray | None:
