@@ -132,3 +132,31 @@ def test_repack_refuses_its_input_an_existing_output_and_a_non_recording(small_r
     r = CliRunner().invoke(main, ["repack", str(other), "-o", str(tmp_path / "c.mcap")])
     assert r.exit_code == 1 and r.output.startswith("navlearn: error: ")
     assert "Traceback" not in r.output and not (tmp_path / "c.mcap").exists()
+
+
+def test_the_seeking_reader_gives_navlearns_decisions(small_runs):
+    """mcap's make_reader(f).iter_messages() (log-time order), decoded with the schemas in
+    the file: the same states, actions, modes and outcomes as navlearn's reader."""
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from navlearn import messages as m
+
+    for name in ("train", "app", "relearn"):
+        got: dict[str, list] = {"/state": [], "/action": [], "/episode": []}
+        with open(small_runs[name], "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _s, ch, _m, msg in reader.iter_decoded_messages(topics=list(got)):
+                if ch.topic == "/state":
+                    got["/state"].append((msg.episode, msg.step, msg.index))
+                elif ch.topic == "/action":
+                    got["/action"].append((msg.episode, msg.step, msg.index, msg.mode))
+                else:
+                    got["/episode"].append((msg.index, m.OUTCOMES[msg.outcome], msg.steps))
+        eps = list(open_recording(small_runs[name]).episodes())
+        assert got["/episode"] == [(e.index, e.outcome, e.steps) for e in eps]
+        assert got["/state"] == [(e.index, i, int(s)) for e in eps for i, s in enumerate(e.states)]
+        assert got["/action"] == [
+            (e.index, i, int(a), int(md))
+            for e in eps
+            for i, (a, md) in enumerate(zip(e.actions, e.modes, strict=True))
+        ]
