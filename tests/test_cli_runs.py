@@ -464,7 +464,8 @@ def test_a_killed_run_leaves_a_salvageable_recording(stopped, name, tmp_path):
         while at < len(data):
             opcodes.append(data[at])
             at += 9 + int.from_bytes(data[at + 1 : at + 9], "little")
-        assert at == len(data) and opcodes[-1] == 0x06  # a Chunk: an episode's /episode
+        # a Chunk (an episode's /episode) and the message index that follows it
+        assert at == len(data) and opcodes[-2:] == [0x06, 0x07]
     # the tools say it was cut off, and it still serves as a policy
     p = navlearn("inspect", out, "--json")
     assert p.returncode == 0, p.stderr
