@@ -624,6 +624,7 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
         "states": rec.spec().n_states,
         "noise": None if noise is None else noise.to_dict(),
         "result": rec.result,
+        "repack": rec.repack or None,
     }
     for k in ("rs_p", "rs_c", "rs_d", "beta"):
         if k in rec.metadata:
@@ -645,6 +646,12 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
             1,
             f"  DAMAGED: {scan['damaged_chunks']} decision chunk(s) failed their check; their "
             "sensor rows are lost, their episodes stand",
+        )
+    if rec.repack:
+        cut = rec.repack.get("source_truncated") == "true"
+        lines.append(
+            f"  repacked     from {rec.repack.get('source')}"
+            + (" (cut off: its complete episodes, salvaged)" if cut else "")
         )
     if summary["lineage"]:
         lines.append(
@@ -1450,6 +1457,97 @@ def experiment_baselines(
     )  # fmt: skip
 
 
+# -- repack and export (issue 17): recordings for other readers ----------------------
+
+
+@main.command("repack")
+@click.argument("recording", type=click.Path())
+@click.option(
+    "-o", "--output", required=True, type=click.Path(dir_okay=False), help="The file to write."
+)
+@click.option(
+    "--compact",
+    is_flag=True,
+    help="Without MCAP message indexes: about half the bytes, but MCAP's indexed readers "
+    "(@mcap/core, so Foxglove; the C++ library) refuse it.",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@friendly
+def repack_cmd(recording: str, output: str, compact: bool, force: bool, as_json: bool) -> None:
+    """Rewrite a recording with message indexes (or --compact, without); a cut-off file
+    becomes a complete one holding its complete episodes (salvaged)."""
+    from navlearn.repack import repack
+
+    r = repack(recording, output, message_indexes=not compact, force=force)
+    what = "salvaged" if r.truncated else "repacked"
+    _emit(
+        r.__dict__,
+        as_json,
+        [
+            f"{r.source}: {what} {r.episodes} episodes ({r.messages} messages, {r.chunks} chunks)"
+            + (
+                f"; cut off at byte {r.cut_at}, {r.dropped_chunks} chunk(s) of an unfinished "
+                "episode dropped"
+                if r.truncated
+                else ""
+            ),
+            f"  wrote {r.output}: {r.bytes_out} bytes (from {r.bytes_in}), "
+            + ("with message indexes" if r.message_indexes else "compact, no message indexes"),
+        ],
+    )
+
+
+@main.command("export")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path())
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="The Parquet file to write: one row per decision.",
+)
+@click.option(
+    "--episodes-table",
+    "episodes_output",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Also write this Parquet file: one row per episode.",
+)
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@friendly
+def export_cmd(
+    recordings: tuple[str, ...],
+    output: str,
+    episodes_output: str | None,
+    force: bool,
+    as_json: bool,
+) -> None:
+    """Decisions (and episodes) of recordings as Parquet, for pandas, polars or DuckDB."""
+    from navlearn.export import export_parquet
+
+    r = export_parquet(list(recordings), output, episodes_output=episodes_output, force=force)
+    summary = {
+        "output": r.output,
+        "episodes_output": r.episodes_output,
+        "decisions": r.decisions,
+        "episodes": r.episodes,
+        "row_groups": r.row_groups,
+        "seconds": r.seconds,
+        "recordings": [s.__dict__ for s in r.recordings],
+    }
+    lines = [
+        f"{s.file}: {s.episodes} episodes, {s.decisions} decisions"
+        + ("  (CUT OFF: exported the complete episodes)" if s.truncated else "")
+        for s in r.recordings
+    ]
+    lines.append(f"  wrote {r.output} ({r.decisions} rows, {r.row_groups} row groups)")
+    if r.episodes_output:
+        lines.append(f"  wrote {r.episodes_output} ({r.episodes} rows)")
+    _emit(summary, as_json, lines)
+
+
 # -- view and plot (issue 5): readers of recordings -------------------------------------
 
 
@@ -1489,6 +1587,25 @@ def _episode_slice(value: str | None) -> Any:
     help="Write an .rrd file (open it later with `rerun FILE`) instead of a viewer.",
 )
 @click.option("--web", is_flag=True, help="Serve a web viewer instead of the native one.")
+@click.option(
+    "--web-port",
+    type=click.IntRange(1, 65535),
+    default=9090,
+    show_default=True,
+    help="With --web: the port of the viewer's page.",
+)
+@click.option(
+    "--grpc-port",
+    type=click.IntRange(1, 65535),
+    default=9876,
+    show_default=True,
+    help="With --web: the port the data is served on.",
+)
+@click.option(
+    "--no-browser",
+    is_flag=True,
+    help="With --web: do not ask the system to open the page (it does where there is a display).",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing --save file.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @friendly
@@ -1498,20 +1615,38 @@ def view_cmd(
     stride: int,
     save: str | None,
     web: bool,
+    web_port: int,
+    grpc_port: int,
+    no_browser: bool,
     force: bool,
     as_json: bool,
 ) -> None:
     """Show recordings in the rerun viewer (several side by side), or save them as .rrd."""
+    import os
+
     from navlearn.viewer import view
 
     if save and web:
         raise UserError("--save and --web exclude each other")
+    if web and web_port == grpc_port:
+        raise UserError("--web-port and --grpc-port must differ")
     sel = _episode_slice(episodes)
     if save:
         from navlearn.validate import input_files, output_path
 
         output_path(save, force, input_files(*recordings))
-    s = view(list(recordings), episodes=sel, stride=stride, save=save, web=web, spawn=True)
+    display = any(os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
+    s = view(
+        list(recordings),
+        episodes=sel,
+        stride=stride,
+        save=save,
+        web=web,
+        spawn=True,
+        web_port=web_port,
+        grpc_port=grpc_port,
+        open_browser=not no_browser and (display or not sys.platform.startswith("linux")),
+    )
     stream = s.pop("stream")  # keeps a web viewer's server alive while we wait
     where = save or s["url"] or "the rerun viewer"
     lines = [

@@ -105,6 +105,9 @@ class Recording:
     # decision chunks that failed their check (their sensor rows are lost, their
     # episodes stand: an episode's columns travel in its /episode message)
     damaged: int = 0
+    # the navlearn.repack metadata of a file written by `navlearn repack` (its source,
+    # whether that was cut off), else empty
+    repack: dict[str, Any] = field(default_factory=dict)
     _spec: Any = field(default=None, repr=False, compare=False)
 
     @property
@@ -192,6 +195,18 @@ class Recording:
         else:
             yield from _iter_episodes(self, sensors, start, stop)
 
+    def to_arrow(self):
+        """Every decision as a ``pyarrow.Table``, one row each (:mod:`navlearn.export`)."""
+        from navlearn.export import to_arrow
+
+        return to_arrow(self)
+
+    def episodes_table(self):
+        """Every complete episode as a ``pyarrow.Table``, one row each (:mod:`navlearn.export`)."""
+        from navlearn.export import episodes_table
+
+        return episodes_table(self)
+
     def scan(self) -> dict[str, Any]:
         """One pass over the whole file: message counts per topic, episodes, truncation."""
         counts: dict[str, int] = {}
@@ -245,13 +260,18 @@ def open_recording(path: str | Path) -> Recording:
     names: list[str] = []
     truncated = False
     library = ""
-    for kind, payload in _walk(p, lambda c: False, want_messages=False):
+    repack: dict[str, str] = {}
+    # a complete file lists its metadata and attachments in its summary: a few reads
+    # instead of a walk over every record (with message indexes, nine an episode)
+    for kind, payload in _summary_items(p, size) or _walk(p, lambda c: False, want_messages=False):
         if kind == "metadata":
             name, data = payload
             if name == m.METADATA_NAME:
                 metas.append(data)
             elif name == m.METADATA_NAME + ".result":
                 result = data
+            elif name == m.METADATA_NAME + ".repack":
+                repack = data
         elif kind == "attachment":
             names.append(payload[0])
         elif kind == "truncated":
@@ -277,6 +297,7 @@ def open_recording(path: str | Path) -> Recording:
             f"got {rec.policy_name!r}"
         )
     rec.spec()  # a bad quantiser spec fails here, named
+    rec.repack = dict(repack)
     return rec
 
 
@@ -790,6 +811,75 @@ def _parse_attachment(body: bytes) -> tuple[str, bytes]:
 
 
 def _scan_attachments(path: Path) -> Iterator[tuple[str, bytes]]:
-    for kind, payload in _walk(path, lambda c: False, want_messages=False):
+    items = _summary_items(path, path.stat().st_size, attachments=True)
+    for kind, payload in items or _walk(path, lambda c: False, want_messages=False):
         if kind == "attachment":
             yield payload
+
+
+OP_ATTACHMENT_INDEX, OP_METADATA_INDEX = 0x0A, 0x0D
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, crc
+
+
+def _summary_items(
+    path: Path, size: int, attachments: bool = False
+) -> list[tuple[str, Any]] | None:
+    """("metadata", (name, dict)) and ("attachment", (name, bytes or b"")) of a complete
+    file, found through its summary's metadata and attachment indexes (an attachment's
+    bytes only with ``attachments``); None where there is no usable summary (a cut-off
+    file, or one written without those indexes): then the caller walks the file."""
+    tail = _FOOTER.size + len(MAGIC)
+    if size < len(MAGIC) + tail:
+        return None
+    try:
+        with open(path, "rb") as f:
+            f.seek(size - tail)
+            end = f.read(tail)
+            op, length, start, _offsets, _crc = _FOOTER.unpack_from(end, 0)
+            if op != OP_FOOTER or length != 20 or end[_FOOTER.size :] != MAGIC:
+                return None
+            if not len(MAGIC) <= start < size - tail:
+                return None
+            f.seek(start)
+            summary = f.read(size - tail - start)
+            found: list[tuple[int, int, str]] = []  # (offset, length, kind)
+            at = 0
+            while at + 9 <= len(summary):
+                rop, rlen = _REC.unpack_from(summary, at)
+                body = summary[at + 9 : at + 9 + rlen]
+                if len(body) < rlen:
+                    return None
+                if rop in (OP_ATTACHMENT_INDEX, OP_METADATA_INDEX):
+                    off, ln = struct.unpack_from("<QQ", body, 0)
+                    if off + ln > start or ln < 9:
+                        return None
+                    found.append(
+                        (off, ln, "attachment" if rop == OP_ATTACHMENT_INDEX else "metadata")
+                    )
+                at += 9 + rlen
+            if not any(k == "metadata" for *_, k in found):
+                return None
+            out: list[tuple[str, Any]] = []
+            f.seek(len(MAGIC))  # the Header record: who wrote the file
+            head = f.read(9)
+            hop, hlen = _REC.unpack_from(head, 0)
+            if hop == OP_HEADER:
+                body = f.read(hlen)
+                profile, end = _string(body, 0)
+                out.append(("header", (profile, _string(body, end)[0])))
+            for off, ln, kind in sorted(found):
+                f.seek(off)
+                rec = f.read(ln)
+                want = OP_ATTACHMENT if kind == "attachment" else OP_METADATA
+                if len(rec) < ln or rec[0] != want:
+                    return None
+                if kind == "metadata":
+                    out.append(("metadata", _parse_metadata(rec[9:])))
+                elif attachments:
+                    out.append(("attachment", _parse_attachment(rec[9:])))
+                else:
+                    name, _ = _string(rec, 9 + 16)
+                    out.append(("attachment", (name, b"")))
+            return out
+    except (OSError, struct.error, UnicodeDecodeError, ValueError):
+        return None

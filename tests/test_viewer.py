@@ -22,9 +22,8 @@ from navlearn.errors import RecordingError
 from navlearn.learner import LearnConfig
 from navlearn.noise import OFF
 from navlearn.quantizer import default_spec
-from navlearn.relearning import relearn, relearn_config
 from navlearn.replay import open_recording
-from navlearn.runs import record_application, record_training
+from navlearn.runs import record_training
 
 os.environ.pop("FORCE_RERUN_ANALYTICS", None)  # rerun 0.41's only analytics switch; keep it off
 
@@ -39,29 +38,10 @@ COLUMNS = "states actions modes learned rewards next_states t pose sonar camera"
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def runs(small_runs: dict[str, Path]) -> dict[str, Path]:
     """A tiny training run in E1, its policy applied in E2 (with collisions), and the
-    relearning run made from that application."""
-    d = tmp_path_factory.mktemp("recordings")
-    train = d / "train_e1.mcap"
-    record_training(
-        world="E1", out=train, trials=30, config=LearnConfig(eval_every=15, eval_trials=10)
-    )
-    app = d / "p1_e2.mcap"
-    for seed in range(20):  # a P1 that collides in E2, so that S_r is not empty
-        a = record_application("E2", train, app, trials=12, seed=seed, force=True)
-        if a["outcomes"]["COLLIDED"]:
-            break
-    assert a["outcomes"]["COLLIDED"], "no seed gave a collision of P1 in E2"
-    rel = d / "p2_e2.mcap"
-    cfg = relearn_config(LearnConfig(eval_every=10, eval_trials=10))
-    for seed in range(2, 12):  # a relearning that meets S_r, so it has both kinds of mode
-        relearn(app, rel, max_trials=20, batch=10, config=cfg, seed=seed, force=True)
-        modes = {int(k) for e in open_recording(rel).episodes() for k in e.modes}
-        if modes - {m.MODE_POLICY}:
-            break
-    assert modes - {m.MODE_POLICY}, "no seed's relearning met a state of S_r"
-    return {"train": train, "app": app, "relearn": rel}
+    relearning run made from that application (conftest's ``small_runs``)."""
+    return small_runs
 
 
 def assert_same_episodes(a: list, b: list) -> None:
