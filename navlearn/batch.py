@@ -1,0 +1,551 @@
+"""The batched simulator: N robots under one fixed greedy policy, stepped at once in NumPy.
+
+Nothing learns while a fixed policy is applied, so its episodes are independent and can
+all advance in lockstep, one sensing period per iteration, as arrays over robots (and
+robots x objects x sensors for the sonar). This module is that loop: the motion, the
+contacts, the 12 sonars, the camera, the noise, the quantiser, the held actions, the
+time limit and the outcomes of :class:`navlearn.env.NavigationEnv` under
+:class:`navlearn.wrappers.HoldAction`, for many episodes at once.
+
+pymunk stays the reference (SPEC 1): every operation here is the float arithmetic the
+scalar path performs, in the same order, so that the results are not merely close but
+equal, bit for bit (``tests/test_batch.py`` holds the outcomes, the decision counts and
+the recorded files to the scalar path on every built-in world, with noise off and on):
+
+- motion: the body gets the arc's chord / dt as velocity, then pymunk integrates
+  ``p += (v + v_bias) * dt`` and ``angle += (w + w_bias) * dt`` with zero biases;
+- contacts: pymunk's circle-circle test at the end of the step, ``distsq < (r1 + r2)**2``;
+  the target before the obstacles, then the field;
+- ``math.hypot`` is not libm's ``hypot`` (NumPy's ``np.hypot`` differs in the last bit
+  about once in 400 calls), so :func:`py_hypot` redoes CPython's algorithm on arrays;
+- the noise comes from each episode's own generator (:func:`navlearn.noise.episode_generator`),
+  drawn block by block in :func:`navlearn.noise.draw_block`'s order.
+
+``docs/design.md`` says what is vectorised and how it is held to pymunk;
+``docs/benchmarks.md`` how fast it is.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from navlearn import messages as msg
+from navlearn.env import DEFAULT_DT
+from navlearn.noise import BLOCK, NoiseSpec, episode_generator, resolve_noise
+from navlearn.quantizer import LOST_STATES, Quantizer, QuantizerSpec, default_spec
+from navlearn.robot import ACTIONS, TREAD, WHEEL_SPEED, Outcome
+from navlearn.sensors import (
+    CAMERA_FOCAL,
+    CAMERA_HALF_FOV,
+    CAMERA_HALF_HEIGHT,
+    N_SONAR,
+    SONAR_HALF_CONE,
+    SONAR_MAX_RANGE,
+    SONAR_SPACING,
+    TARGET_HEIGHT,
+    SensorGeometry,
+)
+from navlearn.world import ROBOT_RADIUS, World
+
+# wheel speeds of each action, m/s, as robot.Robot.step computes them (level * speed)
+_V_LEFT = np.array([lw * WHEEL_SPEED for lw, _ in ACTIONS])
+_V_RIGHT = np.array([rw * WHEEL_SPEED for _, rw in ACTIONS])
+_REACH_MAX = SONAR_MAX_RANGE + ROBOT_RADIUS  # centre distance of a maximum reading, metres
+_MAX_CONES = 8  # a disc's cones span at most 2 * (90 + 15) degrees: 8 sensors at 30 degrees
+_TAN_HALF_FOV = math.tan(CAMERA_HALF_FOV)
+_SPLIT = 134217729.0  # 2**27 + 1: Veltkamp's splitter for exact products
+# a row of a recording's readings matrix (recording.episode_rows): t, visible, side,
+# state, g_x, g_h, x, y, heading, 12 ranges
+READING_FIELDS = 9 + N_SONAR
+COLLECT = ("outcomes", "decisions", "readings")
+
+
+# -- exact arithmetic helpers --------------------------------------------------------------
+def _two_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(a * b rounded, its exact error) without FMA (Dekker)."""
+    p = a * b
+    c = _SPLIT * a
+    ah = c - (c - a)
+    al = a - ah
+    c = _SPLIT * b
+    bh = c - (c - b)
+    bl = b - bh
+    return p, al * bl - (((p - ah * bh) - al * bh) - ah * bl)
+
+
+def py_hypot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``math.hypot(x, y)`` elementwise, bit for bit: CPython's ``vector_norm`` on arrays.
+
+    Scales by a power of two, sums the squares with their exact errors, takes the root
+    and applies one differential correction (CPython's Modules/mathmodule.c). Finite
+    inputs, not subnormal, as distances here are. Both coordinates go through each NumPy
+    call together: its fixed cost, not the arithmetic, is what a step pays for.
+    """
+    a = np.abs(np.stack((x, y)))
+    mx = np.maximum(a[0], a[1])
+    if not mx.all():  # math.hypot(0, 0) is 0 (the algorithm below would divide by it)
+        zero = mx == 0.0
+        return np.where(zero, 0.0, py_hypot(np.where(zero, 1.0, x), y))
+    scale = np.ldexp(1.0, -np.frexp(mx)[1])
+    hi, lo = _two_product(a * scale, a * scale)
+    csum = 1.0 + hi[0]  # each addition exact: csum, with frac2 its lost low part
+    frac2 = 0.0 + (hi[0] - (csum - 1.0))
+    s = csum + hi[1]
+    frac2 = frac2 + (hi[1] - (s - csum))
+    csum = s
+    frac1 = (0.0 + lo[0]) + lo[1]
+    h = np.sqrt(csum - 1.0 + (frac1 + frac2))
+    hi, lo = _two_product(-h, h)
+    s = csum + hi
+    frac2 = frac2 + (hi - (s - csum))
+    frac1 = frac1 + lo
+    h = h + (s - 1.0 + (frac1 + frac2)) / (2.0 * h)
+    return h / scale
+
+
+def _clip(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``min(hi, max(lo, v))`` as Python evaluates it (the first argument wins ties)."""
+    v = np.where(v > lo, v, lo)
+    return np.where(v < hi, v, hi)
+
+
+# -- senses --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Senses:
+    """What N robots sense: ranges (N, 12) m, visible (N,), g_x, g_h (N,), side (N,)."""
+
+    ranges: np.ndarray
+    visible: np.ndarray
+    g_x: np.ndarray
+    g_h: np.ndarray
+    side: np.ndarray
+
+
+def sonar_batch(
+    geom: SensorGeometry,
+    d: np.ndarray,
+    bearing: np.ndarray,
+    noise: np.ndarray | None = None,
+) -> np.ndarray:
+    """:func:`navlearn.sensors.sonar_ranges` for N robots: (N, 12) ranges in metres.
+
+    ``d`` and ``bearing`` are (N, M) over the M circles (target first): the centre
+    distances (``math.hypot`` of the offsets dx, dy) and ``atan2(dy, dx) - heading``. Only the
+    (robot, circle) pairs within reach are visited, and of those only the cones that the
+    scalar loop visits (``ceil((bearing - reach) / sp)`` .. ``floor(...)``).
+    """
+    n = d.shape[0]
+    radii = geom.radii[None, :]
+    inside = (d <= radii).any(axis=1)  # a robot's centre inside an object reads 0 everywhere
+    near = np.full(n * N_SONAR, _REACH_MAX)
+    rob, obj = np.nonzero((d - radii < _REACH_MAX) & (d > radii))
+    if len(rob):
+        dp, rp, bp = d[rob, obj], geom.radii[obj], bearing[rob, obj]
+        reach = np.arcsin(rp / dp) + SONAR_HALF_CONE
+        sp = SONAR_SPACING
+        jlo = np.ceil((bp - reach) / sp)
+        jhi = np.floor((bp + reach) / sp)
+        cone = jlo[:, None] + np.arange(_MAX_CONES)  # (P, 8) candidate cone indices j
+        pi, ki = np.nonzero(cone <= jhi[:, None])
+        j = cone[pi, ki]
+        dj, rj, bj = dp[pi], rp[pi], bp[pi]
+        edge = np.abs(bj - j * sp) - SONAR_HALF_CONE  # the nearer cone edge to the bearing
+        s = dj * np.sin(edge)
+        disc = rj * rj - s * s
+        # where disc < 0 the cone misses the disc: its value is not kept
+        dist = np.where(edge <= 0.0, dj - rj, dj * np.cos(edge) - np.sqrt(np.maximum(disc, 0.0)))
+        keep = (edge <= 0.0) | (disc >= 0.0)
+        slot = rob[pi] * N_SONAR + np.mod(j, N_SONAR).astype(np.int64)
+        np.minimum.at(near, slot[keep], dist[keep])
+    v = near.reshape(n, N_SONAR) - ROBOT_RADIUS
+    if noise is not None:  # an echo gets the noise (inf: a missed echo)
+        v = np.where(v < SONAR_MAX_RANGE, v + noise, v)
+    v = np.where(v < 0.0, 0.0, np.where(v > SONAR_MAX_RANGE, SONAR_MAX_RANGE, v))
+    v[inside] = 0.0
+    return v
+
+
+def camera_batch(
+    geom: SensorGeometry,
+    x: np.ndarray,
+    y: np.ndarray,
+    dx: np.ndarray,
+    dy: np.ndarray,
+    d: np.ndarray,
+    bearing: np.ndarray,
+    noise: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`navlearn.sensors.camera` (with :func:`navlearn.sensors.sense`'s camera
+    noise, rows of [g_x offset, g_h offset, missed]) for N robots: visible, g_x, g_h, side.
+
+    ``dx``, ``dy``, ``d``, ``bearing``: the target's offset from each robot, its
+    ``math.hypot`` and ``atan2(dy, dx) - heading`` (N,).
+    """
+    rel = np.remainder(bearing + math.pi, 2 * math.pi) - math.pi  # radians, + is to the left
+    side = np.where(rel > 0, 1, np.where(rel < 0, -1, 0))
+    visible = np.abs(rel) <= CAMERA_HALF_FOV
+    vx, vy = dx, dy  # the segment robot -> target, against every obstacle
+    length2 = vx * vx + vy * vy
+    at_target = length2 == 0.0
+    length2 = np.where(at_target, 1.0, length2)
+    for ox, oy, orad in geom.obstacles:
+        u = ((ox - x) * vx + (oy - y) * vy) / length2
+        t = np.where(at_target, 0.0, _clip(u, 0.0, 1.0))
+        px, py = x + t * vx - ox, y + t * vy - oy
+        visible &= ~(px * px + py * py < orad * orad)
+    depth = d * np.cos(rel)
+    depth = np.where(visible, depth, 1.0)  # > 0 wherever the target is in view
+    g_x = -np.tan(rel) / _TAN_HALF_FOV  # image x grows to the right
+    g_h = CAMERA_FOCAL * TARGET_HEIGHT / (2.0 * CAMERA_HALF_HEIGHT * depth)
+    g_h = np.where(g_h < 1.0, g_h, 1.0)
+    if noise is not None:
+        visible &= noise[:, 2] == 0.0  # a missed frame hides the target
+        g_x = _clip(g_x + noise[:, 0], -1.0, 1.0)
+        g_h = _clip(g_h + noise[:, 1], 0.0, 1.0)
+    g_x = np.where(visible, g_x, 0.0)
+    g_h = np.where(visible, g_h, 0.0)
+    return visible, g_x, g_h, side
+
+
+def sense_batch(
+    geom: SensorGeometry,
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray,
+    sonar_noise: np.ndarray | None = None,
+    camera_noise: np.ndarray | None = None,
+) -> Senses:
+    """:func:`navlearn.sensors.sense` for N robots at once (noise rows: (N, 12), (N, 3))."""
+    dx = geom.xs[None, :] - x[:, None]
+    dy = geom.ys[None, :] - y[:, None]
+    return _sense(geom, x, y, heading, dx, dy, sonar_noise, camera_noise)
+
+
+def _sense(geom, x, y, heading, dx, dy, sonar_noise, camera_noise) -> Senses:
+    """:func:`sense_batch` given the offsets (N, M) of the circles from the robots."""
+    d = py_hypot(dx, dy)
+    bearing = np.arctan2(dy, dx) - heading[:, None]
+    ranges = sonar_batch(geom, d, bearing, sonar_noise)
+    vis, g_x, g_h, side = camera_batch(
+        geom, x, y, dx[:, 0], dy[:, 0], d[:, 0], bearing[:, 0], camera_noise
+    )
+    return Senses(ranges, vis, g_x, g_h, side)
+
+
+# -- the quantiser -------------------------------------------------------------------------
+def quantize_batch(q: Quantizer, s: Senses) -> np.ndarray:
+    """:meth:`navlearn.quantizer.Quantizer.index` for N readings: (N,) int64 states."""
+    spec = q.spec
+    n = len(s.visible)
+    idx = np.zeros(n, np.int64)
+    if spec.image:
+        img = np.zeros(n, np.int64)
+        for f in spec.image:
+            value = s.g_x if f.feature == "g_x" else s.g_h
+            img = img * f.bins + np.searchsorted(f.edges, value, side="right")
+        n_vis = spec.image_states - LOST_STATES
+        idx = np.where(s.visible, img, np.where(s.side > 0, n_vis, n_vis + 1))
+    if spec.sonar:
+        feats = sonar_features_batch(s.ranges, {f.feature for f in spec.sonar})
+        for f in spec.sonar:
+            idx = idx * f.bins + np.searchsorted(f.edges, feats[f.feature], side="right")
+    return idx
+
+
+def sonar_features_batch(ranges: np.ndarray, names: set[str]) -> dict[str, np.ndarray]:
+    """:func:`navlearn.features.sonar_features` for (N, 12) ranges: the features in ``names``."""
+    out: dict[str, np.ndarray] = {}
+    i_min = np.argmin(ranges, axis=1)  # the first of equal minima, as list.index finds it
+    rows = np.arange(len(ranges))
+    d_min = ranges[rows, i_min]
+    out["d_min"] = d_min
+    t_min = i_min * 30.0
+    out["theta_min"] = t_min
+    if names & {"d_max", "d_diff", "theta_max", "theta_mean", "theta_diff"}:
+        i_max = np.argmax(ranges, axis=1)
+        d_max = ranges[rows, i_max]
+        t_max = i_max * 30.0
+        gap = np.abs(t_max - t_min)
+        width = np.where(gap > 180.0, 360.0 - gap, gap)
+        mean = np.where(
+            gap <= 180.0,
+            np.minimum(t_min, t_max) + width / 2.0,
+            np.maximum(t_min, t_max) + width / 2.0,
+        )
+        out.update(
+            d_max=d_max,
+            d_diff=d_max - d_min,
+            theta_max=t_max,
+            theta_mean=np.remainder(mean, 360.0),
+            theta_diff=width,
+        )
+    if "d_mean" in names:  # math.fsum is exactly rounded; a NumPy sum is not
+        out["d_mean"] = np.array([math.fsum(r) for r in ranges.tolist()]) / N_SONAR
+    return out
+
+
+# -- the episodes --------------------------------------------------------------------------
+@dataclass
+class BatchResult:
+    """The episodes of one :func:`simulate` call, in start order.
+
+    ``outcomes`` and ``decisions`` per episode; with ``collect="decisions"`` or more, the
+    decisions of all episodes one after the other (episode ``i``'s are
+    ``offsets[i]:offsets[i + 1]``): the state each started in, its action, ticks and
+    reward; with ``collect="readings"``, ``readings`` holds each episode's
+    ``decisions + 1`` readings (the start, then the end of each decision) in the layout of
+    :func:`navlearn.recording.episode_rows`, episode ``i``'s at
+    ``offsets[i] + i:offsets[i + 1] + i + 1``.
+    """
+
+    outcomes: np.ndarray
+    decisions: np.ndarray
+    offsets: np.ndarray
+    states: np.ndarray | None = None
+    actions: np.ndarray | None = None
+    ticks: np.ndarray | None = None
+    rewards: np.ndarray | None = None
+    readings: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.outcomes)
+
+    def outcome(self, i: int) -> Outcome:
+        return Outcome(int(self.outcomes[i]))
+
+    def episode_states(self, i: int) -> np.ndarray:
+        """The state of each decision of episode ``i``."""
+        return self.states[self.offsets[i] : self.offsets[i + 1]]
+
+    def episode_actions(self, i: int) -> np.ndarray:
+        return self.actions[self.offsets[i] : self.offsets[i + 1]]
+
+    def episode_rows(self, i: int, mode: int = msg.MODE_POLICY) -> tuple[np.ndarray, np.ndarray]:
+        """Episode ``i`` as :func:`navlearn.recording.episode_rows`' (r, d) matrices, its
+        actions of ``mode``, none learned."""
+        a, b = self.offsets[i], self.offsets[i + 1]
+        d = np.empty((b - a, 5))
+        d[:, 0] = self.actions[a:b]
+        d[:, 1] = mode
+        d[:, 2] = 0.0
+        d[:, 3] = self.ticks[a:b]
+        d[:, 4] = self.rewards[a:b]
+        return self.readings[a + i : b + i + 1], d
+
+
+class _Noise:
+    """The noise of the episodes being simulated: the raw draws of one block each.
+
+    Block b of episode i is drawn from the episode's own generator when period
+    b * BLOCK is reached, in :func:`navlearn.noise.draw_block`'s order, straight into
+    arrays over all episodes (an ended episode's rows stay as they were); a period's rows
+    are scaled as they are used, by :func:`navlearn.noise.scale_block`'s formulas.
+    """
+
+    def __init__(self, spec: NoiseSpec, seeds: Sequence[int]) -> None:
+        n = len(seeds)
+        self.spec = spec
+        self.rngs = [episode_generator(int(s)) for s in seeds]
+        self.wheel_n = np.empty((n, BLOCK, 2))
+        self.sonar_n = np.empty((n, BLOCK, N_SONAR))
+        self.sonar_u = np.empty((n, BLOCK, N_SONAR))
+        self.camera_n = np.empty((n, BLOCK, 2))
+        self.camera_u = np.empty((n, BLOCK))
+
+    def draw(self, ids: np.ndarray) -> None:
+        """The next block of the episodes ``ids``."""
+        wn, sn, su, cn, cu = self.wheel_n, self.sonar_n, self.sonar_u, self.camera_n, self.camera_u
+        for i in ids.tolist():
+            rng = self.rngs[i]
+            rng.standard_normal(out=wn[i])
+            rng.standard_normal(out=sn[i])
+            rng.random(out=su[i])
+            rng.standard_normal(out=cn[i])
+            rng.random(out=cu[i])
+
+    def wheel(self, ids: np.ndarray, row: int) -> np.ndarray:
+        """(N, 2) speed factors of the wheels from period ``row`` of the block to the next."""
+        return np.maximum(0.0, 1.0 + self.spec.wheel * self.wheel_n[ids, row])
+
+    def sonar(self, ids: np.ndarray, row: int) -> np.ndarray:
+        """(N, 12) range offsets, m (inf: a missed echo)."""
+        miss = self.sonar_u[ids, row] < self.spec.sonar_miss
+        return np.where(miss, np.inf, self.spec.sonar * self.sonar_n[ids, row])
+
+    def camera(self, ids: np.ndarray, row: int) -> np.ndarray:
+        """(N, 3) rows of [g_x offset, g_h offset, missed (1.0) or not (0.0)]."""
+        out = np.empty((len(ids), 3))
+        n = self.camera_n[ids, row]
+        out[:, 0] = self.spec.camera_gx * n[:, 0]
+        out[:, 1] = self.spec.camera_gh * n[:, 1]
+        out[:, 2] = self.camera_u[ids, row] < self.spec.camera_miss
+        return out
+
+
+def simulate(
+    world: World,
+    policy: Sequence[int] | np.ndarray,
+    starts: Sequence[tuple[float, float, float]],
+    seeds: Sequence[int],
+    *,
+    spec: QuantizerSpec | None = None,
+    dt: float = DEFAULT_DT,
+    hold: bool = True,
+    max_hold: float = 3.0,
+    noise: str | NoiseSpec | dict | None = None,
+    collect: str = "outcomes",
+) -> BatchResult:
+    """Run a fixed policy from every start at once: the episodes the scalar env gives.
+
+    Episode ``i`` is ``env.reset(seed=seeds[i], options={"pose": starts[i]})`` and then
+    ``policy[state]`` at every decision, on ``learner.make_env``'s stack (a
+    :class:`navlearn.wrappers.HoldAction` of ``max_hold`` seconds when ``hold``).
+    ``noise``: as the env's ``noise=`` (None: the world's own). ``collect``: what to keep
+    beyond the outcomes and decision counts (:class:`BatchResult`).
+    """
+    if collect not in COLLECT:
+        raise ValueError(f"collect must be one of {', '.join(COLLECT)}, not {collect!r}")
+    if len(starts) != len(seeds):
+        raise ValueError(f"{len(starts)} starts but {len(seeds)} seeds")
+    world = world.with_noise(resolve_noise(noise))
+    quantizer = Quantizer(spec or default_spec())
+    pol = np.asarray(policy, np.int64)
+    if pol.shape != (quantizer.n_states,):
+        raise ValueError(f"policy has shape {pol.shape}, expected ({quantizer.n_states},)")
+    if len(pol) and (pol.min() < 0 or pol.max() >= len(ACTIONS)):
+        raise ValueError(f"policy actions must be 0..{len(ACTIONS) - 1}")
+    geom = SensorGeometry.of(world)
+    max_steps = int(round(world.time_limit / dt))
+    max_ticks = max(1, int(round(max_hold / dt))) if hold else 1
+    keep_decisions = collect != "outcomes"
+    keep_readings = collect == "readings"
+    n = len(starts)
+
+    x, y, h = np.empty(n), np.empty(n), np.empty(n)
+    for i, pose in enumerate(starts):  # as NavigationEnv.reset places the robot
+        px, py, ph = (float(v) for v in pose)
+        if not world.pose_is_free(px, py):
+            raise ValueError(
+                f"start pose ({px:.3f}, {py:.3f}) touches an object or leaves the field"
+            )
+        x[i], y[i], h[i] = px, py, math.remainder(ph, 2 * math.pi)
+    noisy = world.noise.enabled
+    noise_blocks = _Noise(world.noise, seeds) if noisy else None
+
+    ids = np.arange(n)  # the episodes still running, as indexes into the start order
+    outcomes = np.zeros(n, np.int64)
+    decisions = np.zeros(n, np.int64)
+    log: list[tuple[np.ndarray, ...]] = []  # per tick: the decisions that ended there
+    readings_log: list[np.ndarray] = []
+    t = 0
+
+    def noise_rows(ids: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The sonar and camera noise of period t of the episodes ``ids``."""
+        if noise_blocks is None:
+            return None, None
+        row = t % BLOCK
+        if row == 0:  # the first period of a block: draw it (NavigationEnv._noise_row)
+            noise_blocks.draw(ids)
+        return noise_blocks.sonar(ids, row), noise_blocks.camera(ids, row)
+
+    def reading_rows(s: Senses, state: np.ndarray, x, y, h) -> np.ndarray:
+        r = np.empty((len(state), READING_FIELDS))
+        r[:, 0] = t * dt
+        r[:, 1] = s.visible
+        r[:, 2] = s.side
+        r[:, 3] = state
+        r[:, 4] = s.g_x
+        r[:, 5] = s.g_h
+        r[:, 6] = x
+        r[:, 7] = y
+        r[:, 8] = h
+        r[:, 9:] = s.ranges
+        return r
+
+    senses = sense_batch(geom, x, y, h, *noise_rows(ids))
+    s0 = quantize_batch(quantizer, senses)
+    first_readings = reading_rows(senses, s0, x, y, h) if keep_readings else None
+    act = pol[s0]
+    ticks = np.zeros(n, np.int64)
+    reward = np.zeros(n)
+    touch2 = (ROBOT_RADIUS + geom.radii) * (ROBOT_RADIUS + geom.radii)  # pymunk's mindist**2
+    width, height = world.width, world.height
+    while len(ids):
+        # motion over period t: robot.Robot.step, then pymunk's position update
+        v_l, v_r = _V_LEFT[act], _V_RIGHT[act]
+        if noise_blocks is not None:
+            factors = noise_blocks.wheel(ids, t % BLOCK)
+            v_l = v_l * factors[:, 0]
+            v_r = v_r * factors[:, 1]
+        v = 0.5 * (v_l + v_r)  # m/s forward
+        w = (v_r - v_l) / TREAD  # rad/s counter-clockwise
+        turning = np.abs(w) > 1e-12
+        q = v / np.where(turning, w, 1.0)
+        fx = np.where(turning, q * np.sin(w * dt) / dt, v)
+        fy = np.where(turning, q * (1.0 - np.cos(w * dt)) / dt, 0.0)
+        c, s = np.cos(h), np.sin(h)
+        x = x + (c * fx - s * fy + 0.0) * dt  # + 0.0: pymunk adds the (zero) bias velocity
+        y = y + (s * fx + c * fy + 0.0) * dt
+        h = h + (w + 0.0) * dt
+        t += 1
+        # contacts at the end of the step (pymunk's CircleToCircle), then the field
+        dx = geom.xs[None, :] - x[:, None]
+        dy = geom.ys[None, :] - y[:, None]
+        hit = dx * dx + dy * dy < touch2
+        reached = hit[:, 0]
+        collided = hit[:, 1:].any(axis=1) & ~reached
+        outside = ~((0.0 <= x) & (x <= width) & (0.0 <= y) & (y <= height)) & ~reached & ~collided
+        out = np.where(
+            reached,
+            Outcome.REACHED,
+            np.where(collided, Outcome.COLLIDED, np.where(outside, Outcome.OUT_OF_FIELD, 0)),
+        )
+        if t >= max_steps:
+            out = np.where(out == 0, Outcome.TIMEOUT, out)
+        # the senses at period t
+        senses = _sense(geom, x, y, h, dx, dy, *noise_rows(ids))
+        state = quantize_batch(quantizer, senses)
+        reward = reward + np.where(reached, 1.0, 0.0)
+        ticks += 1
+        done = out != 0
+        ended = done | (state != s0) | (ticks >= max_ticks)
+        if ended.any():
+            e = np.nonzero(ended)[0]
+            decisions[ids[e]] += 1
+            if keep_decisions:
+                log.append((ids[e], s0[e], act[e], ticks[e], reward[e]))
+            if keep_readings:
+                readings_log.append(reading_rows(senses, state, x, y, h)[e])
+            go = ended & ~done
+            s0 = np.where(go, state, s0)
+            act = np.where(go, pol[state], act)
+            ticks[ended] = 0
+            reward[ended] = 0.0
+        if done.any():
+            outcomes[ids[done]] = out[done]
+            live = ~done
+            ids, x, y, h = ids[live], x[live], y[live], h[live]
+            s0, act, ticks, reward = s0[live], act[live], ticks[live], reward[live]
+    offsets = np.zeros(n + 1, np.int64)
+    np.cumsum(decisions, out=offsets[1:])
+    result = BatchResult(outcomes, decisions, offsets)
+    if keep_decisions:
+        if not log:  # no episode at all
+            log.append(tuple(np.zeros(0, dt_) for dt_ in (np.int64,) * 4 + (np.float64,)))
+        cols = [np.concatenate(c) for c in zip(*log, strict=True)]
+        order = np.argsort(cols[0], kind="stable")  # by episode, each in time order
+        result.states, result.actions, result.ticks, result.rewards = (c[order] for c in cols[1:])
+        if keep_readings:
+            ends = np.concatenate([*readings_log, np.zeros((0, READING_FIELDS))])[order]
+            rows = np.empty((n + len(ends), READING_FIELDS))
+            first = offsets[:-1] + np.arange(n)  # each episode's start row
+            rows[first] = first_readings
+            mask = np.ones(len(rows), bool)
+            mask[first] = False
+            rows[mask] = ends
+            result.readings = rows
+    return result
