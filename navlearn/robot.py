@@ -45,7 +45,7 @@ class Robot:
         self.world = world
         self.space = pymunk.Space()
         self.body = pymunk.Body(1.0, float("inf"))  # kinematic in effect: velocity is set
-        shape = pymunk.Circle(self.body, ROBOT_RADIUS)
+        self.shape = shape = pymunk.Circle(self.body, ROBOT_RADIUS)
         shape.sensor = True
         shape.collision_type = _ROBOT
         self.space.add(self.body, shape)
@@ -70,6 +70,13 @@ class Robot:
         self.body.angle = heading
         self.body.velocity = (0.0, 0.0)
         self.body.angular_velocity = 0.0
+        # forget the last episode's contacts: pymunk calls ``begin`` only for a contact
+        # that is new, so a start whose first step touches what the last episode ended
+        # touching went unreported (a curriculum start near the target after a REACHED);
+        # removing the shape drops its cached arbiters, and an episode depends on nothing
+        # before its reset
+        self.space.remove(self.shape)
+        self.space.add(self.shape)
         self.space.reindex_shapes_for_body(self.body)
         self._touched_target = self._touched_obstacle = False
 
