@@ -252,6 +252,16 @@ def noise_option(default_text: str) -> Callable:
     )
 
 
+batch_option = click.option(
+    "--batch",
+    type=click.Choice(["on", "off"]),
+    default="on",
+    show_default=True,
+    help="Evaluate and apply fixed policies with the batched simulator (all starts at "
+    "once, the same episodes) or, off, with the scalar pymunk env one episode at a time.",
+)
+
+
 def _noise(value: str | None) -> Any:
     """A checked --noise value as a NoiseSpec (None: not given)."""
     from navlearn.noise import resolve_noise
@@ -363,6 +373,7 @@ def common_out(fn: Callable) -> Callable:
     "3060 states [default: the paper's g_x,g_h,theta_min,d_min].",
 )
 @noise_option("the world's own: its [noise] table, else default")
+@batch_option
 @common_out
 @friendly
 def train_cmd(
@@ -375,6 +386,7 @@ def train_cmd(
     eval_trials: int,
     features: str | None,
     noise: str | None,
+    batch: str,
     output: str,
     force: bool,
     seed: int,
@@ -386,7 +398,9 @@ def train_cmd(
     from navlearn.learner import LearnConfig
     from navlearn.runs import graceful_stop, rate_text, record_training
 
-    config = LearnConfig(eval_every=eval_every, eval_trials=eval_trials, noise=_noise(noise))
+    config = LearnConfig(
+        eval_every=eval_every, eval_trials=eval_trials, noise=_noise(noise), batch=batch == "on"
+    )
     spec = None
     if features is not None:
         from navlearn.quantizer import SpecError, auto_spec
@@ -446,6 +460,7 @@ def train_cmd(
 )
 @click.option("--trials", type=click.IntRange(min=1), default=500, show_default=True)
 @noise_option("that of the policy's recording; for a .npy, the world's own")
+@batch_option
 @common_out
 @friendly
 def run_cmd(
@@ -453,6 +468,7 @@ def run_cmd(
     policy: str,
     trials: int,
     noise: str | None,
+    batch: str,
     output: str,
     force: bool,
     seed: int,
@@ -473,7 +489,7 @@ def run_cmd(
                 output,
                 seed=seed,
                 trials=trials,
-                config=LearnConfig(noise=_noise(noise)),
+                config=LearnConfig(noise=_noise(noise), batch=batch == "on"),
                 force=force,
                 progress=bar,
                 should_stop=flag,
@@ -802,6 +818,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @noise_option("that of RECORDING")
+@batch_option
 @s_r_options
 @writer_option
 @friendly
@@ -819,12 +836,14 @@ def relearn_cmd(
     as_json: bool,
     quiet: bool,
     noise: str | None,
+    batch: str,
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
     writer: str,
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
-    from navlearn.relearning import NothingToRelearn, relearn
+    from navlearn.learner import LearnConfig
+    from navlearn.relearning import NothingToRelearn, relearn, relearn_config
     from navlearn.runs import graceful_stop, rate_text
 
     if output is None:
@@ -850,6 +869,7 @@ def relearn_cmd(
                 widen_on=widen_on,
                 writer=writer,
                 noise=_noise(noise),
+                config=relearn_config(LearnConfig(batch=batch == "on")),
             )
     except NothingToRelearn as exc:
         bar.close()
@@ -906,6 +926,7 @@ def relearn_cmd(
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress messages.")
 @noise_option("the first world's own: its [noise] table, else default")
+@batch_option
 @writer_option
 @friendly
 def adapt_cmd(
@@ -921,6 +942,7 @@ def adapt_cmd(
     as_json: bool,
     quiet: bool,
     noise: str | None,
+    batch: str,
     writer: str,
 ) -> None:
     """The whole algorithm over a sequence of worlds; writes Table 2 into the run folder."""
@@ -948,7 +970,9 @@ def adapt_cmd(
                 output,
                 seed=seed,
                 config=cfg,
-                learn_config=LearnConfig(eval_trials=eval_trials, noise=_noise(noise)),
+                learn_config=LearnConfig(
+                    eval_trials=eval_trials, noise=_noise(noise), batch=batch == "on"
+                ),
                 log=None if quiet else bars.echo,
                 should_stop=flag,
                 writer=writer,
@@ -1071,6 +1095,7 @@ _sweep_opts = [
     click.option("--json", "as_json", is_flag=True, help="Print the aggregate as JSON."),
     click.option("--quiet", "-q", is_flag=True, help="No line per finished job."),
     noise_option("default"),
+    batch_option,
 ]
 
 
@@ -1143,12 +1168,15 @@ def _adapt_config(**kw: Any) -> Any:
     return AdaptConfig(**{k: v for k, v in kw.items() if v is not None})
 
 
-def _sweep_learn_config(eval_trials: int, noise: str | None, **kw: Any) -> Any:
-    """The learner's settings of a sweep: its evaluation and its noise (default: default)."""
+def _sweep_learn_config(eval_trials: int, noise: str | None, batch: str, **kw: Any) -> Any:
+    """The learner's settings of a sweep: its evaluation, its noise (default: default) and
+    which simulator evaluates."""
     from navlearn.learner import LearnConfig
     from navlearn.noise import DEFAULT
 
-    return LearnConfig(eval_trials=eval_trials, noise=_noise(noise) or DEFAULT, **kw)
+    return LearnConfig(
+        eval_trials=eval_trials, noise=_noise(noise) or DEFAULT, batch=batch == "on", **kw
+    )
 
 
 def _world_list(worlds: str) -> list[str]:
@@ -1176,6 +1204,7 @@ def experiment_table2(
     as_json: bool,
     quiet: bool,
     noise: str | None,
+    batch: str,
     worlds: str,
     learn_trials: int,
     relearn_trials: int,
@@ -1195,7 +1224,7 @@ def experiment_table2(
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),
         worlds=_world_list(worlds), config=cfg, workers=workers, ray_address=ray_address,
-        learn_config=_sweep_learn_config(eval_trials, noise),
+        learn_config=_sweep_learn_config(eval_trials, noise, batch),
     )  # fmt: skip
 
 
@@ -1220,6 +1249,7 @@ def experiment_transfer(
     as_json: bool,
     quiet: bool,
     noise: str | None,
+    batch: str,
     learn_trials: int,
     relearn_trials: int,
     scratch_trials: int,
@@ -1237,7 +1267,7 @@ def experiment_transfer(
     _run_experiment(
         "transfer", run_transfer, as_json, quiet, out_dir=output, seeds=range(seeds), config=cfg,
         scratch_trials=scratch_trials, eval_every=eval_every, workers=workers,
-        ray_address=ray_address, learn_config=_sweep_learn_config(eval_trials, noise),
+        ray_address=ray_address, learn_config=_sweep_learn_config(eval_trials, noise, batch),
     )  # fmt: skip
 
 
@@ -1277,6 +1307,7 @@ def experiment_features(
     as_json: bool,
     quiet: bool,
     noise: str | None,
+    batch: str,
     trials: int,
     world: str,
     max_states: int,
@@ -1307,7 +1338,7 @@ def experiment_features(
     _run_experiment(
         "features", run_features, as_json, quiet, out_dir=output, seeds=range(seeds),
         spaces=spaces, world=world, check_worlds=(world,), trials=trials, max_states=max_states,
-        learn_config=_sweep_learn_config(eval_trials, noise, eval_every=eval_every),
+        learn_config=_sweep_learn_config(eval_trials, noise, batch, eval_every=eval_every),
         record=not no_record, workers=workers, ray_address=ray_address,
     )  # fmt: skip
 
@@ -1330,6 +1361,7 @@ def experiment_baselines(
     as_json: bool,
     quiet: bool,
     noise: str | None,
+    batch: str,
     worlds: str,
     learn_trials: int,
     relearn_trials: int,
@@ -1344,7 +1376,7 @@ def experiment_baselines(
     _run_experiment(
         "baselines", run_baselines, as_json, quiet, out_dir=output, seeds=range(seeds),
         worlds=_world_list(worlds), config=cfg, record=not no_record, workers=workers,
-        ray_address=ray_address, learn_config=_sweep_learn_config(eval_trials, noise),
+        ray_address=ray_address, learn_config=_sweep_learn_config(eval_trials, noise, batch),
     )  # fmt: skip
 
 

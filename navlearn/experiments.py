@@ -147,6 +147,25 @@ def jsonable(x: Any) -> Any:
     return x
 
 
+# settings that say how a result is computed, not what it is: the batched simulator's
+# episodes are the scalar env's (tests/test_batch.py), so a sweep may resume with the
+# other; neither stored nor checked (path of keys)
+NEUTRAL_SETTINGS: tuple[tuple[str, ...], ...] = (("learn_config", "batch"),)
+
+
+def stored_params(params: dict[str, Any]) -> dict[str, Any]:
+    """A job's parameters as JSON values, as result.json stores and a resume checks them
+    (without :data:`NEUTRAL_SETTINGS`)."""
+    out = jsonable(params)
+    for path in NEUTRAL_SETTINGS:
+        d = out
+        for key in path[:-1]:
+            d = d.get(key) if isinstance(d, dict) else None
+        if isinstance(d, dict):
+            d.pop(path[-1], None)
+    return out
+
+
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON to a temporary file beside ``path``, then rename it over ``path``."""
     write_text_atomic(path, json.dumps(jsonable(data), indent=1, sort_keys=True) + "\n")
@@ -204,7 +223,7 @@ def execute(job: Job, root: str) -> dict[str, Any]:
             raise JobInterrupted(job.key)
     record = {
         "key": job.key,
-        "params": jsonable(job.params),
+        "params": stored_params(job.params),
         "result": result,
         "wall_time": time.perf_counter() - t0,
     }
@@ -378,10 +397,10 @@ def run_jobs(
         if rec is None:
             pending.append(job)
             continue
-        mine = json.dumps(jsonable(job.params), sort_keys=True)
+        mine = json.dumps(stored_params(job.params), sort_keys=True)
         stored = with_added_settings(rec.get("params") or {})
         if json.dumps(stored, sort_keys=True) != mine:
-            theirs, now = stored, jsonable(job.params)
+            theirs, now = stored, stored_params(job.params)
             diff = sorted(k for k in set(theirs) | set(now) if theirs.get(k) != now.get(k))
             raise ExperimentError(
                 f"{path} was made with other settings ({', '.join(diff)}); "
@@ -521,7 +540,7 @@ def _sweep(
             "; ".join(parts) + f"; run the same command again to resume {root}", report
         )
     results = [report.results[j.key] for j in jobs]
-    return Sweep(root, results, jsonable(jobs[0].params), report)
+    return Sweep(root, results, stored_params(jobs[0].params), report)
 
 
 # ---------------------------------------------------------------------------------------

@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
+from itertools import islice
 from typing import Any
 
 import numpy as np
@@ -69,6 +70,11 @@ class LearnConfig:
     """seed of the fixed evaluation starts"""
     noise: NoiseSpec | None = None
     """the robot's noise (navlearn.noise); None: the world's own"""
+    batch: bool = True
+    """evaluate and apply fixed policies with the batched simulator (navlearn.batch), whose
+    episodes are those of the scalar env (tests/test_batch.py); False: the scalar env, one
+    episode at a time. It says how results are computed, not what they are, so it is left
+    out of ``to_dict`` (a recording does not depend on it)"""
 
     def epsilon(self, trial: int) -> float:
         if self.epsilon_decay_trials <= 0:
@@ -84,7 +90,10 @@ class LearnConfig:
         return self.curriculum_start + (1.0 - self.curriculum_start) * f
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The settings that make a result (all but ``batch``), as plain data."""
+        d = asdict(self)
+        del d["batch"]
+        return d
 
 
 def make_env(world: World, spec: QuantizerSpec, config: LearnConfig) -> Any:
@@ -193,6 +202,33 @@ def evaluation_seeds(seed: int, n: int) -> list[int]:
     return [int(w >> np.uint64(1)) for w in words]  # below 2**63, as a recording stores
 
 
+def simulate_batch(
+    world: World,
+    policy: list[int] | np.ndarray,
+    starts: list[tuple[float, float, float]],
+    seeds: list[int],
+    spec: QuantizerSpec,
+    config: LearnConfig,
+    collect: str = "outcomes",
+) -> Any:
+    """The episodes of a fixed policy from ``starts`` on :func:`make_env`'s stack, all at
+    once (:func:`navlearn.batch.simulate`)."""
+    from navlearn.batch import simulate
+
+    return simulate(
+        world,
+        policy,
+        starts,
+        seeds,
+        spec=spec,
+        dt=config.dt,
+        hold=config.hold,
+        max_hold=config.max_hold,
+        noise=config.noise,
+        collect=collect,
+    )
+
+
 def evaluate(
     policy: Iterable[int] | np.ndarray,
     world: World,
@@ -201,16 +237,29 @@ def evaluate(
     trials: int | None = None,
     seed: int | None = None,
 ) -> dict[str, Any]:
-    """Success rate of a fixed policy over the evaluation starts (greedy, no learning)."""
+    """Success rate of a fixed policy over the evaluation starts (greedy, no learning).
+
+    All starts at once with the batched simulator unless ``config.batch`` is False.
+    """
     config = config or LearnConfig()
     spec = spec or default_spec()
     n = config.eval_trials if trials is None else trials
     eval_seed = config.eval_seed if seed is None else seed
     starts = world.sample_starts(eval_seed, n)
     seeds = evaluation_seeds(eval_seed, n)
-    env = make_env(world, spec, config)
     p = [int(a) for a in policy]
     counts = {o.name: 0 for o in Outcome if o != Outcome.NONE}
+    if config.batch:
+        res = simulate_batch(world, p, starts, seeds, spec, config)
+        for o, k in enumerate(np.bincount(res.outcomes, minlength=len(Outcome))):
+            if o != Outcome.NONE:
+                counts[Outcome(o).name] += int(k)
+        return {
+            "success_rate": counts["REACHED"] / n if n else 0.0,
+            "trials": n,
+            "outcomes": counts,
+        }
+    env = make_env(world, spec, config)
     for pose, episode_seed in zip(starts, seeds, strict=True):
         s, _ = env.reset(seed=episode_seed, options={"pose": pose})
         while True:
@@ -219,6 +268,39 @@ def evaluate(
                 counts[info["outcome"].name] += 1
                 break
     return {"success_rate": counts["REACHED"] / n if n else 0.0, "trials": n, "outcomes": counts}
+
+
+APPLY_CHUNK = 500  # episodes simulated at once by a batched application
+
+
+def _apply_batched(
+    world: World,
+    agent: Agent,
+    spec: QuantizerSpec,
+    starts: Iterator[tuple[tuple[float, float, float], int]],
+    recorder: Any,
+    episode_done: Callable[[EpisodeResult], bool],
+    stop_asked: Callable[[], bool],
+) -> bool:
+    """:func:`apply_policy`'s trials, :data:`APPLY_CHUNK` at a time with the batched
+    simulator, each handed on in start order as :func:`run_episode` would have finished
+    it (its visits counted, the recorder given its records); whether it was stopped."""
+    visits = agent.visits
+    collect = "readings" if recorder is not None else "decisions"
+    while chunk := list(islice(starts, APPLY_CHUNK)):
+        poses, seeds = [p for p, _ in chunk], [s for _, s in chunk]
+        res = simulate_batch(world, agent.policy, poses, seeds, spec, agent.config, collect)
+        for i, episode_seed in enumerate(seeds):
+            if stop_asked():
+                return True
+            states, actions = res.episode_states(i).tolist(), res.episode_actions(i).tolist()
+            for s, a in zip(states, actions, strict=True):
+                visits[s][a] += 1
+            if recorder is not None:
+                recorder.write_episode(episode_seed, *res.episode_rows(i), res.outcome(i))
+            if episode_done(EpisodeResult(res.outcome(i), len(states), states)):
+                return False
+    return False
 
 
 def curriculum_pose(
@@ -398,26 +480,44 @@ def apply_policy(
     interrupted = False
     fixed = world.sample_starts(config.eval_seed, trials) if eval_starts else None
     fixed_seeds = evaluation_seeds(config.eval_seed, trials) if eval_starts else None
-    try:
+
+    def trial_starts() -> Iterator[tuple[tuple[float, float, float], int]]:
+        """(pose, episode seed) of each trial, drawn as they are needed."""
         for i in range(trials):
-            if should_stop is not None and should_stop():
-                interrupted = True
-                break
             episode_seed = int(seed_rng.integers(2**63))
             if fixed is not None:  # the evaluation's starts and noise
-                pose, episode_seed = fixed[i], fixed_seeds[i]
-            else:
+                yield fixed[i], fixed_seeds[i]
+                continue
+            pose = world.sample_start(start_rng)
+            while not world.pose_is_free(pose[0], pose[1]):
                 pose = world.sample_start(start_rng)
-                while not world.pose_is_free(pose[0], pose[1]):
-                    pose = world.sample_start(start_rng)
-            res = run_episode(outer, agent, pose, episode_seed, recorder)
-            outcomes[res.outcome.name] += 1
-            done += 1
-            decisions += res.decisions
-            if progress and done % 20 == 0:
-                progress(done, outcomes["REACHED"] / done)
-            if on_episode is not None and on_episode(res):
-                break
+            yield pose, episode_seed
+
+    def episode_done(res: EpisodeResult) -> bool:
+        """Count a finished episode; whether the run is to stop after it."""
+        nonlocal done, decisions
+        outcomes[res.outcome.name] += 1
+        done += 1
+        decisions += res.decisions
+        if progress and done % 20 == 0:
+            progress(done, outcomes["REACHED"] / done)
+        return on_episode is not None and on_episode(res)
+
+    def stop_asked() -> bool:
+        return should_stop is not None and should_stop()
+
+    try:
+        if config.batch:
+            interrupted = _apply_batched(
+                world, agent, spec, trial_starts(), recorder, episode_done, stop_asked
+            )
+        else:
+            for pose, episode_seed in trial_starts():
+                if stop_asked():
+                    interrupted = True
+                    break
+                if episode_done(run_episode(outer, agent, pose, episode_seed, recorder)):
+                    break
     except KeyboardInterrupt:
         interrupted = True
     if progress and done % 20:  # the count it ended at (a monitor's stop, a Ctrl-C)

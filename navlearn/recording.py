@@ -707,7 +707,13 @@ class Recorder(gym.Wrapper):
 
     def _end_episode(self, outcome: Outcome, terminated: bool, truncated: bool) -> None:
         r, d = episode_rows(self._readings, self._decisions)
-        last = self._readings[-1]
+        self._decisions = []
+        self._write(r, d, outcome, terminated, truncated)
+
+    def _write(
+        self, r: np.ndarray, d: np.ndarray, outcome: Outcome, terminated: bool, truncated: bool
+    ) -> None:
+        last_t = float(r[-1, 0])  # seconds from the episode's start to its end
         end = EpisodeEnd(
             index=self._episode_index,
             seed=self._episode_seed,
@@ -715,16 +721,30 @@ class Recorder(gym.Wrapper):
             terminated=bool(terminated),
             truncated=bool(truncated),
             world_time=self._world_time,
-            ticks=int(round(last.t / self._dt)),
+            ticks=int(round(last_t / self._dt)),
         )
         self._sink.episode(r, d, end)
         # from here the episode is part of the file: an interrupt must not undo it in Q
         self.episodes_written += 1
         self.decisions_written += len(d)
         # the file's clock: the episode's last log time (its reward's, decision_columns' t1)
-        self._clock_ns = self._world_time + round(last.t * NS)
-        self._decisions = []
+        self._clock_ns = self._world_time + round(last_t * NS)
         self._flush()
+
+    def write_episode(self, seed: int, r: np.ndarray, d: np.ndarray, outcome: Outcome) -> None:
+        """Record a whole episode that was simulated without this env (``navlearn.batch``).
+
+        ``r`` and ``d`` are :func:`episode_rows`' matrices of its readings and decisions;
+        the records are those that ``reset(seed=seed)`` and a ``step`` per decision write.
+        """
+        self._episode_index += 1
+        self._episode_seed = int(seed or 0)
+        self._world_time = self._clock_ns + (NS // 5 if self._clock_ns else 0)
+        self._readings, self._decisions = [], []
+        terminated = outcome in (Outcome.REACHED, Outcome.COLLIDED, Outcome.OUT_OF_FIELD)
+        truncated = outcome == Outcome.TIMEOUT
+        self.last_step = (float(d[-1, 4]), int(r[-1, 3]), terminated)
+        self._write(r, d, outcome, terminated, truncated)
 
     def _flush(self) -> None:
         self._sink.flush()

@@ -49,6 +49,7 @@ def relearn_config(base: LearnConfig | None = None, eval_trials: int | None = No
         eval_seed=b.eval_seed,
         eval_trials=eval_trials if eval_trials is not None else b.eval_trials,
         noise=b.noise,
+        batch=b.batch,
     )
 
 

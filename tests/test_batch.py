@@ -1,0 +1,348 @@
+"""The batched simulator against the scalar env, which stays the reference (SPEC 1).
+
+First its pure parts against the scalar functions they vectorise (``math.hypot``, the
+senses, the noise blocks, the quantiser), then whole episodes: the same outcome and the
+same number of decisions from every evaluation start of every built-in world, with
+noise off and with the default noise, the sensed values at every step, and recordings
+that are the scalar path's byte for byte.
+
+The default run holds all 500 evaluation starts of E1 under the default noise and 25
+starts of every other (world, noise) pair; ``NAVLEARN_BATCH_FULL=1`` holds all 500 starts
+of every built-in world with noise off and on (some minutes).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import types
+
+import numpy as np
+import pytest
+
+from navlearn import batch
+from navlearn.env import NavigationEnv
+from navlearn.learner import (
+    EVAL_SEED,
+    LearnConfig,
+    apply_policy,
+    evaluate,
+    evaluation_seeds,
+    make_env,
+)
+from navlearn.noise import BLOCK, DEFAULT, OFF, NoiseSpec, draw_block, episode_generator
+from navlearn.quantizer import Quantizer, auto_spec, default_spec
+from navlearn.recording import episode_rows
+from navlearn.robot import Outcome
+from navlearn.sensors import SensorGeometry, sense
+from navlearn.world import BUILTIN_WORLDS, load_world
+
+FULL = os.environ.get("NAVLEARN_BATCH_FULL") == "1"
+NOISES = {"off": OFF, "default": DEFAULT}
+
+
+def rule_policy(spec=None, mix: float = 0.1, seed: int = 5) -> np.ndarray:
+    """Steer to the target and turn from a near obstacle ahead, with a fraction ``mix``
+    of the states given a random action: it reaches, collides and times out."""
+    q = Quantizer(spec or default_spec())
+    pol = np.zeros(q.n_states, np.int64)
+    for s in range(q.n_states):
+        b = q.decode(s)
+        target, g_x, g_h = b.get("target"), b.get("g_x", 1), b.get("g_h", 0)
+        theta, d_min = b.get("theta_min", 0), b.get("d_min", 14)
+        if target == "lost-left":
+            pol[s] = 6  # spin left
+        elif target == "lost-right":
+            pol[s] = 2  # spin right
+        elif d_min <= 2 and theta in (0, 1, 11) and g_h < 3:
+            pol[s] = 6 if theta == 11 else 2
+        else:
+            pol[s] = (3, 0, 1)[g_x]  # target left: turn left; ahead: forward; right: right
+    rng = np.random.default_rng(seed)
+    return np.where(rng.random(q.n_states) < mix, rng.integers(0, 9, q.n_states), pol)
+
+
+def scalar_episodes(world, policy, starts, seeds, spec, config) -> list[tuple[int, int, list]]:
+    """(outcome, decisions, readings) of each start on the scalar env (learner.make_env)."""
+    env = make_env(world, spec, config)
+    out = []
+    for pose, seed in zip(starts, seeds, strict=True):
+        s, info = env.reset(seed=seed, options={"pose": pose})
+        readings = [info["reading"]]
+        while True:
+            s, _, terminated, truncated, info = env.step(int(policy[s]))
+            readings.append(info["reading"])
+            if terminated or truncated:
+                break
+        out.append((int(info["outcome"]), len(readings) - 1, readings))
+    return out
+
+
+# -- 1. the pure parts ---------------------------------------------------------------------
+def test_py_hypot_is_math_hypot_bit_for_bit() -> None:
+    rng = np.random.default_rng(0)
+    for scale in (1e-3, 1.0, 6.0, 100.0):
+        x = rng.uniform(-scale, scale, 200_000)
+        y = rng.uniform(-scale, scale, 200_000)
+        want = np.array([math.hypot(a, b) for a, b in zip(x.tolist(), y.tolist(), strict=True)])
+        assert np.array_equal(batch.py_hypot(x, y), want)
+    # NumPy's own hypot is not math.hypot: the reason py_hypot exists
+    assert not np.array_equal(np.hypot(x, y), want)
+    assert batch.py_hypot(np.array([0.0, 0.0, 3.0]), np.array([0.0, 2.0, 4.0])).tolist() == [
+        0.0,
+        2.0,
+        5.0,
+    ]
+
+
+@pytest.mark.parametrize("noisy", [False, True])
+def test_senses_equal_the_scalar_sensors(crowded_world, builtin_worlds, noisy) -> None:
+    rng = np.random.default_rng(3)
+    spec = NoiseSpec(sonar=0.05, sonar_miss=0.2, camera_gx=0.1, camera_gh=0.1, camera_miss=0.2)
+    for world in [crowded_world, *builtin_worlds.values()]:
+        geom = SensorGeometry.of(world)
+        n = 400
+        x = rng.uniform(-0.5, world.width + 0.5, n)
+        y = rng.uniform(-0.5, world.height + 0.5, n)
+        h = rng.uniform(-40.0, 40.0, n)  # pymunk's angle is not wrapped
+        block = draw_block(spec, rng, n) if noisy else None
+        sn = np.array(block.sonar) if noisy else None
+        cn = np.array(block.camera) if noisy else None
+        got = batch.sense_batch(geom, x, y, h, sn, cn)
+        for i in range(n):
+            ranges, vis, g_x, g_h, side = sense(
+                geom,
+                x[i],
+                y[i],
+                h[i],
+                block.sonar[i] if noisy else None,
+                block.camera[i] if noisy else None,
+            )
+            where = f"{world.name} pose {i}"
+            assert got.ranges[i].tolist() == list(ranges), where
+            assert (bool(got.visible[i]), got.g_x[i], got.g_h[i], int(got.side[i])) == (
+                vis,
+                g_x,
+                g_h,
+                side,
+            ), where
+
+
+def test_noise_rows_are_the_env_blocks() -> None:
+    seeds = [3, 2**62 + 17, 99]
+    noise = batch._Noise(DEFAULT, seeds)
+    ids = np.arange(len(seeds))
+    rngs = [episode_generator(s) for s in seeds]
+    for _ in range(3):  # blocks 0, 1, 2
+        noise.draw(ids)
+        blocks = [draw_block(DEFAULT, r) for r in rngs]
+        for row in (0, 17, BLOCK - 1):
+            assert noise.wheel(ids, row).tolist() == [b.wheel[row] for b in blocks]
+            assert noise.sonar(ids, row).tolist() == [b.sonar[row] for b in blocks]
+            assert noise.camera(ids, row).tolist() == [b.camera[row] for b in blocks]
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        default_spec(),
+        auto_spec(["g_h", "theta_min", "d_diff"]),
+        auto_spec(["g_x", "theta_mean", "d_mean"]),
+        auto_spec(["theta_max", "theta_diff", "d_max"]),
+        auto_spec(["g_x", "g_h"]),
+    ],
+    ids=lambda s: s.label,
+)
+def test_quantizer_equals_the_scalar_index(spec) -> None:
+    rng = np.random.default_rng(4)
+    n = 3000
+    ranges = rng.choice([0.0, 0.4, 1.0, 2.2, 3.0], (n, 12))  # ties in min and max
+    ranges[: n // 2] = rng.uniform(0.0, 3.0, (n // 2, 12))
+    s = batch.Senses(
+        ranges,
+        rng.random(n) < 0.7,
+        rng.uniform(-1, 1, n),
+        rng.uniform(0, 1, n),
+        rng.choice([-1, 0, 1], n),
+    )
+    s.g_x[~s.visible] = 0.0
+    q = Quantizer(spec)
+    want = [
+        q.index(ranges[i].tolist(), bool(s.visible[i]), s.g_x[i], s.g_h[i], int(s.side[i]))
+        for i in range(n)
+    ]
+    assert batch.quantize_batch(q, s).tolist() == want
+
+
+# -- 2. whole episodes against the scalar env ---------------------------------------------
+def _cases() -> list:
+    cases = []
+    for world in BUILTIN_WORLDS:
+        for noise in NOISES:
+            n = 500 if FULL or (world, noise) == ("E1", "default") else 25
+            cases.append(pytest.param(world, noise, n, id=f"{world}-{noise}-{n}"))
+    return cases
+
+
+@pytest.mark.parametrize("world_name,noise,n", _cases())
+def test_outcomes_and_decisions_equal_the_scalar_env(world_name, noise, n) -> None:
+    world = load_world(world_name)
+    spec = default_spec()
+    config = LearnConfig(noise=NOISES[noise])
+    policy = rule_policy(spec)
+    starts = world.sample_starts(EVAL_SEED, n)
+    seeds = evaluation_seeds(EVAL_SEED, n)
+    res = batch.simulate(world, policy, starts, seeds, spec=spec, noise=config.noise)
+    want = scalar_episodes(world, policy, starts, seeds, spec, config)
+    for i, (outcome, decisions, _) in enumerate(want):
+        assert (res.outcomes[i], res.decisions[i]) == (outcome, decisions), f"start {i}"
+    if n == 500:  # a test that can tell the outcomes apart
+        assert {Outcome.REACHED, Outcome.COLLIDED, Outcome.TIMEOUT} <= set(res.outcomes.tolist())
+
+
+@pytest.mark.parametrize("noise", ["off", "default"])
+@pytest.mark.parametrize("hold", [True, False])
+def test_sensed_values_at_every_step(noise, hold) -> None:
+    # with hold=False every step is a decision, so the readings are those of every step
+    world = load_world("E2")
+    spec = default_spec()
+    config = LearnConfig(noise=NOISES[noise], hold=hold)
+    policy = rule_policy(spec)
+    starts = world.sample_starts(EVAL_SEED, 8)
+    seeds = evaluation_seeds(EVAL_SEED, 8)
+    res = batch.simulate(
+        world, policy, starts, seeds, spec=spec, noise=config.noise, hold=hold, collect="readings"
+    )
+
+    for i, (outcome, decisions, readings) in enumerate(
+        scalar_episodes(world, policy, starts, seeds, spec, config)
+    ):
+        assert res.outcomes[i] == outcome
+        r, _ = episode_rows(readings, [(0, 0, 0, 0, 0.0)] * decisions)
+        got, d = res.episode_rows(i)
+        assert got.shape == r.shape, f"episode {i}"
+        for step in range(len(r)):
+            assert np.allclose(got[step], r[step], rtol=0, atol=1e-9), f"episode {i} step {step}"
+        assert np.array_equal(got, r), f"episode {i}: not bit for bit"  # and exactly
+        assert np.array_equal(d[:, 0], policy[r[:-1, 3].astype(int)])
+
+
+def test_a_crowded_world_and_leaving_the_field(crowded_world) -> None:
+    # 30 obstacles of mixed radii, starts anywhere, mostly forward: out of the field too
+    spec = default_spec()
+    rng = np.random.default_rng(8)
+    policy = np.where(rng.random(spec.n_states) < 0.7, 0, rng.integers(0, 9, spec.n_states))
+    config = LearnConfig(noise=DEFAULT)
+    starts = []
+    while len(starts) < 60:
+        pose = crowded_world.sample_start(rng)
+        if crowded_world.pose_is_free(pose[0], pose[1]):
+            starts.append(pose)
+    seeds = rng.integers(0, 2**63, 60).tolist()
+    res = batch.simulate(crowded_world, policy, starts, seeds, spec=spec, noise=DEFAULT)
+    want = scalar_episodes(crowded_world, policy, starts, seeds, spec, config)
+    assert res.outcomes.tolist() == [o for o, _, _ in want]
+    assert res.decisions.tolist() == [d for _, d, _ in want]
+    assert {Outcome.COLLIDED, Outcome.OUT_OF_FIELD} <= set(res.outcomes.tolist())
+
+
+def test_evaluate_is_the_same_either_way() -> None:
+    world = load_world("E3")
+    policy = rule_policy()
+    for noise in (OFF, DEFAULT):
+        on = evaluate(policy, world, config=LearnConfig(noise=noise), trials=40)
+        off = evaluate(policy, world, config=LearnConfig(noise=noise, batch=False), trials=40)
+        assert on == off
+
+
+def test_a_bad_start_or_policy_is_refused() -> None:
+    world = load_world("E1")
+    with pytest.raises(ValueError, match="touches an object"):
+        batch.simulate(world, rule_policy(), [(3.0, 3.0, 0.0)], [0])
+    with pytest.raises(ValueError, match="shape"):
+        batch.simulate(world, [0, 1], [(3.0, 0.7, 1.5)], [0])
+    env = NavigationEnv(world)  # the scalar env refuses the same start
+    with pytest.raises(ValueError, match="touches an object"):
+        env.reset(seed=0, options={"pose": (3.0, 3.0, 0.0)})
+
+
+# -- 3. recorded as before -----------------------------------------------------------------
+def _q_of(policy: np.ndarray) -> np.ndarray:
+    q = np.zeros((len(policy), 9))
+    q[np.arange(len(policy)), policy] = 1.0
+    return q
+
+
+@pytest.mark.parametrize(
+    "kind", ["evaluation", "run", "monitored"], ids=["eval-starts", "random-starts", "monitor"]
+)
+def test_recordings_are_the_scalar_paths_byte_for_byte(tmp_path, monkeypatch, kind) -> None:
+    from navlearn import learner
+    from navlearn.adaptation import ChangeMonitor
+    from navlearn.runs import record_application
+
+    # the one wall-clock field of a recording is the result's wall_time: make it 0
+    monkeypatch.setattr(learner, "time", types.SimpleNamespace(perf_counter=lambda: 0.0))
+    policy_file = tmp_path / "rule.npy"
+    np.save(policy_file, _q_of(rule_policy()))
+    files, summaries = {}, {}
+    for mode in ("on", "off"):
+        out = tmp_path / f"{kind}_{mode}.mcap"
+        summaries[mode] = record_application(
+            "E2",
+            policy_file,
+            out,
+            seed=4,
+            trials=60,
+            config=LearnConfig(noise=DEFAULT, batch=mode == "on"),
+            eval_starts=kind == "evaluation",
+            monitor=ChangeMonitor(0.95) if kind == "monitored" else None,
+            min_trials=10,
+        )
+        files[mode] = out.read_bytes()
+    assert summaries["on"]["episodes"] > 0
+    if kind == "monitored":
+        assert summaries["on"]["change_detected"] and summaries["on"]["trials"] < 60
+    assert summaries["on"] == {**summaries["off"], "output": summaries["on"]["output"]}
+    assert files["on"] == files["off"]
+
+
+def test_apply_policy_counts_the_same_visits() -> None:
+    world = load_world("E4")
+    policy = rule_policy()
+    runs = [
+        apply_policy(world, policy, config=LearnConfig(batch=b), trials=30, seed=2, eval_starts=e)
+        for e in (True, False)
+        for b in (True, False)
+    ]
+    for on, off in (runs[:2], runs[2:]):
+        assert np.array_equal(on.pop("visits"), off.pop("visits"))
+        on.pop("wall_time"), off.pop("wall_time")
+        assert on == off
+
+
+def test_the_batch_setting_is_not_part_of_a_result() -> None:
+    from navlearn.experiments import stored_params
+
+    assert "batch" not in LearnConfig().to_dict()
+    on = stored_params({"learn_config": LearnConfig(), "seed": 1})
+    off = stored_params({"learn_config": LearnConfig(batch=False), "seed": 1})
+    assert on == off and "batch" not in on["learn_config"]
+
+
+def test_an_episode_does_not_depend_on_the_one_before() -> None:
+    # the last episode ends touching the target; the next starts one step from it: the
+    # contact is new to this episode and must be reported (pymunk's begin callback fires
+    # only for a new contact, and the robot once kept its cached contacts over a reset)
+    world = load_world("E1")
+    tx, ty = world.target.x, world.target.y
+    near = (tx, ty - 0.43, math.pi / 2)  # 3 cm from touching, facing the target
+    env = NavigationEnv(world, observation="state", noise="off")
+    env.reset(seed=0, options={"pose": near})
+    _, reward, terminated, _, info = env.step(0)
+    assert terminated and info["outcome"] == Outcome.REACHED
+    env.reset(seed=0, options={"pose": (tx + 0.05, ty - 0.43, math.pi / 2)})
+    _, _, terminated, _, info = env.step(0)
+    assert terminated and info["outcome"] == Outcome.REACHED
+    res = batch.simulate(world, np.zeros(3060, np.int64), [near], [0], noise="off")
+    assert res.outcomes.tolist() == [Outcome.REACHED] and res.decisions.tolist() == [1]
