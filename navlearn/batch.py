@@ -177,26 +177,30 @@ def camera_batch(
     dy: np.ndarray,
     d: np.ndarray,
     bearing: np.ndarray,
+    obstacle_dx: np.ndarray,
+    obstacle_dy: np.ndarray,
     noise: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`navlearn.sensors.camera` (with :func:`navlearn.sensors.sense`'s camera
     noise, rows of [g_x offset, g_h offset, missed]) for N robots: visible, g_x, g_h, side.
 
     ``dx``, ``dy``, ``d``, ``bearing``: the target's offset from each robot, its
-    ``math.hypot`` and ``atan2(dy, dx) - heading`` (N,).
+    ``math.hypot`` and ``atan2(dy, dx) - heading`` (N,); ``obstacle_dx``, ``obstacle_dy``:
+    the obstacles' offsets (N, M - 1).
     """
     rel = np.remainder(bearing + math.pi, 2 * math.pi) - math.pi  # radians, + is to the left
     side = np.where(rel > 0, 1, np.where(rel < 0, -1, 0))
     visible = np.abs(rel) <= CAMERA_HALF_FOV
-    vx, vy = dx, dy  # the segment robot -> target, against every obstacle
-    length2 = vx * vx + vy * vy
-    at_target = length2 == 0.0
-    length2 = np.where(at_target, 1.0, length2)
-    for ox, oy, orad in geom.obstacles:
-        u = ((ox - x) * vx + (oy - y) * vy) / length2
+    if geom.obstacles:  # the segment robot -> target against every obstacle at once
+        vx, vy = dx[:, None], dy[:, None]
+        length2 = vx * vx + vy * vy
+        at_target = length2 == 0.0
+        u = (obstacle_dx * vx + obstacle_dy * vy) / np.where(at_target, 1.0, length2)
         t = np.where(at_target, 0.0, _clip(u, 0.0, 1.0))
-        px, py = x + t * vx - ox, y + t * vy - oy
-        visible &= ~(px * px + py * py < orad * orad)
+        ox, oy = geom.xs[None, 1:], geom.ys[None, 1:]
+        px, py = x[:, None] + t * vx - ox, y[:, None] + t * vy - oy
+        r = geom.radii[None, 1:]
+        visible &= ~(px * px + py * py < r * r).any(axis=1)
     depth = d * np.cos(rel)
     depth = np.where(visible, depth, 1.0)  # > 0 wherever the target is in view
     g_x = -np.tan(rel) / _TAN_HALF_FOV  # image x grows to the right
@@ -231,7 +235,7 @@ def _sense(geom, x, y, heading, dx, dy, sonar_noise, camera_noise) -> Senses:
     bearing = np.arctan2(dy, dx) - heading[:, None]
     ranges = sonar_batch(geom, d, bearing, sonar_noise)
     vis, g_x, g_h, side = camera_batch(
-        geom, x, y, dx[:, 0], dy[:, 0], d[:, 0], bearing[:, 0], camera_noise
+        geom, x, y, dx[:, 0], dy[:, 0], d[:, 0], bearing[:, 0], dx[:, 1:], dy[:, 1:], camera_noise
     )
     return Senses(ranges, vis, g_x, g_h, side)
 
@@ -338,52 +342,41 @@ class BatchResult:
 
 
 class _Noise:
-    """The noise of the episodes being simulated: the raw draws of one block each.
+    """The noise of the episodes being simulated, one block of :data:`BLOCK` periods each.
 
     Block b of episode i is drawn from the episode's own generator when period
-    b * BLOCK is reached, in :func:`navlearn.noise.draw_block`'s order, straight into
-    arrays over all episodes (an ended episode's rows stay as they were); a period's rows
-    are scaled as they are used, by :func:`navlearn.noise.scale_block`'s formulas.
+    b * BLOCK is reached, in :func:`navlearn.noise.draw_block`'s order, and scaled by
+    :func:`navlearn.noise.scale_block`'s formulas, for all the episodes that reach it at
+    once; arrays over all episodes (an ended episode's rows stay as they were).
     """
 
     def __init__(self, spec: NoiseSpec, seeds: Sequence[int]) -> None:
         n = len(seeds)
         self.spec = spec
         self.rngs = [episode_generator(int(s)) for s in seeds]
-        self.wheel_n = np.empty((n, BLOCK, 2))
-        self.sonar_n = np.empty((n, BLOCK, N_SONAR))
-        self.sonar_u = np.empty((n, BLOCK, N_SONAR))
-        self.camera_n = np.empty((n, BLOCK, 2))
-        self.camera_u = np.empty((n, BLOCK))
+        self.wheel = np.empty((n, BLOCK, 2))  # speed factors, from period k to k + 1
+        self.sonar = np.empty((n, BLOCK, N_SONAR))  # range offsets, m (inf: missed echo)
+        self.camera = np.empty((n, BLOCK, 3))  # g_x offset, g_h offset, missed (1.0)
 
     def draw(self, ids: np.ndarray) -> None:
         """The next block of the episodes ``ids``."""
-        wn, sn, su, cn, cu = self.wheel_n, self.sonar_n, self.sonar_u, self.camera_n, self.camera_u
-        for i in ids.tolist():
+        k = len(ids)
+        wn, sn = np.empty((k, BLOCK, 2)), np.empty((k, BLOCK, N_SONAR))
+        su, cn, cu = np.empty((k, BLOCK, N_SONAR)), np.empty((k, BLOCK, 2)), np.empty((k, BLOCK))
+        for row, i in enumerate(ids.tolist()):
             rng = self.rngs[i]
-            rng.standard_normal(out=wn[i])
-            rng.standard_normal(out=sn[i])
-            rng.random(out=su[i])
-            rng.standard_normal(out=cn[i])
-            rng.random(out=cu[i])
-
-    def wheel(self, ids: np.ndarray, row: int) -> np.ndarray:
-        """(N, 2) speed factors of the wheels from period ``row`` of the block to the next."""
-        return np.maximum(0.0, 1.0 + self.spec.wheel * self.wheel_n[ids, row])
-
-    def sonar(self, ids: np.ndarray, row: int) -> np.ndarray:
-        """(N, 12) range offsets, m (inf: a missed echo)."""
-        miss = self.sonar_u[ids, row] < self.spec.sonar_miss
-        return np.where(miss, np.inf, self.spec.sonar * self.sonar_n[ids, row])
-
-    def camera(self, ids: np.ndarray, row: int) -> np.ndarray:
-        """(N, 3) rows of [g_x offset, g_h offset, missed (1.0) or not (0.0)]."""
-        out = np.empty((len(ids), 3))
-        n = self.camera_n[ids, row]
-        out[:, 0] = self.spec.camera_gx * n[:, 0]
-        out[:, 1] = self.spec.camera_gh * n[:, 1]
-        out[:, 2] = self.camera_u[ids, row] < self.spec.camera_miss
-        return out
+            rng.standard_normal(out=wn[row])
+            rng.standard_normal(out=sn[row])
+            rng.random(out=su[row])
+            rng.standard_normal(out=cn[row])
+            rng.random(out=cu[row])
+        spec = self.spec
+        self.wheel[ids] = np.maximum(0.0, 1.0 + spec.wheel * wn)
+        self.sonar[ids] = np.where(su < spec.sonar_miss, np.inf, spec.sonar * sn)
+        cam = self.camera
+        cam[ids, :, 0] = spec.camera_gx * cn[..., 0]
+        cam[ids, :, 1] = spec.camera_gh * cn[..., 1]
+        cam[ids, :, 2] = cu < spec.camera_miss
 
 
 def simulate(
@@ -450,7 +443,7 @@ def simulate(
         row = t % BLOCK
         if row == 0:  # the first period of a block: draw it (NavigationEnv._noise_row)
             noise_blocks.draw(ids)
-        return noise_blocks.sonar(ids, row), noise_blocks.camera(ids, row)
+        return noise_blocks.sonar[ids, row], noise_blocks.camera[ids, row]
 
     def reading_rows(s: Senses, state: np.ndarray, x, y, h) -> np.ndarray:
         r = np.empty((len(state), READING_FIELDS))
@@ -478,7 +471,7 @@ def simulate(
         # motion over period t: robot.Robot.step, then pymunk's position update
         v_l, v_r = _V_LEFT[act], _V_RIGHT[act]
         if noise_blocks is not None:
-            factors = noise_blocks.wheel(ids, t % BLOCK)
+            factors = noise_blocks.wheel[ids, t % BLOCK]
             v_l = v_l * factors[:, 0]
             v_r = v_r * factors[:, 1]
         v = 0.5 * (v_l + v_r)  # m/s forward
@@ -497,15 +490,11 @@ def simulate(
         dy = geom.ys[None, :] - y[:, None]
         hit = dx * dx + dy * dy < touch2
         reached = hit[:, 0]
-        collided = hit[:, 1:].any(axis=1) & ~reached
-        outside = ~((0.0 <= x) & (x <= width) & (0.0 <= y) & (y <= height)) & ~reached & ~collided
-        out = np.where(
-            reached,
-            Outcome.REACHED,
-            np.where(collided, Outcome.COLLIDED, np.where(outside, Outcome.OUT_OF_FIELD, 0)),
-        )
-        if t >= max_steps:
-            out = np.where(out == 0, Outcome.TIMEOUT, out)
+        inside = (0.0 <= x) & (x <= width) & (0.0 <= y) & (y <= height)
+        # the later assignment wins: the target, then an obstacle, then the field
+        out = np.where(inside, Outcome.TIMEOUT if t >= max_steps else 0, Outcome.OUT_OF_FIELD)
+        out[hit[:, 1:].any(axis=1)] = Outcome.COLLIDED
+        out[reached] = Outcome.REACHED
         # the senses at period t
         senses = _sense(geom, x, y, h, dx, dy, *noise_rows(ids))
         state = quantize_batch(quantizer, senses)

@@ -137,9 +137,9 @@ def test_noise_rows_are_the_env_blocks() -> None:
         noise.draw(ids)
         blocks = [draw_block(DEFAULT, r) for r in rngs]
         for row in (0, 17, BLOCK - 1):
-            assert noise.wheel(ids, row).tolist() == [b.wheel[row] for b in blocks]
-            assert noise.sonar(ids, row).tolist() == [b.sonar[row] for b in blocks]
-            assert noise.camera(ids, row).tolist() == [b.camera[row] for b in blocks]
+            assert noise.wheel[ids, row].tolist() == [b.wheel[row] for b in blocks]
+            assert noise.sonar[ids, row].tolist() == [b.sonar[row] for b in blocks]
+            assert noise.camera[ids, row].tolist() == [b.camera[row] for b in blocks]
 
 
 @pytest.mark.parametrize(

@@ -1,13 +1,22 @@
-"""Environment steps per second: navlearn's NavigationEnv against Gymnasium's CartPole-v1.
+"""Environment steps per second: navlearn's NavigationEnv against Gymnasium's CartPole-v1,
+and fixed-policy evaluation: the scalar env against the batched simulator (navlearn.batch).
 
-Every step is a full environment step with a random action: pymunk motion and contacts,
-the 12 sonars, the camera, the quantiser and the Gymnasium bookkeeping. Episodes are
-reset as they end (resets are counted inside the timed loop). All candidates are timed
-in the same process, interleaved repeat by repeat, pinned to one CPU core where the OS
-allows it, and the median over repeats is reported.
+Every env step is a full environment step with a random action: pymunk motion and
+contacts, the 12 sonars, the camera, the quantiser and the Gymnasium bookkeeping.
+Episodes are reset as they end (resets are counted inside the timed loop).
+
+An evaluation runs a fixed greedy policy (a steering rule over the paper's 3060 states,
+as tests/test_batch.py uses) from the first N evaluation starts under the default noise,
+as ``learner.evaluate`` does: the scalar path over 500 starts, the batched one at N = 1,
+50 and 500. Its steps are the sensing periods simulated (every robot's), so steps/s
+compares the two paths at any N.
+
+All candidates are timed in the same process, interleaved repeat by repeat, pinned to
+one CPU core where the OS allows it, and the median over repeats is reported.
 
     python tools/bench_env.py --steps 200000 --repeats 5
     python tools/bench_env.py --json             # machine-readable results
+    python tools/bench_env.py --steps 0 --eval-repeats 5   # evaluations only
 """
 
 from __future__ import annotations
@@ -30,6 +39,9 @@ from navlearn.env import NavigationEnv
 
 TARGET_STEPS_PER_S = 20_000
 TARGET_RATIO = 0.15
+TARGET_BATCH_SPEEDUP = 10.0  # issue 18: 500 starts batched against the scalar path
+BATCH_SIZES = (1, 50, 500)
+SCALAR_TRIALS = 500
 
 
 def _candidates(world: str) -> dict[str, Callable[[], gym.Env]]:
@@ -70,6 +82,98 @@ def time_env(env: gym.Env, steps: int, seed: int) -> tuple[float, int]:
             reset()
             episodes += 1
     return time.perf_counter() - t0, episodes
+
+
+def steering_policy(seed: int = 5, mix: float = 0.1) -> np.ndarray:
+    """A fixed policy over the paper's states: steer to the target, turn from a near
+    obstacle ahead, a random action in a fraction ``mix`` of the states (it reaches,
+    collides and times out, as a learned policy in a changed world does)."""
+    from navlearn.quantizer import Quantizer, default_spec
+
+    q = Quantizer(default_spec())
+    pol = np.zeros(q.n_states, np.int64)
+    for s in range(q.n_states):
+        b = q.decode(s)
+        target, g_x, g_h = b.get("target"), b.get("g_x", 1), b.get("g_h", 0)
+        theta, d_min = b.get("theta_min", 0), b.get("d_min", 14)
+        if target == "lost-left":
+            pol[s] = 6
+        elif target == "lost-right":
+            pol[s] = 2
+        elif d_min <= 2 and theta in (0, 1, 11) and g_h < 3:
+            pol[s] = 6 if theta == 11 else 2
+        else:
+            pol[s] = (3, 0, 1)[g_x]
+    rng = np.random.default_rng(seed)
+    return np.where(rng.random(q.n_states) < mix, rng.integers(0, 9, q.n_states), pol)
+
+
+def _evaluations(world: str) -> tuple[dict[str, tuple[int, Callable[[], Any]]], dict[int, int]]:
+    """name -> (starts, run), and the sensing periods the first N starts simulate."""
+    from navlearn.learner import EVAL_SEED, LearnConfig, evaluate, evaluation_seeds, simulate_batch
+    from navlearn.noise import DEFAULT
+    from navlearn.quantizer import default_spec
+    from navlearn.world import load_world
+
+    w = load_world(world)
+    policy = steering_policy().tolist()
+    on, off = LearnConfig(noise=DEFAULT), LearnConfig(noise=DEFAULT, batch=False)
+    runs: dict[str, tuple[int, Callable[[], Any]]] = {
+        f"scalar evaluate, {SCALAR_TRIALS} starts": (
+            SCALAR_TRIALS,
+            lambda: evaluate(policy, w, config=off, trials=SCALAR_TRIALS),
+        )
+    }
+    for n in BATCH_SIZES:
+        runs[f"batched evaluate, N = {n}"] = (
+            n,
+            lambda n=n: evaluate(policy, w, config=on, trials=n),
+        )
+    n_max = max(SCALAR_TRIALS, *BATCH_SIZES)
+    res = simulate_batch(
+        w,
+        policy,
+        w.sample_starts(EVAL_SEED, n_max),
+        evaluation_seeds(EVAL_SEED, n_max),
+        default_spec(),
+        on,
+        collect="decisions",
+    )
+    ticks = np.concatenate([[0], np.cumsum(res.ticks)])  # periods, summed over decisions
+    steps = {n: int(ticks[res.offsets[n]]) for n in {SCALAR_TRIALS, *BATCH_SIZES}}
+    return runs, steps
+
+
+def run_evaluations(repeats: int, world: str) -> dict[str, Any]:
+    """The scalar path and the batched one at each N, interleaved repeat by repeat."""
+    runs, steps = _evaluations(world)
+    for _, run in runs.values():  # warm up: imports, caches
+        run()
+    seconds: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(repeats):
+        for name, (_, run) in runs.items():
+            t0 = time.perf_counter()
+            run()
+            seconds[name].append(time.perf_counter() - t0)
+    scalar = next(iter(runs))
+    ref = steps[SCALAR_TRIALS] / statistics.median(seconds[scalar])
+    rows = []
+    for name, (n, _) in runs.items():
+        med = statistics.median(seconds[name])
+        rows.append(
+            {
+                "evaluation": name,
+                "starts": n,
+                "steps": steps[n],
+                "median_s": med,
+                "min_s": min(seconds[name]),
+                "max_s": max(seconds[name]),
+                "steps_per_s": steps[n] / med,
+                "speedup": steps[n] / med / ref,
+                "seconds": seconds[name],
+            }
+        )
+    return {"repeats": repeats, "world": world, "noise": "default", "rows": rows}
 
 
 def pin_to_one_core() -> str:
@@ -117,13 +221,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats per environment")
     parser.add_argument("--world", default="E1", help="navlearn world (default E1)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--eval-repeats", type=int, default=3, help="timed repeats per evaluation (0: none)"
+    )
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU core")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     args = parser.parse_args(argv)
-    if args.steps <= 0 or args.repeats <= 0:
-        parser.error("--steps and --repeats must be positive")
+    if args.steps < 0 or args.repeats <= 0 or args.eval_repeats < 0:
+        parser.error("--steps, --repeats and --eval-repeats must not be negative")
     pinned = "not pinned (--no-pin)" if args.no_pin else pin_to_one_core()
-    result = run(args.steps, args.repeats, args.world, args.seed)
+    # CartPole is always timed: the reference of the env rows
+    result = run(max(args.steps, 2000), args.repeats, args.world, args.seed)
+    if args.eval_repeats:
+        result["evaluations"] = run_evaluations(args.eval_repeats, args.world)
     result["machine"] = {
         "python": sys.version.split()[0],
         "numpy": np.__version__,
@@ -155,6 +265,27 @@ def main(argv: list[str] | None = None) -> int:
         f"target (gym.make, state): >= {TARGET_STEPS_PER_S:,} steps/s and >= "
         f"{TARGET_RATIO} x CartPole: {'met' if ok else 'MISSED'}"
     )
+    ev = result.get("evaluations")
+    if ev:
+        print(
+            f"\nfixed-policy evaluation, world {ev['world']}, noise {ev['noise']}, "
+            f"{ev['repeats']} repeats"
+        )
+        print(
+            f"{'evaluation':<32} {'steps':>8} {'median s':>9} {'min..max s':>13} "
+            f"{'steps/s':>10} {'x scalar':>8}"
+        )
+        for row in ev["rows"]:
+            spread = f"{row['min_s']:.3f}..{row['max_s']:.3f}"
+            print(
+                f"{row['evaluation']:<32} {row['steps']:>8,} {row['median_s']:>9.3f} "
+                f"{spread:>13} {row['steps_per_s']:>10,.0f} {row['speedup']:>8.1f}"
+            )
+        speedup = ev["rows"][-1]["speedup"]
+        print(
+            f"target (500 starts, batched vs scalar): >= {TARGET_BATCH_SPEEDUP:g}x: "
+            f"{speedup:.1f}x, {'met' if speedup >= TARGET_BATCH_SPEEDUP else 'MISSED'}"
+        )
     return 0
 
 
