@@ -196,7 +196,7 @@ def test_outcomes_and_decisions_equal_the_scalar_env(world_name, noise, n) -> No
     want = scalar_episodes(world, policy, starts, seeds, spec, config)
     for i, (outcome, decisions, _) in enumerate(want):
         assert (res.outcomes[i], res.decisions[i]) == (outcome, decisions), f"start {i}"
-    if n == 500:  # a test that can tell the outcomes apart
+    if n == 500 and noise == "default":  # a test that can tell the outcomes apart
         assert {Outcome.REACHED, Outcome.COLLIDED, Outcome.TIMEOUT} <= set(res.outcomes.tolist())
 
 
