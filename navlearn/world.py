@@ -49,8 +49,8 @@ from navlearn.noise import DEFAULT, OFF, NoiseError, NoiseSpec
 OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (SPEC 1)
 ROBOT_RADIUS = 0.2  # metres (SPEC 1)
 BUILTIN_WORLDS = ("E1", "E2", "E3", "E4", "E5")  # the paper's sequence
-# earlier layouts, by name too: E3 and E4 as they were before issue 7 recalibrated them
-EARLIER_WORLDS = ("E3-guarded", "E4-guarded")
+# earlier layouts, by name too: E3, E4 and E5 as they were before issue 7 recalibrated them
+EARLIER_WORLDS = ("E3-guarded", "E4-guarded", "E5-centred")
 # Caps (docs/design.md, "Hostile input"): an episode of a looping policy lasts the whole
 # time limit, so an hour of simulated time (18,000 sensing periods) bounds every trial's
 # time and memory; a field and an obstacle count far beyond any layout we study bound

@@ -37,7 +37,7 @@ from navlearn.noise import resolve_noise
 from navlearn.runs import load_policy
 from navlearn.world import World, load_world, world_from_dict
 
-BUILT_IN = ("E2", "E3", "E4", "E5", "E3-guarded", "E4-guarded")  # as shipped (navlearn/worlds)
+BUILT_IN = ("E2", "E3", "E4", "E5", "E3-guarded", "E4-guarded", "E5-centred")  # as shipped (navlearn/worlds)
 E2_OBSTACLES = [(o.x, o.y) for o in load_world("E2").obstacles]
 
 # the other layouts: name -> (target, obstacles, what changes from E2)
@@ -86,6 +86,33 @@ LAYOUTS: dict[str, tuple[tuple[float, float], list[tuple[float, float]], str]] =
         for d in (0.15, 0.3)
     },
     "right-0.15": ((3.15, 5.3), E2_OBSTACLES, "target 0.15 m right, nothing added"),
+    **{
+        f"split-{g}": (
+            (3.0, 5.3),
+            [(3.0 - g, 3.0), (3.0 + g, 3.0), (3.0, 4.3)],
+            f"E2's first obstacle split in two, {g} m either side",
+        )
+        for g in (0.7, 0.8, 0.9)
+    },
+    "split-open": ((3.0, 5.3), [(2.4, 3.0), (3.6, 3.0)], "E1's obstacle split in two, no guard"),
+    "split-guard-4.0": (
+        (3.0, 5.3),
+        [(2.4, 3.0), (3.6, 3.0), (3.0, 4.0)],
+        "E5 with its guard 0.3 m further from the target",
+    ),
+    "split-guard-left": (
+        (3.0, 5.3),
+        [(2.4, 3.0), (3.6, 3.0), (2.6, 4.3)],
+        "E5 with its guard 0.4 m to the left",
+    ),
+    **{
+        f"left-{d}-flank": (
+            (3.0 - d, 5.3),
+            [*E2_OBSTACLES, (3.0 - d - 0.8, 4.6)],
+            f"target {d} m left, an obstacle beside it",
+        )
+        for d in (0.3, 0.45)
+    },
     "right-0.15-wall": (
         (3.15, 5.3),
         [*E2_OBSTACLES, (3.95, 4.6)],
