@@ -98,11 +98,35 @@ class Main(click.Group):
         if quiet is not None and signal.getsignal(signal.SIGINT) is quiet:
             signal.signal(signal.SIGINT, signal.default_int_handler)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        standalone = kwargs.pop("standalone_mode", True)
         try:
-            return super().main(*args, **kwargs)
-        except BrokenPipeError:  # click's own echo of a usage error or of --help
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except click.UsageError as exc:  # a bad or missing flag or value: one line too
+            where = exc.ctx.command_path if exc.ctx is not None else "navlearn"
+            if not standalone:
+                raise
+            click.echo(
+                f"navlearn: error: {_printable(where)}: {_printable(exc.format_message())} "
+                f"(see {where} --help)",
+                err=True,
+            )
+            sys.exit(exc.exit_code)
+        except click.ClickException as exc:
+            if not standalone:
+                raise
+            exc.show()
+            sys.exit(exc.exit_code)
+        except click.exceptions.Abort:
+            if not standalone:
+                raise
+            click.echo("navlearn: stopped", err=True)
+            sys.exit(130)
+        except BrokenPipeError:  # click's own echo of --help into a closed pipe
             _quiet_pipe()
             sys.exit(141)
+        if not standalone:
+            return rv
+        sys.exit(rv if isinstance(rv, int) else 0)  # --help and --version give 0
 
 
 def _quiet_pipe() -> None:

@@ -598,7 +598,8 @@ def test_a_bad_flag_is_an_error_without_traceback(tmp_path):
         r = cli(*args)
         assert r.exit_code == 2, (args, r.stderr)
         assert isinstance(r.exception, SystemExit)
-        assert sum(line.startswith("Error:") for line in r.stderr.splitlines()) == 1
+        lines = r.stderr.strip().splitlines()  # one line, no usage block (issue 9)
+        assert len(lines) == 1 and lines[0].startswith("navlearn: error: navlearn "), lines
     assert not out.exists()
 
 

@@ -69,8 +69,8 @@ def run(args: list[object], inputs: list[Path]) -> object:
     assert r.exception is None or isinstance(r.exception, SystemExit), (args, repr(r.exception))
     assert "Traceback" not in r.output, (args, r.output)
     err = r.stderr.strip().splitlines()
-    if r.exit_code == 2:  # click's usage error: its usage line, one Error: line
-        assert sum(x.startswith("Error:") for x in err) == 1, (args, r.stderr)
+    if r.exit_code == 2:  # a usage error: one line too, naming the command
+        assert len(err) == 1 and err[0].startswith("navlearn: error: navlearn "), (args, err)
     elif r.exit_code != 0:
         assert r.exit_code == 1, (args, r.exit_code, r.stderr)
         assert len(err) == 1 and err[0].startswith("navlearn: error: "), (args, r.stderr)

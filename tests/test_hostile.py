@@ -46,12 +46,14 @@ def one_line_error(r) -> str:
 
 
 def usage_error(r) -> str:
-    """click's usage error: exit 2, one ``Error:`` line, no traceback."""
+    """A usage error (a bad flag or value): exit 2 and exactly one line, ``navlearn: error:
+    navlearn COMMAND: WHAT (see navlearn COMMAND --help)``, no usage block, no traceback."""
     assert r.exit_code == 2, r.output
     assert isinstance(r.exception, SystemExit), repr(r.exception)
-    errs = [x for x in r.stderr.splitlines() if x.startswith("Error:")]
-    assert len(errs) == 1, r.stderr
-    return errs[0]
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("navlearn: error: navlearn ") and "--help)" in lines[0], lines
+    return lines[0]
 
 
 def digest(path: Path) -> str:

@@ -243,5 +243,8 @@ def test_bad_noise_option_is_one_line(tmp_path: Path) -> None:
     bad.write_text("[noise]\nwheel = -1\n")
     r = CliRunner().invoke(main, ["train", "--noise", str(bad), "-o", str(tmp_path / "x.mcap")])
     assert r.exit_code == 2
-    assert "noise.wheel: must be finite and >= 0, got -1" in r.output
+    assert r.stderr.strip().splitlines() == [
+        f"navlearn: error: navlearn train: Invalid value for '--noise': {bad}: noise.wheel: "
+        "must be finite and >= 0, got -1 (see navlearn train --help)"
+    ]
     assert not (tmp_path / "x.mcap").exists()
