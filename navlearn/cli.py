@@ -53,6 +53,12 @@ class Finite(click.FloatRange):
 
 
 SEED = click.IntRange(0, 2**63 - 1)  # numpy seeds and the recordings' uint64 fields
+# counts and budgets (trials, evaluation starts, k, seeds, states): a bound far past any
+# run we make (10 million trials take weeks here), so that a mistyped 1e23 is refused
+# instead of taken for a run that never ends or a list that cannot be allocated
+MAX_COUNT = 10_000_000
+COUNT = click.IntRange(1, MAX_COUNT)
+COUNT0 = click.IntRange(0, MAX_COUNT)
 
 
 class Main(click.Group):
@@ -102,7 +108,8 @@ class Main(click.Group):
         try:
             rv = super().main(*args, standalone_mode=False, **kwargs)
         except click.UsageError as exc:  # a bad or missing flag or value: one line too
-            where = exc.ctx.command_path if exc.ctx is not None else "navlearn"
+            # the command as a user types it, whatever the program was invoked as
+            where = " ".join(["navlearn", *(exc.ctx.command_path.split()[1:] if exc.ctx else [])])
             if not standalone:
                 raise
             click.echo(
@@ -442,9 +449,7 @@ def common_out(fn: Callable) -> Callable:
 @click.option(
     "--world", "-w", default="E1", show_default=True, help="Built-in world or world file."
 )
-@click.option(
-    "--trials", type=click.IntRange(min=1), default=20_000, show_default=True, help="Trial budget."
-)
+@click.option("--trials", type=COUNT, default=20_000, show_default=True, help="Trial budget.")
 @click.option(
     "--until",
     type=Finite(0, 1),
@@ -453,7 +458,7 @@ def common_out(fn: Callable) -> Callable:
 )
 @click.option(
     "--min-trials",
-    type=click.IntRange(min=0),
+    type=COUNT0,
     default=0,
     show_default=True,
     help="With --until: do not stop before this many trials (a lucky early evaluation "
@@ -468,14 +473,14 @@ def common_out(fn: Callable) -> Callable:
 )
 @click.option(
     "--eval-every",
-    type=click.IntRange(min=1),
+    type=COUNT,
     default=500,
     show_default=True,
     help="Trials between greedy evaluations.",
 )
 @click.option(
     "--eval-trials",
-    type=click.IntRange(min=1),
+    type=COUNT,
     default=500,
     show_default=True,
     help="Trials per evaluation.",
@@ -573,7 +578,7 @@ def train_cmd(
     type=click.Path(),
     help="A recording (its q_final.npy) or a .npy Q-table.",
 )
-@click.option("--trials", type=click.IntRange(min=1), default=500, show_default=True)
+@click.option("--trials", type=COUNT, default=500, show_default=True)
 @noise_option("that of the policy's recording; for a .npy, the world's own")
 @batch_option
 @common_out
@@ -853,7 +858,7 @@ def rebuild_cmd(
 @click.argument("recording", type=click.Path())
 @click.option(
     "--k",
-    type=click.IntRange(min=1),
+    type=COUNT,
     default=3,
     show_default=True,
     help="Decisions before each collision whose states count.",
@@ -916,12 +921,12 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 )
 @click.option(
     "--k",
-    type=click.IntRange(min=1),
+    type=COUNT,
     default=3,
     show_default=True,
     help="Decisions before a collision whose states join S_r.",
 )
-@click.option("--max-trials", type=click.IntRange(min=1), default=5000, show_default=True)
+@click.option("--max-trials", type=COUNT, default=5000, show_default=True)
 @click.option("--world", default=None, help="Relearn in this world (default: the recording's).")
 @click.option(
     "--rs-prev",
@@ -1043,9 +1048,9 @@ def relearn_cmd(
 )
 @click.option("--seed", type=SEED, default=0, show_default=True)
 @click.option("--beta", type=Finite(0, 1), default=0.5, show_default=True)
-@click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True)
-@click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
-@click.option("--eval-trials", type=click.IntRange(min=1), default=500, show_default=True)
+@click.option("--learn-trials", type=COUNT, default=20_000, show_default=True)
+@click.option("--relearn-trials", type=COUNT, default=5_000, show_default=True)
+@click.option("--eval-trials", type=COUNT, default=500, show_default=True)
 @s_r_options
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress messages.")
@@ -1201,12 +1206,10 @@ _sweep_opts = [
         type=click.Path(file_okay=False),
         help="The experiment folder (resumed if it exists).",
     ),
-    click.option(
-        "--seeds", type=click.IntRange(min=1), default=5, show_default=True, help="Seeds 0..N-1."
-    ),
+    click.option("--seeds", type=COUNT, default=5, show_default=True, help="Seeds 0..N-1."),
     click.option(
         "--workers",
-        type=click.IntRange(min=1),
+        type=click.IntRange(1, 1024),  # processes on this machine
         default=None,
         help="Local worker processes [default: the CPUs this process may use; 1 runs in this process].",
     ),
@@ -1220,7 +1223,7 @@ _sweep_opts = [
     ),
     click.option(
         "--eval-trials",
-        type=click.IntRange(min=1),
+        type=COUNT,
         default=500,
         show_default=True,
         help="Trials of every greedy evaluation (on the fixed evaluation starts).",
@@ -1322,9 +1325,9 @@ def _world_list(worlds: str) -> list[str]:
 @experiment_group.command("table2")
 @sweep_options
 @click.option("--worlds", default="E1,E2,E3,E4,E5", show_default=True, help="The sequence.")
-@click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True)
-@click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True)
-@click.option("--apply-trials", type=click.IntRange(min=1), default=400, show_default=True)
+@click.option("--learn-trials", type=COUNT, default=20_000, show_default=True)
+@click.option("--relearn-trials", type=COUNT, default=5_000, show_default=True)
+@click.option("--apply-trials", type=COUNT, default=400, show_default=True)
 @click.option("--beta", type=Finite(0, 1), default=0.5, show_default=True)
 @s_r_options
 @friendly
@@ -1363,13 +1366,13 @@ def experiment_table2(
 
 @experiment_group.command("transfer")
 @sweep_options
-@click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True,
+@click.option("--learn-trials", type=COUNT, default=20_000, show_default=True,
               help="Budget of P1's learning in E1.")  # fmt: skip
-@click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True,
+@click.option("--relearn-trials", type=COUNT, default=5_000, show_default=True,
               help="Budget of the relearning in E2 (case 2).")  # fmt: skip
-@click.option("--scratch-trials", type=click.IntRange(min=1), default=20_000, show_default=True,
+@click.option("--scratch-trials", type=COUNT, default=20_000, show_default=True,
               help="Budget of learning in E2 from scratch (case 1).")  # fmt: skip
-@click.option("--eval-every", type=click.IntRange(min=1), default=100, show_default=True,
+@click.option("--eval-every", type=COUNT, default=100, show_default=True,
               help="Trials between the evaluations of case 1 (as the relearning's batch).")  # fmt: skip
 @s_r_options
 @friendly
@@ -1417,12 +1420,12 @@ def _feature_choice(values: tuple[str, ...], allowed: tuple, what: str) -> list:
 
 @experiment_group.command("features")
 @sweep_options
-@click.option("--trials", type=click.IntRange(min=1), default=5000, show_default=True,
+@click.option("--trials", type=COUNT, default=5000, show_default=True,
               help="Trials every space learns for.")  # fmt: skip
 @click.option("--world", default="E1", show_default=True, help="The world they learn in.")
-@click.option("--max-states", type=click.IntRange(min=1), default=3060, show_default=True,
+@click.option("--max-states", type=COUNT, default=3060, show_default=True,
               help="The cap on every space's number of states.")  # fmt: skip
-@click.option("--eval-every", type=click.IntRange(min=1), default=500, show_default=True)
+@click.option("--eval-every", type=COUNT, default=500, show_default=True)
 @click.option("--image", "images", multiple=True, metavar="SET",
               help="Only these image sets (g_x, g_h, g_x+g_h); repeatable.")  # fmt: skip
 @click.option("--range", "ranges", multiple=True, metavar="FEATURE",
@@ -1479,9 +1482,9 @@ def experiment_features(
 @experiment_group.command("baselines")
 @sweep_options
 @click.option("--worlds", default="E1,E2,E3,E4,E5", show_default=True, help="The sequence.")
-@click.option("--learn-trials", type=click.IntRange(min=1), default=20_000, show_default=True,
+@click.option("--learn-trials", type=COUNT, default=20_000, show_default=True,
               help="Budget of every learning from scratch.")  # fmt: skip
-@click.option("--relearn-trials", type=click.IntRange(min=1), default=5_000, show_default=True,
+@click.option("--relearn-trials", type=COUNT, default=5_000, show_default=True,
               help="Budget of naive transfer in every new world.")  # fmt: skip
 @click.option("--no-record", is_flag=True, help="Do not record the evaluations.")
 @friendly
@@ -1631,7 +1634,7 @@ def _episode_slice(value: str | None) -> Any:
 )
 @click.option(
     "--stride",
-    type=click.IntRange(min=1),
+    type=COUNT,
     default=1,
     show_default=True,
     help="Log every N-th decision (by its index in the file), for very long runs.",

@@ -37,7 +37,15 @@ from navlearn.noise import resolve_noise
 from navlearn.runs import load_policy
 from navlearn.world import World, load_world, world_from_dict
 
-BUILT_IN = ("E2", "E3", "E4", "E5", "E3-guarded", "E4-guarded", "E5-centred")  # as shipped (navlearn/worlds)
+BUILT_IN = (
+    "E2",
+    "E3",
+    "E4",
+    "E5",
+    "E3-guarded",
+    "E4-guarded",
+    "E5-centred",
+)  # as shipped (navlearn/worlds)
 E2_OBSTACLES = [(o.x, o.y) for o in load_world("E2").obstacles]
 
 # the other layouts: name -> (target, obstacles, what changes from E2)
