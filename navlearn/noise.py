@@ -33,12 +33,13 @@ command line (FILE: a TOML file with a ``[noise]`` table, such as a world file).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from navlearn.tomlfile import read_toml
 
 BLOCK = 64  # sensing periods drawn at once (12.8 s at 0.2 s; short trials waste little)
 
@@ -119,14 +120,7 @@ DEFAULT = NoiseSpec(
 def load_noise(path: str | Path) -> NoiseSpec:
     """The ``[noise]`` table of a TOML file (a noise file or a world file)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise NoiseError(f"{p}: cannot read: {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, RecursionError) as exc:
-        raise NoiseError(f"{p}: syntax: {exc}") from None
+    data = read_toml(p, NoiseError, "noise file")  # bounded, as a world file is
     if "noise" not in data:
         raise NoiseError(f"{p}: has no [noise] table")
     try:

@@ -36,7 +36,6 @@ the field and the problem.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
@@ -45,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from navlearn.noise import DEFAULT, OFF, NoiseError, NoiseSpec
+from navlearn.tomlfile import parse_toml, read_toml
 
 OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (SPEC 1)
 ROBOT_RADIUS = 0.2  # metres (SPEC 1)
@@ -58,7 +58,6 @@ EARLIER_WORLDS = ("E3-guarded", "E4-guarded", "E5-centred")
 MAX_TIME_LIMIT = 3600.0  # seconds of simulated time per trial
 MAX_OBSTACLES = 256
 MAX_FIELD = 1000.0  # metres, width and height
-MAX_WORLD_BYTES = 1 << 20  # a world file; E1..E5 are under 1 kB
 
 
 class WorldError(ValueError):
@@ -272,27 +271,11 @@ def load_world(name_or_path: str | Path) -> World:
         raise WorldError(
             f"{text_name}: no such world (built-in worlds: {', '.join(BUILTIN_WORLDS)})"
         )
-    if path.is_dir():
-        raise WorldError(f"{path}: a folder, not a world file")
-    try:
-        with open(path, "rb") as f:
-            raw = f.read(MAX_WORLD_BYTES + 1)
-        if len(raw) > MAX_WORLD_BYTES:
-            raise WorldError(f"{path}: over {MAX_WORLD_BYTES} bytes; not a world file")
-        text = raw.decode("utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise WorldError(f"{path}: cannot read: {exc}") from None
-    return _from_text(text, str(path))
+    return parse_world(read_toml(path, WorldError, "world file"), str(path))
 
 
 def _from_text(text: str, source: str) -> World:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise WorldError(f"{source}: syntax: {exc}") from None
-    except RecursionError:  # tomllib recurses once per level of nesting
-        raise WorldError(f"{source}: syntax: nested too deeply") from None
-    return parse_world(data, source)
+    return parse_world(parse_toml(text, source, WorldError), source)
 
 
 def world_from_dict(data: dict[str, Any], source: str = "<recording>") -> World:

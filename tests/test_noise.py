@@ -67,6 +67,28 @@ def test_a_world_file_carries_its_noise(tmp_path: Path) -> None:
         load_world(path)
 
 
+def test_a_noise_file_is_read_as_a_world_file_is(tmp_path: Path) -> None:
+    """Bounded and checked: a huge, binary, deep or table-less file is one error naming it."""
+    huge = tmp_path / "huge.toml"
+    huge.write_text("[noise]\n" + "# pad\n" * 200_000)
+    with pytest.raises(NoiseError, match=r"huge\.toml: over 1048576 bytes; not a noise file"):
+        load_noise(huge)
+    deep = tmp_path / "deep.toml"
+    deep.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(NoiseError, match=r"deep\.toml: syntax"):
+        load_noise(deep)
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\xff\xfe[noise]")
+    with pytest.raises(NoiseError, match=r"bin\.toml: cannot read"):
+        load_noise(binary)
+    with pytest.raises(NoiseError, match=r"a folder, not a noise file"):
+        load_noise(tmp_path)
+    empty = tmp_path / "empty.toml"
+    empty.write_text("wheel = 0.1\n")
+    with pytest.raises(NoiseError, match=r"empty\.toml: has no \[noise\] table"):
+        load_noise(empty)
+
+
 def test_resolve_noise() -> None:
     assert resolve_noise("off") == OFF and not OFF.enabled
     assert resolve_noise("default") == DEFAULT and DEFAULT.enabled
