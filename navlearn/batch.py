@@ -342,41 +342,116 @@ class BatchResult:
 
 
 class _Noise:
-    """The noise of the episodes being simulated, one block of :data:`BLOCK` periods each.
+    """The noise of a set of episodes, block by block (:data:`BLOCK` periods each).
 
-    Block b of episode i is drawn from the episode's own generator when period
-    b * BLOCK is reached, in :func:`navlearn.noise.draw_block`'s order, and scaled by
+    Block b of episode i is drawn from the episode's own generator
+    (:func:`navlearn.noise.episode_generator`) when period b * BLOCK is first reached, in
+    :func:`navlearn.noise.draw_block`'s order, and scaled by
     :func:`navlearn.noise.scale_block`'s formulas, for all the episodes that reach it at
-    once; arrays over all episodes (an ended episode's rows stay as they were).
+    once. The first ``keep`` blocks are kept: an evaluation runs the same starts with
+    the same seeds every time (SPEC 3), so a later evaluation of another policy reads the
+    noise its episodes meet instead of drawing it again (:func:`_noise_for` caches one
+    such stream per seed set). Blocks past ``keep`` are drawn for one simulation only,
+    from copies of the generators, so the kept stream stays where its blocks end.
     """
 
-    def __init__(self, spec: NoiseSpec, seeds: Sequence[int]) -> None:
-        n = len(seeds)
+    def __init__(self, spec: NoiseSpec, seeds: Sequence[int], keep: int) -> None:
         self.spec = spec
-        self.rngs = [episode_generator(int(s)) for s in seeds]
-        self.wheel = np.empty((n, BLOCK, 2))  # speed factors, from period k to k + 1
-        self.sonar = np.empty((n, BLOCK, N_SONAR))  # range offsets, m (inf: missed echo)
-        self.camera = np.empty((n, BLOCK, 3))  # g_x offset, g_h offset, missed (1.0)
+        self.seeds = [int(s) for s in seeds]
+        self.keep = keep
+        self.rngs: list[np.random.Generator | None] = [None] * len(self.seeds)
+        self.blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
-    def draw(self, ids: np.ndarray) -> None:
-        """The next block of the episodes ``ids``."""
+    def block(
+        self, b: int, ids: np.ndarray, private: dict[int, np.random.Generator]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Block ``b`` (wheel, sonar, camera; arrays over all episodes) with the rows of
+        ``ids`` drawn; ``private``: this simulation's generators for blocks past ``keep``
+        (every episode of ``ids`` has been through blocks 0..b-1 of this simulation)."""
+        n = len(self.seeds)
+        if b < self.keep:
+            while len(self.blocks) <= b:
+                self.blocks.append(
+                    (
+                        np.empty((n, BLOCK, 2)),  # speed factors, from period k to k + 1
+                        np.empty((n, BLOCK, N_SONAR)),  # range offsets, m (inf: missed)
+                        np.empty((n, BLOCK, 3)),  # g_x offset, g_h offset, missed (1.0)
+                        np.zeros(n, bool),  # drawn
+                    )
+                )
+            wheel, sonar, camera, drawn = self.blocks[b]
+            todo = ids[~drawn[ids]]
+            if len(todo):
+                rngs = [self._rng(i) for i in todo.tolist()]
+                self._draw(rngs, todo, wheel, sonar, camera)
+                drawn[todo] = True
+            return wheel, sonar, camera
+        for i in ids.tolist():  # this simulation's own copies from block ``keep`` on
+            if i not in private:
+                rng = self._rng(i)
+                private[i] = copy = np.random.Generator(type(rng.bit_generator)())
+                copy.bit_generator.state = rng.bit_generator.state
+        wheel, sonar, camera = (np.empty((n, BLOCK, m)) for m in (2, N_SONAR, 3))
+        self._draw([private[i] for i in ids.tolist()], ids, wheel, sonar, camera)
+        return wheel, sonar, camera
+
+    def _rng(self, i: int) -> np.random.Generator:
+        rng = self.rngs[i]
+        if rng is None:
+            rng = self.rngs[i] = episode_generator(self.seeds[i])
+        return rng
+
+    def _draw(
+        self,
+        rngs: list[np.random.Generator],
+        ids: np.ndarray,
+        wheel: np.ndarray,
+        sonar: np.ndarray,
+        camera: np.ndarray,
+    ) -> None:
         k = len(ids)
-        wn, sn = np.empty((k, BLOCK, 2)), np.empty((k, BLOCK, N_SONAR))
+        # the wheel and sonar normals are consecutive in draw_block's order, so one call
+        # draws both (a Generator's normals do not depend on how a run of them is split)
+        normal = np.empty((k, BLOCK * (2 + N_SONAR)))
         su, cn, cu = np.empty((k, BLOCK, N_SONAR)), np.empty((k, BLOCK, 2)), np.empty((k, BLOCK))
-        for row, i in enumerate(ids.tolist()):
-            rng = self.rngs[i]
-            rng.standard_normal(out=wn[row])
-            rng.standard_normal(out=sn[row])
+        for row, rng in enumerate(rngs):
+            rng.standard_normal(out=normal[row])
             rng.random(out=su[row])
             rng.standard_normal(out=cn[row])
             rng.random(out=cu[row])
+        wn = normal[:, : 2 * BLOCK].reshape(k, BLOCK, 2)
+        sn = normal[:, 2 * BLOCK :].reshape(k, BLOCK, N_SONAR)
         spec = self.spec
-        self.wheel[ids] = np.maximum(0.0, 1.0 + spec.wheel * wn)
-        self.sonar[ids] = np.where(su < spec.sonar_miss, np.inf, spec.sonar * sn)
-        cam = self.camera
-        cam[ids, :, 0] = spec.camera_gx * cn[..., 0]
-        cam[ids, :, 1] = spec.camera_gh * cn[..., 1]
-        cam[ids, :, 2] = cu < spec.camera_miss
+        wheel[ids] = np.maximum(0.0, 1.0 + spec.wheel * wn)
+        sonar[ids] = np.where(su < spec.sonar_miss, np.inf, spec.sonar * sn)
+        camera[ids, :, 0] = spec.camera_gx * cn[..., 0]
+        camera[ids, :, 1] = spec.camera_gh * cn[..., 1]
+        camera[ids, :, 2] = cu < spec.camera_miss
+
+
+# the kept noise of recent seed sets (evaluations reuse theirs), the most recent last:
+# at most _NOISE_KEEP_BYTES of blocks in all (500 starts keep all of a 60 s limit, 22 MB)
+_NOISE_CACHE: dict[tuple[NoiseSpec, tuple[int, ...]], _Noise] = {}
+_NOISE_KEEP_BYTES = 64 * 2**20
+_BLOCK_BYTES = BLOCK * (2 + N_SONAR + 3) * 8  # one episode's block of noise
+
+
+def _noise_for(spec: NoiseSpec, seeds: Sequence[int], max_steps: int) -> _Noise:
+    """The noise stream of ``seeds`` under ``spec``: kept from an earlier simulation of
+    the same seeds where there was one."""
+    key = (spec, tuple(int(s) for s in seeds))
+    stream = _NOISE_CACHE.pop(key, None)
+    if stream is None:
+        per_block = max(len(key[1]), 1) * _BLOCK_BYTES
+        keep = min(-(-(max_steps + 1) // BLOCK), _NOISE_KEEP_BYTES // per_block)
+        stream = _Noise(spec, key[1], keep)
+        if keep == 0:  # too many episodes to keep any of their noise
+            return stream
+    _NOISE_CACHE[key] = stream
+    kept = lambda: sum(len(k[1]) * v.keep * _BLOCK_BYTES for k, v in _NOISE_CACHE.items())  # noqa: E731
+    while kept() > _NOISE_KEEP_BYTES:
+        del _NOISE_CACHE[next(iter(_NOISE_CACHE))]
+    return stream
 
 
 def simulate(
@@ -427,7 +502,9 @@ def simulate(
             )
         x[i], y[i], h[i] = px, py, math.remainder(ph, 2 * math.pi)
     noisy = world.noise.enabled
-    noise_blocks = _Noise(world.noise, seeds) if noisy else None
+    noise_blocks = _noise_for(world.noise, seeds, max_steps) if noisy else None
+    private: dict[int, np.random.Generator] = {}  # the generators past the kept blocks
+    wheel_b = sonar_b = camera_b = np.empty((n, BLOCK, 0))  # the block of period t
 
     ids = np.arange(n)  # the episodes still running, as indexes into the start order
     outcomes = np.zeros(n, np.int64)
@@ -440,10 +517,11 @@ def simulate(
         """The sonar and camera noise of period t of the episodes ``ids``."""
         if noise_blocks is None:
             return None, None
+        nonlocal wheel_b, sonar_b, camera_b
         row = t % BLOCK
         if row == 0:  # the first period of a block: draw it (NavigationEnv._noise_row)
-            noise_blocks.draw(ids)
-        return noise_blocks.sonar[ids, row], noise_blocks.camera[ids, row]
+            wheel_b, sonar_b, camera_b = noise_blocks.block(t // BLOCK, ids, private)
+        return sonar_b[ids, row], camera_b[ids, row]
 
     def reading_rows(s: Senses, state: np.ndarray, x, y, h) -> np.ndarray:
         r = np.empty((len(state), READING_FIELDS))
@@ -471,7 +549,7 @@ def simulate(
         # motion over period t: robot.Robot.step, then pymunk's position update
         v_l, v_r = _V_LEFT[act], _V_RIGHT[act]
         if noise_blocks is not None:
-            factors = noise_blocks.wheel[ids, t % BLOCK]
+            factors = wheel_b[ids, t % BLOCK]
             v_l = v_l * factors[:, 0]
             v_r = v_r * factors[:, 1]
         v = 0.5 * (v_l + v_r)  # m/s forward

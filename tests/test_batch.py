@@ -128,18 +128,53 @@ def test_senses_equal_the_scalar_sensors(crowded_world, builtin_worlds, noisy) -
             ), where
 
 
-def test_noise_rows_are_the_env_blocks() -> None:
+@pytest.mark.parametrize("keep", [0, 1, 5])
+def test_noise_rows_are_the_env_blocks(keep: int) -> None:
+    # blocks 0..keep-1 kept in the stream, the later ones drawn from copies of its
+    # generators: the same rows as the env's blocks either way, and twice over
     seeds = [3, 2**62 + 17, 99]
-    noise = batch._Noise(DEFAULT, seeds)
-    ids = np.arange(len(seeds))
-    rngs = [episode_generator(s) for s in seeds]
-    for _ in range(3):  # blocks 0, 1, 2
-        noise.draw(ids)
-        blocks = [draw_block(DEFAULT, r) for r in rngs]
-        for row in (0, 17, BLOCK - 1):
-            assert noise.wheel[ids, row].tolist() == [b.wheel[row] for b in blocks]
-            assert noise.sonar[ids, row].tolist() == [b.sonar[row] for b in blocks]
-            assert noise.camera[ids, row].tolist() == [b.camera[row] for b in blocks]
+    noise = batch._Noise(DEFAULT, seeds, keep)
+    for _ in range(2):  # a second simulation of the same seeds reads what the first kept
+        ids = np.arange(len(seeds))
+        rngs = [episode_generator(s) for s in seeds]
+        private: dict = {}
+        for b in range(3):
+            if b == 2:
+                ids = ids[[0, 2]]  # episode 1 ended in block 1
+            wheel, sonar, camera = noise.block(b, ids, private)
+            blocks = [draw_block(DEFAULT, r) for r in rngs]
+            for row in (0, 17, BLOCK - 1):
+                assert wheel[ids, row].tolist() == [blocks[i].wheel[row] for i in ids]
+                assert sonar[ids, row].tolist() == [blocks[i].sonar[row] for i in ids]
+                assert camera[ids, row].tolist() == [blocks[i].camera[row] for i in ids]
+    assert len(noise.blocks) == min(keep, 3)
+
+
+def test_evaluation_noise_is_kept_between_simulations(monkeypatch) -> None:
+    world = load_world("E3")
+    pol = rule_policy()
+    starts = world.sample_starts(EVAL_SEED, 40)
+    seeds = evaluation_seeds(EVAL_SEED, 40)
+    batch._NOISE_CACHE.clear()
+    first = batch.simulate(world, pol, starts, seeds, noise=DEFAULT, collect="decisions")
+    assert len(batch._NOISE_CACHE) == 1  # kept ...
+    again = batch.simulate(world, pol, starts, seeds, noise=DEFAULT, collect="decisions")
+    batch._NOISE_CACHE.clear()
+    fresh = batch.simulate(world, pol, starts, seeds, noise=DEFAULT, collect="decisions")
+    for r in (again, fresh):  # ... and read back as drawn
+        assert r.outcomes.tolist() == first.outcomes.tolist()
+        assert r.states.tolist() == first.states.tolist()
+    # other seed sets push the oldest out once the kept blocks would pass the bound
+    monkeypatch.setattr(batch, "_NOISE_KEEP_BYTES", 2 * 40 * 5 * batch._BLOCK_BYTES)
+    batch.simulate(world, pol, starts, evaluation_seeds(1, 40), noise=DEFAULT)
+    assert (DEFAULT, tuple(seeds)) in batch._NOISE_CACHE and len(batch._NOISE_CACHE) == 2
+    batch.simulate(world, pol, starts, evaluation_seeds(2, 40), noise=DEFAULT)
+    assert (DEFAULT, tuple(seeds)) not in batch._NOISE_CACHE and len(batch._NOISE_CACHE) == 2
+    # a seed set too large to keep any block of is not kept at all
+    monkeypatch.setattr(batch, "_NOISE_KEEP_BYTES", 10 * batch._BLOCK_BYTES)
+    batch._NOISE_CACHE.clear()
+    big = batch.simulate(world, pol, starts, seeds, noise=DEFAULT, collect="decisions")
+    assert not batch._NOISE_CACHE and big.states.tolist() == first.states.tolist()
 
 
 @pytest.mark.parametrize(
