@@ -421,7 +421,18 @@ def _outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
 
 
 def s_r_options(fn: Callable) -> Callable:
-    """--relearn-on and --widen-on: which failures make S_r, and which widen it."""
+    """--relearn-on and --widen-on: which failures make S_r, and which widen it; --values:
+    where the relearning updates Q."""
+    fn = click.option(
+        "--values",
+        type=click.Choice(["s_r", "all"]),
+        default="s_r",
+        show_default=True,
+        help="Where relearning updates Q: s_r (SPEC 4: only in S_r and S_u) or all (also "
+        "Q(s, P(s)) elsewhere, so relearned states bootstrap from what P's actions are "
+        "worth in this world; the policy still changes only in S_r and S_u, and "
+        "q_policy.npy is handed on; docs/REPRODUCTION.md).",
+    )(fn)
     fn = click.option(
         "--widen-on",
         default=None,
@@ -968,6 +979,7 @@ def relearn_cmd(
     batch: str,
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
+    values: str,
     writer: str,
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
@@ -996,6 +1008,7 @@ def relearn_cmd(
                 should_stop=flag,
                 s_r_from=relearn_on,
                 widen_on=widen_on,
+                values=values,
                 writer=writer,
                 noise=_noise(noise),
                 config=relearn_config(LearnConfig(batch=batch == "on")),
@@ -1068,6 +1081,7 @@ def adapt_cmd(
     eval_trials: int,
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
+    values: str,
     as_json: bool,
     quiet: bool,
     noise: str | None,
@@ -1090,6 +1104,7 @@ def adapt_cmd(
         eval_trials=eval_trials,
         relearn_on=relearn_on,
         widen_on=widen_on,
+        values=values,
     )
     bars = PhaseBars(quiet)
     try:
@@ -1348,6 +1363,7 @@ def experiment_table2(
     beta: float,
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
+    values: str,
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
     from navlearn.experiments import run_table2
@@ -1355,7 +1371,7 @@ def experiment_table2(
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
         apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
-        relearn_on=relearn_on, widen_on=widen_on,
+        relearn_on=relearn_on, widen_on=widen_on, values=values,
     )  # fmt: skip
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),
@@ -1392,13 +1408,14 @@ def experiment_transfer(
     eval_every: int,
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
+    values: str,
 ) -> None:
     """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %)."""
     from navlearn.experiments import run_transfer
 
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
-        relearn_on=relearn_on, widen_on=widen_on,
+        relearn_on=relearn_on, widen_on=widen_on, values=values,
     )  # fmt: skip
     _run_experiment(
         "transfer", run_transfer, as_json, quiet, out_dir=output, seeds=range(seeds), config=cfg,

@@ -350,6 +350,7 @@ def _parent_stop() -> Iterator[Callable[[], bool]]:
 ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("config", "relearn_on"): ["COLLIDED"],
     ("config", "widen_on"): None,
+    ("config", "values"): "s_r",
     # sweeps from before noise (issue 7) ran the deterministic simulator
     ("learn_config", "noise"): OFF_NOISE.to_dict(),
 }

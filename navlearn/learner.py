@@ -116,11 +116,13 @@ class Agent:
     learnable: set[int] = field(default_factory=set)  # with a policy: S_r | S_u
     epsilon: float = 0.0
     updates: int = 0
+    # with a policy: also update Q(s, P(s)) outside ``learnable`` (P's action stays)
+    update_outside: bool = False
 
     def act(self, s: int) -> tuple[int, int, bool]:
         """(action, mode, learned) in state ``s``."""
         if self.policy is not None and s not in self.learnable:
-            return self.policy[s], msg.MODE_POLICY, False
+            return self.policy[s], msg.MODE_POLICY, self.update_outside
         a, explored = epsilon_greedy(self.q[s], self.epsilon, self.rng)
         return a, (msg.MODE_EXPLORE if explored else msg.MODE_GREEDY), True
 

@@ -119,6 +119,7 @@ def relearn(
     should_stop: Callable[[], bool] | None = None,
     writer: str = "inline",
     noise: NoiseSpec | None = None,
+    values: str = "s_r",
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
@@ -138,7 +139,18 @@ def relearn(
     ``protect``: states that are never relearned, neither in S_r nor by its widening
     (e.g. the states of P's successful paths in an earlier world, so that those paths
     stay as they were; ``tools/aliasing_study.py`` measures what that leaves to relearn).
+
+    ``values``: where Q-values are updated. ``"s_r"`` (SPEC 4 step 5): only in S_r and
+    S_u, so Q outside them stays P's, and a relearned state bootstraps from what the
+    states around it were worth in the earlier worlds. ``"all"``: every transition
+    updates Q (outside S_r and S_u only Q(s, P(s)), as P's action is taken there), so
+    those values become what P's actions are worth in this world; the policy still
+    changes only in S_r and S_u: the Q handed on (``q_policy.npy``) is the learned Q in
+    S_r and S_u and P's own Q elsewhere, while ``q_final.npy`` is the Q the updates
+    made (docs/REPRODUCTION.md, "Values everywhere").
     """
+    if values not in ("s_r", "all"):
+        raise ValueError(f"values must be 's_r' or 'all', not {values!r}")
     out = check_output(out, force, (source, world))
     protected = {int(s) for s in protect}
     widen_on = s_r_from if widen_on is None else widen_on
@@ -171,6 +183,7 @@ def relearn(
         beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
         radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]), protected=len(protected),
+        values=values,
     )  # fmt: skip
     q0 = pol.q
     v0 = inp["visits"]
@@ -182,9 +195,11 @@ def relearn(
     q = to_rows(q0)
     visits = np.asarray(v0).tolist()
     learnable = s_r | s_u
+    p_actions = [int(a) for a in pol.actions]
     agent = Agent(
-        q, visits, config, explore_rng, policy=[int(a) for a in pol.actions], learnable=learnable
-    )
+        q, visits, config, explore_rng, policy=p_actions, learnable=learnable,
+        update_outside=values == "all",
+    )  # fmt: skip
     env = wrap(make_env(w, spec, config))
     recorder = holder[0]
     t0 = time.perf_counter()
@@ -199,7 +214,19 @@ def relearn(
     # greedy rate swings by tens of points between batches and often stays below P's;
     # docs/design.md)
     def greedy_rate() -> float:
-        return evaluate([greedy_action(row) for row in q], w, spec, config)["success_rate"]
+        return evaluate(policy_actions(), w, spec, config)["success_rate"]
+
+    def policy_actions() -> list[int]:  # greedy in S_r and S_u, P's elsewhere
+        if values == "s_r":  # Q outside them is P's: its greedy actions are P's
+            return [greedy_action(row) for row in q]
+        return [greedy_action(q[s]) if s in learnable else a for s, a in enumerate(p_actions)]
+
+    def policy_q() -> np.ndarray:  # the Q handed on: learned in S_r and S_u, P's elsewhere
+        out = np.array(q0, dtype=np.float64, copy=True)
+        rows = sorted(learnable)
+        if rows:
+            out[rows] = to_array(q)[rows]
+        return out
 
     initial_rate = greedy_rate()
     best: dict[str, Any] = {
@@ -226,8 +253,8 @@ def relearn(
             curve.append({"trials": trials, "success_rate": rate, "s_r": len(s_r)})
             if rate > best["rate"]:
                 best.update(
-                    rate=rate, trials=trials, episodes=recorder.episodes_written, q=to_array(q),
-                    name="q_best.npy",
+                    rate=rate, trials=trials, episodes=recorder.episodes_written,
+                    q=to_array(q) if values == "s_r" else policy_q(), name="q_best.npy",
                 )  # fmt: skip
             if progress:
                 progress(trials, rate)
@@ -246,6 +273,7 @@ def relearn(
     # fell below it
     keep_best = not rate >= best["rate"]  # also when no evaluation ran (rate is NaN)
     policy_rate = best["rate"] if keep_best else rate
+    last = "q_final.npy" if values == "s_r" else "q_policy.npy"
     summary = {
         "output": str(out),
         "phase": "relearning",
@@ -269,7 +297,8 @@ def relearn(
         # the policy this relearning hands on (runs.load_policy): the Q at the end, or the
         # Q after the first policy_episodes episodes when an earlier evaluation was better
         "initial_success_rate": initial_rate,
-        "policy": best["name"] if keep_best else "q_final.npy",
+        "policy": best["name"] if keep_best else last,
+        "values": values,
         "policy_success_rate": policy_rate,
         "policy_trials": best["trials"] if keep_best else trials,
         "policy_episodes": best["episodes"] if keep_best else recorder.episodes_written,
@@ -285,6 +314,8 @@ def relearn(
         "visits_final.npy": np.array(visits, dtype=np.int64),
         "relearn_states.npy": np.array(sorted(s_r), dtype=np.int64),
     }
+    if values == "all":
+        attachments["q_policy.npy"] = policy_q()
     if keep_best and best["q"] is not None:
         attachments["q_best.npy"] = best["q"]
     recorder.finish(

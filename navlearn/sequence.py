@@ -57,6 +57,9 @@ class AdaptConfig:
     widen_on: tuple[str, ...] | None = None
     """the outcomes of relearning episodes whose last ``k`` states widen S_r between
     evaluations (None: those of ``relearn_on``)"""
+    values: str = "s_r"
+    """where relearning updates Q (``relearning.relearn``'s ``values``): ``s_r`` (SPEC 4)
+    or ``all``"""
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -200,6 +203,7 @@ def adapt(
                         use_s_u=cfg.use_s_u,
                         s_r_from=tuple(cfg.relearn_on),
                         widen_on=None if cfg.widen_on is None else tuple(cfg.widen_on),
+                        values=cfg.values,
                         seed=seed + 100 + i,
                         force=True,
                         writer=writer,

@@ -180,7 +180,7 @@ RESULT_TYPES: dict[str, tuple[type, ...]] = {
     "greedy_success_rate": (*_NUMBER, type(None)),
     "curve": (list,),
 }
-POLICY_NAMES = ("q_final.npy", "q_best.npy", "q_initial.npy")
+POLICY_NAMES = ("q_final.npy", "q_best.npy", "q_initial.npy", "q_policy.npy")
 
 
 def _kind(t: tuple[type, ...]) -> str:

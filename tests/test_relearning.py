@@ -227,6 +227,43 @@ def test_policy_actions_are_ps_and_learning_only_in_s_r_and_s_u(lineage):
     assert any(d["learned"] for d in dec)
 
 
+def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(lineage, tmp_path):
+    # values="all": Q(s, P(s)) is updated outside S_r too (P's action still taken there),
+    # the recording still replays to its q_final, and the Q handed on is the learned Q in
+    # S_r and P's own Q elsewhere, so the policy changes only in S_r
+    out = tmp_path / "p2_values_all.mcap"
+    rs = relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2,
+                 values="all")  # fmt: skip
+    att, dec = plain_attachments(out), plain_decisions(out)[0]
+    q0, q1 = att["q_initial.npy"], att["q_final.npy"]
+    p = policy_of(q0)
+    s_r = set(att["relearn_states.npy"].tolist())
+    outside = [d for d in dec if d["state"] not in s_r]
+    assert outside and all(d["mode"] == "POLICY" and d["learned"] for d in outside)
+    assert all(d["action"] == p[d["state"]] for d in outside)
+    mask = np.ones(len(q0), bool)
+    mask[sorted(s_r)] = False
+    assert not np.array_equal(q1[mask], q0[mask]), "nothing learned outside S_r"
+    changed = np.argwhere(q1 != q0)
+    assert all(a == p[s] for s, a in changed if s not in s_r)  # only P's actions there
+    assert np.max(np.abs(reference_replay(q0, dec) - q1)) <= 1e-12
+    assert rebuild_faithful([out]).matches is True
+    handed = att[rs["policy"]]
+    assert rs["policy"] in ("q_policy.npy", "q_best.npy", "q_initial.npy")
+    assert np.array_equal(handed[mask], q0[mask])
+    if rs["policy"] != "q_initial.npy":
+        assert np.array_equal(att["q_policy.npy"][~mask], q1[~mask])
+    assert plain_metadata(out)["navlearn"]["values"] == "all"
+    with pytest.raises(ValueError, match="values"):
+        relearn(lineage["app"], tmp_path / "x.mcap", values="everywhere")
+    r = cli("relearn", lineage["app"], "-o", tmp_path / "cli.mcap", "--values", "all",
+            "--max-trials", 20, "-q")  # fmt: skip
+    no_traceback(r)
+    assert r.exit_code == 0, r.output
+    assert plain_metadata(tmp_path / "cli.mcap")["navlearn"]["values"] == "all"
+    assert "--values" in one_line_error(cli("relearn", lineage["app"], "--values", "x"))
+
+
 def test_s_r_and_s_u_come_from_the_source_recording(lineage):
     att, app = lineage["att"], lineage["app"]
     src = plain_attachments(app)

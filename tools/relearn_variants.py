@@ -38,6 +38,10 @@ VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "eps-high": ({}, {"epsilon_start": 0.5, "epsilon_decay_trials": 3000}),
     "alpha-low": ({}, {"alpha": 0.1}),
     "s-u": ({"use_s_u": True}, {}),
+    "values-all": ({"values": "all"}, {}),
+    "values-all-widen-timeout": ({"values": "all", "widen_on": ("COLLIDED", "TIMEOUT")}, {}),
+    "widen-timeout": ({"widen_on": ("COLLIDED", "TIMEOUT")}, {}),
+    "widen-timeout-k6": ({"widen_on": ("COLLIDED", "TIMEOUT"), "k": 6}, {}),
     "k6-eps-long": ({"k": 6}, {"epsilon_decay_trials": 5000, "epsilon_end": 0.05}),
     "radius1-eps-long": ({"radius": 1}, {"epsilon_decay_trials": 5000, "epsilon_end": 0.05}),
 }

@@ -127,6 +127,21 @@ LAYOUTS: dict[str, tuple[tuple[float, float], list[tuple[float, float]], str]] =
         "target 0.15 m right, an obstacle beside it",
     ),
 }
+# the second calibration (P1s with the contact fix, fa1a5ed): E2's guard moved, and the
+# E3 / E4 changes on top of each such E2 ("gx<dx>y<dy>": the guard dx m right, dy m up of
+# E2's (3.0, 4.3))
+_GUARDS = {"gx0y-0.3": (3.0, 4.0), "gx0.3y0": (3.3, 4.3), "gx-0.3y0": (2.7, 4.3),
+           "gx0.4y-0.3": (3.4, 4.0), "gx-0.4y-0.3": (2.6, 4.0), "gx0.2y0": (3.2, 4.3)}  # fmt: skip
+for _g, _xy in _GUARDS.items():
+    _obs = [(3.0, 3.0), _xy]
+    LAYOUTS[f"E2-{_g}"] = ((3.0, 5.3), _obs, f"E2 with its guard at {_xy}")
+    for _d in (0.45, 0.6):
+        LAYOUTS[f"E3-{_g}-left-{_d}"] = ((3.0 - _d, 5.3), _obs, f"E2-{_g}, target {_d} m left")
+        LAYOUTS[f"E4-{_g}-right-{_d}-wall"] = (
+            (3.0 + _d, 5.3),
+            [*_obs, (3.0 + _d + 0.8, 4.6)],
+            f"E2-{_g}, target {_d} m right, an obstacle beside it",
+        )
 CANDIDATES = (*BUILT_IN, *LAYOUTS)
 
 
