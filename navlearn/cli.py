@@ -1156,10 +1156,24 @@ def table_cmd(run_dir: str, as_json: bool) -> None:
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object at the end.")
 @click.option("--force", is_flag=True, help="Overwrite the files of an earlier demo.")
+@click.option(
+    "--values",
+    type=click.Choice(["s_r", "all"]),
+    default="all",
+    show_default=True,
+    help="Where the relearning updates Q (as relearn --values): all, the change that lets "
+    "relearning work under noise, or s_r, SPEC 4's rule (docs/REPRODUCTION.md).",
+)
 @noise_option("E1's own: default")
 @friendly
 def demo_cmd(
-    output: str, seed: int, quiet: bool, as_json: bool, force: bool, noise: str | None
+    output: str,
+    seed: int,
+    quiet: bool,
+    as_json: bool,
+    force: bool,
+    values: str,
+    noise: str | None,
 ) -> None:
     """The whole loop on the built-in worlds: learn, apply, relearn, view, plot."""
     from navlearn.demo import DEMO_FILES, run_demo
@@ -1181,6 +1195,7 @@ def demo_cmd(
                 should_stop=flag,
                 progress=bars.progress,
                 noise=_noise(noise),
+                values=values,
             )
     finally:
         bars.close()

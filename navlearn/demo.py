@@ -43,6 +43,7 @@ def run_demo(
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[str], Any] | None = None,
     noise: NoiseSpec | None = None,
+    values: str = "all",
 ) -> dict[str, Any]:
     """Run the demo; what it wrote, and the figures of each step.
 
@@ -51,7 +52,9 @@ def run_demo(
     has ``interrupted`` true and lists only the files written so far.
 
     ``noise``: the robot's noise in every step (None: E1's own, the default); the later
-    steps take it from the recordings they start from, as the commands do."""
+    steps take it from the recordings they start from, as the commands do. ``values``:
+    where the relearning updates Q (``relearning.relearn``; ``all`` here, the change that
+    lets it work under noise, docs/REPRODUCTION.md)."""
     stop = should_stop or (lambda: False)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -78,9 +81,10 @@ def run_demo(
     say(f"    P1 in E2: {app['success_rate']:.1%} (RS_c)")
     if app["interrupted"] or stop():
         return _stopped(files, ["learn", "apply"], t0)
-    say("3/5 navlearn relearn: relearning around the collisions of P1 in E2 ...")
+    say(f"3/5 navlearn relearn --values {values}: relearning around the collisions of P1 in E2 ...")
     rel = relearn(
         files["apply"], files["relearn"], seed=seed, max_trials=relearn_trials, force=True,
+        values=values,
         progress=progress("relearn E2", relearn_trials) if progress else None,
         should_stop=should_stop,
     )  # fmt: skip

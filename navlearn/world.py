@@ -49,8 +49,17 @@ from navlearn.tomlfile import parse_toml, read_toml
 OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (SPEC 1)
 ROBOT_RADIUS = 0.2  # metres (SPEC 1)
 BUILTIN_WORLDS = ("E1", "E2", "E3", "E4", "E5")  # the paper's sequence
-# earlier layouts, by name too: E3, E4 and E5 as they were before issue 7 recalibrated them
-EARLIER_WORLDS = ("E3-guarded", "E4-guarded", "E5-centred")
+# earlier layouts, by name too: E2..E5 of issue 7's first calibration (65ea649), and E2 to
+# E5 before it (E2-near and the three below it; docs/REPRODUCTION.md)
+EARLIER_WORLDS = (
+    "E2-near",
+    "E3-left-0.3",
+    "E4-right-wall",
+    "E5-split-left",
+    "E3-guarded",
+    "E4-guarded",
+    "E5-centred",
+)
 # Caps (docs/design.md, "Hostile input"): an episode of a looping policy lasts the whole
 # time limit, so an hour of simulated time (18,000 sensing periods) bounds every trial's
 # time and memory; a field and an obstacle count far beyond any layout we study bound

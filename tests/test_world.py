@@ -260,6 +260,9 @@ def test_the_earlier_layouts_load_by_name() -> None:
     assert Circle(2.3, 4.1) in load_world("E3-guarded").obstacles
     assert load_world("E4-guarded").target == Circle(3.8, 5.2)
     assert len(load_world("E4-guarded").obstacles) == 4
+    # E2 until the second calibration: its guard just in front of the target
+    assert load_world("E2-near").obstacles[1] == Circle(3.0, 4.3)
+    assert load_world("E2").obstacles[1] == Circle(3.0, 4.0)
     assert Circle(3.0, 4.3) in load_world("E5-centred").obstacles
 
 

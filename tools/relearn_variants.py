@@ -39,6 +39,7 @@ VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "alpha-low": ({}, {"alpha": 0.1}),
     "s-u": ({"use_s_u": True}, {}),
     "values-all": ({"values": "all"}, {}),
+    "values-all-failures": ({"values": "all", "s_r_from": ("COLLIDED", "TIMEOUT")}, {}),
     "values-all-widen-timeout": ({"values": "all", "widen_on": ("COLLIDED", "TIMEOUT")}, {}),
     "widen-timeout": ({"widen_on": ("COLLIDED", "TIMEOUT")}, {}),
     "widen-timeout-k6": ({"widen_on": ("COLLIDED", "TIMEOUT"), "k": 6}, {}),

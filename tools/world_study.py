@@ -42,11 +42,15 @@ BUILT_IN = (
     "E3",
     "E4",
     "E5",
+    "E2-near",
+    "E3-left-0.3",
+    "E4-right-wall",
+    "E5-split-left",
     "E3-guarded",
     "E4-guarded",
     "E5-centred",
 )  # as shipped (navlearn/worlds)
-E2_OBSTACLES = [(o.x, o.y) for o in load_world("E2").obstacles]
+E2_OBSTACLES = [(o.x, o.y) for o in load_world("E2-near").obstacles]  # the layouts' E2
 
 # the other layouts: name -> (target, obstacles, what changes from E2)
 LAYOUTS: dict[str, tuple[tuple[float, float], list[tuple[float, float]], str]] = {
@@ -142,6 +146,24 @@ for _g, _xy in _GUARDS.items():
             [*_obs, (3.0 + _d + 0.8, 4.6)],
             f"E2-{_g}, target {_d} m right, an obstacle beside it",
         )
+# E4 on the lower guard (3.0, 4.0): the target right, with or without an obstacle beside it
+_LOW = [(3.0, 3.0), (3.0, 4.0)]
+for _d in (0.45, 0.6, 0.8):
+    LAYOUTS[f"E4-gx0y-0.3-right-{_d}"] = (
+        (3.0 + _d, 5.3),
+        _LOW,
+        f"E2-gx0y-0.3, target {_d} m right",
+    )
+    LAYOUTS[f"E4-gx0y-0.3-right-{_d}-wall-far"] = (
+        (3.0 + _d, 5.3),
+        [*_LOW, (3.0 + _d + 1.0, 4.4)],
+        f"E2-gx0y-0.3, target {_d} m right, an obstacle 1 m beside its way in",
+    )
+LAYOUTS["E4-gx0y-0.3-wall-right"] = (
+    (3.8, 5.2),
+    [*_LOW, (4.5, 4.2)],
+    "E2-gx0y-0.3, E4-wall-right's target and obstacle",
+)
 CANDIDATES = (*BUILT_IN, *LAYOUTS)
 
 
