@@ -120,6 +120,7 @@ def relearn(
     writer: str = "inline",
     noise: NoiseSpec | None = None,
     values: str = "s_r",
+    confirm: int = 1,
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
@@ -148,9 +149,14 @@ def relearn(
     changes only in S_r and S_u: the Q handed on (``q_policy.npy``) is the learned Q in
     S_r and S_u and P's own Q elsewhere, while ``q_final.npy`` is the Q the updates
     made (docs/REPRODUCTION.md, "Values everywhere").
+
+    ``confirm``: stop once this many evaluations in a row reach RS_d (1: the first one,
+    SPEC 4; an evaluation on 500 starts is +-2 points, so one may reach RS_d by chance).
     """
     if values not in ("s_r", "all"):
         raise ValueError(f"values must be 's_r' or 'all', not {values!r}")
+    if confirm < 1:
+        raise ValueError(f"confirm must be at least 1, got {confirm}")
     out = check_output(out, force, (source, world))
     protected = {int(s) for s in protect}
     widen_on = s_r_from if widen_on is None else widen_on
@@ -183,7 +189,7 @@ def relearn(
         beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
         radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]), protected=len(protected),
-        values=values,
+        values=values, confirm=confirm,
     )  # fmt: skip
     q0 = pol.q
     v0 = inp["visits"]
@@ -209,6 +215,7 @@ def relearn(
     outcomes = {"REACHED": 0, "COLLIDED": 0, "TIMEOUT": 0, "OUT_OF_FIELD": 0}
     widenings = 0
     interrupted = False
+    in_a_row = 0  # evaluations in a row at or above RS_d
 
     # the best evaluated Q so far, P itself to begin with: the policy handed on (the
     # greedy rate swings by tens of points between batches and often stays below P's;
@@ -258,7 +265,8 @@ def relearn(
                 )  # fmt: skip
             if progress:
                 progress(trials, rate)
-            if rate >= inp["rs_d"]:
+            in_a_row = in_a_row + 1 if rate >= inp["rs_d"] else 0
+            if in_a_row >= confirm:
                 break
             # widen S_r with the states around the new collisions (SPEC 4 step 6)
             new = around(set(collision_states(batch_eps, k, widen_on))) - s_r - protected
