@@ -375,15 +375,19 @@ def column_batches(rec: Recording, batch_bytes: int = 8 << 20) -> Iterator[Colum
                 # the message indexes right after it
                 index: dict[int, tuple[int, int]] = {}
                 nxt = end
+                index_cut = False  # the file ends in the indexes
                 while nxt + 9 <= size and mm[nxt] == OP_MESSAGE_INDEX:
                     _, ilen = _REC.unpack_from(mm, nxt)
                     if nxt + 9 + ilen > size:
+                        index_cut = True
                         break
                     cid, nbytes = _INDEX_HEAD.unpack_from(mm, nxt + 9)
                     if 6 + nbytes != ilen or nbytes % 16:
                         raise Unsupported("a message index record of a wrong length")
                     index[cid] = (nxt + 15, nbytes // 16)
                     nxt += 9 + ilen
+                if index_cut or (t0 != t1 and not index and nxt + 9 > size):
+                    break  # cut in or right after the chunk's indexes: no /episode follows
                 if t0 != t1:  # a decision chunk
                     if not index:
                         raise Unsupported("a chunk without message indexes (the compact layout)")

@@ -268,6 +268,32 @@ def test_the_indexed_reader_gives_what_the_episode_reader_gives(small_runs, name
     _same_batches(fast, list(export.column_batches(open_recording(cut), fast=False)))
 
 
+def test_a_cut_at_a_decision_chunks_indexes_reads_as_cut(small_runs, tmp_path):
+    # cut right after a decision chunk, before or inside its message indexes: the
+    # indexed reader reads it as the cut it is (it once took the missing indexes for the
+    # compact layout and refused the file), with the episode reader's complete episodes
+    from mcap.reader import make_reader
+
+    from navlearn.indexed_columns import column_batches
+
+    data = small_runs["train"].read_bytes()
+    with open(small_runs["train"], "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    decision = [c for c in chunks if c.message_start_time != c.message_end_time]
+    c = decision[len(decision) // 2]
+    end = c.chunk_start_offset + c.chunk_length  # where its message indexes begin
+    assert data[end] == 0x07  # a message index record follows the chunk
+    for at in (end, end + 5, end + c.message_index_length // 2):
+        cut = tmp_path / f"cut_{at}.mcap"
+        cut.write_bytes(data[:at])
+        rec = open_recording(cut)
+        fast = list(column_batches(rec))
+        assert rec.truncated
+        slow = list(export.column_batches(open_recording(cut), fast=False))
+        _same_batches(fast, slow)
+        assert sum(len(b.index) for b in fast) > 0
+
+
 def test_the_compact_layout_is_exported_through_the_episode_reader(small_runs, tmp_path):
     from navlearn.indexed_columns import column_batches
     from navlearn.repack import repack
