@@ -422,7 +422,15 @@ def _outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
 
 def s_r_options(fn: Callable) -> Callable:
     """--relearn-on and --widen-on: which failures make S_r, and which widen it; --values:
-    where the relearning updates Q."""
+    where the relearning updates Q; --confirm: when it stops."""
+    fn = click.option(
+        "--confirm",
+        type=COUNT,
+        default=1,
+        show_default=True,
+        help="Stop relearning once this many evaluations in a row reach RS_d (1: the "
+        "first, SPEC 4; an evaluation on 500 starts is about +-2 points).",
+    )(fn)
     fn = click.option(
         "--values",
         type=click.Choice(["s_r", "all"]),
@@ -980,6 +988,7 @@ def relearn_cmd(
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
     values: str,
+    confirm: int,
     writer: str,
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
@@ -1009,6 +1018,7 @@ def relearn_cmd(
                 s_r_from=relearn_on,
                 widen_on=widen_on,
                 values=values,
+                confirm=confirm,
                 writer=writer,
                 noise=_noise(noise),
                 config=relearn_config(LearnConfig(batch=batch == "on")),
@@ -1082,6 +1092,7 @@ def adapt_cmd(
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
     values: str,
+    confirm: int,
     as_json: bool,
     quiet: bool,
     noise: str | None,
@@ -1105,6 +1116,7 @@ def adapt_cmd(
         relearn_on=relearn_on,
         widen_on=widen_on,
         values=values,
+        confirm=confirm,
     )
     bars = PhaseBars(quiet)
     try:
@@ -1379,6 +1391,7 @@ def experiment_table2(
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
     values: str,
+    confirm: int,
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
     from navlearn.experiments import run_table2
@@ -1386,7 +1399,7 @@ def experiment_table2(
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
         apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
-        relearn_on=relearn_on, widen_on=widen_on, values=values,
+        relearn_on=relearn_on, widen_on=widen_on, values=values, confirm=confirm,
     )  # fmt: skip
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),
@@ -1424,13 +1437,14 @@ def experiment_transfer(
     relearn_on: tuple[str, ...],
     widen_on: tuple[str, ...] | None,
     values: str,
+    confirm: int,
 ) -> None:
     """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %)."""
     from navlearn.experiments import run_transfer
 
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
-        relearn_on=relearn_on, widen_on=widen_on, values=values,
+        relearn_on=relearn_on, widen_on=widen_on, values=values, confirm=confirm,
     )  # fmt: skip
     _run_experiment(
         "transfer", run_transfer, as_json, quiet, out_dir=output, seeds=range(seeds), config=cfg,

@@ -351,6 +351,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("config", "relearn_on"): ["COLLIDED"],
     ("config", "widen_on"): None,
     ("config", "values"): "s_r",
+    ("config", "confirm"): 1,
     # sweeps from before noise (issue 7) ran the deterministic simulator
     ("learn_config", "noise"): OFF_NOISE.to_dict(),
 }

@@ -60,6 +60,8 @@ class AdaptConfig:
     values: str = "s_r"
     """where relearning updates Q (``relearning.relearn``'s ``values``): ``s_r`` (SPEC 4)
     or ``all``"""
+    confirm: int = 1
+    """evaluations in a row at or above RS_d that stop a relearning (1: SPEC 4)"""
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -204,6 +206,7 @@ def adapt(
                         s_r_from=tuple(cfg.relearn_on),
                         widen_on=None if cfg.widen_on is None else tuple(cfg.widen_on),
                         values=cfg.values,
+                        confirm=cfg.confirm,
                         seed=seed + 100 + i,
                         force=True,
                         writer=writer,

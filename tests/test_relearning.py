@@ -264,6 +264,19 @@ def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(
     assert "--values" in one_line_error(cli("relearn", lineage["app"], "--values", "x"))
 
 
+@pytest.mark.parametrize("confirm", [1, 2, 3])
+def test_a_confirmed_rs_d_stops_after_that_many_evaluations_in_a_row(lineage, tmp_path, confirm):
+    # RS_p = 0 and beta = 1 make RS_d = 0, which every evaluation reaches
+    out = tmp_path / f"confirm{confirm}.mcap"
+    rs = relearn(lineage["app"], out, max_trials=100, batch=10, config=REL_CFG, seed=2,
+                 rs_prev=0.0, beta=1.0, confirm=confirm)  # fmt: skip
+    assert rs["rs_d"] == 0.0 and rs["reached_rs_d"]
+    assert rs["trials"] == 10 * confirm and len(rs["curve"]) == confirm
+    assert plain_metadata(out)["navlearn"]["confirm"] == confirm
+    with pytest.raises(ValueError, match="confirm"):
+        relearn(lineage["app"], tmp_path / "x.mcap", confirm=0)
+
+
 def test_s_r_and_s_u_come_from_the_source_recording(lineage):
     att, app = lineage["att"], lineage["app"]
     src = plain_attachments(app)
