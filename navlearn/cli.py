@@ -422,7 +422,15 @@ def _outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
 
 def s_r_options(fn: Callable) -> Callable:
     """--relearn-on and --widen-on: which failures make S_r, and which widen it; --values:
-    where the relearning updates Q; --confirm: when it stops."""
+    where the relearning updates Q; --confirm: when it stops; --fallback-on: S_r when
+    there are no collisions."""
+    fn = click.option(
+        "--fallback-on",
+        default=None,
+        callback=lambda c, p, v: () if v is None else _outcomes(c, p, v),
+        help="The failures whose last k states make S_r when those of --relearn-on give "
+        "none (e.g. timeout: a world P fails only by looping) [default: none].",
+    )(fn)
     fn = click.option(
         "--confirm",
         type=COUNT,
@@ -989,6 +997,7 @@ def relearn_cmd(
     widen_on: tuple[str, ...] | None,
     values: str,
     confirm: int,
+    fallback_on: tuple[str, ...],
     writer: str,
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
@@ -1019,6 +1028,7 @@ def relearn_cmd(
                 widen_on=widen_on,
                 values=values,
                 confirm=confirm,
+                fallback_on=fallback_on,
                 writer=writer,
                 noise=_noise(noise),
                 config=relearn_config(LearnConfig(batch=batch == "on")),
@@ -1093,6 +1103,7 @@ def adapt_cmd(
     widen_on: tuple[str, ...] | None,
     values: str,
     confirm: int,
+    fallback_on: tuple[str, ...],
     as_json: bool,
     quiet: bool,
     noise: str | None,
@@ -1117,6 +1128,7 @@ def adapt_cmd(
         widen_on=widen_on,
         values=values,
         confirm=confirm,
+        fallback_on=fallback_on,
     )
     bars = PhaseBars(quiet)
     try:
@@ -1392,6 +1404,7 @@ def experiment_table2(
     widen_on: tuple[str, ...] | None,
     values: str,
     confirm: int,
+    fallback_on: tuple[str, ...],
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
     from navlearn.experiments import run_table2
@@ -1400,6 +1413,7 @@ def experiment_table2(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
         apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
         relearn_on=relearn_on, widen_on=widen_on, values=values, confirm=confirm,
+        fallback_on=fallback_on,
     )  # fmt: skip
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),
@@ -1438,6 +1452,7 @@ def experiment_transfer(
     widen_on: tuple[str, ...] | None,
     values: str,
     confirm: int,
+    fallback_on: tuple[str, ...],
 ) -> None:
     """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %)."""
     from navlearn.experiments import run_transfer
@@ -1445,6 +1460,7 @@ def experiment_transfer(
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
         relearn_on=relearn_on, widen_on=widen_on, values=values, confirm=confirm,
+        fallback_on=fallback_on,
     )  # fmt: skip
     _run_experiment(
         "transfer", run_transfer, as_json, quiet, out_dir=output, seeds=range(seeds), config=cfg,

@@ -352,6 +352,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("config", "widen_on"): None,
     ("config", "values"): "s_r",
     ("config", "confirm"): 1,
+    ("config", "fallback_on"): [],
     # sweeps from before noise (issue 7) ran the deterministic simulator
     ("learn_config", "noise"): OFF_NOISE.to_dict(),
 }

@@ -121,6 +121,7 @@ def relearn(
     noise: NoiseSpec | None = None,
     values: str = "s_r",
     confirm: int = 1,
+    fallback_on: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
@@ -150,6 +151,10 @@ def relearn(
     S_r and S_u and P's own Q elsewhere, while ``q_final.npy`` is the Q the updates
     made (docs/REPRODUCTION.md, "Values everywhere").
 
+    ``fallback_on``: the outcomes S_r is made from when ``s_r_from``'s give none (e.g.
+    time-outs, where P fails a world only by looping and never collides); S_r is still
+    widened by ``widen_on``'s.
+
     ``confirm``: stop once this many evaluations in a row reach RS_d (1: the first one,
     SPEC 4; an evaluation on 500 starts is +-2 points, so one may reach RS_d by chance).
     """
@@ -161,6 +166,9 @@ def relearn(
     protected = {int(s) for s in protect}
     widen_on = s_r_from if widen_on is None else widen_on
     inp = relearn_inputs(source, k, rs_prev, beta, s_r_from)
+    if not inp["s_r"] and fallback_on:
+        s_r_from = tuple(fallback_on)
+        inp = relearn_inputs(source, k, rs_prev, beta, s_r_from)
     rec = inp["recording"]
     pol = load_policy(source)
     spec = pol.spec
@@ -189,7 +197,7 @@ def relearn(
         beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
         radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]), protected=len(protected),
-        values=values, confirm=confirm,
+        values=values, confirm=confirm, s_r_from=list(s_r_from),
     )  # fmt: skip
     q0 = pol.q
     v0 = inp["visits"]

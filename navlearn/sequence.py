@@ -62,6 +62,8 @@ class AdaptConfig:
     or ``all``"""
     confirm: int = 1
     """evaluations in a row at or above RS_d that stop a relearning (1: SPEC 4)"""
+    fallback_on: tuple[str, ...] = ()
+    """the outcomes S_r is made from when ``relearn_on``'s give none"""
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -207,6 +209,7 @@ def adapt(
                         widen_on=None if cfg.widen_on is None else tuple(cfg.widen_on),
                         values=cfg.values,
                         confirm=cfg.confirm,
+                        fallback_on=tuple(cfg.fallback_on),
                         seed=seed + 100 + i,
                         force=True,
                         writer=writer,

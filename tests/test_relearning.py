@@ -277,6 +277,28 @@ def test_a_confirmed_rs_d_stops_after_that_many_evaluations_in_a_row(lineage, tm
         relearn(lineage["app"], tmp_path / "x.mcap", confirm=0)
 
 
+def test_s_r_falls_back_to_time_outs_where_p_never_collides(lineage, tmp_path):
+    # a world whose trials end after 3 sensing periods: every trial times out, so S_r
+    # from collisions is empty, and fallback_on makes it from the time-outs instead
+    from navlearn.world import world_from_dict
+
+    d = load_world("E2").to_dict()
+    d.update(name="E2-short", time_limit=0.6)
+    short = world_from_dict(d, "E2-short")
+    app = tmp_path / "short.mcap"
+    a = record_application(short, lineage["train"], app, seed=1, trials=10)
+    assert a["outcomes"]["TIMEOUT"] == 10
+    with pytest.raises(NothingToRelearn):
+        relearn(app, tmp_path / "none.mcap", max_trials=20, batch=10, config=REL_CFG)
+    out = tmp_path / "fallback.mcap"
+    rs = relearn(app, out, max_trials=20, batch=10, config=REL_CFG, fallback_on=("TIMEOUT",))
+    eps = list(open_recording(app).episodes())
+    want = set(collision_states(eps, k=3, outcomes=("TIMEOUT",)))
+    assert want and rs["s_r_initial"] == len(want)
+    assert want <= set(plain_attachments(out)["relearn_states.npy"].tolist())
+    assert plain_metadata(out)["navlearn"]["s_r_from"] == ["TIMEOUT"]
+
+
 def test_s_r_and_s_u_come_from_the_source_recording(lineage):
     att, app = lineage["att"], lineage["app"]
     src = plain_attachments(app)
