@@ -36,7 +36,7 @@ def run_demo(
     out_dir: str | Path = "recordings",
     *,
     seed: int = 0,
-    learn_trials: int = 8000,
+    learn_trials: int = 4500,
     apply_trials: int = 500,
     relearn_trials: int = 3000,
     say: Callable[[str], None] = print,
