@@ -420,6 +420,20 @@ def _outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
     return names
 
 
+def values_option(default: str) -> Callable:
+    """--values: where relearning updates Q (relearning.relearn's ``values``)."""
+    return click.option(
+        "--values",
+        type=click.Choice(["s_r", "all"]),
+        default=default,
+        show_default=True,
+        help="Where relearning updates Q: s_r (SPEC 4: only in S_r and S_u) or all (also "
+        "Q(s, P(s)) elsewhere, so relearned states bootstrap from what P's actions are "
+        "worth in this world; the policy still changes only in S_r and S_u, and "
+        "q_policy.npy is handed on; docs/REPRODUCTION.md).",
+    )
+
+
 def s_r_options(fn: Callable) -> Callable:
     """--relearn-on and --widen-on: which failures make S_r, and which widen it; --values:
     where the relearning updates Q; --confirm: when it stops; --fallback-on: S_r when
@@ -439,16 +453,7 @@ def s_r_options(fn: Callable) -> Callable:
         help="Stop relearning once this many evaluations in a row reach RS_d (1: the "
         "first, SPEC 4; an evaluation on 500 starts is about +-2 points).",
     )(fn)
-    fn = click.option(
-        "--values",
-        type=click.Choice(["s_r", "all"]),
-        default="s_r",
-        show_default=True,
-        help="Where relearning updates Q: s_r (SPEC 4: only in S_r and S_u) or all (also "
-        "Q(s, P(s)) elsewhere, so relearned states bootstrap from what P's actions are "
-        "worth in this world; the policy still changes only in S_r and S_u, and "
-        "q_policy.npy is handed on; docs/REPRODUCTION.md).",
-    )(fn)
+    fn = values_option("s_r")(fn)
     fn = click.option(
         "--widen-on",
         default=None,
@@ -1180,14 +1185,7 @@ def table_cmd(run_dir: str, as_json: bool) -> None:
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object at the end.")
 @click.option("--force", is_flag=True, help="Overwrite the files of an earlier demo.")
-@click.option(
-    "--values",
-    type=click.Choice(["s_r", "all"]),
-    default="all",
-    show_default=True,
-    help="Where the relearning updates Q (as relearn --values): all, the change that lets "
-    "relearning work under noise, or s_r, SPEC 4's rule (docs/REPRODUCTION.md).",
-)
+@values_option("all")
 @noise_option("E1's own: default")
 @friendly
 def demo_cmd(

@@ -35,21 +35,9 @@ from typing import Any
 from navlearn.learner import LearnConfig, evaluate, train
 from navlearn.noise import resolve_noise
 from navlearn.runs import load_policy
-from navlearn.world import World, load_world, world_from_dict
+from navlearn.world import BUILTIN_WORLDS, EARLIER_WORLDS, World, load_world, world_from_dict
 
-BUILT_IN = (
-    "E2",
-    "E3",
-    "E4",
-    "E5",
-    "E2-near",
-    "E3-left-0.3",
-    "E4-right-wall",
-    "E5-split-left",
-    "E3-guarded",
-    "E4-guarded",
-    "E5-centred",
-)  # as shipped (navlearn/worlds)
+BUILT_IN = (*BUILTIN_WORLDS[1:], *EARLIER_WORLDS)  # as shipped (navlearn/worlds)
 E2_OBSTACLES = [(o.x, o.y) for o in load_world("E2-near").obstacles]  # the layouts' E2
 
 # the other layouts: name -> (target, obstacles, what changes from E2)
