@@ -136,6 +136,19 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
                      "at_latest": {"episode": min(lasts)[0], "step": min(lasts)[1]}}
                     if firsts else "an entry never updated"
                 )  # fmt: skip
+        if handed_on and snapshot is not None and rec.metadata.get("values") == "all":
+            # relearn --values all hands on its learned rows of the states it names and
+            # P's own rows (q_initial.npy) everywhere else
+            if rec.policy_name != "q_initial.npy":
+                states = rec.attachment("policy_states.npy")
+                if states is None:
+                    raise RecordingError(f"{rec.path}: a --values all relearning without "
+                                         "policy_states.npy")  # fmt: skip
+                states = _states(states, len(q_rows), rec.path)
+                part = to_array(snapshot)
+                comp = np.array(q0, dtype=np.float64, copy=True)
+                comp[states] = part[states]
+                snapshot = to_rows(comp)
         if handed_on:
             qp = rec.attachment(rec.policy_name)
             if snapshot is None or qp is None:
@@ -148,6 +161,15 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
     out.q = to_array(q_rows)
     out.visits = np.array(visits, dtype=np.int64)
     return out
+
+
+def _states(a: np.ndarray, n: int, where: Any) -> np.ndarray:
+    """A recording's list of states, checked: 1-D integers in 0..n-1."""
+    if a.ndim != 1 or not np.issubdtype(a.dtype, np.integer):
+        raise RecordingError(f"{where}: policy_states.npy is not a 1-D integer array")
+    if len(a) and (a.min() < 0 or a.max() >= n):
+        raise RecordingError(f"{where}: policy_states.npy names a state outside 0..{n - 1}")
+    return a.astype(np.int64)
 
 
 def _transitions(paths: Sequence[str | Path], spec: Any = None) -> tuple[list[tuple], Any, dict]:

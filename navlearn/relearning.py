@@ -270,6 +270,7 @@ def relearn(
                 best.update(
                     rate=rate, trials=trials, episodes=recorder.episodes_written,
                     q=to_array(q) if values == "s_r" else policy_q(), name="q_best.npy",
+                    states=sorted(learnable),
                 )  # fmt: skip
             if progress:
                 progress(trials, rate)
@@ -332,6 +333,10 @@ def relearn(
     }
     if values == "all":
         attachments["q_policy.npy"] = policy_q()
+        # the states whose learned rows the policy handed on has (rebuild.rebuild_faithful
+        # makes it from the replayed Q and q_initial.npy)
+        handed = best.get("states", []) if keep_best else sorted(learnable)
+        attachments["policy_states.npy"] = np.array(handed, dtype=np.int64)
     if keep_best and best["q"] is not None:
         attachments["q_best.npy"] = best["q"]
     recorder.finish(

@@ -247,8 +247,17 @@ def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(
     changed = np.argwhere(q1 != q0)
     assert all(a == p[s] for s, a in changed if s not in s_r)  # only P's actions there
     assert np.max(np.abs(reference_replay(q0, dec) - q1)) <= 1e-12
-    assert rebuild_faithful([out]).matches is True
+    rb = rebuild_faithful([out])
+    assert rb.matches is True
     handed = att[rs["policy"]]
+    assert rs["policy"] == "q_policy.npy"  # the relearned Q (its last evaluation) goes on
+    if rs["policy"] != "q_initial.npy":
+        assert rb.files[0]["policy_matches"] is True
+        # the lineage goes on from the Q handed on: P2 applied, rebuilt after the relearning
+        app2 = tmp_path / "p2_applied.mcap"
+        record_application("E2", out, app2, seed=3, trials=5)
+        assert np.array_equal(plain_attachments(app2)["q_initial.npy"], handed)
+        assert rebuild_faithful([out, app2]).matches is True
     assert rs["policy"] in ("q_policy.npy", "q_best.npy", "q_initial.npy")
     assert np.array_equal(handed[mask], q0[mask])
     if rs["policy"] != "q_initial.npy":
