@@ -370,13 +370,21 @@ def test_a_second_signal_of_either_kind_stops_at_once(second):
 
 
 def test_ctrl_c_while_the_command_imports_is_one_line():
-    p = subprocess.Popen(
-        [str(Path(sys.executable).parent / "navlearn"), "worlds"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, text=True,
-    )  # fmt: skip
-    time.sleep(0.15)  # inside the imports (gymnasium, click): about 0.5 s
-    p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=60)
+    # a signal before Python has imported its site module ends the interpreter before any
+    # program code runs ("Fatal Python error: init_import_site"), which no program can
+    # handle; on a loaded machine startup is slower, so the delay grows until the signal
+    # lands after it: inside the imports (gymnasium, click), or after the command
+    for delay in (0.15, 0.3, 0.6, 1.2):
+        p = subprocess.Popen(
+            [str(Path(sys.executable).parent / "navlearn"), "worlds"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, text=True,
+        )  # fmt: skip
+        time.sleep(delay)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+        if "init_import_site" not in err:
+            break
+    assert "init_import_site" not in err, err
     assert "Traceback" not in err, err
     if p.returncode != 0:  # the signal arrived in time
         assert p.returncode == 130 and err.strip().splitlines()[-1] == "navlearn: stopped", err
