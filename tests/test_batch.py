@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -37,29 +39,18 @@ from navlearn.robot import Outcome
 from navlearn.sensors import SensorGeometry, sense
 from navlearn.world import BUILTIN_WORLDS, load_world
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+from bench_env import steering_policy  # noqa: E402
+
 FULL = os.environ.get("NAVLEARN_BATCH_FULL") == "1"
 NOISES = {"off": OFF, "default": DEFAULT}
 
 
 def rule_policy(spec=None, mix: float = 0.1, seed: int = 5) -> np.ndarray:
     """Steer to the target and turn from a near obstacle ahead, with a fraction ``mix``
-    of the states given a random action: it reaches, collides and times out."""
-    q = Quantizer(spec or default_spec())
-    pol = np.zeros(q.n_states, np.int64)
-    for s in range(q.n_states):
-        b = q.decode(s)
-        target, g_x, g_h = b.get("target"), b.get("g_x", 1), b.get("g_h", 0)
-        theta, d_min = b.get("theta_min", 0), b.get("d_min", 14)
-        if target == "lost-left":
-            pol[s] = 6  # spin left
-        elif target == "lost-right":
-            pol[s] = 2  # spin right
-        elif d_min <= 2 and theta in (0, 1, 11) and g_h < 3:
-            pol[s] = 6 if theta == 11 else 2
-        else:
-            pol[s] = (3, 0, 1)[g_x]  # target left: turn left; ahead: forward; right: right
-    rng = np.random.default_rng(seed)
-    return np.where(rng.random(q.n_states) < mix, rng.integers(0, 9, q.n_states), pol)
+    of the states given a random action: it reaches, collides and times out (the policy
+    tools/bench_env.py times, so the benchmark runs what is tested here)."""
+    return steering_policy(seed, mix, spec)
 
 
 def scalar_episodes(world, policy, starts, seeds, spec, config) -> list[tuple[int, int, list]]:

@@ -84,13 +84,14 @@ def time_env(env: gym.Env, steps: int, seed: int) -> tuple[float, int]:
     return time.perf_counter() - t0, episodes
 
 
-def steering_policy(seed: int = 5, mix: float = 0.1) -> np.ndarray:
-    """A fixed policy over the paper's states: steer to the target, turn from a near
-    obstacle ahead, a random action in a fraction ``mix`` of the states (it reaches,
-    collides and times out, as a learned policy in a changed world does)."""
+def steering_policy(seed: int = 5, mix: float = 0.1, spec: Any = None) -> np.ndarray:
+    """A fixed policy over ``spec``'s states (default: the paper's): steer to the target,
+    turn from a near obstacle ahead, a random action in a fraction ``mix`` of the states
+    (it reaches, collides and times out, as a learned policy in a changed world does;
+    tests/test_batch.py holds the batched simulator to the env with it)."""
     from navlearn.quantizer import Quantizer, default_spec
 
-    q = Quantizer(default_spec())
+    q = Quantizer(spec or default_spec())
     pol = np.zeros(q.n_states, np.int64)
     for s in range(q.n_states):
         b = q.decode(s)
