@@ -448,9 +448,10 @@ def _noise_for(spec: NoiseSpec, seeds: Sequence[int], max_steps: int) -> _Noise:
         if keep == 0:  # too many episodes to keep any of their noise
             return stream
     _NOISE_CACHE[key] = stream
-    kept = lambda: sum(len(k[1]) * v.keep * _BLOCK_BYTES for k, v in _NOISE_CACHE.items())  # noqa: E731
-    while kept() > _NOISE_KEEP_BYTES:
-        del _NOISE_CACHE[next(iter(_NOISE_CACHE))]
+    kept = sum(len(v.seeds) * v.keep * _BLOCK_BYTES for v in _NOISE_CACHE.values())
+    while kept > _NOISE_KEEP_BYTES:  # the oldest out first
+        old = _NOISE_CACHE.pop(next(iter(_NOISE_CACHE)))
+        kept -= len(old.seeds) * old.keep * _BLOCK_BYTES
     return stream
 
 

@@ -136,19 +136,22 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
                      "at_latest": {"episode": min(lasts)[0], "step": min(lasts)[1]}}
                     if firsts else "an entry never updated"
                 )  # fmt: skip
-        if handed_on and snapshot is not None and rec.metadata.get("values") == "all":
+        if (
+            snapshot is not None
+            and rec.metadata.get("values") == "all"
+            and rec.policy_name not in ("q_final.npy", "q_initial.npy")
+        ):
             # relearn --values all hands on its learned rows of the states it names and
             # P's own rows (q_initial.npy) everywhere else
-            if rec.policy_name != "q_initial.npy":
-                states = rec.attachment("policy_states.npy")
-                if states is None:
-                    raise RecordingError(f"{rec.path}: a --values all relearning without "
-                                         "policy_states.npy")  # fmt: skip
-                states = _states(states, len(q_rows), rec.path)
-                part = to_array(snapshot)
-                comp = np.array(q0, dtype=np.float64, copy=True)
-                comp[states] = part[states]
-                snapshot = to_rows(comp)
+            states = rec.attachment("policy_states.npy")
+            if states is None:
+                raise RecordingError(
+                    f"{rec.path}: a --values all relearning without policy_states.npy"
+                )
+            states = _states(states, len(q_rows), rec.path)
+            comp = np.array(q0, dtype=np.float64, copy=True)
+            comp[states] = to_array(snapshot)[states]
+            snapshot = to_rows(comp)
         if handed_on:
             qp = rec.attachment(rec.policy_name)
             if snapshot is None or qp is None:

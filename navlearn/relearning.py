@@ -64,8 +64,11 @@ def relearn_inputs(
     rs_prev: float | None = None,
     beta: float = 0.5,
     outcomes: tuple[str, ...] = ("COLLIDED",),
+    fallback: tuple[str, ...] = (),
 ) -> dict[str, Any]:
-    """RS_p, RS_c, RS_d, S_r and S_u from an application recording alone."""
+    """RS_p, RS_c, RS_d, S_r and S_u from an application recording alone; S_r from the
+    episodes ending in one of ``outcomes``, or in one of ``fallback`` where none of the
+    first make any (``s_r_from`` says which)."""
     rec = open_recording(path)
     if rec.phase != "application":
         raise RecordingError(
@@ -81,6 +84,9 @@ def relearn_inputs(
     if rs_p is None:
         raise RecordingError(f"{rec.path}: RS_p is not in its lineage; pass --rs-prev")
     s_r = collision_states(episodes, k, outcomes)
+    if not s_r and fallback:
+        outcomes = tuple(fallback)
+        s_r = collision_states(episodes, k, outcomes)
     # S_u: states never experienced in any world so far, the application included
     # (docs/design.md: counting only the training visits made relearning fail)
     visits = rec.visits(episodes)  # cut off: the initial visits plus what the episodes show
@@ -91,6 +97,7 @@ def relearn_inputs(
         "rs_c": rs_c,
         "rs_d": desired_rate(float(rs_p), rs_c, beta),
         "s_r": s_r,
+        "s_r_from": outcomes,
         "s_u": unexperienced_states(visits),
         "visits": visits,
         "truncated": rec.truncated,
@@ -149,7 +156,7 @@ def relearn(
     those values become what P's actions are worth in this world; the policy still
     changes only in S_r and S_u: the Q handed on (``q_policy.npy``) is the learned Q in
     S_r and S_u and P's own Q elsewhere, while ``q_final.npy`` is the Q the updates
-    made (docs/REPRODUCTION.md, "Values everywhere").
+    made (docs/REPRODUCTION.md, "Why relearning failed under noise, and `--values all`").
 
     ``fallback_on``: the outcomes S_r is made from when ``s_r_from``'s give none (e.g.
     time-outs, where P fails a world only by looping and never collides); S_r is still
@@ -165,10 +172,8 @@ def relearn(
     out = check_output(out, force, (source, world))
     protected = {int(s) for s in protect}
     widen_on = s_r_from if widen_on is None else widen_on
-    inp = relearn_inputs(source, k, rs_prev, beta, s_r_from)
-    if not inp["s_r"] and fallback_on:
-        s_r_from = tuple(fallback_on)
-        inp = relearn_inputs(source, k, rs_prev, beta, s_r_from)
+    inp = relearn_inputs(source, k, rs_prev, beta, s_r_from, fallback_on)
+    s_r_from = inp["s_r_from"]
     rec = inp["recording"]
     pol = load_policy(source)
     spec = pol.spec
@@ -236,9 +241,8 @@ def relearn(
             return [greedy_action(row) for row in q]
         return [greedy_action(q[s]) if s in learnable else a for s, a in enumerate(p_actions)]
 
-    def policy_q() -> np.ndarray:  # the Q handed on: learned in S_r and S_u, P's elsewhere
-        out = np.array(q0, dtype=np.float64, copy=True)
-        rows = sorted(learnable)
+    def policy_q(rows: list[int]) -> np.ndarray:  # the Q handed on: learned in ``rows``
+        out = np.array(q0, dtype=np.float64, copy=True)  # (S_r and S_u), P's elsewhere
         if rows:
             out[rows] = to_array(q)[rows]
         return out
@@ -267,10 +271,11 @@ def relearn(
             rate = greedy_rate()
             curve.append({"trials": trials, "success_rate": rate, "s_r": len(s_r)})
             if rate > best["rate"]:
+                rows = sorted(learnable)
                 best.update(
                     rate=rate, trials=trials, episodes=recorder.episodes_written,
-                    q=to_array(q) if values == "s_r" else policy_q(), name="q_best.npy",
-                    states=sorted(learnable),
+                    q=to_array(q) if values == "s_r" else policy_q(rows), name="q_best.npy",
+                    states=rows,
                 )  # fmt: skip
             if progress:
                 progress(trials, rate)
@@ -332,10 +337,11 @@ def relearn(
         "relearn_states.npy": np.array(sorted(s_r), dtype=np.int64),
     }
     if values == "all":
-        attachments["q_policy.npy"] = policy_q()
+        rows = sorted(learnable)
+        attachments["q_policy.npy"] = policy_q(rows)
         # the states whose learned rows the policy handed on has (rebuild.rebuild_faithful
         # makes it from the replayed Q and q_initial.npy)
-        handed = best.get("states", []) if keep_best else sorted(learnable)
+        handed = best.get("states", []) if keep_best else rows
         attachments["policy_states.npy"] = np.array(handed, dtype=np.int64)
     if keep_best and best["q"] is not None:
         attachments["q_best.npy"] = best["q"]
