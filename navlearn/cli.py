@@ -434,6 +434,36 @@ def values_option(default: str) -> Callable:
     )
 
 
+def cycle_options(fn: Callable) -> Callable:
+    """--cycles, --drop and --reference: how often a world is relearned, the fall that is
+    a change, and the rate it is a fall from."""
+    fn = click.option(
+        "--reference",
+        type=click.Choice(["previous", "rs"]),
+        default="previous",
+        show_default=True,
+        help="RS_p, the rate the monitor compares P against and relearning aims at: "
+        "previous (the rate P had in the world before, SPEC 4) or rs (the pre-specified "
+        "rate RS that ended learning in the first world, for every world).",
+    )(fn)
+    fn = click.option(
+        "--drop",
+        type=Finite(0.01, 0.99),
+        default=0.2,
+        show_default=True,
+        help="The fall of the success rate below RS_p that the change monitor looks for.",
+    )(fn)
+    return click.option(
+        "--cycles",
+        type=click.IntRange(1, 100),
+        default=1,
+        show_default=True,
+        help="Apply-and-relearn cycles per world at most: after a relearning, P is applied "
+        "in the same world again under the monitor, against the same RS_p, and relearned "
+        "while it still falls short (the paper's step 6, 'go to 3').",
+    )(fn)
+
+
 def s_r_options(fn: Callable) -> Callable:
     """--relearn-on and --widen-on: which failures make S_r, and which widen it; --values:
     where the relearning updates Q; --confirm: when it stops; --fallback-on: S_r when
@@ -1090,6 +1120,7 @@ def relearn_cmd(
 @click.option("--relearn-trials", type=COUNT, default=5_000, show_default=True)
 @click.option("--eval-trials", type=COUNT, default=500, show_default=True)
 @s_r_options
+@cycle_options
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress messages.")
 @noise_option("the first world's own: its [noise] table, else default")
@@ -1109,6 +1140,9 @@ def adapt_cmd(
     values: str,
     confirm: int,
     fallback_on: tuple[str, ...],
+    cycles: int,
+    drop: float,
+    reference: str,
     as_json: bool,
     quiet: bool,
     noise: str | None,
@@ -1134,6 +1168,9 @@ def adapt_cmd(
         values=values,
         confirm=confirm,
         fallback_on=fallback_on,
+        cycles=cycles,
+        drop=drop,
+        reference=reference,
     )
     bars = PhaseBars(quiet)
     try:
@@ -1382,6 +1419,7 @@ def _world_list(worlds: str) -> list[str]:
 @click.option("--apply-trials", type=COUNT, default=400, show_default=True)
 @click.option("--beta", type=Finite(0, 1), default=0.5, show_default=True)
 @s_r_options
+@cycle_options
 @friendly
 def experiment_table2(
     output: str,
@@ -1403,6 +1441,9 @@ def experiment_table2(
     values: str,
     confirm: int,
     fallback_on: tuple[str, ...],
+    cycles: int,
+    drop: float,
+    reference: str,
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
     from navlearn.experiments import run_table2
@@ -1411,7 +1452,7 @@ def experiment_table2(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
         apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
         relearn_on=relearn_on, widen_on=widen_on, values=values, confirm=confirm,
-        fallback_on=fallback_on,
+        fallback_on=fallback_on, cycles=cycles, drop=drop, reference=reference,
     )  # fmt: skip
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),

@@ -353,6 +353,9 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("config", "values"): "s_r",
     ("config", "confirm"): 1,
     ("config", "fallback_on"): [],
+    ("config", "cycles"): 1,
+    ("config", "drop"): 0.2,
+    ("config", "reference"): "previous",
     # sweeps from before noise (issue 7) ran the deterministic simulator
     ("learn_config", "noise"): OFF_NOISE.to_dict(),
 }

@@ -326,12 +326,15 @@ def record_application(
     eval_starts: bool = False,
     extra_meta: dict[str, Any] | None = None,
     writer: str = "inline",
+    rs_p: float | None = None,
 ) -> dict[str, Any]:
     """Apply a fixed policy P (greedy, no learning) in a world, recorded as POLICY actions.
 
     With a ``monitor`` (:class:`navlearn.adaptation.ChangeMonitor`) the run stops once it
     has declared a change and at least ``min_trials`` trials were run (so that RS_c is
     measured on enough trials). ``eval_starts`` uses the fixed evaluation starts.
+    ``rs_p``, recorded for a relearning from this recording, is the rate P is compared
+    against (default: P's own; ``adapt --cycles`` gives the rate of the world before).
     """
     on_episode = None
     if monitor is not None:
@@ -348,7 +351,7 @@ def record_application(
     if config.noise is None and recorded_noise(pol.metadata) is not None:
         # the noise of the recording P comes from, unless asked for another
         config = replace(config, noise=recorded_noise(pol.metadata))
-    rs_p = pol.success_rate
+    rs_p = pol.success_rate if rs_p is None else rs_p
     meta = run_metadata(
         "application",
         w,

@@ -64,6 +64,17 @@ class AdaptConfig:
     """evaluations in a row at or above RS_d that stop a relearning (1: SPEC 4)"""
     fallback_on: tuple[str, ...] = ()
     """the outcomes S_r is made from when ``relearn_on``'s give none"""
+    cycles: int = 1
+    """apply-and-relearn cycles per world at most (1: one relearning per world). The
+    paper's step 6 goes back to step 3 with the new P, in the world it is in; from the
+    second cycle on the monitor compares P against the same RS_p, the rate in the world
+    before, and RS_d = RS_c + beta (RS_p - RS_c) with the new RS_c (docs/REPRODUCTION.md)"""
+    drop: float = 0.2
+    """the fall of the success rate the change monitor looks for (``ChangeMonitor.drop``)"""
+    reference: str = "previous"
+    """RS_p, the rate the monitor compares P against and eq. (2) relearns towards:
+    ``previous``, the rate P had in the world before (SPEC 4), or ``rs``, the
+    pre-specified rate RS of step 2 ("apply P ... unless RS decreases"), for every world"""
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -156,44 +167,58 @@ def adapt(
     for i, w in enumerate(worlds[1:], start=2):
         if stopped():
             break
-        # 3: apply P under the monitor
-        app = out / f"{n:02d}_apply_P{i - 1}_{world_slug(w)}.mcap"
-        n += 1
-        res = _complete(app)
-        if res is None:
-            pol = load_policy(current)
-            mon = ChangeMonitor(cfg.rs if pol.success_rate is None else pol.success_rate)
-            say(f"applying P{i - 1} in {w} under the change monitor ...")
-            res = record_application(
-                w,
-                pol,
-                app,
-                seed=seed + i,
-                trials=cfg.apply_trials,
-                config=lcfg,
-                force=True,
-                writer=writer,
-                monitor=mon,
-                min_trials=cfg.min_apply,
-                should_stop=should_stop,
-                progress=bar(f"apply P{i - 1} in {w}", cfg.apply_trials),
-            )
-        step: dict[str, Any] = {
-            "world": w,
-            "apply": app.name,
-            "rs_c": res["success_rate"],
-            "change_detected": res.get("change_detected"),
-            "detected_at": res.get("detected_at"),
-        }
-        if stopped():
-            break
-        # 4-6: relearn around the collisions
-        rel = out / f"{n:02d}_relearn_{world_slug(w)}.mcap"
-        n += 1
-        if not res.get("change_detected"):
-            say(f"no change detected in {w}: P{i - 1} carries over as P{i}")
-            step.update(relearn=None, s_r=0)
-        else:
+        step: dict[str, Any] = {"world": w, "relearn": None, "s_r": 0}
+        relearned: list[dict[str, Any]] = []
+        for cycle in range(cfg.cycles):
+            again = "" if cycle == 0 else f"_again{cycle}"
+            label = f"P{i - 1}" if cycle == 0 else f"P{i}"
+            # 3: apply P under the monitor
+            app = out / f"{n:02d}_apply_{label}_{world_slug(w)}{again}.mcap"
+            n += 1
+            res = _complete(app)
+            if res is None:
+                pol = load_policy(current)
+                if cfg.reference == "rs":
+                    ref = cfg.rs
+                elif cycle == 0:
+                    ref = cfg.rs if pol.success_rate is None else pol.success_rate
+                else:
+                    ref = relearned[0]["rs_p"]  # the same world: the same previous rate
+                mon = ChangeMonitor(ref, drop=cfg.drop)
+                say(f"applying {label} in {w} under the change monitor ...")
+                res = record_application(
+                    w,
+                    pol,
+                    app,
+                    seed=seed + i + 1000 * cycle,
+                    trials=cfg.apply_trials,
+                    config=lcfg,
+                    force=True,
+                    writer=writer,
+                    monitor=mon,
+                    min_trials=cfg.min_apply,
+                    should_stop=should_stop,
+                    progress=bar(f"apply {label} in {w}", cfg.apply_trials),
+                    rs_p=None if cycle == 0 and cfg.reference == "previous" else ref,
+                )
+            if cycle == 0:
+                step.update(
+                    apply=app.name,
+                    rs_c=res["success_rate"],
+                    change_detected=res.get("change_detected"),
+                    detected_at=res.get("detected_at"),
+                )
+            if stopped():
+                break
+            if not res.get("change_detected"):
+                if cycle == 0:
+                    say(f"no change detected in {w}: P{i - 1} carries over as P{i}")
+                else:
+                    say(f"P{i} holds in {w}: no drop against RS_p after {cycle} relearning(s)")
+                break
+            # 4-6: relearn around the collisions
+            rel = out / f"{n:02d}_relearn_{world_slug(w)}{again}.mcap"
+            n += 1
             rres = _complete(rel)
             if rres is None:
                 say(f"change detected in {w} after {res['detected_at']} trials; relearning ...")
@@ -204,13 +229,18 @@ def adapt(
                         beta=cfg.beta,
                         k=cfg.k,
                         max_trials=cfg.relearn_trials,
+                        rs_prev=(
+                            cfg.rs
+                            if cfg.reference == "rs"
+                            else (relearned[0]["rs_p"] if relearned else None)
+                        ),
                         use_s_u=cfg.use_s_u,
                         s_r_from=tuple(cfg.relearn_on),
                         widen_on=None if cfg.widen_on is None else tuple(cfg.widen_on),
                         values=cfg.values,
                         confirm=cfg.confirm,
                         fallback_on=tuple(cfg.fallback_on),
-                        seed=seed + 100 + i,
+                        seed=seed + 100 + i + 1000 * cycle,
                         force=True,
                         writer=writer,
                         should_stop=should_stop,
@@ -219,28 +249,33 @@ def adapt(
                     )
                 except NothingToRelearn:
                     what = "/".join(cfg.relearn_on).lower()
-                    say(f"no {what} episode of P{i - 1} in {w}: nothing to relearn, "
-                        f"P{i - 1} carries over as P{i}")  # fmt: skip
+                    say(f"no {what} episode of {label} in {w}: nothing to relearn, "
+                        f"{label} carries over as P{i}")  # fmt: skip
                     rres = None
             if rres is None:
-                step.update(relearn=None, s_r=0)
-            else:
-                current = rel
-                step.update(
-                    relearn=rel.name,
-                    s_r=rres["s_r"],
-                    s_r_initial=rres["s_r_initial"],
-                    rs_p=rres["rs_p"],
-                    rs_d=rres["rs_d"],
-                    trials=rres["trials"],
-                    final=rres["policy_success_rate"],
-                    reached_rs_d=rres["reached_rs_d"],
-                )
-                say(
-                    f"P{i}: RS_p {rres['rs_p']:.1%} RS_c {rres['rs_c']:.1%} RS_d {rres['rs_d']:.1%}"
-                    f" -> {rres['policy_success_rate']:.1%} in {rres['trials']} trials,"
-                    f" |S_r| {rres['s_r']}"
-                )
+                break
+            current = rel
+            relearned.append({**rres, "file": rel})
+            say(
+                f"P{i}: RS_p {rres['rs_p']:.1%} RS_c {rres['rs_c']:.1%} RS_d {rres['rs_d']:.1%}"
+                f" -> {rres['policy_success_rate']:.1%} in {rres['trials']} trials,"
+                f" |S_r| {rres['s_r']}"
+            )
+            if rres.get("interrupted"):
+                break
+        if relearned:
+            first_r = relearned[0]
+            step.update(
+                relearn=current.name,
+                s_r=_s_r_union([r["file"] for r in relearned]),
+                s_r_initial=first_r["s_r_initial"],
+                rs_p=first_r["rs_p"],
+                rs_d=first_r["rs_d"],
+                trials=sum(r["trials"] for r in relearned),
+                final=relearned[-1]["policy_success_rate"],
+                reached_rs_d=first_r["reached_rs_d"],
+                cycles=len(relearned),
+            )
         steps.append(step)
         policies.append(
             {
@@ -267,6 +302,25 @@ def adapt(
     table["seed"] = seed
     write_table(table, out)
     return table
+
+
+def _relearning_of(path: Path) -> str:
+    """The world a relearning file is of: ``07_relearn_E4_again1.mcap`` -> ``E4``."""
+    name = path.stem.split("_relearn_", 1)[1]
+    head, sep, tail = name.rpartition("_again")
+    return head if sep and tail.isdigit() else name
+
+
+def _s_r_union(paths: list[Path]) -> int | None:
+    """|S_r| of a world's relearnings together: the distinct states they relearned."""
+    states: set[int] = set()
+    found = False
+    for path in paths:
+        got = open_recording(path).attachment("relearn_states.npy")
+        if got is not None:
+            found = True
+            states.update(int(x) for x in got)
+    return len(states) if found else None
 
 
 def world_slug(world: str) -> str:
@@ -319,9 +373,8 @@ def table_from_recordings(run_dir: str | Path) -> dict[str, Any]:
         cells[(label, rec.world)] = sum(e.reached for e in eps) / len(eps)
         if rec.world not in worlds:
             worlds.append(rec.world)
-    for path in sorted(d.glob("*_relearn_*.mcap")):
-        rec = open_recording(path)
-        states = rec.attachment("relearn_states.npy")
+    relearnings = sorted(d.glob("*_relearn_*.mcap"))
+    for path in relearnings:
         label = None
         # the policy a relearning makes is named after its position in the sequence
         for p in sorted(d.glob("eval_*.mcap")):
@@ -329,8 +382,9 @@ def table_from_recordings(run_dir: str | Path) -> dict[str, Any]:
             if r.metadata.get("policy_file") == path.name:
                 label = r.metadata.get("policy_label")
                 break
-        if label and states is not None:
-            s_r[label] = int(len(states))
+        if label:  # with cycles, S_r is that of all of this world's relearnings
+            same = [q for q in relearnings if _relearning_of(q) == _relearning_of(path)]
+            s_r[label] = _s_r_union(same)
     if not cells:
         raise RecordingError(f"{d}: no evaluation recordings (eval_*.mcap) found")
     labels = sorted({p for p, _ in cells}, key=lambda s: int(s[1:]))

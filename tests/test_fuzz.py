@@ -392,7 +392,8 @@ def option_inputs(tmp_path_factory, base) -> dict[str, Path]:
     rec.write_bytes(base["p1"].read_bytes())
     world = d / "w.toml"
     world.write_text(to_toml(BASE_WORLD))
-    return {"rec": rec, "world": world, "dir": d}
+    return {"rec": rec, "world": world, "dir": d, "rec_bytes": rec.read_bytes(),
+            "world_bytes": world.read_bytes()}  # fmt: skip
 
 
 @examples(40)
@@ -400,9 +401,35 @@ def option_inputs(tmp_path_factory, base) -> dict[str, Path]:
 def test_option_values_of_every_command(option_inputs, data):
     d = option_inputs["dir"]
     args = data.draw(commands(d, option_inputs))
-    run(args, [option_inputs["rec"], option_inputs["world"]])
-    for leftover in ("new.out", "new.out.npy"):
-        (d / leftover).unlink(missing_ok=True)
+    # the files this command reads must be unchanged; a file it is only told to write
+    # (``plot curve rec -o w.toml --force``) is the user's to overwrite, and is put back
+    files = {option_inputs["rec"]: option_inputs["rec_bytes"],
+             option_inputs["world"]: option_inputs["world_bytes"]}  # fmt: skip
+    try:
+        run(args, [f for f in files if reads(args, f)])
+    finally:
+        for f, content in files.items():
+            if not f.is_file() or f.read_bytes() != content:
+                f.write_bytes(content)
+        for leftover in ("new.out", "new.out.npy"):
+            (d / leftover).unlink(missing_ok=True)
+
+
+OUTPUT_FLAGS = {"-o", "--output", "--save"}
+
+
+def reads(args: list[object], path: Path) -> bool:
+    """Whether ``path`` is one of the command's inputs: it appears other than as an output."""
+    return any(
+        a == path and (i == 0 or str(args[i - 1]) not in OUTPUT_FLAGS) for i, a in enumerate(args)
+    )
+
+
+def test_an_output_argument_is_not_counted_as_read(tmp_path):
+    rec, world = tmp_path / "rec.mcap", tmp_path / "w.toml"
+    args = ["plot", "curve", rec, "-o", world, "--force"]
+    assert reads(args, rec) and not reads(args, world)
+    assert reads(["train", "-w", world, "-o", world], world)
 
 
 # -- memory --------------------------------------------------------------------------

@@ -342,3 +342,64 @@ def test_adapt_prints_progress_lines_in_a_log(tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("learn E1: ")]
     assert lines and lines[-1].startswith("learn E1: 40/40 trials")
+
+
+def test_cycles_relearn_a_world_again_against_the_same_rs_p(changed, tmp_path):
+    """--cycles: after a relearning P is applied in the same world again, compared
+    against the RS_p of the world before, and relearned while it still falls short."""
+    from dataclasses import replace
+
+    refs: list[float] = []
+
+    def monitor(rs_p, **kw):
+        refs.append(rs_p)
+        return changed["sensitive"](rs_p, **kw)
+
+    out = tmp_path / "run"
+    table, logs = run_adapt(out, ["E1", "E2"], monitor, config=replace(ACFG, cycles=3))
+    step = table["steps"][0]
+    rels = sorted(out.glob("*_relearn_E2*.mcap"), key=lambda p: int(p.name.split("_")[0]))
+    apps = sorted(out.glob("*_apply_*_E2*.mcap"), key=lambda p: int(p.name.split("_")[0]))
+    assert len(rels) >= 2, (logs, "the sensitive monitor should raise again after relearning")
+    assert step["cycles"] == len(rels) <= 3 and len(apps) in (len(rels), len(rels) + 1)
+    assert [p.name for p in apps[:2]] == ["02_apply_P1_E2.mcap", "04_apply_P2_E2_again1.mcap"]
+    first = open_recording(rels[0]).metadata
+    # every cycle compares against, and relearns towards, the same RS_p
+    assert refs == [pytest.approx(first["rs_p"])] * len(apps)
+    for i, rel in enumerate(rels):
+        meta = open_recording(rel).metadata
+        assert meta["rs_p"] == pytest.approx(first["rs_p"])
+        assert meta["rs_c"] == pytest.approx(plain_rate(apps[i]))
+        # each application runs the policy the relearning before it handed on
+        if i:
+            assert open_recording(apps[i]).metadata["parent"] == rels[i - 1].name
+    assert step["relearn"] == rels[-1].name
+    assert step["trials"] == sum(open_recording(r).result["trials"] for r in rels)
+    union = set().union(
+        *(open_recording(r).attachment("relearn_states.npy").tolist() for r in rels)
+    )
+    assert step["s_r"] == len(union) == table["s_r"][1]
+    assert table["policies"] == ["P1", "P2"]  # a cycle makes no new policy label
+    # one cycle is the run without cycles, file for file
+    assert not list(changed["dir"].glob("*_again*"))
+
+
+def test_reference_rs_compares_and_relearns_against_the_prespecified_rate(changed, tmp_path):
+    from dataclasses import replace
+
+    refs: list[float] = []
+
+    def monitor(rs_p, **kw):
+        refs.append(rs_p)
+        return changed["sensitive"](rs_p, **kw)
+
+    out = tmp_path / "run"
+    cfg = replace(ACFG, reference="rs", rs=0.85)
+    table, _ = run_adapt(out, ["E1", "E2"], monitor, config=cfg)
+    p1 = open_recording(out / "01_learn_E1.mcap").result["greedy_success_rate"]
+    assert p1 != pytest.approx(0.85)  # tiny budgets: P1's own rate is far from RS
+    assert refs == [0.85]
+    assert open_recording(out / "02_apply_P1_E2.mcap").metadata["rs_p"] == pytest.approx(0.85)
+    step = table["steps"][0]
+    assert step["rs_p"] == pytest.approx(0.85)
+    assert step["rs_d"] == pytest.approx(step["rs_c"] + 0.5 * (0.85 - step["rs_c"]))
