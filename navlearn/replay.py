@@ -98,7 +98,7 @@ class Recording:
     library: str = ""  # the Header's library: which program wrote the file
     # every attachment's bytes by name (the last of each name), read in one walk of the
     # file at the first look-up: a few tables of a few hundred KB
-    _attachments: dict[str, bytes] | None = field(default=None, repr=False, compare=False)
+    _attachments: dict[str, bytes | None] | None = field(default=None, repr=False, compare=False)
     # False once the batch sensor decoder (replay_columns) handed a read over to the
     # message-by-message one
     fast_sensors: bool = True
@@ -155,10 +155,12 @@ class Recording:
 
         if self._attachments is None:
             self._attachments = dict(_scan_attachments(self.path))
-        found = self._attachments.get(name)
-        if found is None:
+        if name not in self._attachments:
             return None
+        found = self._attachments[name]
         where = f"{self.path}: attachment {name}"
+        if found is None:
+            raise RecordingError(f"{where}: damaged (its bytes do not match its CRC)")
         a = validate.load_npy(found, where)
         if name.startswith("q_"):
             return validate.q_table(a, self.spec().n_states, where)
@@ -673,10 +675,20 @@ def _next_record(
         cid, _seq, t, _pt = _MSG.unpack_from(body, 0)
         if cid in channels:
             return [("message", (channels[cid], t, body[22:]))], None
-    elif op == OP_METADATA:
-        return [("metadata", _parse_metadata(body))], None
-    elif op == OP_ATTACHMENT:
-        return [("attachment", _parse_attachment(body))], None
+    elif op in (OP_METADATA, OP_ATTACHMENT):
+        # a damaged metadata or attachment record inside an intact frame is lost alone:
+        # the episodes after it still read (and a command that needs it says it is missing)
+        try:
+            if op == OP_METADATA:
+                return [("metadata", _parse_metadata(body))], None
+            return [("attachment", _parse_attachment(body))], None
+        except (struct.error, UnicodeDecodeError, ValueError):
+            if op == OP_ATTACHMENT:
+                try:  # its name, if that much is intact: the attachment reads as damaged
+                    return [("attachment", (_string(body, 16)[0], None))], None
+                except (struct.error, UnicodeDecodeError, ValueError):
+                    pass
+            return [], None
     elif op == OP_FOOTER:
         return [], f.read(8) == MAGIC
     return [], None
@@ -803,14 +815,22 @@ def _parse_metadata(body: bytes) -> tuple[str, dict[str, str]]:
 
 
 def _parse_attachment(body: bytes) -> tuple[str, bytes]:
+    """(name, data) of an attachment record's body; ValueError if it is damaged (its
+    fields overrun the record, or its CRC, when written, does not match)."""
     at = 16  # log_time, create_time
     name, at = _string(body, at)
     _media, at = _string(body, at)
     (n,) = _U64.unpack_from(body, at)
-    return name, body[at + 8 : at + 8 + n]
+    end = at + 8 + n
+    if end + 4 > len(body):
+        raise ValueError("an attachment that overruns its record")
+    (crc,) = _U32.unpack_from(body, end)
+    if crc and zlib.crc32(body[:end]) != crc:
+        raise ValueError(f"attachment {name!r}: CRC mismatch")
+    return name, body[at + 8 : end]
 
 
-def _scan_attachments(path: Path) -> Iterator[tuple[str, bytes]]:
+def _scan_attachments(path: Path) -> Iterator[tuple[str, bytes | None]]:
     items = _summary_items(path, path.stat().st_size, attachments=True)
     for kind, payload in items or _walk(path, lambda c: False, want_messages=False):
         if kind == "attachment":

@@ -435,13 +435,26 @@ def test_an_output_argument_is_not_counted_as_read(tmp_path):
 # -- memory --------------------------------------------------------------------------
 
 
+# Linux keeps a process's peak memory across exec, and a child started by vfork (as
+# subprocess does) takes its parent's at exec: a child of this test process would report
+# at least pytest's own peak, which grows past 1 GB over the long profile. So a small
+# Python forks the command and reports the command's own peak.
+_MEASURE = """
+import os, sys
+pid = os.fork()
+if pid == 0:
+    os.execv(sys.executable, [sys.executable, "-m", "navlearn.cli", *sys.argv[1:]])
+_, status, usage = os.wait4(pid, 0)
+print(os.waitstatus_to_exitcode(status), usage.ru_maxrss)
+"""
+
+
 def _peak_mb(args: list[str]) -> tuple[int, float, str]:
     """Exit code, peak resident memory (MB) and stderr of one command in a child."""
-    p = subprocess.Popen([sys.executable, "-m", "navlearn.cli", *args], stdout=subprocess.DEVNULL,
-                         stderr=subprocess.PIPE, env={**os.environ, "RERUN_ANALYTICS": "0"})  # fmt: skip
-    err = p.stderr.read().decode()
-    _pid, status, usage = os.wait4(p.pid, 0)
-    return os.waitstatus_to_exitcode(status), usage.ru_maxrss / 1024, err
+    p = subprocess.run([sys.executable, "-c", _MEASURE, *args], capture_output=True, text=True,
+                       env={**os.environ, "RERUN_ANALYTICS": "0"})  # fmt: skip
+    rc, kb = p.stdout.split()[-2:]
+    return int(rc), int(kb) / 1024, p.stderr
 
 
 def test_memory_is_bounded_for_large_hostile_inputs(tmp_path, base):

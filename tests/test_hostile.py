@@ -500,6 +500,35 @@ def test_every_command_counts_the_same_episodes_in_a_damaged_file(recs, tmp_path
     assert json.loads(r.stdout)["damaged_chunks"] == 1
 
 
+def _attachment_record(path: Path, name: str) -> tuple[int, int]:
+    """(offset, length) of the attachment record called ``name``, from the summary."""
+    for a in make_reader(open(path, "rb")).get_summary().attachment_indexes:
+        if a.name == name:
+            return a.offset, a.length
+    raise AssertionError(f"no attachment {name}")
+
+
+@pytest.mark.parametrize("where", ["media type length", "data"])
+def test_a_damaged_attachment_is_lost_alone_and_named(recs, tmp_path, where):
+    """A flip inside an attachment record (its frame intact) loses that attachment, not
+    the episodes after it; a command that needs it names it as damaged."""
+    at, _length = _attachment_record(recs["app"], "q_initial.npy")
+    # record: opcode (1), length (8), log and create time (16), name (4 + 13), then the
+    # media type's u32 length, whose second byte makes it overrun (the fuzz suite's case)
+    offset = at + 9 + 16 + 4 + len("q_initial.npy") + (1 if where.startswith("media") else 200)
+    data = bytearray(recs["app"].read_bytes())
+    data[offset] ^= 0x01
+    bad = copy(recs["app"], tmp_path / "bad.mcap")
+    bad.write_bytes(bytes(data))
+    counts = _counts(bad, tmp_path)
+    assert counts == {"inspect": 30, "states": 30, "view": 30}, counts  # rebuild failed
+    msg = one_line_error(cli("rebuild", bad, "-o", tmp_path / "q.npy", "--force"))
+    assert "q_initial.npy" in msg and "damaged" in msg, msg
+    # the policy (q_final.npy) is intact: a relearning from the file still runs
+    r = cli("relearn", bad, "-o", tmp_path / "r.mcap", "--max-trials", "1", "-q")
+    assert r.exit_code == 0, r.output
+
+
 # -- terminal safety ---------------------------------------------------------------
 
 
