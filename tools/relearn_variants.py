@@ -53,6 +53,23 @@ VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "widen-timeout-k6": ({"widen_on": ("COLLIDED", "TIMEOUT"), "k": 6}, {}),
     "k6-eps-long": ({"k": 6}, {"epsilon_decay_trials": 5000, "epsilon_end": 0.05}),
     "radius1-eps-long": ({"radius": 1}, {"epsilon_decay_trials": 5000, "epsilon_end": 0.05}),
+    # the relearning of Table 2's best sweep (values all, confirm 2, fallback time-outs)
+    "B": ({"values": "all", "confirm": 2, "fallback_on": ("TIMEOUT",)}, {}),
+    "B-failures": ({"values": "all", "confirm": 2, "s_r_from": ("COLLIDED", "TIMEOUT")}, {}),
+    "B-widen-timeout": (
+        {
+            "values": "all",
+            "confirm": 2,
+            "fallback_on": ("TIMEOUT",),
+            "widen_on": ("COLLIDED", "TIMEOUT"),
+        },
+        {},
+    ),
+    "B-k6": ({"values": "all", "confirm": 2, "fallback_on": ("TIMEOUT",), "k": 6}, {}),
+    "B-eps-long": (
+        {"values": "all", "confirm": 2, "fallback_on": ("TIMEOUT",)},
+        {"epsilon_decay_trials": 5000, "epsilon_end": 0.05},
+    ),
 }
 
 

@@ -152,6 +152,32 @@ LAYOUTS["E4-gx0y-0.3-wall-right"] = (
     [*_LOW, (4.5, 4.2)],
     "E2-gx0y-0.3, E4-wall-right's target and obstacle",
 )
+# E5 again (this session): E5 as calibrated fails mostly by time-outs in front of its
+# 0.4 m gap, which relearning around the failures cannot mend (docs/REPRODUCTION.md);
+# the paper's E5 has |S_r| = 69, so P4 collided there. E1's obstacle split at other
+# widths ("split-open-<g>": the halves g m either side of x = 3), or split unevenly
+for _g in (0.4, 0.5, 0.7, 0.8, 0.9):
+    LAYOUTS[f"split-open-{_g}"] = (
+        (3.0, 5.3),
+        [(3.0 - _g, 3.0), (3.0 + _g, 3.0)],
+        f"E1's obstacle split in two, {_g} m either side, no guard",
+    )
+for _dx in (-0.3, 0.3):
+    LAYOUTS[f"split-open-shift{_dx}"] = (
+        (3.0, 5.3),
+        [(2.4 + _dx, 3.0), (3.6 + _dx, 3.0)],
+        f"split-open moved {_dx} m in x",
+    )
+LAYOUTS["split-open-staggered"] = (
+    (3.0, 5.3),
+    [(2.4, 3.0), (3.6, 3.5)],
+    "split-open with its right half 0.5 m nearer the target",
+)
+LAYOUTS["split-open-staggered-left"] = (
+    (3.0, 5.3),
+    [(2.4, 3.5), (3.6, 3.0)],
+    "split-open with its left half 0.5 m nearer the target",
+)
 CANDIDATES = (*BUILT_IN, *LAYOUTS)
 
 
