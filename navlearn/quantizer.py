@@ -255,11 +255,16 @@ class Quantizer:
                 img = n_vis if side > 0 else n_vis + 1
             idx = img
         if self._sonar:
-            if self._fast:
+            if self._fast:  # d_min and theta_min without a features dict (the hot path)
                 d = min(ranges)
-                feats = {"d_min": d, "theta_min": list(ranges).index(d) * 30.0}
-            else:
-                feats = sonar_features(ranges)
+                seq = ranges if isinstance(ranges, tuple | list) else list(ranges)
+                theta = seq.index(d) * 30.0
+                for name, edges in self._sonar:
+                    idx = idx * (len(edges) + 1) + bisect_right(
+                        edges, d if name == "d_min" else theta
+                    )
+                return idx
+            feats = sonar_features(ranges)
             for name, edges in self._sonar:
                 idx = idx * (len(edges) + 1) + bisect_right(edges, feats[name])
         return idx

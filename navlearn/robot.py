@@ -17,6 +17,11 @@ import pymunk
 
 from navlearn.world import ROBOT_RADIUS, World
 
+try:  # the hot path calls Chipmunk directly: pymunk's properties cost ~10 % of a step
+    from pymunk._chipmunk import lib as _cp  # pymunk 7's cffi binding (private)
+except ImportError:  # another pymunk: the public properties, the same numbers
+    _cp = None
+
 TREAD = 0.4  # metres between the wheels (SPEC 1)
 WHEEL_SPEED = 0.3  # metres per second at "forward" (SPEC 1)
 LEVELS = (1, 0, -1)  # forward, stop, backward
@@ -57,6 +62,12 @@ class Robot:
         self._touched_obstacle = False
         self.space.on_collision(_ROBOT, _TARGET, begin=self._on_target)
         self.space.on_collision(_ROBOT, _OBSTACLE, begin=self._on_obstacle)
+        # what Body.position / .angle / .velocity and Space.step call, without their
+        # Python layers (Vec2d objects, setattr hooks, step's add/remove bookkeeping,
+        # which our callbacks never need); tests/test_env.py holds both paths equal
+        fast = _cp is not None and hasattr(self.body, "_body") and hasattr(self.space, "_space")
+        self._cb = self.body._body if fast else None
+        self._cs = self.space._space if fast else None
 
     def _on_target(self, arbiter, space, data) -> None:
         self._touched_target = True
@@ -83,6 +94,10 @@ class Robot:
     @property
     def pose(self) -> tuple[float, float, float]:
         """(x m, y m, heading rad)."""
+        cb = self._cb
+        if cb is not None:
+            p = _cp.cpBodyGetPosition(cb)
+            return p.x, p.y, _cp.cpBodyGetAngle(cb)
         p = self.body.position
         return p.x, p.y, self.body.angle
 
@@ -99,7 +114,8 @@ class Robot:
             v_r *= slip[1]
         v = 0.5 * (v_l + v_r)  # m/s forward
         w = (v_r - v_l) / TREAD  # rad/s counter-clockwise
-        heading = self.body.angle
+        cb = self._cb
+        heading = self.body.angle if cb is None else _cp.cpBodyGetAngle(cb)
         if abs(w) > 1e-12:
             # chord of the arc, in the robot frame, divided by dt
             fx = v / w * math.sin(w * dt) / dt
@@ -107,14 +123,26 @@ class Robot:
         else:
             fx, fy = v, 0.0
         c, s = math.cos(heading), math.sin(heading)
-        self.body.velocity = (c * fx - s * fy, s * fx + c * fy)
-        self.body.angular_velocity = w
-        self.space.step(dt)
+        if cb is None:
+            self.body.velocity = (c * fx - s * fy, s * fx + c * fy)
+            self.body.angular_velocity = w
+            self.space.step(dt)
+            x, y = self.body.position
+        else:
+            _cp.cpBodySetVelocity(cb, (c * fx - s * fy, s * fx + c * fy))
+            _cp.cpBodySetAngularVelocity(cb, w)
+            space = self.space
+            space._locked = True  # as Space.step: a callback may not add or remove
+            try:
+                _cp.cpSpaceStep(self._cs, dt)
+            finally:
+                space._locked = False
+            p = _cp.cpBodyGetPosition(cb)
+            x, y = p.x, p.y
         if self._touched_target:  # touching the target is success, even grazing an obstacle
             return Outcome.REACHED
         if self._touched_obstacle:
             return Outcome.COLLIDED
-        x, y = self.body.position
         if not (0.0 <= x <= self.world.width and 0.0 <= y <= self.world.height):
             return Outcome.OUT_OF_FIELD
         return Outcome.NONE

@@ -14,7 +14,7 @@ occlude it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,11 +41,11 @@ class SensorGeometry:
     radii: np.ndarray
     target: tuple[float, float, float]  # x, y, radius
     obstacles: tuple[tuple[float, float, float], ...]
+    circles: tuple[tuple[float, float, float], ...] = field(init=False, repr=False)
+    """Target then obstacles, as (x, y, radius): made once, read at every sensing"""
 
-    @property
-    def circles(self) -> tuple[tuple[float, float, float], ...]:
-        """Target then obstacles, as (x, y, radius)."""
-        return (self.target, *self.obstacles)
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "circles", (self.target, *self.obstacles))
 
     @classmethod
     def of(cls, world: World) -> SensorGeometry:
@@ -102,17 +102,16 @@ def sonar_ranges(
             i = j % N_SONAR
             if dist < near[i]:
                 near[i] = dist
-    out = []
-    if noise is None:
-        for v in near:
-            v -= ROBOT_RADIUS
-            out.append(0.0 if v < 0.0 else (SONAR_MAX_RANGE if v > SONAR_MAX_RANGE else v))
-        return out
-    for v, n in zip(near, noise, strict=True):
-        v -= ROBOT_RADIUS
-        if v < SONAR_MAX_RANGE:  # an echo: the noise applies
-            v += n
-        out.append(0.0 if v < 0.0 else (SONAR_MAX_RANGE if v > SONAR_MAX_RANGE else v))
+    # a sensor no disc reached reads the maximum: reach_max - ROBOT_RADIUS is not below
+    # it, so it takes no noise, and the clip gives SONAR_MAX_RANGE
+    top, rr = SONAR_MAX_RANGE, ROBOT_RADIUS
+    out = [top] * N_SONAR
+    for i, v in enumerate(near):
+        if v < reach_max:
+            v -= rr
+            if noise is not None and v < top:  # an echo: the noise applies
+                v += noise[i]
+            out[i] = 0.0 if v < 0.0 else (top if v > top else v)
     return out
 
 

@@ -291,3 +291,31 @@ def test_rgb_array_render() -> None:
     assert img.shape[0] == round(img.shape[1] * w.height / w.width)
     assert len(np.unique(img.reshape(-1, 3), axis=0)) >= 4  # background, target, obstacles, robot
     assert _make(world="E4").render() is None
+
+
+@pytest.mark.parametrize("world", ["E1", "E2", "E5"])
+def test_the_direct_chipmunk_path_equals_pymunks_public_api(world: str) -> None:
+    """Robot.step and .pose call Chipmunk directly; with that path switched off (the
+    public pymunk properties and Space.step) every pose, reading and outcome is the
+    same, bit for bit, over random episodes with the default noise."""
+
+    def run(fast: bool) -> list[tuple]:
+        env = NavigationEnv(world, observation="state")
+        if not fast:
+            env.robot._cb = env.robot._cs = None
+        rng = np.random.default_rng(7)
+        out = []
+        for ep in range(6):
+            env.reset(seed=ep)
+            for _ in range(400):  # past the time limit: every episode ends
+                _, _, term, trunc, info = env.step(int(rng.integers(9)))
+                r = info["reading"]
+                out.append((r.pose, r.sonar, r.g_x, r.g_h, r.state, info["outcome"]))
+                if term or trunc:
+                    break
+        return out
+
+    fast, slow = run(True), run(False)
+    assert NavigationEnv("E1").robot._cb is not None  # the direct path is the one in use
+    assert fast == slow
+    assert {o for *_, o in fast} - {Outcome.NONE}  # some episodes ended in an outcome
