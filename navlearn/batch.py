@@ -241,22 +241,36 @@ def _sense(geom, x, y, heading, dx, dy, sonar_noise, camera_noise) -> Senses:
 
 
 # -- the quantiser -------------------------------------------------------------------------
+def _plan(q: Quantizer) -> tuple[list, list, set[str], int]:
+    """A quantiser's bins as arrays, made once per quantiser (NumPy would convert the
+    tuples of edges at every call): image and sonar (feature, bins, edges), the sonar
+    feature names, and the first lost-target image state."""
+    plan = q.__dict__.get("_batch_plan")
+    if plan is None:
+        spec = q.spec
+        image = [(f.feature, f.bins, np.asarray(f.edges, np.float64)) for f in spec.image]
+        sonar = [(f.feature, f.bins, np.asarray(f.edges, np.float64)) for f in spec.sonar]
+        n_vis = spec.image_states - LOST_STATES if spec.image else 0
+        plan = image, sonar, {f.feature for f in spec.sonar}, n_vis
+        q.__dict__["_batch_plan"] = plan
+    return plan
+
+
 def quantize_batch(q: Quantizer, s: Senses) -> np.ndarray:
     """:meth:`navlearn.quantizer.Quantizer.index` for N readings: (N,) int64 states."""
-    spec = q.spec
+    image, sonar, names, n_vis = _plan(q)
     n = len(s.visible)
     idx = np.zeros(n, np.int64)
-    if spec.image:
+    if image:
         img = np.zeros(n, np.int64)
-        for f in spec.image:
-            value = s.g_x if f.feature == "g_x" else s.g_h
-            img = img * f.bins + np.searchsorted(f.edges, value, side="right")
-        n_vis = spec.image_states - LOST_STATES
+        for feature, bins, edges in image:
+            value = s.g_x if feature == "g_x" else s.g_h
+            img = img * bins + edges.searchsorted(value, side="right")
         idx = np.where(s.visible, img, np.where(s.side > 0, n_vis, n_vis + 1))
-    if spec.sonar:
-        feats = sonar_features_batch(s.ranges, {f.feature for f in spec.sonar})
-        for f in spec.sonar:
-            idx = idx * f.bins + np.searchsorted(f.edges, feats[f.feature], side="right")
+    if sonar:
+        feats = sonar_features_batch(s.ranges, names)
+        for feature, bins, edges in sonar:
+            idx = idx * bins + edges.searchsorted(feats[feature], side="right")
     return idx
 
 
@@ -546,6 +560,9 @@ def simulate(
     reward = np.zeros(n)
     touch2 = (ROBOT_RADIUS + geom.radii) * (ROBOT_RADIUS + geom.radii)  # pymunk's mindist**2
     width, height = world.width, world.height
+    # the outcomes as plain ints: an IntEnum written into an array costs a lookup a period
+    o_timeout, o_out = int(Outcome.TIMEOUT), int(Outcome.OUT_OF_FIELD)
+    o_collided, o_reached = int(Outcome.COLLIDED), int(Outcome.REACHED)
     while len(ids):
         # motion over period t: robot.Robot.step, then pymunk's position update
         v_l, v_r = _V_LEFT[act], _V_RIGHT[act]
@@ -571,9 +588,9 @@ def simulate(
         reached = hit[:, 0]
         inside = (0.0 <= x) & (x <= width) & (0.0 <= y) & (y <= height)
         # the later assignment wins: the target, then an obstacle, then the field
-        out = np.where(inside, Outcome.TIMEOUT if t >= max_steps else 0, Outcome.OUT_OF_FIELD)
-        out[hit[:, 1:].any(axis=1)] = Outcome.COLLIDED
-        out[reached] = Outcome.REACHED
+        out = np.where(inside, o_timeout if t >= max_steps else 0, o_out)
+        out[hit[:, 1:].any(axis=1)] = o_collided
+        out[reached] = o_reached
         # the senses at period t
         senses = _sense(geom, x, y, h, dx, dy, *noise_rows(ids))
         state = quantize_batch(quantizer, senses)

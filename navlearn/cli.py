@@ -469,6 +469,14 @@ def s_r_options(fn: Callable) -> Callable:
     where the relearning updates Q; --confirm: when it stops; --fallback-on: S_r when
     there are no collisions."""
     fn = click.option(
+        "--widen-stuck",
+        type=click.IntRange(0, 10_000),
+        default=0,
+        show_default=True,
+        help="After this many evaluations in a row without a new best, widen S_r by the "
+        "relearning's time-outs too (0: never).",
+    )(fn)
+    fn = click.option(
         "--fallback-on",
         default=None,
         callback=lambda c, p, v: () if v is None else _outcomes(c, p, v),
@@ -1033,6 +1041,7 @@ def relearn_cmd(
     values: str,
     confirm: int,
     fallback_on: tuple[str, ...],
+    widen_stuck: int,
     writer: str,
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
@@ -1064,6 +1073,7 @@ def relearn_cmd(
                 values=values,
                 confirm=confirm,
                 fallback_on=fallback_on,
+                widen_stuck=widen_stuck,
                 writer=writer,
                 noise=_noise(noise),
                 config=relearn_config(LearnConfig(batch=batch == "on")),
@@ -1140,6 +1150,7 @@ def adapt_cmd(
     values: str,
     confirm: int,
     fallback_on: tuple[str, ...],
+    widen_stuck: int,
     cycles: int,
     drop: float,
     reference: str,
@@ -1168,6 +1179,7 @@ def adapt_cmd(
         values=values,
         confirm=confirm,
         fallback_on=fallback_on,
+        widen_stuck=widen_stuck,
         cycles=cycles,
         drop=drop,
         reference=reference,
@@ -1441,6 +1453,7 @@ def experiment_table2(
     values: str,
     confirm: int,
     fallback_on: tuple[str, ...],
+    widen_stuck: int,
     cycles: int,
     drop: float,
     reference: str,
@@ -1453,6 +1466,7 @@ def experiment_table2(
         apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
         relearn_on=relearn_on, widen_on=widen_on, values=values, confirm=confirm,
         fallback_on=fallback_on, cycles=cycles, drop=drop, reference=reference,
+        widen_stuck=widen_stuck,
     )  # fmt: skip
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),
@@ -1492,6 +1506,7 @@ def experiment_transfer(
     values: str,
     confirm: int,
     fallback_on: tuple[str, ...],
+    widen_stuck: int,
 ) -> None:
     """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %)."""
     from navlearn.experiments import run_transfer
@@ -1499,7 +1514,7 @@ def experiment_transfer(
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
         relearn_on=relearn_on, widen_on=widen_on, values=values, confirm=confirm,
-        fallback_on=fallback_on,
+        fallback_on=fallback_on, widen_stuck=widen_stuck,
     )  # fmt: skip
     _run_experiment(
         "transfer", run_transfer, as_json, quiet, out_dir=output, seeds=range(seeds), config=cfg,

@@ -129,6 +129,7 @@ def relearn(
     values: str = "s_r",
     confirm: int = 1,
     fallback_on: tuple[str, ...] = (),
+    widen_stuck: int = 0,
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
@@ -164,11 +165,19 @@ def relearn(
 
     ``confirm``: stop once this many evaluations in a row reach RS_d (1: the first one,
     SPEC 4; an evaluation on 500 starts is +-2 points, so one may reach RS_d by chance).
+
+    ``widen_stuck``: once this many evaluations in a row have not beaten the best so far
+    (P's own rate to begin with), widen S_r by the relearning's time-outs too, for the
+    rest of the relearning (0: never). A relearning that is making progress keeps the
+    S_r of ``widen_on``; one that is stuck in loops gets the states they pass through
+    (docs/REPRODUCTION.md).
     """
     if values not in ("s_r", "all"):
         raise ValueError(f"values must be 's_r' or 'all', not {values!r}")
     if confirm < 1:
         raise ValueError(f"confirm must be at least 1, got {confirm}")
+    if widen_stuck < 0:
+        raise ValueError(f"widen_stuck must be 0 or more, got {widen_stuck}")
     out = check_output(out, force, (source, world))
     protected = {int(s) for s in protect}
     widen_on = s_r_from if widen_on is None else widen_on
@@ -202,7 +211,7 @@ def relearn(
         beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
         radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]), protected=len(protected),
-        values=values, confirm=confirm, s_r_from=list(s_r_from),
+        values=values, confirm=confirm, s_r_from=list(s_r_from), widen_stuck=widen_stuck,
     )  # fmt: skip
     q0 = pol.q
     v0 = inp["visits"]
@@ -229,6 +238,8 @@ def relearn(
     widenings = 0
     interrupted = False
     in_a_row = 0  # evaluations in a row at or above RS_d
+    since_best = 0  # evaluations in a row that did not beat the best so far
+    stuck_at: int | None = None  # trials when time-outs joined the widening
 
     # the best evaluated Q so far, P itself to begin with: the policy handed on (the
     # greedy rate swings by tens of points between batches and often stays below P's;
@@ -270,6 +281,11 @@ def relearn(
                 break
             rate = greedy_rate()
             curve.append({"trials": trials, "success_rate": rate, "s_r": len(s_r)})
+            since_best = 0 if rate > best["rate"] else since_best + 1
+            if widen_stuck and stuck_at is None and since_best >= widen_stuck:
+                stuck_at = trials
+                if "TIMEOUT" not in widen_on:
+                    widen_on = (*widen_on, "TIMEOUT")
             if rate > best["rate"]:
                 rows = sorted(learnable)
                 best.update(
@@ -325,6 +341,7 @@ def relearn(
         "policy_trials": best["trials"] if keep_best else trials,
         "policy_episodes": best["episodes"] if keep_best else recorder.episodes_written,
         "widenings": widenings,
+        "stuck_at": stuck_at,
         "curve": curve,
         "outcomes": outcomes,
         "wall_time": time.perf_counter() - t0,

@@ -64,6 +64,9 @@ class AdaptConfig:
     """evaluations in a row at or above RS_d that stop a relearning (1: SPEC 4)"""
     fallback_on: tuple[str, ...] = ()
     """the outcomes S_r is made from when ``relearn_on``'s give none"""
+    widen_stuck: int = 0
+    """evaluations without a new best after which a relearning widens S_r by its
+    time-outs too (``relearning.relearn``'s ``widen_stuck``; 0: never)"""
     cycles: int = 1
     """apply-and-relearn cycles per world at most (1: one relearning per world). The
     paper's step 6 goes back to step 3 with the new P, in the world it is in; from the
@@ -240,6 +243,7 @@ def adapt(
                         values=cfg.values,
                         confirm=cfg.confirm,
                         fallback_on=tuple(cfg.fallback_on),
+                        widen_stuck=cfg.widen_stuck,
                         seed=seed + 100 + i + 1000 * cycle,
                         force=True,
                         writer=writer,

@@ -633,3 +633,41 @@ def test_relearn_without_an_output_writes_beside_its_recording(lineage, tmp_path
     assert rec.phase == "relearning" and rec.metadata["parent"] == "p1_e2.mcap"
     line = one_line_error(cli("relearn", src, "--max-trials", 5, "--quiet"))
     assert "p1_e2_relearned.mcap exists" in line
+
+
+def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, monkeypatch):
+    """widen_stuck=2: two evaluations in a row below the best (P's 0.3) make time-outs
+    widen S_r from then on; without it, the same relearning never widens by them."""
+    import navlearn.relearning as relearning_module
+    from navlearn.world import world_from_dict
+
+    d = load_world("E2").to_dict()
+    d.update(name="E2-short", time_limit=1.0)  # most relearning trials time out
+    short = world_from_dict(d, "E2-short")
+
+    def run(out: Path, widen_stuck: int) -> dict:
+        script = iter([0.3, 0.1, 0.2, 0.1, 0.1])
+        monkeypatch.setattr(
+            relearning_module, "evaluate", lambda *_a, **_k: {"success_rate": next(script)}
+        )
+        try:
+            return relearn(
+                lineage["app"], out, max_trials=80, batch=20, config=REL_CFG, seed=2,
+                rs_prev=0.9, widen_stuck=widen_stuck, world=short,
+            )  # fmt: skip
+        finally:
+            monkeypatch.undo()
+
+    stuck = run(tmp_path / "stuck.mcap", 2)
+    plain = run(tmp_path / "plain.mcap", 0)
+    assert stuck["stuck_at"] == 40 and plain["stuck_at"] is None
+    assert plain_metadata(tmp_path / "stuck.mcap")["navlearn"]["widen_stuck"] == 2
+    eps = list(open_recording(tmp_path / "stuck.mcap").episodes())
+    # the widening after the evaluation at 60 took the time-outs of episodes 40..59
+    timeouts = collision_states(eps[40:60], 3, ("TIMEOUT",))
+    assert timeouts, "no time-out in the batch: the test shows nothing"
+    s_r = set(plain_attachments(tmp_path / "stuck.mcap")["relearn_states.npy"].tolist())
+    assert set(timeouts) <= s_r
+    # before it was stuck, time-outs did not widen: the same first 40 episodes, same S_r
+    # growth as the relearning that never widens by them
+    assert stuck["curve"][:2] == plain["curve"][:2]
