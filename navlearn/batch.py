@@ -189,7 +189,7 @@ def camera_batch(
     the obstacles' offsets (N, M - 1).
     """
     rel = np.remainder(bearing + math.pi, 2 * math.pi) - math.pi  # radians, + is to the left
-    side = np.where(rel > 0, 1, np.where(rel < 0, -1, 0))
+    side = np.sign(rel).astype(np.int64)  # 1 left, -1 right, 0 dead ahead (-0.0 too)
     visible = np.abs(rel) <= CAMERA_HALF_FOV
     if geom.obstacles:  # the segment robot -> target against every obstacle at once
         vx, vy = dx[:, None], dy[:, None]
@@ -594,7 +594,8 @@ def simulate(
         # the senses at period t
         senses = _sense(geom, x, y, h, dx, dy, *noise_rows(ids))
         state = quantize_batch(quantizer, senses)
-        reward = reward + np.where(reached, 1.0, 0.0)
+        if keep_decisions:  # an evaluation needs no rewards: reaching ends the episode
+            reward = reward + np.where(reached, 1.0, 0.0)
         ticks += 1
         done = out != 0
         ended = done | (state != s0) | (ticks >= max_ticks)
@@ -609,7 +610,8 @@ def simulate(
             s0 = np.where(go, state, s0)
             act = np.where(go, pol[state], act)
             ticks[ended] = 0
-            reward[ended] = 0.0
+            if keep_decisions:
+                reward[ended] = 0.0
         if done.any():
             outcomes[ids[done]] = out[done]
             live = ~done
