@@ -27,6 +27,7 @@ the recorded files to the scalar path on every built-in world, with noise off an
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -241,24 +242,21 @@ def _sense(geom, x, y, heading, dx, dy, sonar_noise, camera_noise) -> Senses:
 
 
 # -- the quantiser -------------------------------------------------------------------------
-def _plan(q: Quantizer) -> tuple[list, list, set[str], int]:
-    """A quantiser's bins as arrays, made once per quantiser (NumPy would convert the
-    tuples of edges at every call): image and sonar (feature, bins, edges), the sonar
-    feature names, and the first lost-target image state."""
-    plan = q.__dict__.get("_batch_plan")
-    if plan is None:
-        spec = q.spec
-        image = [(f.feature, f.bins, np.asarray(f.edges, np.float64)) for f in spec.image]
-        sonar = [(f.feature, f.bins, np.asarray(f.edges, np.float64)) for f in spec.sonar]
-        n_vis = spec.image_states - LOST_STATES if spec.image else 0
-        plan = image, sonar, {f.feature for f in spec.sonar}, n_vis
-        q.__dict__["_batch_plan"] = plan
-    return plan
+@functools.lru_cache(maxsize=64)
+def _plan(spec: QuantizerSpec) -> tuple[list, list, set[str], int]:
+    """A spec's bins as arrays, made once per spec (NumPy would convert the tuples of
+    edges at every call): image and sonar (feature, bins, edges), the sonar feature
+    names, and the first lost-target image state."""
+    image = [(f.feature, f.bins, np.asarray(f.edges, np.float64)) for f in spec.image]
+    sonar = [(f.feature, f.bins, np.asarray(f.edges, np.float64)) for f in spec.sonar]
+    n_vis = spec.image_states - LOST_STATES if spec.image else 0
+    return image, sonar, {f.feature for f in spec.sonar}, n_vis
 
 
-def quantize_batch(q: Quantizer, s: Senses) -> np.ndarray:
-    """:meth:`navlearn.quantizer.Quantizer.index` for N readings: (N,) int64 states."""
-    image, sonar, names, n_vis = _plan(q)
+def quantize_batch(q: Quantizer, s: Senses, plan: tuple | None = None) -> np.ndarray:
+    """:meth:`navlearn.quantizer.Quantizer.index` for N readings: (N,) int64 states.
+    ``plan``: ``_plan(q.spec)``, which a caller quantising every period looks up once."""
+    image, sonar, names, n_vis = plan or _plan(q.spec)
     n = len(s.visible)
     idx = np.zeros(n, np.int64)
     if image:
@@ -553,7 +551,8 @@ def simulate(
         return r
 
     senses = sense_batch(geom, x, y, h, *noise_rows(ids))
-    s0 = quantize_batch(quantizer, senses)
+    plan = _plan(quantizer.spec)
+    s0 = quantize_batch(quantizer, senses, plan)
     first_readings = reading_rows(senses, s0, x, y, h) if keep_readings else None
     act = pol[s0]
     ticks = np.zeros(n, np.int64)
@@ -593,7 +592,7 @@ def simulate(
         out[reached] = o_reached
         # the senses at period t
         senses = _sense(geom, x, y, h, dx, dy, *noise_rows(ids))
-        state = quantize_batch(quantizer, senses)
+        state = quantize_batch(quantizer, senses, plan)
         if keep_decisions:  # an evaluation needs no rewards: reaching ends the episode
             reward = reward + np.where(reached, 1.0, 0.0)
         ticks += 1

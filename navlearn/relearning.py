@@ -281,12 +281,13 @@ def relearn(
                 break
             rate = greedy_rate()
             curve.append({"trials": trials, "success_rate": rate, "s_r": len(s_r)})
-            since_best = 0 if rate > best["rate"] else since_best + 1
+            improved = rate > best["rate"]
+            since_best = 0 if improved else since_best + 1
             if widen_stuck and stuck_at is None and since_best >= widen_stuck:
                 stuck_at = trials
                 if "TIMEOUT" not in widen_on:
                     widen_on = (*widen_on, "TIMEOUT")
-            if rate > best["rate"]:
+            if improved:
                 rows = sorted(learnable)
                 best.update(
                     rate=rate, trials=trials, episodes=recorder.episodes_written,

@@ -202,6 +202,7 @@ def adapt(
                     min_trials=cfg.min_apply,
                     should_stop=should_stop,
                     progress=bar(f"apply {label} in {w}", cfg.apply_trials),
+                    # what the relearning from this file aims at (its metadata's rs_p)
                     rs_p=None if cycle == 0 and cfg.reference == "previous" else ref,
                 )
             if cycle == 0:
@@ -232,11 +233,6 @@ def adapt(
                         beta=cfg.beta,
                         k=cfg.k,
                         max_trials=cfg.relearn_trials,
-                        rs_prev=(
-                            cfg.rs
-                            if cfg.reference == "rs"
-                            else (relearned[0]["rs_p"] if relearned else None)
-                        ),
                         use_s_u=cfg.use_s_u,
                         s_r_from=tuple(cfg.relearn_on),
                         widen_on=None if cfg.widen_on is None else tuple(cfg.widen_on),
