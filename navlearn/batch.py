@@ -53,8 +53,7 @@ from navlearn.sensors import (
 from navlearn.world import ROBOT_RADIUS, World
 
 # wheel speeds of each action, m/s, as robot.Robot.step computes them (level * speed)
-_V_LEFT = np.array([lw * WHEEL_SPEED for lw, _ in ACTIONS])
-_V_RIGHT = np.array([rw * WHEEL_SPEED for _, rw in ACTIONS])
+_V_WHEELS = np.array([(lw * WHEEL_SPEED, rw * WHEEL_SPEED) for lw, rw in ACTIONS])
 _REACH_MAX = SONAR_MAX_RANGE + ROBOT_RADIUS  # centre distance of a maximum reading, metres
 _MAX_CONES = 8  # a disc's cones span at most 2 * (90 + 15) degrees: 8 sensors at 30 degrees
 _TAN_HALF_FOV = math.tan(CAMERA_HALF_FOV)
@@ -66,16 +65,17 @@ COLLECT = ("outcomes", "decisions", "readings")
 
 
 # -- exact arithmetic helpers --------------------------------------------------------------
-def _two_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(a * b rounded, its exact error) without FMA (Dekker)."""
-    p = a * b
+def _square(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(a * a rounded, its exact error) without FMA: Dekker's product of a with itself.
+
+    The same float operations as the product of two copies of ``a`` (the split of ``a``
+    done once, and ``al * ah`` once, which equals ``ah * al`` exactly)."""
+    p = a * a
     c = _SPLIT * a
     ah = c - (c - a)
     al = a - ah
-    c = _SPLIT * b
-    bh = c - (c - b)
-    bl = b - bh
-    return p, al * bl - (((p - ah * bh) - al * bh) - ah * bl)
+    m = al * ah
+    return p, al * al - (((p - ah * ah) - m) - m)
 
 
 def py_hypot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -86,13 +86,18 @@ def py_hypot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     inputs, not subnormal, as distances here are. Both coordinates go through each NumPy
     call together: its fixed cost, not the arithmetic, is what a step pays for.
     """
-    a = np.abs(np.stack((x, y)))
+    return _hypot(np.stack((x, y)))
+
+
+def _hypot(xy: np.ndarray) -> np.ndarray:
+    """:func:`py_hypot` of ``xy[0]`` and ``xy[1]`` (the simulation keeps them stacked)."""
+    a = np.abs(xy)
     mx = np.maximum(a[0], a[1])
     if not mx.all():  # math.hypot(0, 0) is 0 (the algorithm below would divide by it)
         zero = mx == 0.0
-        return np.where(zero, 0.0, py_hypot(np.where(zero, 1.0, x), y))
+        return np.where(zero, 0.0, py_hypot(np.where(zero, 1.0, xy[0]), xy[1]))
     scale = np.ldexp(1.0, -np.frexp(mx)[1])
-    hi, lo = _two_product(a * scale, a * scale)
+    hi, lo = _square(a * scale)
     csum = 1.0 + hi[0]  # each addition exact: csum, with frac2 its lost low part
     frac2 = 0.0 + (hi[0] - (csum - 1.0))
     s = csum + hi[1]
@@ -100,10 +105,12 @@ def py_hypot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     csum = s
     frac1 = (0.0 + lo[0]) + lo[1]
     h = np.sqrt(csum - 1.0 + (frac1 + frac2))
-    hi, lo = _two_product(-h, h)
-    s = csum + hi
-    frac2 = frac2 + (hi - (s - csum))
-    frac1 = frac1 + lo
+    # CPython adds the product of -h and h; rounding is symmetric in sign, so that
+    # product and its error are those of h * h negated, and x + -y is x - y exactly
+    hi, lo = _square(h)
+    s = csum - hi
+    frac2 = frac2 - (hi + (s - csum))  # + (-hi - (s - csum)), each term negated
+    frac1 = frac1 - lo
     h = h + (s - 1.0 + (frac1 + frac2)) / (2.0 * h)
     return h / scale
 
@@ -157,60 +164,72 @@ def sonar_batch(
         edge = np.abs(bj - j * sp) - SONAR_HALF_CONE  # the nearer cone edge to the bearing
         s = dj * np.sin(edge)
         disc = rj * rj - s * s
-        # where disc < 0 the cone misses the disc: its value is not kept
-        dist = np.where(edge <= 0.0, dj - rj, dj * np.cos(edge) - np.sqrt(np.maximum(disc, 0.0)))
-        keep = (edge <= 0.0) | (disc >= 0.0)
+        # where disc < 0 the cone misses the disc: it reads nothing (the maximum)
+        edge_dist = np.where(
+            disc >= 0.0, dj * np.cos(edge) - np.sqrt(np.maximum(disc, 0.0)), _REACH_MAX
+        )
+        dist = np.where(edge <= 0.0, dj - rj, edge_dist)
         slot = rob[pi] * N_SONAR + np.mod(j, N_SONAR).astype(np.int64)
-        np.minimum.at(near, slot[keep], dist[keep])
+        np.minimum.at(near, slot, dist)
     v = near.reshape(n, N_SONAR) - ROBOT_RADIUS
     if noise is not None:  # an echo gets the noise (inf: a missed echo)
         v = np.where(v < SONAR_MAX_RANGE, v + noise, v)
-    v = np.where(v < 0.0, 0.0, np.where(v > SONAR_MAX_RANGE, SONAR_MAX_RANGE, v))
+    # the scalar clip, 0 if v < 0 else (top if v > top else v): no reading is -0.0 (a
+    # difference or a sum with a continuous offset), so no tie of zeros is at stake
+    v = np.minimum(np.maximum(v, 0.0), SONAR_MAX_RANGE)
     v[inside] = 0.0
     return v
 
 
 def camera_batch(
     geom: SensorGeometry,
-    x: np.ndarray,
-    y: np.ndarray,
-    dx: np.ndarray,
-    dy: np.ndarray,
+    pos: np.ndarray,
+    dxy: np.ndarray,
     d: np.ndarray,
     bearing: np.ndarray,
-    obstacle_dx: np.ndarray,
-    obstacle_dy: np.ndarray,
     noise: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`navlearn.sensors.camera` (with :func:`navlearn.sensors.sense`'s camera
     noise, rows of [g_x offset, g_h offset, missed]) for N robots: visible, g_x, g_h, side.
 
-    ``dx``, ``dy``, ``d``, ``bearing``: the target's offset from each robot, its
-    ``math.hypot`` and ``atan2(dy, dx) - heading`` (N,); ``obstacle_dx``, ``obstacle_dy``:
-    the obstacles' offsets (N, M - 1).
+    ``pos``: the robots' positions (2, N), x then y; ``dxy``: the offsets (2, N, M) of
+    the circles from them, the target first; ``d`` and ``bearing``: the target's
+    ``math.hypot`` and ``atan2(dy, dx) - heading`` (N,).
     """
     rel = np.remainder(bearing + math.pi, 2 * math.pi) - math.pi  # radians, + is to the left
     side = np.sign(rel).astype(np.int64)  # 1 left, -1 right, 0 dead ahead (-0.0 too)
     visible = np.abs(rel) <= CAMERA_HALF_FOV
     if geom.obstacles:  # the segment robot -> target against every obstacle at once
-        vx, vy = dx[:, None], dy[:, None]
-        length2 = vx * vx + vy * vy
-        at_target = length2 == 0.0
-        u = (obstacle_dx * vx + obstacle_dy * vy) / np.where(at_target, 1.0, length2)
-        t = np.where(at_target, 0.0, _clip(u, 0.0, 1.0))
-        ox, oy = geom.xs[None, 1:], geom.ys[None, 1:]
-        px, py = x[:, None] + t * vx - ox, y[:, None] + t * vy - oy
+        # sensors._segment_hits_circle, x and y in each call: v the segment, (2, N, 1)
+        v = dxy[:, :, :1]
+        vv = v * v
+        length2 = vv[0] + vv[1]
+        dot = dxy[:, :, 1:] * v  # the obstacles' offsets (cx - x0, cy - y0) times v
+        if length2.all():
+            u = (dot[0] + dot[1]) / length2
+            # max(0, min(1, u)) as _segment_hits_circle takes it: only the sign of a
+            # zero t may differ, and px * px + py * py does not carry it
+            t = np.maximum(np.minimum(u, 1.0), 0.0)
+        else:  # a robot at the target's centre: its segment is a point
+            at_target = length2 == 0.0
+            u = (dot[0] + dot[1]) / np.where(at_target, 1.0, length2)
+            t = np.where(at_target, 0.0, _clip(u, 0.0, 1.0))
+        p = pos[:, :, None] + t * v - geom.centres[:, :, 1:]  # x0 + t * vx - cx, ...
+        pp = p * p
         r = geom.radii[None, 1:]
-        visible &= ~(px * px + py * py < r * r).any(axis=1)
+        visible &= (pp[0] + pp[1] >= r * r).all(axis=1)  # no obstacle within r of it
     depth = d * np.cos(rel)
     depth = np.where(visible, depth, 1.0)  # > 0 wherever the target is in view
-    g_x = -np.tan(rel) / _TAN_HALF_FOV  # image x grows to the right
-    g_h = CAMERA_FOCAL * TARGET_HEIGHT / (2.0 * CAMERA_HALF_HEIGHT * depth)
-    g_h = np.where(g_h < 1.0, g_h, 1.0)
+    # image x grows to the right: -tan / T, which is tan / -T exactly
+    g_x = np.tan(rel) / -_TAN_HALF_FOV
+    # min(1, g_h): g_h is positive, so the two agree whichever NumPy returns on a tie
+    g_h = np.minimum(CAMERA_FOCAL * TARGET_HEIGHT / (2.0 * CAMERA_HALF_HEIGHT * depth), 1.0)
     if noise is not None:
         visible &= noise[:, 2] == 0.0  # a missed frame hides the target
-        g_x = _clip(g_x + noise[:, 0], -1.0, 1.0)
-        g_h = _clip(g_h + noise[:, 1], 0.0, 1.0)
+        # min(1, max(lo, v)) as sensors.sense clips: no zero is at stake (a sum with a
+        # continuous offset is never -0.0) and the bounds have one representation each
+        g_x = np.minimum(np.maximum(g_x + noise[:, 0], -1.0), 1.0)
+        g_h = np.minimum(np.maximum(g_h + noise[:, 1], 0.0), 1.0)
     g_x = np.where(visible, g_x, 0.0)
     g_h = np.where(visible, g_h, 0.0)
     return visible, g_x, g_h, side
@@ -225,65 +244,86 @@ def sense_batch(
     camera_noise: np.ndarray | None = None,
 ) -> Senses:
     """:func:`navlearn.sensors.sense` for N robots at once (noise rows: (N, 12), (N, 3))."""
-    dx = geom.xs[None, :] - x[:, None]
-    dy = geom.ys[None, :] - y[:, None]
-    return _sense(geom, x, y, heading, dx, dy, sonar_noise, camera_noise)
+    pos = np.stack((x, y))
+    return _sense(geom, pos, heading, geom.centres - pos[:, :, None], sonar_noise, camera_noise)
 
 
-def _sense(geom, x, y, heading, dx, dy, sonar_noise, camera_noise) -> Senses:
-    """:func:`sense_batch` given the offsets (N, M) of the circles from the robots."""
-    d = py_hypot(dx, dy)
+def _sense(geom, pos, heading, dxy, sonar_noise, camera_noise) -> Senses:
+    """:func:`sense_batch` given the robots' positions (2, N) and the offsets (2, N, M)
+    of the circles from them, x then y."""
+    d = _hypot(dxy)
+    dx, dy = dxy
     bearing = np.arctan2(dy, dx) - heading[:, None]
     ranges = sonar_batch(geom, d, bearing, sonar_noise)
-    vis, g_x, g_h, side = camera_batch(
-        geom, x, y, dx[:, 0], dy[:, 0], d[:, 0], bearing[:, 0], dx[:, 1:], dy[:, 1:], camera_noise
-    )
+    vis, g_x, g_h, side = camera_batch(geom, pos, dxy, d[:, 0], bearing[:, 0], camera_noise)
     return Senses(ranges, vis, g_x, g_h, side)
 
 
 # -- the quantiser -------------------------------------------------------------------------
 @functools.lru_cache(maxsize=64)
-def _plan(spec: QuantizerSpec) -> tuple[list, list, set[str], int]:
+def _plan(spec: QuantizerSpec) -> tuple[list, list, set[str], int, bool]:
     """A spec's bins as arrays, made once per spec (NumPy would convert the tuples of
-    edges at every call): image and sonar (feature, bins, edges), the sonar feature
-    names, and the first lost-target image state."""
-    image = [(f.feature, f.bins, np.asarray(f.edges, np.float64)) for f in spec.image]
-    sonar = [(f.feature, f.bins, np.asarray(f.edges, np.float64)) for f in spec.sonar]
+    edges at every call): image and sonar (feature, bins, edges, table), the sonar
+    feature names, the first lost-target image state, and whether the sonar features
+    are d_min and theta_min only (the paper's, read without the features dict).
+
+    ``table``: for theta_min, which takes the 12 values 30 * i (the direction of sensor
+    i), the bin of each i, so that a period takes the bin instead of searching for it;
+    None for the other features."""
+
+    def table(feature: str, edges: np.ndarray) -> np.ndarray | None:
+        if feature != "theta_min":
+            return None
+        return edges.searchsorted(np.arange(N_SONAR) * 30.0, side="right")
+
+    image = [(f.feature, f.bins, np.asarray(f.edges, np.float64), None) for f in spec.image]
+    sonar = []
+    for f in spec.sonar:
+        edges = np.asarray(f.edges, np.float64)
+        sonar.append((f.feature, f.bins, edges, table(f.feature, edges)))
     n_vis = spec.image_states - LOST_STATES if spec.image else 0
-    return image, sonar, {f.feature for f in spec.sonar}, n_vis
+    names = {f.feature for f in spec.sonar}
+    return image, sonar, names, n_vis, names <= {"d_min", "theta_min"}
 
 
 def quantize_batch(q: Quantizer, s: Senses, plan: tuple | None = None) -> np.ndarray:
     """:meth:`navlearn.quantizer.Quantizer.index` for N readings: (N,) int64 states.
     ``plan``: ``_plan(q.spec)``, which a caller quantising every period looks up once."""
-    image, sonar, names, n_vis = plan or _plan(q.spec)
-    n = len(s.visible)
-    idx = np.zeros(n, np.int64)
+    image, sonar, names, n_vis, paper = plan or _plan(q.spec)
+    idx = None  # the mixed-radix index so far (0 before the first feature)
     if image:
-        img = np.zeros(n, np.int64)
-        for feature, bins, edges in image:
-            value = s.g_x if feature == "g_x" else s.g_h
-            img = img * bins + edges.searchsorted(value, side="right")
+        img = None
+        for feature, bins, edges, _ in image:
+            b = edges.searchsorted(s.g_x if feature == "g_x" else s.g_h, side="right")
+            img = b if img is None else img * bins + b
         idx = np.where(s.visible, img, np.where(s.side > 0, n_vis, n_vis + 1))
     if sonar:
-        feats = sonar_features_batch(s.ranges, names)
-        for feature, bins, edges in sonar:
-            idx = idx * bins + edges.searchsorted(feats[feature], side="right")
-    return idx
+        if paper:  # d_min and theta_min (the first of equal minima, as list.index finds)
+            i_min = np.argmin(s.ranges, axis=1)
+            feats = {"d_min": s.ranges.min(axis=1)}
+        else:
+            feats = sonar_features_batch(s.ranges, names)
+        for feature, bins, edges, table in sonar:
+            if paper and table is not None:  # theta_min = 30 * i_min: its bin by i_min
+                b = table.take(i_min)
+            else:
+                b = edges.searchsorted(feats[feature], side="right")
+            idx = b if idx is None else idx * bins + b
+    return np.zeros(len(s.visible), np.int64) if idx is None else idx
 
 
 def sonar_features_batch(ranges: np.ndarray, names: set[str]) -> dict[str, np.ndarray]:
     """:func:`navlearn.features.sonar_features` for (N, 12) ranges: the features in ``names``."""
     out: dict[str, np.ndarray] = {}
     i_min = np.argmin(ranges, axis=1)  # the first of equal minima, as list.index finds it
-    rows = np.arange(len(ranges))
-    d_min = ranges[rows, i_min]
+    # the minimum's value (a tie of 0.0 and -0.0 may give either: the bins do not differ)
+    d_min = ranges.min(axis=1)
     out["d_min"] = d_min
     t_min = i_min * 30.0
     out["theta_min"] = t_min
     if names & {"d_max", "d_diff", "theta_max", "theta_mean", "theta_diff"}:
         i_max = np.argmax(ranges, axis=1)
-        d_max = ranges[rows, i_max]
+        d_max = ranges.max(axis=1)
         t_max = i_max * 30.0
         gap = np.abs(t_max - t_min)
         width = np.where(gap > 180.0, 360.0 - gap, gap)
@@ -377,17 +417,18 @@ class _Noise:
     def block(
         self, b: int, ids: np.ndarray, private: dict[int, np.random.Generator]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Block ``b`` (wheel, sonar, camera; arrays over all episodes) with the rows of
-        ``ids`` drawn; ``private``: this simulation's generators for blocks past ``keep``
-        (every episode of ``ids`` has been through blocks 0..b-1 of this simulation)."""
+        """Block ``b`` (wheel, sonar, camera; arrays (BLOCK, episodes, values), so that
+        a period's rows are one contiguous matrix) with the episodes ``ids`` drawn;
+        ``private``: this simulation's generators for blocks past ``keep`` (every episode
+        of ``ids`` has been through blocks 0..b-1 of this simulation)."""
         n = len(self.seeds)
         if b < self.keep:
             while len(self.blocks) <= b:
                 self.blocks.append(
                     (
-                        np.empty((n, BLOCK, 2)),  # speed factors, from period k to k + 1
-                        np.empty((n, BLOCK, N_SONAR)),  # range offsets, m (inf: missed)
-                        np.empty((n, BLOCK, 3)),  # g_x offset, g_h offset, missed (1.0)
+                        np.empty((BLOCK, n, 2)),  # speed factors, from period k to k + 1
+                        np.empty((BLOCK, n, N_SONAR)),  # range offsets, m (inf: missed)
+                        np.empty((BLOCK, n, 3)),  # g_x offset, g_h offset, missed (1.0)
                         np.zeros(n, bool),  # drawn
                     )
                 )
@@ -403,7 +444,7 @@ class _Noise:
                 rng = self._rng(i)
                 private[i] = copy = np.random.Generator(type(rng.bit_generator)())
                 copy.bit_generator.state = rng.bit_generator.state
-        wheel, sonar, camera = (np.empty((n, BLOCK, m)) for m in (2, N_SONAR, 3))
+        wheel, sonar, camera = (np.empty((BLOCK, n, m)) for m in (2, N_SONAR, 3))
         self._draw([private[i] for i in ids.tolist()], ids, wheel, sonar, camera)
         return wheel, sonar, camera
 
@@ -434,11 +475,11 @@ class _Noise:
         wn = normal[:, : 2 * BLOCK].reshape(k, BLOCK, 2)
         sn = normal[:, 2 * BLOCK :].reshape(k, BLOCK, N_SONAR)
         spec = self.spec
-        wheel[ids] = np.maximum(0.0, 1.0 + spec.wheel * wn)
-        sonar[ids] = np.where(su < spec.sonar_miss, np.inf, spec.sonar * sn)
-        camera[ids, :, 0] = spec.camera_gx * cn[..., 0]
-        camera[ids, :, 1] = spec.camera_gh * cn[..., 1]
-        camera[ids, :, 2] = cu < spec.camera_miss
+        wheel[:, ids] = np.maximum(0.0, 1.0 + spec.wheel * wn).swapaxes(0, 1)
+        sonar[:, ids] = np.where(su < spec.sonar_miss, np.inf, spec.sonar * sn).swapaxes(0, 1)
+        camera[:, ids, 0] = (spec.camera_gx * cn[..., 0]).T
+        camera[:, ids, 1] = (spec.camera_gh * cn[..., 1]).T
+        camera[:, ids, 2] = (cu < spec.camera_miss).T
 
 
 # the kept noise of recent seed sets (evaluations reuse theirs), the most recent last:
@@ -506,18 +547,18 @@ def simulate(
     keep_readings = collect == "readings"
     n = len(starts)
 
-    x, y, h = np.empty(n), np.empty(n), np.empty(n)
+    pos, h = np.empty((2, n)), np.empty(n)  # x then y, metres; heading, radians
     for i, pose in enumerate(starts):  # as NavigationEnv.reset places the robot
         px, py, ph = (float(v) for v in pose)
         if not world.pose_is_free(px, py):
             raise ValueError(
                 f"start pose ({px:.3f}, {py:.3f}) touches an object or leaves the field"
             )
-        x[i], y[i], h[i] = px, py, math.remainder(ph, 2 * math.pi)
+        pos[0, i], pos[1, i], h[i] = px, py, math.remainder(ph, 2 * math.pi)
     noisy = world.noise.enabled
     noise_blocks = _noise_for(world.noise, seeds, max_steps) if noisy else None
     private: dict[int, np.random.Generator] = {}  # the generators past the kept blocks
-    wheel_b = sonar_b = camera_b = np.empty((n, BLOCK, 0))  # the block of period t
+    wheel_b = sonar_b = camera_b = np.empty((BLOCK, n, 0))  # the block of period t
 
     ids = np.arange(n)  # the episodes still running, as indexes into the start order
     outcomes = np.zeros(n, np.int64)
@@ -534,9 +575,9 @@ def simulate(
         row = t % BLOCK
         if row == 0:  # the first period of a block: draw it (NavigationEnv._noise_row)
             wheel_b, sonar_b, camera_b = noise_blocks.block(t // BLOCK, ids, private)
-        return sonar_b[ids, row], camera_b[ids, row]
+        return sonar_b[row].take(ids, axis=0), camera_b[row].take(ids, axis=0)
 
-    def reading_rows(s: Senses, state: np.ndarray, x, y, h) -> np.ndarray:
+    def reading_rows(s: Senses, state: np.ndarray, pos, h) -> np.ndarray:
         r = np.empty((len(state), READING_FIELDS))
         r[:, 0] = t * dt
         r[:, 1] = s.visible
@@ -544,54 +585,61 @@ def simulate(
         r[:, 3] = state
         r[:, 4] = s.g_x
         r[:, 5] = s.g_h
-        r[:, 6] = x
-        r[:, 7] = y
+        r[:, 6:8] = pos.T
         r[:, 8] = h
         r[:, 9:] = s.ranges
         return r
 
-    senses = sense_batch(geom, x, y, h, *noise_rows(ids))
+    centres = geom.centres
+    senses = _sense(geom, pos, h, centres - pos[:, :, None], *noise_rows(ids))
     plan = _plan(quantizer.spec)
     s0 = quantize_batch(quantizer, senses, plan)
-    first_readings = reading_rows(senses, s0, x, y, h) if keep_readings else None
+    first_readings = reading_rows(senses, s0, pos, h) if keep_readings else None
     act = pol[s0]
     ticks = np.zeros(n, np.int64)
+    made = np.zeros(n, np.int64)  # decisions made so far by each running episode
     reward = np.zeros(n)
     touch2 = (ROBOT_RADIUS + geom.radii) * (ROBOT_RADIUS + geom.radii)  # pymunk's mindist**2
-    width, height = world.width, world.height
+    field = np.array([[world.width], [world.height]])
     # the outcomes as plain ints: an IntEnum written into an array costs a lookup a period
     o_timeout, o_out = int(Outcome.TIMEOUT), int(Outcome.OUT_OF_FIELD)
     o_collided, o_reached = int(Outcome.COLLIDED), int(Outcome.REACHED)
+    turn = np.array([[-1.0], [1.0]])  # x gets c * fx - s * fy, y gets s * fx + c * fy
+    cs = np.empty((2, n))
     while len(ids):
         # motion over period t: robot.Robot.step, then pymunk's position update
-        v_l, v_r = _V_LEFT[act], _V_RIGHT[act]
+        wheels = _V_WHEELS.take(act, axis=0)  # (N, 2): left, right, m/s
         if noise_blocks is not None:
-            factors = wheel_b[ids, t % BLOCK]
-            v_l = v_l * factors[:, 0]
-            v_r = v_r * factors[:, 1]
+            wheels = wheels * wheel_b[t % BLOCK].take(ids, axis=0)
+        v_l, v_r = wheels.T
         v = 0.5 * (v_l + v_r)  # m/s forward
         w = (v_r - v_l) / TREAD  # rad/s counter-clockwise
         turning = np.abs(w) > 1e-12
         q = v / np.where(turning, w, 1.0)
-        fx = np.where(turning, q * np.sin(w * dt) / dt, v)
-        fy = np.where(turning, q * (1.0 - np.cos(w * dt)) / dt, 0.0)
-        c, s = np.cos(h), np.sin(h)
-        x = x + (c * fx - s * fy + 0.0) * dt  # + 0.0: pymunk adds the (zero) bias velocity
-        y = y + (s * fx + c * fy + 0.0) * dt
+        wdt = w * dt
+        fx = np.where(turning, q * np.sin(wdt) / dt, v)
+        fy = np.where(turning, q * (1.0 - np.cos(wdt)) / dt, 0.0)
+        k = len(ids)
+        np.cos(h, out=cs[0, :k])
+        np.sin(h, out=cs[1, :k])
+        # (c * fx - s * fy, s * fx + c * fy) + 0.0 (pymunk adds the zero bias velocity);
+        # a - b is a + (-b) exactly, and (-1) * b is -b
+        step = cs[:, :k] * fx + cs[::-1, :k] * fy * turn + 0.0
+        pos = pos + step * dt
         h = h + (w + 0.0) * dt
         t += 1
         # contacts at the end of the step (pymunk's CircleToCircle), then the field
-        dx = geom.xs[None, :] - x[:, None]
-        dy = geom.ys[None, :] - y[:, None]
-        hit = dx * dx + dy * dy < touch2
+        dxy = centres - pos[:, :, None]
+        sq = dxy * dxy
+        hit = sq[0] + sq[1] < touch2
         reached = hit[:, 0]
-        inside = (0.0 <= x) & (x <= width) & (0.0 <= y) & (y <= height)
+        inside = ((0.0 <= pos) & (pos <= field)).all(axis=0)
         # the later assignment wins: the target, then an obstacle, then the field
         out = np.where(inside, o_timeout if t >= max_steps else 0, o_out)
         out[hit[:, 1:].any(axis=1)] = o_collided
         out[reached] = o_reached
         # the senses at period t
-        senses = _sense(geom, x, y, h, dx, dy, *noise_rows(ids))
+        senses = _sense(geom, pos, h, dxy, *noise_rows(ids))
         state = quantize_batch(quantizer, senses, plan)
         if keep_decisions:  # an evaluation needs no rewards: reaching ends the episode
             reward = reward + np.where(reached, 1.0, 0.0)
@@ -599,23 +647,24 @@ def simulate(
         done = out != 0
         ended = done | (state != s0) | (ticks >= max_ticks)
         if ended.any():
-            e = np.nonzero(ended)[0]
-            decisions[ids[e]] += 1
+            made += ended
             if keep_decisions:
+                e = np.nonzero(ended)[0]
                 log.append((ids[e], s0[e], act[e], ticks[e], reward[e]))
-            if keep_readings:
-                readings_log.append(reading_rows(senses, state, x, y, h)[e])
-            go = ended & ~done
-            s0 = np.where(go, state, s0)
-            act = np.where(go, pol[state], act)
-            ticks[ended] = 0
-            if keep_decisions:
                 reward[ended] = 0.0
+                if keep_readings:
+                    readings_log.append(reading_rows(senses, state, pos, h)[e])
+            # a new decision where one ended (those that are done leave below)
+            s0 = np.where(ended, state, s0)
+            act = np.where(ended, pol.take(state), act)
+            ticks[ended] = 0
         if done.any():
             outcomes[ids[done]] = out[done]
+            decisions[ids[done]] = made[done]
             live = ~done
-            ids, x, y, h = ids[live], x[live], y[live], h[live]
+            ids, pos, h = ids[live], pos[:, live], h[live]
             s0, act, ticks, reward = s0[live], act[live], ticks[live], reward[live]
+            made = made[live]
     offsets = np.zeros(n + 1, np.int64)
     np.cumsum(decisions, out=offsets[1:])
     result = BatchResult(outcomes, decisions, offsets)

@@ -43,9 +43,13 @@ class SensorGeometry:
     obstacles: tuple[tuple[float, float, float], ...]
     circles: tuple[tuple[float, float, float], ...] = field(init=False, repr=False)
     """Target then obstacles, as (x, y, radius): made once, read at every sensing"""
+    centres: np.ndarray = field(init=False, repr=False)
+    """The centres as a (2, 1, n) array, x then y: the batched sensors broadcast it over
+    robots (:mod:`navlearn.batch`)"""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "circles", (self.target, *self.obstacles))
+        object.__setattr__(self, "centres", np.stack((self.xs, self.ys))[:, None, :])
 
     @classmethod
     def of(cls, world: World) -> SensorGeometry:

@@ -135,9 +135,9 @@ def test_noise_rows_are_the_env_blocks(keep: int) -> None:
             wheel, sonar, camera = noise.block(b, ids, private)
             blocks = [draw_block(DEFAULT, r) for r in rngs]
             for row in (0, 17, BLOCK - 1):
-                assert wheel[ids, row].tolist() == [blocks[i].wheel[row] for i in ids]
-                assert sonar[ids, row].tolist() == [blocks[i].sonar[row] for i in ids]
-                assert camera[ids, row].tolist() == [blocks[i].camera[row] for i in ids]
+                assert wheel[row, ids].tolist() == [blocks[i].wheel[row] for i in ids]
+                assert sonar[row, ids].tolist() == [blocks[i].sonar[row] for i in ids]
+                assert camera[row, ids].tolist() == [blocks[i].camera[row] for i in ids]
     assert len(noise.blocks) == min(keep, 3)
 
 
