@@ -436,7 +436,15 @@ def values_option(default: str) -> Callable:
 
 def cycle_options(fn: Callable) -> Callable:
     """--cycles, --drop and --reference: how often a world is relearned, the fall that is
-    a change, and the rate it is a fall from."""
+    a change, and the rate it is a fall from; --judge-drop: what it must keep elsewhere."""
+    fn = click.option(
+        "--judge-drop",
+        type=Finite(0, 1),
+        default=None,
+        help="Judge each relearning on the earlier worlds too: the relearned policy must "
+        "keep in each the rate P had there less this much, or rank below one that does "
+        "(not the paper's method; docs/REPRODUCTION.md) [default: its own world only].",
+    )(fn)
     fn = click.option(
         "--reference",
         type=click.Choice(["previous", "rs"]),
@@ -1154,6 +1162,7 @@ def adapt_cmd(
     cycles: int,
     drop: float,
     reference: str,
+    judge_drop: float | None,
     as_json: bool,
     quiet: bool,
     noise: str | None,
@@ -1183,6 +1192,7 @@ def adapt_cmd(
         cycles=cycles,
         drop=drop,
         reference=reference,
+        judge_drop=judge_drop,
     )
     bars = PhaseBars(quiet)
     try:
@@ -1457,6 +1467,7 @@ def experiment_table2(
     cycles: int,
     drop: float,
     reference: str,
+    judge_drop: float | None,
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
     from navlearn.experiments import run_table2
@@ -1466,7 +1477,7 @@ def experiment_table2(
         apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
         relearn_on=relearn_on, widen_on=widen_on, values=values, confirm=confirm,
         fallback_on=fallback_on, cycles=cycles, drop=drop, reference=reference,
-        widen_stuck=widen_stuck,
+        widen_stuck=widen_stuck, judge_drop=judge_drop,
     )  # fmt: skip
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),

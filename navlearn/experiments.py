@@ -357,6 +357,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("config", "cycles"): 1,
     ("config", "drop"): 0.2,
     ("config", "reference"): "previous",
+    ("config", "judge_drop"): None,
     # sweeps from before noise (issue 7) ran the deterministic simulator
     ("learn_config", "noise"): OFF_NOISE.to_dict(),
 }

@@ -11,7 +11,7 @@ whole relearning is recorded (phase ``relearning``), lineage included.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -130,6 +130,7 @@ def relearn(
     confirm: int = 1,
     fallback_on: tuple[str, ...] = (),
     widen_stuck: int = 0,
+    judges: Sequence[tuple[str | World, float]] = (),
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
@@ -171,6 +172,15 @@ def relearn(
     rest of the relearning (0: never). A relearning that is making progress keeps the
     S_r of ``widen_on``; one that is stuck in loops gets the states they pass through
     (docs/REPRODUCTION.md).
+
+    ``judges``: (world, floor) pairs, each an earlier world with the success rate the
+    relearned policy must keep in it. Every evaluation also evaluates the candidate in
+    those worlds (on the same evaluation starts); one that keeps every floor ranks above
+    one that does not, and among those that keep them the higher rate in this world
+    ranks first (among those that do not, the smaller sum of shortfalls). The relearning
+    stops only on evaluations that reach RS_d and keep the floors, and hands on the best
+    by that rank. Not the paper's method: its robot is in one world and judges P there
+    only (docs/REPRODUCTION.md). Empty (the default): the rank is this world's rate.
     """
     if values not in ("s_r", "all"):
         raise ValueError(f"values must be 's_r' or 'all', not {values!r}")
@@ -205,6 +215,12 @@ def relearn(
     config = config or relearn_config()
     if noise is not None:
         config = replace(config, noise=noise)
+    judged = [
+        (load_world(jw) if isinstance(jw, str | Path) else jw, float(floor)) for jw, floor in judges
+    ]
+    for jw, floor in judged:
+        if not 0.0 <= floor <= 1.0:
+            raise ValueError(f"judge {jw.name}: floor must be in 0..1, got {floor}")
     s_u = set(int(s) for s in inp["s_u"]) - protected if use_s_u else set()
     meta = run_metadata(
         "relearning", w, seed, config, spec, pol,
@@ -212,6 +228,8 @@ def relearn(
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
         radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]), protected=len(protected),
         values=values, confirm=confirm, s_r_from=list(s_r_from), widen_stuck=widen_stuck,
+        # only when set, so that a relearning without judges records what it did before
+        **({"judges": [[jw.name, floor] for jw, floor in judged]} if judged else {}),
     )  # fmt: skip
     q0 = pol.q
     v0 = inp["visits"]
@@ -244,8 +262,22 @@ def relearn(
     # the best evaluated Q so far, P itself to begin with: the policy handed on (the
     # greedy rate swings by tens of points between batches and often stays below P's;
     # docs/design.md)
-    def greedy_rate() -> float:
-        return evaluate(policy_actions(), w, spec, config)["success_rate"]
+    def evaluation() -> tuple[float, list[float]]:
+        """The candidate's rate in this world and in each judge's."""
+        actions = policy_actions()
+        rate = evaluate(actions, w, spec, config)["success_rate"]
+        return rate, [evaluate(actions, jw, spec, config)["success_rate"] for jw, _ in judged]
+
+    def kept(judge_rates: list[float]) -> bool:
+        return all(r >= floor for r, (_, floor) in zip(judge_rates, judged, strict=True))
+
+    def rank(rate: float, judge_rates: list[float]) -> tuple[int, float]:
+        """What "better" means: the floors kept, then this world's rate (or, with a floor
+        missed, the smaller shortfall); without judges, this world's rate alone."""
+        if kept(judge_rates):
+            return (1, rate)
+        short = sum(max(0.0, f - r) for r, (_, f) in zip(judge_rates, judged, strict=True))
+        return (0, -short)
 
     def policy_actions() -> list[int]:  # greedy in S_r and S_u, P's elsewhere
         if values == "s_r":  # Q outside them is P's: its greedy actions are P's
@@ -258,9 +290,10 @@ def relearn(
             out[rows] = to_array(q)[rows]
         return out
 
-    initial_rate = greedy_rate()
+    initial_rate, judge_rates = evaluation()
     best: dict[str, Any] = {
-        "rate": initial_rate, "trials": 0, "episodes": 0, "q": None, "name": "q_initial.npy"
+        "rate": initial_rate, "trials": 0, "episodes": 0, "q": None, "name": "q_initial.npy",
+        "rank": rank(initial_rate, judge_rates), "judges": judge_rates,
     }  # fmt: skip
     try:
         while trials < max_trials:
@@ -279,9 +312,10 @@ def relearn(
                 batch_eps.append(res)
             if interrupted:
                 break
-            rate = greedy_rate()
-            curve.append({"trials": trials, "success_rate": rate, "s_r": len(s_r)})
-            improved = rate > best["rate"]
+            rate, judge_rates = evaluation()
+            point = {"trials": trials, "success_rate": rate, "s_r": len(s_r)}
+            curve.append({**point, "judges": judge_rates} if judged else point)
+            improved = rank(rate, judge_rates) > best["rank"]
             since_best = 0 if improved else since_best + 1
             if widen_stuck and stuck_at is None and since_best >= widen_stuck:
                 stuck_at = trials
@@ -292,11 +326,11 @@ def relearn(
                 best.update(
                     rate=rate, trials=trials, episodes=recorder.episodes_written,
                     q=to_array(q) if values == "s_r" else policy_q(rows), name="q_best.npy",
-                    states=rows,
+                    states=rows, rank=rank(rate, judge_rates), judges=judge_rates,
                 )  # fmt: skip
             if progress:
                 progress(trials, rate)
-            in_a_row = in_a_row + 1 if rate >= inp["rs_d"] else 0
+            in_a_row = in_a_row + 1 if rate >= inp["rs_d"] and kept(judge_rates) else 0
             if in_a_row >= confirm:
                 break
             # widen S_r with the states around the new collisions (SPEC 4 step 6)
@@ -310,8 +344,10 @@ def relearn(
     q_final = to_array(q)
     # hand on the best evaluated Q (P itself if nothing beat it) when the last evaluation
     # fell below it
-    keep_best = not rate >= best["rate"]  # also when no evaluation ran (rate is NaN)
+    # (also when no evaluation ran: rate is NaN)
+    keep_best = not (rate == rate and rank(rate, judge_rates) >= best["rank"])
     policy_rate = best["rate"] if keep_best else rate
+    policy_judges = best["judges"] if keep_best else judge_rates
     last = "q_final.npy" if values == "s_r" else "q_policy.npy"
     summary = {
         "output": str(out),
@@ -343,6 +379,16 @@ def relearn(
         "policy_episodes": best["episodes"] if keep_best else recorder.episodes_written,
         "widenings": widenings,
         "stuck_at": stuck_at,
+        **(
+            {
+                "judges": [
+                    {"world": jw.name, "floor": floor, "success_rate": r}
+                    for (jw, floor), r in zip(judged, policy_judges, strict=True)
+                ]
+            }
+            if judged
+            else {}
+        ),
         "curve": curve,
         "outcomes": outcomes,
         "wall_time": time.perf_counter() - t0,

@@ -18,7 +18,7 @@ from typing import Any
 
 from navlearn.adaptation import ChangeMonitor
 from navlearn.errors import RecordingError
-from navlearn.learner import LearnConfig, Progress
+from navlearn.learner import LearnConfig, Progress, evaluate
 from navlearn.relearning import NothingToRelearn, relearn, relearn_config
 from navlearn.replay import open_recording
 from navlearn.runs import load_policy, record_application, record_training
@@ -78,6 +78,11 @@ class AdaptConfig:
     """RS_p, the rate the monitor compares P against and eq. (2) relearns towards:
     ``previous``, the rate P had in the world before (SPEC 4), or ``rs``, the
     pre-specified rate RS of step 2 ("apply P ... unless RS decreases"), for every world"""
+    judge_drop: float | None = None
+    """judge each relearning on the earlier worlds too: a relearned policy must keep in
+    each of them the rate P had there before this world's first relearning, less this
+    much (``relearning.relearn``'s ``judges``; None: judged in its own world only, as
+    the paper's robot is)"""
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -95,6 +100,21 @@ def _complete(path: Path) -> dict[str, Any] | None:
 
 Log = Callable[[str], None]
 ProgressFactory = Callable[[str, int], Progress]
+
+
+def _judges(
+    cfg: AdaptConfig, pol: Any, earlier: list[str], lcfg: LearnConfig
+) -> list[tuple[str, float]]:
+    """The earlier worlds a relearning is judged on, with the floor in each: P's rate
+    there less ``cfg.judge_drop`` (none without ``judge_drop``)."""
+    if cfg.judge_drop is None:
+        return []
+    config = relearn_config(lcfg, cfg.eval_trials)
+    out = []
+    for name in earlier:
+        rate = evaluate(pol.actions, load_world(name), pol.spec, config)["success_rate"]
+        out.append((name, max(0.0, rate - cfg.judge_drop)))
+    return out
 
 
 def adapt(
@@ -172,6 +192,7 @@ def adapt(
             break
         step: dict[str, Any] = {"world": w, "relearn": None, "s_r": 0}
         relearned: list[dict[str, Any]] = []
+        judges: list[tuple[str, float]] | None = None  # made at the first relearning
         for cycle in range(cfg.cycles):
             again = "" if cycle == 0 else f"_again{cycle}"
             label = f"P{i - 1}" if cycle == 0 else f"P{i}"
@@ -226,6 +247,8 @@ def adapt(
             rres = _complete(rel)
             if rres is None:
                 say(f"change detected in {w} after {res['detected_at']} trials; relearning ...")
+                if judges is None:
+                    judges = _judges(cfg, load_policy(current), worlds[: i - 1], lcfg)
                 try:
                     rres = relearn(
                         app,
@@ -240,6 +263,7 @@ def adapt(
                         confirm=cfg.confirm,
                         fallback_on=tuple(cfg.fallback_on),
                         widen_stuck=cfg.widen_stuck,
+                        judges=judges,
                         seed=seed + 100 + i + 1000 * cycle,
                         force=True,
                         writer=writer,

@@ -27,7 +27,7 @@ from navlearn.learner import LearnConfig
 from navlearn.rebuild import rebuild_faithful
 from navlearn.relearning import RELEARN_CONFIG, NothingToRelearn, relearn
 from navlearn.replay import open_recording
-from navlearn.runs import record_application, record_training
+from navlearn.runs import load_policy, record_application, record_training
 from navlearn.world import load_world
 
 CFG = LearnConfig(eval_every=20, eval_trials=20)
@@ -671,3 +671,62 @@ def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, m
     # before it was stuck, time-outs did not widen: the same first 40 episodes, same S_r
     # growth as the relearning that never widens by them
     assert stuck["curve"][:2] == plain["curve"][:2]
+
+
+def _scripted(monkeypatch, scripts: dict[str, list[float]]) -> None:
+    """evaluate() answers from a script per world, in call order."""
+    import navlearn.relearning as relearning_module
+
+    its = {name: iter(rates) for name, rates in scripts.items()}
+    monkeypatch.setattr(
+        relearning_module,
+        "evaluate",
+        lambda _actions, world, *_a, **_k: {"success_rate": next(its[world.name])},
+    )
+
+
+def test_judges_stop_a_relearning_only_where_the_earlier_world_keeps_its_floor(
+    lineage, tmp_path, monkeypatch
+):
+    """judges=[(E1, 0.8)]: the evaluation at 20 reaches RS_d in E2 but drops E1 to 0.5, so
+    it neither stops the relearning nor ranks above P; the one at 60 does both. Without
+    judges, the same E2 rates stop it at 20."""
+    e2 = [0.3, 0.95, 0.4, 0.95]  # RS_d is at least 0.45 (RS_p 0.9, beta 0.5)
+    _scripted(monkeypatch, {"E2": list(e2), "E1": [0.9, 0.5, 0.85, 0.82]})
+    judged = relearn(lineage["app"], tmp_path / "judged.mcap", max_trials=100, batch=20,
+                     config=REL_CFG, seed=2, rs_prev=0.9, judges=[("E1", 0.8)])  # fmt: skip
+    _scripted(monkeypatch, {"E2": list(e2)})
+    plain = relearn(lineage["app"], tmp_path / "plain.mcap", max_trials=100, batch=20,
+                    config=REL_CFG, seed=2, rs_prev=0.9)  # fmt: skip
+    assert 0.4 < judged["rs_d"] < 0.95
+    assert plain["trials"] == 20 and plain["reached_rs_d"] and "judges" not in plain
+    assert judged["trials"] == 60 and judged["reached_rs_d"]
+    assert judged["policy_success_rate"] == 0.95 and judged["policy_trials"] == 60
+    assert judged["judges"] == [{"world": "E1", "floor": 0.8, "success_rate": 0.82}]
+    assert [c["judges"] for c in judged["curve"]] == [[0.5], [0.85], [0.82]]
+    assert plain_metadata(tmp_path / "judged.mcap")["navlearn"]["judges"] == [["E1", 0.8]]
+    # a relearning without judges records what it recorded before the option existed
+    assert "judges" not in plain_metadata(tmp_path / "plain.mcap")["navlearn"]
+    assert all("judges" not in c for c in plain["curve"])
+
+
+def test_judges_hand_on_the_best_policy_that_keeps_the_floors(lineage, tmp_path, monkeypatch):
+    """The last evaluation beats everything in E2 but drops E1 below its floor: the
+    policy handed on is the earlier one that kept it, as rebuild and load_policy read."""
+    _scripted(monkeypatch, {"E2": [0.3, 0.4, 0.95], "E1": [0.9, 0.85, 0.5]})
+    out = tmp_path / "judged.mcap"
+    r = relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2,
+                rs_prev=0.9, judges=[("E1", 0.8)])  # fmt: skip
+    assert r["final_success_rate"] == 0.95
+    assert r["policy"] == "q_best.npy" and r["policy_trials"] == 20
+    assert r["policy_success_rate"] == 0.4 and not r["reached_rs_d"]
+    assert r["judges"][0]["success_rate"] == 0.85
+    best = plain_attachments(out)["q_best.npy"]
+    assert np.array_equal(load_policy(out).q, best)
+
+
+def test_a_judge_floor_outside_0_1_is_refused(lineage, tmp_path):
+    with pytest.raises(ValueError, match="judge E1: floor must be in 0..1"):
+        relearn(lineage["app"], tmp_path / "x.mcap", max_trials=20, batch=20,
+                config=REL_CFG, judges=[("E1", 1.5)])  # fmt: skip
+    assert not (tmp_path / "x.mcap").exists()

@@ -403,3 +403,44 @@ def test_reference_rs_compares_and_relearns_against_the_prespecified_rate(change
     step = table["steps"][0]
     assert step["rs_p"] == pytest.approx(0.85)
     assert step["rs_d"] == pytest.approx(step["rs_c"] + 0.5 * (0.85 - step["rs_c"]))
+
+
+def test_judge_drop_judges_a_relearning_on_the_earlier_worlds(changed, tmp_path, monkeypatch):
+    """--judge-drop 0.1: E2's relearning is judged on E1, with P1's own E1 rate (on the
+    evaluation starts) less 0.1 as the floor; without it, on nothing."""
+    import shutil
+    from dataclasses import replace
+
+    from navlearn.learner import evaluate
+    from navlearn.relearning import relearn_config
+    from navlearn.runs import load_policy
+
+    seen: list = []
+    real = sequence.relearn
+
+    def spy(*a, **kw):
+        seen.append(kw["judges"])
+        return real(*a, **kw)
+
+    monkeypatch.setattr(sequence, "relearn", spy)
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("01_learn_E1.mcap", "02_apply_P1_E2.mcap"):  # resumed: the same P1 and RS_c
+        shutil.copy(changed["dir"] / name, out / name)
+    table, _ = run_adapt(out, ["E1", "E2"], changed["sensitive"],
+                         config=replace(ACFG, judge_drop=0.1))  # fmt: skip
+    p1 = load_policy(out / "01_learn_E1.mcap")
+    rate = evaluate(p1.actions, load_world("E1"), p1.spec, relearn_config(LCFG, 20))
+    assert seen == [[("E1", pytest.approx(max(0.0, rate["success_rate"] - 0.1)))]]
+    meta = open_recording(out / "03_relearn_E2.mcap").metadata
+    assert meta["judges"][0][0] == "E1"
+    res = open_recording(out / "03_relearn_E2.mcap").result
+    assert res["judges"][0]["world"] == "E1"
+    # the run without judge_drop passed none
+    assert "judges" not in open_recording(changed["dir"] / "03_relearn_E2.mcap").metadata
+
+
+def test_judge_drop_out_of_range_is_a_one_line_error(tmp_path):
+    r = cli("adapt", "E1,E2", "-o", tmp_path / "run", "--judge-drop", "2")
+    assert r.exit_code != 0 and "--judge-drop" in r.output
+    assert not (tmp_path / "run").exists()
