@@ -73,7 +73,51 @@ def _split(recording: str, out: str) -> None:
             w.write_batch(export._decisions_batch(rec.path.name, c))
     c2 = time.process_time()
     n = sum(c.decisions for c in batches)
-    print(json.dumps({"decisions": n, "decode_cpu_s": c1 - c0, "write_cpu_s": c2 - c1}))
+    row = {"decisions": n, "decode_cpu_s": c1 - c0, "write_cpu_s": c2 - c1}
+    # the floor under any decoder: every chunk decompressed and its CRC checked, as the
+    # readers must, and the same columns written with the other Parquet codecs
+    row.update(_chunk_floor(recording))
+    for codec in ("snappy", "lz4"):
+        c0 = time.process_time()
+        with pq.ParquetWriter(out, export.DECISION_SCHEMA, compression=codec) as w:
+            for c in batches:
+                w.write_batch(export._decisions_batch(rec.path.name, c))
+        row[f"write_{codec}_cpu_s"] = time.process_time() - c0
+    print(json.dumps(row))
+
+
+def _chunk_floor(recording: str) -> dict[str, float]:
+    """CPU seconds to decompress every chunk of ``recording`` and to check their CRCs,
+    with no decoding: a bare walk over the MCAP records (a finished file)."""
+    import mmap
+    import struct
+    import zlib
+
+    import zstandard
+
+    chunks = []
+    with open(recording, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+        pos = 8  # after the magic
+        while pos + 9 <= len(mm):
+            op, length = struct.unpack_from("<BQ", mm, pos)
+            body = pos + 9
+            if op == 0x06:  # Chunk: times, uncompressed size and crc, compression, records
+                usize, crc = struct.unpack_from("<QI", mm, body + 16)
+                clen = struct.unpack_from("<I", mm, body + 28)[0]
+                comp = bytes(mm[body + 32 : body + 32 + clen]).decode()
+                rlen = struct.unpack_from("<Q", mm, body + 32 + clen)[0]
+                chunks.append((comp, bytes(mm[body + 40 + clen : body + 40 + clen + rlen]), usize))
+            elif op == 0x02:  # Footer
+                break
+            pos = body + length
+    d = zstandard.ZstdDecompressor()
+    c0 = time.process_time()
+    plain = [d.decompress(b, max_output_size=u) if c == "zstd" else b for c, b, u in chunks]
+    c1 = time.process_time()
+    for b in plain:
+        zlib.crc32(b)
+    c2 = time.process_time()
+    return {"chunks": len(chunks), "decompress_cpu_s": c1 - c0, "crc_cpu_s": c2 - c1}
 
 
 def run_once(recording: Path, out: Path, kind: str = "--child") -> dict[str, Any]:
@@ -130,7 +174,10 @@ def main() -> None:
             split.append(r)
             say(
                 f"  decode {r['decisions'] / r['decode_cpu_s']:,.0f} decisions per CPU-s, "
-                f"columns to Parquet {r['decisions'] / r['write_cpu_s']:,.0f} per CPU-s"
+                f"columns to Parquet {r['decisions'] / r['write_cpu_s']:,.0f} per CPU-s "
+                f"(snappy {r['write_snappy_cpu_s']:.2f}, lz4 {r['write_lz4_cpu_s']:.2f} CPU-s); "
+                f"floor: {r['chunks']} chunks decompressed in {r['decompress_cpu_s']:.2f} "
+                f"CPU-s, CRCs {r['crc_cpu_s']:.2f} CPU-s"
             )
         view_rows = []
         if args.view:
