@@ -315,7 +315,8 @@ def relearn(
             rate, judge_rates = evaluation()
             point = {"trials": trials, "success_rate": rate, "s_r": len(s_r)}
             curve.append({**point, "judges": judge_rates} if judged else point)
-            improved = rank(rate, judge_rates) > best["rank"]
+            ranked = rank(rate, judge_rates)
+            improved = ranked > best["rank"]
             since_best = 0 if improved else since_best + 1
             if widen_stuck and stuck_at is None and since_best >= widen_stuck:
                 stuck_at = trials
@@ -326,7 +327,7 @@ def relearn(
                 best.update(
                     rate=rate, trials=trials, episodes=recorder.episodes_written,
                     q=to_array(q) if values == "s_r" else policy_q(rows), name="q_best.npy",
-                    states=rows, rank=rank(rate, judge_rates), judges=judge_rates,
+                    states=rows, rank=ranked, judges=judge_rates,
                 )  # fmt: skip
             if progress:
                 progress(trials, rate)

@@ -193,6 +193,7 @@ def adapt(
         step: dict[str, Any] = {"world": w, "relearn": None, "s_r": 0}
         relearned: list[dict[str, Any]] = []
         judges: list[tuple[str, float]] | None = None  # made at the first relearning
+        before = current  # the policy the world starts with, whose rates are the floors
         for cycle in range(cfg.cycles):
             again = "" if cycle == 0 else f"_again{cycle}"
             label = f"P{i - 1}" if cycle == 0 else f"P{i}"
@@ -248,7 +249,9 @@ def adapt(
             if rres is None:
                 say(f"change detected in {w} after {res['detected_at']} trials; relearning ...")
                 if judges is None:
-                    judges = _judges(cfg, load_policy(current), worlds[: i - 1], lcfg)
+                    # from the world's first policy, also when a resumed run finds its
+                    # first relearnings already done
+                    judges = _judges(cfg, load_policy(before), worlds[: i - 1], lcfg)
                 try:
                     rres = relearn(
                         app,
