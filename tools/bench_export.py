@@ -88,31 +88,24 @@ def _split(recording: str, out: str) -> None:
 
 def _chunk_floor(recording: str) -> dict[str, float]:
     """CPU seconds to decompress every chunk of ``recording`` and to check their CRCs,
-    with no decoding: a bare walk over the MCAP records (a finished file)."""
-    import mmap
+    with no decoding: navlearn's own record walk (``repack``) and decompressor."""
     import struct
     import zlib
 
-    import zstandard
+    from navlearn.repack import _read_records
+    from navlearn.replay import OP_CHUNK, _decompress
 
     chunks = []
-    with open(recording, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-        pos = 8  # after the magic
-        while pos + 9 <= len(mm):
-            op, length = struct.unpack_from("<BQ", mm, pos)
-            body = pos + 9
-            if op == 0x06:  # Chunk: times, uncompressed size and crc, compression, records
-                usize, crc = struct.unpack_from("<QI", mm, body + 16)
-                clen = struct.unpack_from("<I", mm, body + 28)[0]
-                comp = bytes(mm[body + 32 : body + 32 + clen]).decode()
-                rlen = struct.unpack_from("<Q", mm, body + 32 + clen)[0]
-                chunks.append((comp, bytes(mm[body + 40 + clen : body + 40 + clen + rlen]), usize))
-            elif op == 0x02:  # Footer
-                break
-            pos = body + length
-    d = zstandard.ZstdDecompressor()
+    with open(recording, "rb") as f:
+        f.seek(8)  # after the magic
+        for op, body, _raw in _read_records(f, os.path.getsize(recording)):
+            if op == OP_CHUNK:  # times, uncompressed size and crc, compression, records
+                usize = struct.unpack_from("<Q", body, 16)[0]
+                clen = struct.unpack_from("<I", body, 28)[0]
+                comp = body[32 : 32 + clen].decode()
+                chunks.append((comp, body[40 + clen :], usize))
     c0 = time.process_time()
-    plain = [d.decompress(b, max_output_size=u) if c == "zstd" else b for c, b, u in chunks]
+    plain = [_decompress(c, b, u) for c, b, u in chunks]
     c1 = time.process_time()
     for b in plain:
         zlib.crc32(b)
