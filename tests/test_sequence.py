@@ -444,3 +444,32 @@ def test_judge_drop_out_of_range_is_a_one_line_error(tmp_path):
     r = cli("adapt", "E1,E2", "-o", tmp_path / "run", "--judge-drop", "2")
     assert r.exit_code != 0 and "--judge-drop" in r.output
     assert not (tmp_path / "run").exists()
+
+
+def test_judge_floors_come_from_the_worlds_first_policy_on_resume(changed, tmp_path, monkeypatch):
+    """A resumed run whose first relearning of E2 is done still takes the floors of the
+    next cycle from P1, not from the policy that relearning handed on."""
+    import shutil
+    from dataclasses import replace
+
+    from navlearn.runs import load_policy
+
+    used: list = []
+    real = sequence._judges
+
+    def spy(cfg, pol, earlier, lcfg):
+        used.append(pol)
+        return real(cfg, pol, earlier, lcfg)
+
+    monkeypatch.setattr(sequence, "_judges", spy)
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("01_learn_E1.mcap", "02_apply_P1_E2.mcap", "03_relearn_E2.mcap"):
+        shutil.copy(changed["dir"] / name, out / name)
+    run_adapt(out, ["E1", "E2"], changed["sensitive"],
+              config=replace(ACFG, judge_drop=0.1, cycles=2))  # fmt: skip
+    if not used:
+        pytest.skip("the monitor did not raise again after the relearning")
+    p1, p2 = load_policy(out / "01_learn_E1.mcap"), load_policy(out / "03_relearn_E2.mcap")
+    assert not np.array_equal(p1.actions, p2.actions), "P2 is P1: the test shows nothing"
+    assert len(used) == 1 and np.array_equal(used[0].actions, p1.actions)
