@@ -436,7 +436,17 @@ def values_option(default: str) -> Callable:
 
 def cycle_options(fn: Callable) -> Callable:
     """--cycles, --drop and --reference: how often a world is relearned, the fall that is
-    a change, and the rate it is a fall from; --judge-drop: what it must keep elsewhere."""
+    a change, and the rate it is a fall from; --judge-drop: what it must keep elsewhere,
+    and --consolidate: how."""
+    fn = click.option(
+        "--consolidate",
+        is_flag=True,
+        default=False,
+        help="With --judge-drop and --values all: when a relearned policy reaches RS_d "
+        "but misses a floor, give P's action back, a few states at a time, to the "
+        "relearned states the earlier worlds fail through, while RS_d holds (not the "
+        "paper's method; docs/REPRODUCTION.md).",
+    )(fn)
     fn = click.option(
         "--judge-drop",
         type=Finite(0, 1),
@@ -1163,6 +1173,7 @@ def adapt_cmd(
     drop: float,
     reference: str,
     judge_drop: float | None,
+    consolidate: bool,
     as_json: bool,
     quiet: bool,
     noise: str | None,
@@ -1178,6 +1189,7 @@ def adapt_cmd(
     names = _world_list(worlds)
     for w in names:
         load_world(w)  # unknown worlds fail before any work
+    _check_consolidate(consolidate, judge_drop, values)
     cfg = AdaptConfig(
         beta=beta,
         learn_trials=learn_trials,
@@ -1193,6 +1205,7 @@ def adapt_cmd(
         drop=drop,
         reference=reference,
         judge_drop=judge_drop,
+        consolidate=consolidate,
     )
     bars = PhaseBars(quiet)
     try:
@@ -1412,7 +1425,13 @@ def _run_experiment(
 def _adapt_config(**kw: Any) -> Any:
     from navlearn.sequence import AdaptConfig
 
+    _check_consolidate(kw.get("consolidate", False), kw.get("judge_drop"), kw.get("values"))
     return AdaptConfig(**{k: v for k, v in kw.items() if v is not None})
+
+
+def _check_consolidate(consolidate: bool, judge_drop: float | None, values: str | None) -> None:
+    if consolidate and (judge_drop is None or values != "all"):
+        raise UserError("--consolidate needs --judge-drop and --values all")
 
 
 def _sweep_learn_config(eval_trials: int, noise: str | None, batch: str, **kw: Any) -> Any:
@@ -1468,6 +1487,7 @@ def experiment_table2(
     drop: float,
     reference: str,
     judge_drop: float | None,
+    consolidate: bool,
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
     from navlearn.experiments import run_table2
@@ -1477,7 +1497,7 @@ def experiment_table2(
         apply_trials=apply_trials, min_apply=min(200, apply_trials), beta=beta,
         relearn_on=relearn_on, widen_on=widen_on, values=values, confirm=confirm,
         fallback_on=fallback_on, cycles=cycles, drop=drop, reference=reference,
-        widen_stuck=widen_stuck, judge_drop=judge_drop,
+        widen_stuck=widen_stuck, judge_drop=judge_drop, consolidate=consolidate,
     )  # fmt: skip
     _run_experiment(
         "table2", run_table2, as_json, quiet, out_dir=output, seeds=range(seeds),

@@ -358,6 +358,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("config", "drop"): 0.2,
     ("config", "reference"): "previous",
     ("config", "judge_drop"): None,
+    ("config", "consolidate"): False,
     # sweeps from before noise (issue 7) ran the deterministic simulator
     ("learn_config", "noise"): OFF_NOISE.to_dict(),
 }

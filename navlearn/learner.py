@@ -231,6 +231,39 @@ def simulate_batch(
     )
 
 
+def evaluation_starts(
+    world: World, config: LearnConfig, trials: int | None = None, seed: int | None = None
+) -> tuple[list[tuple[float, float, float]], list[int]]:
+    """The evaluation's start poses and episode seeds in ``world`` (``config``'s number of
+    trials and seed unless given): the same for every policy evaluated there."""
+    n = config.eval_trials if trials is None else trials
+    eval_seed = config.eval_seed if seed is None else seed
+    return world.sample_starts(eval_seed, n), evaluation_seeds(eval_seed, n)
+
+
+def evaluation_visits(
+    policy: Iterable[int] | np.ndarray,
+    world: World,
+    spec: QuantizerSpec,
+    config: LearnConfig,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """:func:`evaluate`'s success rate, with, for every state, the number of evaluation
+    episodes that passed through it and reached the target, and that failed (the batched
+    simulator, which gives the scalar env's episodes)."""
+    starts, seeds = evaluation_starts(world, config)
+    res = simulate_batch(world, [int(a) for a in policy], starts, seeds, spec, config, "decisions")
+    n_states = spec.n_states
+    episode = np.repeat(np.arange(len(res)), np.diff(res.offsets))
+    # each (episode, state) pair once: an episode counts once for a state it passed through
+    pairs = np.unique(episode * n_states + np.asarray(res.states, np.int64))
+    ep, state = np.divmod(pairs, n_states)
+    ok = res.outcomes[ep] == int(Outcome.REACHED)
+    passed = np.bincount(state[ok], minlength=n_states)
+    failed = np.bincount(state[~ok], minlength=n_states)
+    rate = float(np.mean(res.outcomes == int(Outcome.REACHED))) if len(res) else 0.0
+    return rate, passed, failed
+
+
 def evaluate(
     policy: Iterable[int] | np.ndarray,
     world: World,
@@ -245,10 +278,8 @@ def evaluate(
     """
     config = config or LearnConfig()
     spec = spec or default_spec()
-    n = config.eval_trials if trials is None else trials
-    eval_seed = config.eval_seed if seed is None else seed
-    starts = world.sample_starts(eval_seed, n)
-    seeds = evaluation_seeds(eval_seed, n)
+    starts, seeds = evaluation_starts(world, config, trials, seed)
+    n = len(starts)
     p = [int(a) for a in policy]
     counts = {o.name: 0 for o in Outcome if o != Outcome.NONE}
     if config.batch:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,15 @@ from navlearn.adaptation import (
     unexperienced_states,
 )
 from navlearn.errors import RecordingError
-from navlearn.learner import Agent, LearnConfig, Progress, evaluate, make_env, run_episode
+from navlearn.learner import (
+    Agent,
+    LearnConfig,
+    Progress,
+    evaluate,
+    evaluation_visits,
+    make_env,
+    run_episode,
+)
 from navlearn.noise import NoiseSpec
 from navlearn.qlearning import greedy_action, to_array, to_rows
 from navlearn.replay import open_recording
@@ -51,6 +59,93 @@ def relearn_config(base: LearnConfig | None = None, eval_trials: int | None = No
         noise=b.noise,
         batch=b.batch,
     )
+
+
+# consolidation (``relearn(consolidate=True)``): states given back P's action per round,
+# and rounds per attempt at most
+CONSOLIDATE_BLOCK = 3
+CONSOLIDATE_ROUNDS = 20
+
+
+def judged_rank(rate: float, judge_rates: Sequence[float], floors: Sequence[float]) -> tuple:
+    """What "better" means in a judged relearning: the floors kept, then this world's rate
+    (or, with a floor missed, the smaller sum of shortfalls); without floors, the rate."""
+    if all(r >= f for r, f in zip(judge_rates, floors, strict=True)):
+        return (1, rate)
+    return (0, -sum(max(0.0, f - r) for r, f in zip(judge_rates, floors, strict=True)))
+
+
+@dataclass(frozen=True)
+class Consolidation:
+    """A candidate policy with some of its relearned states given back P's action."""
+
+    reverted: tuple[int, ...]
+    """the states given back P's action, in the order they were"""
+    rate: float
+    """its rate in the world relearned"""
+    judges: tuple[float, ...]
+    """its rate in each judge's world"""
+    rounds: int
+    """rounds of reverting that made it"""
+
+    def rank(self, floors: Sequence[float]) -> tuple:
+        return judged_rank(self.rate, self.judges, floors)
+
+
+def consolidate_policy(
+    policy: Sequence[int],
+    candidate: Sequence[int],
+    world: World,
+    judges: Sequence[tuple[World, float]],
+    rs_d: float,
+    spec: Any,
+    config: LearnConfig,
+    *,
+    block: int = CONSOLIDATE_BLOCK,
+    rounds: int = CONSOLIDATE_ROUNDS,
+) -> Consolidation | None:
+    """Give P's action back to the candidate's relearned states that the judges' worlds
+    fail through, a few at a time, while this world keeps RS_d.
+
+    ``candidate`` reaches RS_d in ``world`` but misses a floor of ``judges`` ((world,
+    floor) pairs): its relearning changed states that the earlier worlds' paths pass
+    through. Each round evaluates the current actions in every world on the evaluation
+    starts and scores each state whose action differs from P's (``policy``) by the judge
+    episodes that failed through it over one plus this world's successful episodes
+    through it; the ``block`` highest get P's action back. It stops once the floors are
+    kept and RS_d is reached, once this world falls below RS_d, when no action differs
+    from P's, or after ``rounds`` rounds. Returns the best round by :func:`judged_rank`
+    (None if no state was given back). Not the paper's method (docs/REPRODUCTION.md).
+    """
+    if block < 1 or rounds < 1:
+        raise ValueError(f"block and rounds must be at least 1, got {block} and {rounds}")
+    p = np.asarray(policy, dtype=np.int64)
+    acts = np.array(candidate, dtype=np.int64, copy=True)
+    if acts.shape != p.shape:
+        raise ValueError(f"candidate has {acts.size} states, policy {p.size}")
+    floors = [f for _, f in judges]
+    reverted: list[int] = []
+    best: Consolidation | None = None
+    for rnd in range(rounds + 1):
+        rate, passed, _ = evaluation_visits(acts, world, spec, config)
+        judge_rates, failed = [], np.zeros(p.size, np.int64)
+        for jw, _ in judges:
+            r, _, f = evaluation_visits(acts, jw, spec, config)
+            judge_rates.append(r)
+            failed += f
+        if rnd:
+            this = Consolidation(tuple(reverted), rate, tuple(judge_rates), rnd)
+            if best is None or this.rank(floors) > best.rank(floors):
+                best = this
+        kept = all(r >= f for r, f in zip(judge_rates, floors, strict=True))
+        changed = np.flatnonzero(acts != p)
+        if (kept and rate >= rs_d) or rate < rs_d or not changed.size or rnd == rounds:
+            break
+        score = failed[changed] / (1.0 + passed[changed])
+        pick = changed[np.argsort(-score, kind="stable")[:block]]
+        acts[pick] = p[pick]
+        reverted.extend(int(s) for s in pick)
+    return best
 
 
 class NothingToRelearn(Exception):
@@ -131,6 +226,7 @@ def relearn(
     fallback_on: tuple[str, ...] = (),
     widen_stuck: int = 0,
     judges: Sequence[tuple[str | World, float]] = (),
+    consolidate: bool = False,
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
@@ -181,6 +277,13 @@ def relearn(
     stops only on evaluations that reach RS_d and keep the floors, and hands on the best
     by that rank. Not the paper's method: its robot is in one world and judges P there
     only (docs/REPRODUCTION.md). Empty (the default): the rank is this world's rate.
+
+    ``consolidate`` (with ``judges`` and ``values="all"``): at an evaluation that reaches
+    RS_d above every earlier one that did but misses a floor, :func:`consolidate_policy` gives
+    P's action back to the relearned states the judges' worlds fail through; a result
+    that ranks above the best so far becomes it (``policy_states.npy`` without the
+    states given back), and one that reaches RS_d and keeps the floors ends the
+    relearning. Not the paper's method either (docs/REPRODUCTION.md).
     """
     if values not in ("s_r", "all"):
         raise ValueError(f"values must be 's_r' or 'all', not {values!r}")
@@ -188,6 +291,8 @@ def relearn(
         raise ValueError(f"confirm must be at least 1, got {confirm}")
     if widen_stuck < 0:
         raise ValueError(f"widen_stuck must be 0 or more, got {widen_stuck}")
+    if consolidate and (not judges or values != "all"):
+        raise ValueError("consolidate needs judges and values='all'")
     out = check_output(out, force, (source, world))
     protected = {int(s) for s in protect}
     widen_on = s_r_from if widen_on is None else widen_on
@@ -230,6 +335,7 @@ def relearn(
         values=values, confirm=confirm, s_r_from=list(s_r_from), widen_stuck=widen_stuck,
         # only when set, so that a relearning without judges records what it did before
         **({"judges": [[jw.name, floor] for jw, floor in judged]} if judged else {}),
+        **({"consolidate": True} if consolidate else {}),
     )  # fmt: skip
     q0 = pol.q
     v0 = inp["visits"]
@@ -255,6 +361,8 @@ def relearn(
     outcomes = {"REACHED": 0, "COLLIDED": 0, "TIMEOUT": 0, "OUT_OF_FIELD": 0}
     widenings = 0
     interrupted = False
+    consolidations: list[dict[str, Any]] = []
+    reverted: tuple[int, ...] = ()  # the states the best so far gave back to P
     in_a_row = 0  # evaluations in a row at or above RS_d
     since_best = 0  # evaluations in a row that did not beat the best so far
     stuck_at: int | None = None  # trials when time-outs joined the widening
@@ -268,16 +376,13 @@ def relearn(
         rate = evaluate(actions, w, spec, config)["success_rate"]
         return rate, [evaluate(actions, jw, spec, config)["success_rate"] for jw, _ in judged]
 
-    def kept(judge_rates: list[float]) -> bool:
-        return all(r >= floor for r, (_, floor) in zip(judge_rates, judged, strict=True))
+    floors = [floor for _, floor in judged]
 
-    def rank(rate: float, judge_rates: list[float]) -> tuple[int, float]:
-        """What "better" means: the floors kept, then this world's rate (or, with a floor
-        missed, the smaller shortfall); without judges, this world's rate alone."""
-        if kept(judge_rates):
-            return (1, rate)
-        short = sum(max(0.0, f - r) for r, (_, f) in zip(judge_rates, judged, strict=True))
-        return (0, -short)
+    def kept(judge_rates: list[float]) -> bool:
+        return all(r >= floor for r, floor in zip(judge_rates, floors, strict=True))
+
+    def rank(rate: float, judge_rates: list[float]) -> tuple:
+        return judged_rank(rate, judge_rates, floors)
 
     def policy_actions() -> list[int]:  # greedy in S_r and S_u, P's elsewhere
         if values == "s_r":  # Q outside them is P's: its greedy actions are P's
@@ -289,6 +394,30 @@ def relearn(
         if rows:
             out[rows] = to_array(q)[rows]
         return out
+
+    def consolidations_from() -> float:  # the highest rate a consolidation started from
+        return max((a["from"] for a in consolidations), default=-1.0)
+
+    def try_consolidation(rate: float, judge_rates: list[float]) -> bool:
+        """Consolidate the current candidate; whether that reached RS_d and kept the
+        floors. A result that ranks above the best so far becomes it."""
+        nonlocal reverted
+        c = consolidate_policy(p_actions, policy_actions(), w, judged, inp["rs_d"], spec, config)
+        attempt: dict[str, Any] = {"trials": trials, "from": rate, "from_judges": judge_rates}
+        consolidations.append(attempt)
+        if c is None:
+            return False
+        attempt.update(reverted=len(c.reverted), rounds=c.rounds, success_rate=c.rate,
+                       judges=list(c.judges))  # fmt: skip
+        if c.rank(floors) > best["rank"]:
+            rows = sorted(learnable - set(c.reverted))
+            best.update(
+                rate=c.rate, trials=trials, episodes=recorder.episodes_written,
+                q=policy_q(rows), name="q_best.npy", states=rows, rank=c.rank(floors),
+                judges=list(c.judges),
+            )  # fmt: skip
+            reverted = c.reverted
+        return c.rate >= inp["rs_d"] and kept(list(c.judges))
 
     initial_rate, judge_rates = evaluation()
     best: dict[str, Any] = {
@@ -329,10 +458,18 @@ def relearn(
                     q=to_array(q) if values == "s_r" else policy_q(rows), name="q_best.npy",
                     states=rows, rank=ranked, judges=judge_rates,
                 )  # fmt: skip
+                reverted = ()
+            done = (
+                consolidate
+                and rate >= inp["rs_d"]
+                and not kept(judge_rates)
+                and rate > consolidations_from()
+                and try_consolidation(rate, judge_rates)
+            )
             if progress:
                 progress(trials, rate)
             in_a_row = in_a_row + 1 if rate >= inp["rs_d"] and kept(judge_rates) else 0
-            if in_a_row >= confirm:
+            if in_a_row >= confirm or done:
                 break
             # widen S_r with the states around the new collisions (SPEC 4 step 6)
             new = around(set(collision_states(batch_eps, k, widen_on))) - s_r - protected
@@ -340,6 +477,17 @@ def relearn(
                 s_r |= new
                 learnable |= new
                 widenings += 1
+        else:
+            # the budget ran out: the relearning has converged where it has, so its last
+            # candidate is consolidated too unless one already reached RS_d and the floors
+            if (
+                consolidate
+                and rate >= inp["rs_d"]
+                and not kept(judge_rates)
+                and not (best["rate"] >= inp["rs_d"] and best["rank"][0] == 1)
+                and not (consolidations and consolidations[-1]["trials"] == trials)
+            ):
+                try_consolidation(rate, judge_rates)
     except KeyboardInterrupt:
         interrupted = True
     q_final = to_array(q)
@@ -380,6 +528,11 @@ def relearn(
         "policy_episodes": best["episodes"] if keep_best else recorder.episodes_written,
         "widenings": widenings,
         "stuck_at": stuck_at,
+        **(
+            {"consolidations": consolidations, "policy_reverted": len(reverted) if keep_best else 0}
+            if consolidate
+            else {}
+        ),
         **(
             {
                 "judges": [

@@ -83,6 +83,14 @@ class AdaptConfig:
     each of them the rate P had there before this world's first relearning, less this
     much (``relearning.relearn``'s ``judges``; None: judged in its own world only, as
     the paper's robot is)"""
+    consolidate: bool = False
+    """with ``judge_drop`` and ``values="all"``: give a candidate that reaches RS_d but
+    misses a floor P's actions back in the relearned states the earlier worlds fail
+    through (``relearning.relearn``'s ``consolidate``)"""
+
+    def __post_init__(self) -> None:
+        if self.consolidate and (self.judge_drop is None or self.values != "all"):
+            raise ValueError("consolidate needs judge_drop and values='all'")
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -267,6 +275,7 @@ def adapt(
                         fallback_on=tuple(cfg.fallback_on),
                         widen_stuck=cfg.widen_stuck,
                         judges=judges,
+                        consolidate=cfg.consolidate,
                         seed=seed + 100 + i + 1000 * cycle,
                         force=True,
                         writer=writer,
