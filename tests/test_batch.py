@@ -30,6 +30,8 @@ from navlearn.learner import (
     apply_policy,
     evaluate,
     evaluation_seeds,
+    evaluation_starts,
+    evaluation_visits,
     make_env,
 )
 from navlearn.noise import BLOCK, DEFAULT, OFF, NoiseSpec, draw_block, episode_generator
@@ -279,6 +281,29 @@ def test_evaluate_is_the_same_either_way() -> None:
         on = evaluate(policy, world, config=LearnConfig(noise=noise), trials=40)
         off = evaluate(policy, world, config=LearnConfig(noise=noise, batch=False), trials=40)
         assert on == off
+
+
+def test_evaluation_visits_count_the_scalar_episodes_through_each_state() -> None:
+    """Per state, the evaluation episodes that passed through it and reached the target,
+    and those that failed, counted here on the scalar env; and evaluate's rate."""
+    world, spec = load_world("E3"), default_spec()
+    policy = rule_policy()
+    config = LearnConfig(noise=DEFAULT, eval_trials=40)
+    rate, passed, failed = evaluation_visits(policy, world, spec, config)
+    env = make_env(world, spec, config)
+    want = {True: np.zeros(spec.n_states, np.int64), False: np.zeros(spec.n_states, np.int64)}
+    for pose, seed in zip(*evaluation_starts(world, config), strict=True):
+        s, _ = env.reset(seed=seed, options={"pose": pose})
+        seen = {s}
+        while True:
+            s, _, terminated, truncated, info = env.step(int(policy[s]))
+            if terminated or truncated:
+                break
+            seen.add(s)  # the state each decision started in: not the last one reached
+        want[info["outcome"] == Outcome.REACHED][sorted(seen)] += 1
+    assert np.array_equal(passed, want[True]) and np.array_equal(failed, want[False])
+    assert 0 < passed.max() and 0 < failed.max()  # both kinds of episode are there
+    assert rate == evaluate(policy, world, spec, config)["success_rate"]
 
 
 def test_a_bad_start_or_policy_is_refused() -> None:

@@ -730,3 +730,135 @@ def test_a_judge_floor_outside_0_1_is_refused(lineage, tmp_path):
         relearn(lineage["app"], tmp_path / "x.mcap", max_trials=20, batch=20,
                 config=REL_CFG, judges=[("E1", 1.5)])  # fmt: skip
     assert not (tmp_path / "x.mcap").exists()
+
+
+# -- consolidation (relearn(consolidate=True); not the paper's method) ------------------------
+
+
+def _fake_visits(monkeypatch, model) -> list[list[int]]:
+    """evaluation_visits answered by ``model(actions, world_name)`` -> (rate, passed,
+    failed); the actions of every call are kept, in order."""
+    import navlearn.relearning as relearning_module
+
+    calls: list[list[int]] = []
+
+    def visits(actions, world, *_a, **_k):
+        calls.append([int(a) for a in actions])
+        return model(np.asarray(actions), world.name)
+
+    monkeypatch.setattr(relearning_module, "evaluation_visits", visits)
+    return calls
+
+
+def _counts(n: int, at: dict[int, int]) -> np.ndarray:
+    out = np.zeros(n, np.int64)
+    for s, c in at.items():
+        out[s] = c
+    return out
+
+
+def test_consolidation_gives_back_the_states_the_judges_fail_through(monkeypatch):
+    """Candidate = P with states 1-4 changed. The own world A needs 1 and 2 (and passes
+    through 3); the judge world B fails through 4, 3 and 1. Scored by B's failures over
+    one plus A's successes, 4 goes back first, then 3, and B keeps its floor; 1, which A
+    needs, stays relearned."""
+    from types import SimpleNamespace
+
+    from navlearn.relearning import consolidate_policy
+
+    def model(acts, name):
+        if name == "A":
+            rate = 0.9 if acts[1] == 1 and acts[2] == 1 else 0.3
+            return rate, _counts(8, {1: 50, 2: 50, 3: 10}), _counts(8, {})
+        rate = 0.5 + 0.2 * (acts[3] == 0) + 0.2 * (acts[4] == 0)
+        fails = {1: 20, **({3: 40} if acts[3] else {}), **({4: 30} if acts[4] else {})}
+        return rate, _counts(8, {}), _counts(8, fails)
+
+    calls = _fake_visits(monkeypatch, model)
+    p, cand = [0] * 8, [0, 1, 1, 1, 1, 0, 0, 0]
+    a, b = SimpleNamespace(name="A"), SimpleNamespace(name="B")
+    c = consolidate_policy(p, cand, a, [(b, 0.85)], 0.6, None, REL_CFG, block=1)
+    assert c.reverted == (4, 3) and c.rounds == 2
+    assert c.rate == 0.9 and c.judges == (pytest.approx(0.9),)
+    assert calls[-1] == [0, 1, 1, 0, 0, 0, 0, 0]  # the last round evaluated that policy
+    assert len(calls) == 6  # three rounds, each in A and B, and no more once B keeps it
+    # two at a time: the same two states in one round
+    calls.clear()
+    c2 = consolidate_policy(p, cand, a, [(b, 0.85)], 0.6, None, REL_CFG, block=2)
+    assert set(c2.reverted) == {3, 4} and c2.rounds == 1 and len(calls) == 4
+
+
+def test_consolidation_stops_where_the_world_relearned_falls_below_rs_d(monkeypatch):
+    """The judge fails only through a state the own world needs: giving it back keeps
+    the floor but drops the own world below RS_d, and consolidation stops there (the
+    round is still ranked: it keeps the floor)."""
+    from types import SimpleNamespace
+
+    from navlearn.relearning import consolidate_policy
+
+    def model(acts, name):
+        if name == "A":
+            return (0.9 if acts[1] else 0.3), _counts(4, {1: 50}), _counts(4, {})
+        return (0.5 if acts[1] else 0.9), _counts(4, {}), _counts(4, {1: 30} if acts[1] else {})
+
+    calls = _fake_visits(monkeypatch, model)
+    c = consolidate_policy([0] * 4, [0, 1, 1, 0], SimpleNamespace(name="A"),
+                           [(SimpleNamespace(name="B"), 0.85)], 0.6, None, REL_CFG, block=1)  # fmt: skip
+    assert c.reverted == (1,) and c.rate == 0.3 and c.rounds == 1 and len(calls) == 4
+    assert c.rank([0.85]) == (1, 0.3)
+    # nothing differs from P: nothing to give back
+    calls.clear()
+    assert consolidate_policy([0] * 4, [0] * 4, SimpleNamespace(name="A"),
+                              [(SimpleNamespace(name="B"), 0.85)], 0.6, None, REL_CFG) is None  # fmt: skip
+    assert len(calls) == 2
+
+
+def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monkeypatch):
+    """The evaluation at 20 reaches RS_d in E2 but drops E1 below its floor; the
+    consolidation gives two relearned states back to P, keeps the floor, and ends the
+    relearning. The policy handed on has P's rows there and the learned ones elsewhere
+    in S_r, and rebuild and the next phase of the lineage read it so."""
+    import navlearn.relearning as relearning_module
+    from navlearn.relearning import Consolidation, relearn_inputs
+
+    _scripted(monkeypatch, {"E2": [0.3, 0.95], "E1": [0.9, 0.5]})
+    s_r = sorted(relearn_inputs(lineage["app"], rs_prev=0.9)["s_r"])
+    back = (s_r[0], s_r[-1])
+    seen = []
+
+    def fake(policy, candidate, world, judges, rs_d, *_a, **_k):
+        seen.append((world.name, [(j.name, f) for j, f in judges], rs_d))
+        return Consolidation(back, 0.9, (0.85,), 2)
+
+    monkeypatch.setattr(relearning_module, "consolidate_policy", fake)
+    out = tmp_path / "consolidated.mcap"
+    r = relearn(lineage["app"], out, max_trials=100, batch=20, config=REL_CFG, seed=2,
+                rs_prev=0.9, judges=[("E1", 0.8)], values="all", consolidate=True)  # fmt: skip
+    monkeypatch.undo()
+    assert seen == [("E2", [("E1", 0.8)], r["rs_d"])]
+    assert r["trials"] == 20 and r["reached_rs_d"] and r["policy"] == "q_best.npy"
+    assert r["policy_success_rate"] == 0.9 and r["policy_reverted"] == 2
+    assert r["judges"] == [{"world": "E1", "floor": 0.8, "success_rate": 0.85}]
+    assert r["consolidations"] == [{"trials": 20, "from": 0.95, "from_judges": [0.5],
+                                    "reverted": 2, "rounds": 2, "success_rate": 0.9,
+                                    "judges": [0.85]}]  # fmt: skip
+    att = plain_attachments(out)
+    assert plain_metadata(out)["navlearn"]["consolidate"] is True
+    states = set(att["policy_states.npy"].tolist())
+    assert not states & set(back) and set(s_r) - set(back) <= states
+    q0, best = att["q_initial.npy"], att["q_best.npy"]
+    assert np.array_equal(best[list(back)], q0[list(back)])
+    assert not np.array_equal(best, q0)  # the other relearned rows are the learned ones
+    nxt = tmp_path / "p2_e3.mcap"
+    record_application("E3", out, nxt, seed=1, trials=5)
+    assert np.array_equal(plain_attachments(nxt)["q_initial.npy"], best)
+    rb = rebuild_faithful([out, nxt])
+    assert rb.files[0]["matches"] is True and rb.files[0]["policy_matches"] is True
+
+
+def test_consolidation_needs_judges_and_values_all(lineage, tmp_path):
+    for kw in ({"values": "all"}, {"judges": [("E1", 0.8)]}):
+        with pytest.raises(ValueError, match="consolidate needs judges and values='all'"):
+            relearn(lineage["app"], tmp_path / "x.mcap", max_trials=20, batch=20,
+                    config=REL_CFG, consolidate=True, **kw)  # fmt: skip
+    assert not (tmp_path / "x.mcap").exists()

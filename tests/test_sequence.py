@@ -446,6 +446,42 @@ def test_judge_drop_out_of_range_is_a_one_line_error(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def test_consolidate_reaches_each_relearning(changed, tmp_path, monkeypatch):
+    """--consolidate (with --judge-drop and --values all) is passed to every relearning
+    and recorded in its metadata."""
+    import shutil
+    from dataclasses import replace
+
+    seen: list = []
+    real = sequence.relearn
+
+    def spy(*a, **kw):
+        seen.append((kw["consolidate"], kw["values"], bool(kw["judges"])))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(sequence, "relearn", spy)
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("01_learn_E1.mcap", "02_apply_P1_E2.mcap"):
+        shutil.copy(changed["dir"] / name, out / name)
+    cfg = replace(ACFG, judge_drop=0.1, values="all", consolidate=True)
+    run_adapt(out, ["E1", "E2"], changed["sensitive"], config=cfg)
+    assert seen == [(True, "all", True)]
+    assert open_recording(out / "03_relearn_E2.mcap").metadata["consolidate"] is True
+    assert "consolidations" in open_recording(out / "03_relearn_E2.mcap").result
+
+
+@pytest.mark.parametrize("extra", [[], ["--judge-drop", "0.1"], ["--values", "all"]])
+def test_consolidate_without_judges_and_values_all_is_a_one_line_error(tmp_path, extra):
+    for cmd in (["adapt", "--worlds", "E1,E2"], ["experiment", "table2", "--seeds", "1"]):
+        r = cli(*cmd, "-o", tmp_path / "run", "--consolidate", *extra)
+        assert r.exit_code != 0
+        assert "--consolidate needs --judge-drop and --values all" in r.output
+        assert "Traceback" not in r.output and not (tmp_path / "run").exists()
+    with pytest.raises(ValueError, match="consolidate needs judge_drop"):
+        AdaptConfig(consolidate=True, judge_drop=None if not extra else 0.1, values="s_r")
+
+
 def test_judge_floors_come_from_the_worlds_first_policy_on_resume(changed, tmp_path, monkeypatch):
     """A resumed run whose first relearning of E2 is done still takes the floors of the
     next cycle from P1, not from the policy that relearning handed on."""
