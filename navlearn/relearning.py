@@ -61,10 +61,12 @@ def relearn_config(base: LearnConfig | None = None, eval_trials: int | None = No
     )
 
 
-# consolidation (``relearn(consolidate=True)``): states given back P's action per round,
-# and rounds per attempt at most
+# consolidation (``relearn(consolidate=True)``): states given back P's action at a time,
+# batched evaluations (one world each) per attempt at most, and attempts per relearning
+# before its budget runs out (one more when it does)
 CONSOLIDATE_BLOCK = 3
-CONSOLIDATE_ROUNDS = 20
+CONSOLIDATE_EVALUATIONS = 120
+CONSOLIDATE_ATTEMPTS = 3
 
 
 def judged_rank(rate: float, judge_rates: Sequence[float], floors: Sequence[float]) -> tuple:
@@ -85,8 +87,10 @@ class Consolidation:
     """its rate in the world relearned"""
     judges: tuple[float, ...]
     """its rate in each judge's world"""
-    rounds: int
-    """rounds of reverting that made it"""
+    blocks: int
+    """blocks of states given back"""
+    evaluations: int
+    """batched evaluations it took (one world each)"""
 
     def rank(self, floors: Sequence[float]) -> tuple:
         return judged_rank(self.rate, self.judges, floors)
@@ -102,49 +106,78 @@ def consolidate_policy(
     config: LearnConfig,
     *,
     block: int = CONSOLIDATE_BLOCK,
-    rounds: int = CONSOLIDATE_ROUNDS,
+    evaluations: int = CONSOLIDATE_EVALUATIONS,
 ) -> Consolidation | None:
     """Give P's action back to the candidate's relearned states that the judges' worlds
-    fail through, a few at a time, while this world keeps RS_d.
+    fail through, a block at a time, where that keeps RS_d here and raises the rank.
 
     ``candidate`` reaches RS_d in ``world`` but misses a floor of ``judges`` ((world,
     floor) pairs): its relearning changed states that the earlier worlds' paths pass
-    through. Each round evaluates the current actions in every world on the evaluation
-    starts and scores each state whose action differs from P's (``policy``) by the judge
-    episodes that failed through it over one plus this world's successful episodes
-    through it; the ``block`` highest get P's action back. It stops once the floors are
-    kept and RS_d is reached, once this world falls below RS_d, when no action differs
-    from P's, or after ``rounds`` rounds. Returns the best round by :func:`judged_rank`
-    (None if no state was given back). Not the paper's method (docs/REPRODUCTION.md).
+    through. Every state whose action differs from P's (``policy``) is scored by the
+    judge evaluation episodes that failed through it over one plus this world's
+    successful episodes through it. The blocks of ``block`` states, highest score first,
+    are tried in turn: a block is given back if, with it, this world keeps RS_d and the
+    judges' shortfall falls (:func:`judged_rank` rises). A block that is not is never
+    tried again; after one that is, the scores are made again from the new policy's
+    evaluations. It stops once the floors are kept, when no block with a score is left,
+    or after ``evaluations`` batched evaluations (one world each, on the evaluation
+    starts). Returns the last policy given back to (None if none was). Not the paper's
+    method (docs/REPRODUCTION.md).
     """
-    if block < 1 or rounds < 1:
-        raise ValueError(f"block and rounds must be at least 1, got {block} and {rounds}")
+    if block < 1 or evaluations < 1:
+        raise ValueError(f"block and evaluations must be at least 1, got {block}, {evaluations}")
     p = np.asarray(policy, dtype=np.int64)
     acts = np.array(candidate, dtype=np.int64, copy=True)
     if acts.shape != p.shape:
         raise ValueError(f"candidate has {acts.size} states, policy {p.size}")
     floors = [f for _, f in judges]
-    reverted: list[int] = []
-    best: Consolidation | None = None
-    for rnd in range(rounds + 1):
-        rate, passed, _ = evaluation_visits(acts, world, spec, config)
-        judge_rates, failed = [], np.zeros(p.size, np.int64)
+    used = 0
+
+    def judged(actions: np.ndarray) -> tuple[list[float], np.ndarray]:
+        nonlocal used
+        rates, failed = [], np.zeros(p.size, np.int64)
         for jw, _ in judges:
-            r, _, f = evaluation_visits(acts, jw, spec, config)
-            judge_rates.append(r)
+            r, _, f = evaluation_visits(actions, jw, spec, config)
+            rates.append(r)
             failed += f
-        if rnd:
-            this = Consolidation(tuple(reverted), rate, tuple(judge_rates), rnd)
-            if best is None or this.rank(floors) > best.rank(floors):
-                best = this
-        kept = all(r >= f for r, f in zip(judge_rates, floors, strict=True))
-        changed = np.flatnonzero(acts != p)
-        if (kept and rate >= rs_d) or rate < rs_d or not changed.size or rnd == rounds:
+        used += len(judges)
+        return rates, failed
+
+    rate, passed, _ = evaluation_visits(acts, world, spec, config)
+    used += 1
+    judge_rates, failed = judged(acts)
+    rank = judged_rank(rate, judge_rates, floors)
+    reverted: list[int] = []
+    blocks = 0
+    tried: set[int] = set()  # states of blocks that were not given back
+    best: Consolidation | None = None
+    while rank[0] == 0:
+        changed = np.array([s for s in np.flatnonzero(acts != p) if s not in tried], np.int64)
+        score = failed[changed] / (1.0 + passed[changed]) if changed.size else np.zeros(0)
+        by_score = np.argsort(-score, kind="stable")
+        order = changed[by_score][score[by_score] > 0]
+        given = False
+        for i in range(0, order.size, block):
+            if used + 1 + len(judges) > evaluations:
+                break
+            pick = order[i : i + block]
+            trial = acts.copy()
+            trial[pick] = p[pick]
+            r, pz, _ = evaluation_visits(trial, world, spec, config)
+            used += 1
+            if r >= rs_d:
+                jr, fz = judged(trial)
+                rk = judged_rank(r, jr, floors)
+                if rk > rank:
+                    acts, rate, passed, judge_rates, failed, rank = trial, r, pz, jr, fz, rk
+                    reverted.extend(int(s) for s in pick)
+                    blocks += 1
+                    best = Consolidation(tuple(reverted), rate, tuple(judge_rates), blocks, used)
+                    given = True
+                    break
+            tried.update(int(s) for s in pick)
+        if not given:
             break
-        score = failed[changed] / (1.0 + passed[changed])
-        pick = changed[np.argsort(-score, kind="stable")[:block]]
-        acts[pick] = p[pick]
-        reverted.extend(int(s) for s in pick)
     return best
 
 
@@ -279,11 +312,13 @@ def relearn(
     only (docs/REPRODUCTION.md). Empty (the default): the rank is this world's rate.
 
     ``consolidate`` (with ``judges`` and ``values="all"``): at an evaluation that reaches
-    RS_d above every earlier one that did but misses a floor, :func:`consolidate_policy` gives
-    P's action back to the relearned states the judges' worlds fail through; a result
-    that ranks above the best so far becomes it (``policy_states.npy`` without the
-    states given back), and one that reaches RS_d and keeps the floors ends the
-    relearning. Not the paper's method either (docs/REPRODUCTION.md).
+    RS_d, higher than every earlier one consolidated, but misses a floor (at most
+    ``CONSOLIDATE_ATTEMPTS`` times, and once more on the last candidate if the budget
+    runs out), :func:`consolidate_policy` gives P's action back to relearned states the
+    judges' worlds fail through. A result that ranks above the best so far becomes it
+    (``policy_states.npy`` without the states given back), and one that reaches RS_d
+    and keeps the floors ends the relearning. Not the paper's method either
+    (docs/REPRODUCTION.md).
     """
     if values not in ("s_r", "all"):
         raise ValueError(f"values must be 's_r' or 'all', not {values!r}")
@@ -407,8 +442,8 @@ def relearn(
         consolidations.append(attempt)
         if c is None:
             return False
-        attempt.update(reverted=len(c.reverted), rounds=c.rounds, success_rate=c.rate,
-                       judges=list(c.judges))  # fmt: skip
+        attempt.update(reverted=len(c.reverted), blocks=c.blocks, evaluations=c.evaluations,
+                       success_rate=c.rate, judges=list(c.judges))  # fmt: skip
         if c.rank(floors) > best["rank"]:
             rows = sorted(learnable - set(c.reverted))
             best.update(
@@ -463,6 +498,7 @@ def relearn(
                 consolidate
                 and rate >= inp["rs_d"]
                 and not kept(judge_rates)
+                and len(consolidations) < CONSOLIDATE_ATTEMPTS
                 and rate > consolidations_from()
                 and try_consolidation(rate, judge_rates)
             )

@@ -761,7 +761,7 @@ def test_consolidation_gives_back_the_states_the_judges_fail_through(monkeypatch
     """Candidate = P with states 1-4 changed. The own world A needs 1 and 2 (and passes
     through 3); the judge world B fails through 4, 3 and 1. Scored by B's failures over
     one plus A's successes, 4 goes back first, then 3, and B keeps its floor; 1, which A
-    needs, stays relearned."""
+    needs, stays relearned, and 2, which no failure passes through, is never tried."""
     from types import SimpleNamespace
 
     from navlearn.relearning import consolidate_policy
@@ -778,38 +778,47 @@ def test_consolidation_gives_back_the_states_the_judges_fail_through(monkeypatch
     p, cand = [0] * 8, [0, 1, 1, 1, 1, 0, 0, 0]
     a, b = SimpleNamespace(name="A"), SimpleNamespace(name="B")
     c = consolidate_policy(p, cand, a, [(b, 0.85)], 0.6, None, REL_CFG, block=1)
-    assert c.reverted == (4, 3) and c.rounds == 2
+    assert c.reverted == (4, 3) and c.blocks == 2 and c.evaluations == 6
     assert c.rate == 0.9 and c.judges == (pytest.approx(0.9),)
-    assert calls[-1] == [0, 1, 1, 0, 0, 0, 0, 0]  # the last round evaluated that policy
-    assert len(calls) == 6  # three rounds, each in A and B, and no more once B keeps it
-    # two at a time: the same two states in one round
+    assert calls[-1] == [0, 1, 1, 0, 0, 0, 0, 0]  # the last block tried is the policy
+    assert len(calls) == 6  # the candidate, then two blocks, each in A and B: no more
+    # two at a time: the same two states in one block
     calls.clear()
     c2 = consolidate_policy(p, cand, a, [(b, 0.85)], 0.6, None, REL_CFG, block=2)
-    assert set(c2.reverted) == {3, 4} and c2.rounds == 1 and len(calls) == 4
+    assert set(c2.reverted) == {3, 4} and c2.blocks == 1 and len(calls) == 4
 
 
-def test_consolidation_stops_where_the_world_relearned_falls_below_rs_d(monkeypatch):
-    """The judge fails only through a state the own world needs: giving it back keeps
-    the floor but drops the own world below RS_d, and consolidation stops there (the
-    round is still ranked: it keeps the floor)."""
+def test_a_block_that_drops_rs_d_or_does_not_raise_the_rank_is_not_given_back(monkeypatch):
+    """B fails most through 3, but giving 3 back changes nothing in B (the rank does not
+    rise), and through 1, which A needs (RS_d would fall): neither goes back, and neither
+    is tried twice; 4, which B's floor needs, does."""
     from types import SimpleNamespace
 
     from navlearn.relearning import consolidate_policy
 
     def model(acts, name):
         if name == "A":
-            return (0.9 if acts[1] else 0.3), _counts(4, {1: 50}), _counts(4, {})
-        return (0.5 if acts[1] else 0.9), _counts(4, {}), _counts(4, {1: 30} if acts[1] else {})
+            return (0.9 if acts[1] else 0.3), _counts(6, {1: 50}), _counts(6, {})
+        fails = {3: 60, 1: 600, **({4: 10} if acts[4] else {})}  # scores 60, 11.8, 10
+        return (0.9 if acts[4] == 0 else 0.5), _counts(6, {}), _counts(6, fails)
 
     calls = _fake_visits(monkeypatch, model)
-    c = consolidate_policy([0] * 4, [0, 1, 1, 0], SimpleNamespace(name="A"),
-                           [(SimpleNamespace(name="B"), 0.85)], 0.6, None, REL_CFG, block=1)  # fmt: skip
-    assert c.reverted == (1,) and c.rate == 0.3 and c.rounds == 1 and len(calls) == 4
-    assert c.rank([0.85]) == (1, 0.3)
-    # nothing differs from P: nothing to give back
+    a, b = SimpleNamespace(name="A"), SimpleNamespace(name="B")
+    cand = [0, 1, 0, 1, 1, 0]
+    c = consolidate_policy([0] * 6, cand, a, [(b, 0.85)], 0.6, None, REL_CFG, block=1)
+    assert c.reverted == (4,) and c.rate == 0.9 and c.rank([0.85]) == (1, 0.9)
+    # the candidate (A, B); 3 (A, B: the same rank); 1 (A only: below RS_d); 4 (A, B)
+    without = {s: [0 if i == s else x for i, x in enumerate(cand)] for s in (1, 3, 4)}
+    assert calls == [cand, cand, without[3], without[3], without[1], without[4], without[4]]
+    # nothing a failure passes through differs from P: nothing is given back
     calls.clear()
-    assert consolidate_policy([0] * 4, [0] * 4, SimpleNamespace(name="A"),
-                              [(SimpleNamespace(name="B"), 0.85)], 0.6, None, REL_CFG) is None  # fmt: skip
+    assert consolidate_policy([0] * 6, [0, 0, 1, 0, 0, 0], a, [(b, 0.85)], 0.6, None,
+                              REL_CFG) is None  # fmt: skip
+    assert len(calls) == 2
+    # the evaluation budget: the candidate's two, and no room for a block's two more
+    calls.clear()
+    assert consolidate_policy([0] * 6, cand, a, [(b, 0.85)], 0.6, None, REL_CFG,
+                              evaluations=3) is None  # fmt: skip
     assert len(calls) == 2
 
 
@@ -828,7 +837,7 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
 
     def fake(policy, candidate, world, judges, rs_d, *_a, **_k):
         seen.append((world.name, [(j.name, f) for j, f in judges], rs_d))
-        return Consolidation(back, 0.9, (0.85,), 2)
+        return Consolidation(back, 0.9, (0.85,), 2, 8)
 
     monkeypatch.setattr(relearning_module, "consolidate_policy", fake)
     out = tmp_path / "consolidated.mcap"
@@ -840,7 +849,8 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
     assert r["policy_success_rate"] == 0.9 and r["policy_reverted"] == 2
     assert r["judges"] == [{"world": "E1", "floor": 0.8, "success_rate": 0.85}]
     assert r["consolidations"] == [{"trials": 20, "from": 0.95, "from_judges": [0.5],
-                                    "reverted": 2, "rounds": 2, "success_rate": 0.9,
+                                    "reverted": 2, "blocks": 2, "evaluations": 8,
+                                    "success_rate": 0.9,
                                     "judges": [0.85]}]  # fmt: skip
     att = plain_attachments(out)
     assert plain_metadata(out)["navlearn"]["consolidate"] is True
