@@ -23,6 +23,8 @@ from typing import Any
 
 import click
 
+from navlearn.jsonvalues import jsonable
+
 
 def _printable(text: str) -> str:
     from navlearn.validate import printable
@@ -310,20 +312,10 @@ def _noise_label(noise: dict[str, float], note: str | None = None) -> str:
 
 def _emit(summary: dict[str, Any], as_json: bool, lines: list[str]) -> None:
     if as_json:
-        click.echo(json.dumps(summary, default=_jsonable))
+        click.echo(json.dumps(jsonable(summary), default=str))
     else:
         for line in lines:  # names and paths from files: control characters escaped
             click.echo(_printable(line))
-
-
-def _jsonable(x: Any) -> Any:
-    import numpy as np
-
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return str(x)
 
 
 def _interrupt_code(flag: Any) -> int:
@@ -1294,7 +1286,7 @@ def demo_cmd(
     finally:
         bars.close()
     if as_json:
-        click.echo(json.dumps(r, default=_jsonable))
+        click.echo(json.dumps(jsonable(r), default=str))
     if r["interrupted"]:
         kept = ", ".join(r["files"])
         click.echo(f"navlearn: demo stopped early; kept the complete episodes in {kept}", err=True)
@@ -1415,7 +1407,7 @@ def _run_experiment(
         raise UserError(str(exc)) from None
     out = Path(kw["out_dir"])
     if as_json:
-        click.echo(json.dumps(agg, default=_jsonable))
+        click.echo(json.dumps(jsonable(agg), default=str))
         return
     click.echo((out / f"{name}.md").read_text().rstrip())
     made = ", ".join(p.name for p in sorted(out.glob(f"{name}.*")))

@@ -36,14 +36,16 @@ import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, is_dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from navlearn.jsonvalues import jsonable
 from navlearn.noise import DEFAULT as DEFAULT_NOISE
 from navlearn.noise import OFF as OFF_NOISE
+from navlearn.plots import plot_features, plot_learning_curves, plot_table2
 
 RESULT = "result.json"
 WORLDS = ("E1", "E2", "E3", "E4", "E5")
@@ -128,23 +130,6 @@ class RunReport:
     @property
     def complete(self) -> bool:
         return not (self.failed or self.interrupted or self.not_run)
-
-
-def jsonable(x: Any) -> Any:
-    """Plain JSON values for configs and parameters (dataclasses, tuples, paths, numpy)."""
-    if is_dataclass(x) and not isinstance(x, type):
-        return jsonable(asdict(x))
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return x
 
 
 # settings that say how a result is computed, not what it is: the batched simulator's
@@ -602,74 +587,6 @@ def _seeds_text(seeds: Sequence[int]) -> str:
     return f"seeds {', '.join(map(str, s))}"
 
 
-def _plot(name: str, fallback: Callable[..., None], *args: Any) -> None:
-    """``navlearn.plots.<name>(*args)`` when it exists, else the fallback here."""
-    try:
-        from navlearn import plots
-
-        fn = getattr(plots, name)
-    except (ImportError, AttributeError):
-        fn = fallback
-    fn(*args)
-
-
-def _figure(width: float, height: float) -> Any:
-    from matplotlib.figure import Figure  # no pyplot: no GUI backend, safe in workers
-
-    return Figure(figsize=(width, height), dpi=110)
-
-
-def plot_table2_heatmap(table: dict[str, Any], out_png: str | Path) -> None:
-    """Table 2 as a heat map: success rate of each policy (rows) on each world (columns)."""
-    pol, wor = table["policies"], table["worlds"]
-    m = np.array([[np.nan if v is None else 100 * v for v in row] for row in table["success"]])
-    fig = _figure(1.2 * len(wor) + 2, 0.8 * len(pol) + 1.5)
-    ax = fig.add_subplot()
-    im = ax.imshow(m, vmin=0, vmax=100, cmap="viridis")
-    ax.set_xticks(range(len(wor)), wor)
-    ax.set_yticks(range(len(pol)), pol)
-    for i in range(len(pol)):
-        for j in range(len(wor)):
-            if not np.isnan(m[i, j]):
-                ax.text(
-                    j,
-                    i,
-                    f"{m[i, j]:.1f}",
-                    ha="center",
-                    va="center",
-                    color="white" if m[i, j] < 60 else "black",
-                )
-    ax.set_title(table.get("title", "success rate [%]"))
-    fig.colorbar(im, ax=ax, label="success rate [%]")
-    fig.tight_layout()
-    fig.savefig(out_png)
-
-
-def plot_curves(
-    curves: dict[str, list[dict[str, Any]]], out_png: str | Path, target: float | None = None
-) -> None:
-    """Learning curves: greedy success rate against trials, one line per label."""
-    fig = _figure(7, 4.5)
-    ax = fig.add_subplot()
-    for label, pts in curves.items():
-        ax.plot(
-            [p["trials"] for p in pts],
-            [100 * p["success_rate"] for p in pts],
-            "-o",
-            ms=3,
-            label=label,
-        )
-    if target is not None:
-        ax.axhline(100 * target, color="0.4", ls="--", lw=0.8)
-    ax.set_xlabel("trials")
-    ax.set_ylabel("greedy success rate [%]")
-    ax.set_ylim(0, 100)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out_png)
-
-
 # ---------------------------------------------------------------------------------------
 # Table 2
 
@@ -907,7 +824,7 @@ def run_table2(
         "s_r": [None if x is None or x["mean"] is None else round(x["mean"]) for x in agg["s_r"]],
         "title": f"Table 2, mean of {len(seeds)} seed(s) [%]",
     }
-    _plot("plot_table2", plot_table2_heatmap, heat, sweep.root / "table2.png")
+    plot_table2(heat, sweep.root / "table2.png")
     return agg
 
 
@@ -1183,7 +1100,7 @@ def run_transfer(
         ]
         curves[f"case 2: P1 + relearning (seed {r['seed']})"] = r["method"]["curve"]
     if curves:
-        _plot("plot_learning_curves", plot_curves, curves, sweep.root / "transfer.png", None)
+        plot_learning_curves(curves, sweep.root / "transfer.png", None)
     return agg
 
 
@@ -1405,42 +1322,6 @@ def features_markdown(agg: dict[str, Any], command: str = "") -> str:
             f"{_range(s['final'])} | {_pm(s['tail_mean'])} |"
         )
     return "\n".join(out) + "\n"
-
-
-def plot_features(agg: dict[str, Any], out_png: str | Path) -> None:
-    """Bars grouped like Figure 4: a panel per image set, a group per range feature, a bar
-    per direction feature (error bars: std over seeds)."""
-    imgs = list(agg["by_image"])
-    rngs = list(agg["by_range"])
-    dirs = list(agg["by_direction"])
-    idx = {
-        (("+".join(s["image"])), s["range"] or "d_none", s["direction"] or "theta_none"): s
-        for s in agg["spaces"]
-    }
-    fig = _figure(4.2 * len(imgs) + 1, 4.2)
-    width = 0.8 / max(1, len(dirs))
-    colors = ["#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#7f7f7f"]
-    for k, img in enumerate(imgs):
-        ax = fig.add_subplot(1, len(imgs), k + 1)
-        for di, d in enumerate(dirs):
-            xs, ys, es = [], [], []
-            for ri, r in enumerate(rngs):
-                s = idx.get((img, r, d))
-                if s is None or s["final"]["mean"] is None:
-                    continue
-                xs.append(ri + (di - (len(dirs) - 1) / 2) * width)
-                ys.append(100 * s["final"]["mean"])
-                es.append(100 * (s["final"]["std"] or 0.0))
-            ax.bar(xs, ys, width, yerr=es, label=d, color=colors[di % len(colors)], capsize=2)
-        ax.set_xticks(range(len(rngs)), rngs, fontsize=8)
-        ax.set_ylim(0, 100)
-        ax.set_title("{" + img.replace("+", ", ") + "}")
-        if k == 0:
-            ax.set_ylabel("success rate [%]")
-        ax.grid(axis="y", alpha=0.3)
-    fig.axes[-1].legend(fontsize=7, title="direction", title_fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out_png)
 
 
 def run_features(

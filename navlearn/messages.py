@@ -134,8 +134,7 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
 
 
 _pool = descriptor_pool.DescriptorPool()
-FILE_DESCRIPTOR = _pool.Add(_file_descriptor())
-_classes = message_factory.GetMessages([_file_descriptor()], pool=_pool)
+_classes = message_factory.GetMessages([_file_descriptor()], pool=_pool)  # adds it to _pool
 Camera = _classes["navlearn.Camera"]
 State = _classes["navlearn.State"]
 Action = _classes["navlearn.Action"]

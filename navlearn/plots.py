@@ -6,6 +6,8 @@
   result metadata holds its ``curve``).
 - :func:`plot_table2`: success rates of policies P_i (rows) on worlds E_j (columns) as an
   annotated heat map (paper Table 2).
+- :func:`plot_features`: the feature-space sweep's final success rates as grouped bars
+  (paper Figure 4).
 
 matplotlib is imported inside the functions and only through its Agg canvas (no pyplot,
 no global backend switch), so importing this module is cheap and drawing never opens a
@@ -29,6 +31,7 @@ from navlearn.errors import (
 
 PANEL_INCHES = 4.0  # width and height of one trajectory panel
 DPI = 100
+FEATURES_DPI = 110  # plot_features' resolution, as the feature sweep has always drawn it
 OUTCOME_COLORS = {  # as navlearn.viewer.OUTCOME_COLORS, as matplotlib colours
     "REACHED": "#28aa3c",
     "COLLIDED": "#dc2828",
@@ -37,20 +40,20 @@ OUTCOME_COLORS = {  # as navlearn.viewer.OUTCOME_COLORS, as matplotlib colours
 }
 
 
-def _figure(width: float, height: float) -> Any:
+def _figure(width: float, height: float, dpi: int = DPI) -> Any:
     """A matplotlib Figure on an Agg canvas (no pyplot state)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, height), dpi=DPI)
+    fig = Figure(figsize=(width, height), dpi=dpi)
     FigureCanvasAgg(fig)
     return fig
 
 
-def _save(fig: Any, out_png: str | Path) -> Path:
+def _save(fig: Any, out_png: str | Path, dpi: int = DPI) -> Path:
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, format="png", dpi=DPI)
+    fig.savefig(out, format="png", dpi=dpi)
     return out
 
 
@@ -258,3 +261,39 @@ def _policy_label(policy: str, size: Any) -> str:
     if size is None:
         return policy
     return f"{policy} (|S_r| {float(size):.0f})"
+
+
+def plot_features(agg: Mapping[str, Any], out_png: str | Path) -> None:
+    """Bars grouped like Figure 4: a panel per image set, a group per range feature, a bar
+    per direction feature (error bars: std over seeds)."""
+    imgs = list(agg["by_image"])
+    rngs = list(agg["by_range"])
+    dirs = list(agg["by_direction"])
+    idx = {
+        (("+".join(s["image"])), s["range"] or "d_none", s["direction"] or "theta_none"): s
+        for s in agg["spaces"]
+    }
+    fig = _figure(4.2 * len(imgs) + 1, 4.2, FEATURES_DPI)
+    width = 0.8 / max(1, len(dirs))
+    colors = ["#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#7f7f7f"]
+    for k, img in enumerate(imgs):
+        ax = fig.add_subplot(1, len(imgs), k + 1)
+        for di, d in enumerate(dirs):
+            xs, ys, es = [], [], []
+            for ri, r in enumerate(rngs):
+                s = idx.get((img, r, d))
+                if s is None or s["final"]["mean"] is None:
+                    continue
+                xs.append(ri + (di - (len(dirs) - 1) / 2) * width)
+                ys.append(100 * s["final"]["mean"])
+                es.append(100 * (s["final"]["std"] or 0.0))
+            ax.bar(xs, ys, width, yerr=es, label=d, color=colors[di % len(colors)], capsize=2)
+        ax.set_xticks(range(len(rngs)), rngs, fontsize=8)
+        ax.set_ylim(0, 100)
+        ax.set_title("{" + img.replace("+", ", ") + "}")
+        if k == 0:
+            ax.set_ylabel("success rate [%]")
+        ax.grid(axis="y", alpha=0.3)
+    fig.axes[-1].legend(fontsize=7, title="direction", title_fontsize=7)
+    fig.tight_layout()
+    _save(fig, out_png, FEATURES_DPI)
