@@ -23,6 +23,7 @@ from typing import Any
 
 import click
 
+from navlearn.errors import EXPECTED, RecordingError
 from navlearn.jsonvalues import jsonable
 
 
@@ -85,8 +86,6 @@ class Main(click.Group):
         except MemoryError:
             raise UserError("out of memory (an input far larger than it should be?)") from None
         except Exception as exc:  # noqa: BLE001 - the rule: never a traceback
-            from navlearn.errors import EXPECTED
-
             if isinstance(exc, EXPECTED):
                 raise UserError(str(exc)) from None
             if os.environ.get("NAVLEARN_TRACEBACK"):
@@ -152,8 +151,6 @@ def friendly(fn: Callable) -> Callable:
 
     @wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from navlearn.errors import EXPECTED
-
         try:
             return fn(*args, **kwargs)
         except BrokenPipeError:
@@ -855,7 +852,6 @@ def rebuild_cmd(
     """Rebuild the Q-table from recordings alone (faithful replay, or --offline batch)."""
     import numpy as np
 
-    from navlearn.errors import RecordingError
     from navlearn.rebuild import rebuild_faithful
     from navlearn.validate import input_files, output_path
 

@@ -1,10 +1,21 @@
-"""The expected errors: what the command line reports as one line instead of a traceback."""
+"""The expected errors: what the command line reports as one line instead of a traceback.
+
+A leaf: it imports nothing of navlearn's, so every module can raise these.
+"""
 
 from __future__ import annotations
 
-from navlearn.noise import NoiseError
-from navlearn.quantizer import SpecError
-from navlearn.world import WorldError
+
+class WorldError(ValueError):
+    """A world file that cannot be used; the message names the file, the field and the problem."""
+
+
+class NoiseError(ValueError):
+    """A noise spec that cannot be used; the message names the key and the problem."""
+
+
+class SpecError(ValueError):
+    """A quantiser spec that cannot be used."""
 
 
 class RecordingError(ValueError):

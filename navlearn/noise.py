@@ -39,13 +39,10 @@ from typing import Any
 
 import numpy as np
 
+from navlearn.errors import NoiseError
 from navlearn.tomlfile import read_toml
 
 BLOCK = 64  # sensing periods drawn at once (12.8 s at 0.2 s; short trials waste little)
-
-
-class NoiseError(ValueError):
-    """A noise spec that cannot be used; the message names the key and the problem."""
 
 
 @dataclass(frozen=True)

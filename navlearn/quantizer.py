@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from navlearn.errors import SpecError
 from navlearn.features import FEATURES, IMAGE_FEATURES, SONAR_FEATURES, sonar_features
 
 # where each feature's values live, for specs built automatically (Figure 4)
@@ -49,10 +50,6 @@ DEFAULT_BINS: dict[str, int] = {
     "theta_diff": 7,
 }
 LOST_STATES = 2  # "lost to the left", "lost to the right"
-
-
-class SpecError(ValueError):
-    """A quantiser spec that cannot be used."""
 
 
 @dataclass(frozen=True)

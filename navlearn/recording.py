@@ -38,6 +38,7 @@ from mcap_protobuf.schema import register_schema
 
 from navlearn import __version__
 from navlearn import messages as m
+from navlearn.errors import RecordingError
 from navlearn.pbcolumns import RowTemplate, tag, varint
 from navlearn.robot import Outcome
 from navlearn.world import World
@@ -707,8 +708,6 @@ class Recorder(gym.Wrapper):
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 file.close()
-                from navlearn.errors import RecordingError
-
                 raise RecordingError(
                     f"{self.path}: another process is writing this recording; "
                     "wait for it or write somewhere else"

@@ -43,7 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from navlearn.noise import DEFAULT, OFF, NoiseError, NoiseSpec
+from navlearn.errors import NoiseError, WorldError
+from navlearn.noise import DEFAULT, OFF, NoiseSpec
 from navlearn.tomlfile import parse_toml, read_toml
 
 OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (SPEC 1)
@@ -67,10 +68,6 @@ EARLIER_WORLDS = (
 MAX_TIME_LIMIT = 3600.0  # seconds of simulated time per trial
 MAX_OBSTACLES = 256
 MAX_FIELD = 1000.0  # metres, width and height
-
-
-class WorldError(ValueError):
-    """A world file that cannot be used; the message names the file, the field and the problem."""
 
 
 @dataclass(frozen=True)
