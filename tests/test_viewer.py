@@ -510,13 +510,36 @@ def test_field_numbers_match_the_schemas() -> None:
         assert getattr(replay_columns, f"CAMERA_{name.upper()}") == number(m.Camera, name)
 
 
-def test_mcap_header_constants_match_the_spec() -> None:
-    # the readers' record layout (replay_columns takes it from replay): opcode u8, length
-    # u64; message: ids, u64 log time
+def test_the_readers_record_layout_is_the_mcap_librarys() -> None:
+    """The hand-written readers' layout (replay, which replay_columns takes it from)
+    against the mcap library: its opcodes, the magic its writer opens and closes a file
+    with, and a message record it writes, unchunked, parsed with replay's layout."""
+    import io
+
+    from mcap.opcode import Opcode
+    from mcap.writer import CompressionType, Writer
+
     from navlearn import replay
 
-    assert replay_columns._MAGIC == replay.MAGIC == b"\x89MCAP0\r\n"
-    assert struct.calcsize("<BQ") == 9 and replay._MSG.size == 22
+    for name in ("HEADER", "FOOTER", "SCHEMA", "CHANNEL", "MESSAGE", "CHUNK", "MESSAGE_INDEX",
+                 "ATTACHMENT", "METADATA", "DATA_END", "ATTACHMENT_INDEX", "METADATA_INDEX"):  # fmt: skip
+        assert getattr(replay, f"OP_{name}") == Opcode[name].value, name
+    buf = io.BytesIO()
+    w = Writer(buf, use_chunking=False, compression=CompressionType.NONE)
+    w.start()
+    ch = w.register_channel("/t", "raw", w.register_schema("s", "raw", b""))
+    w.add_message(ch, log_time=123456789, data=b"xyz", publish_time=987654321, sequence=7)
+    w.finish()
+    data = buf.getvalue()
+    assert data[:8] == data[-8:] == replay.MAGIC == replay_columns._MAGIC
+    # the message record: opcode u8, length u64, then channel id, sequence, log and
+    # publish time, then the data
+    at = 8
+    while data[at] != replay.OP_MESSAGE:
+        at += 9 + struct.unpack_from("<Q", data, at + 1)[0]
+    length = struct.unpack_from("<Q", data, at + 1)[0]
+    assert replay._MSG.unpack_from(data, at + 9) == (ch, 7, 123456789, 987654321)
+    assert data[at + 9 + replay._MSG.size : at + 9 + length] == b"xyz"
 
 
 def test_reruns_own_mcap_importer_decodes_a_recording(
