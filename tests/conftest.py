@@ -6,13 +6,87 @@ import os
 
 os.environ["RERUN_ANALYTICS"] = "0"  # never phone home from a test run
 
-from collections.abc import Callable  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Callable, Iterable  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from navlearn.world import BUILTIN_WORLDS, Circle, StartRegion, World, load_world  # noqa: E402
+
+if TYPE_CHECKING:
+    from click.testing import Result
+
+# -- helpers the test files import (``from conftest import ...``) --------------------------
+
+
+def cli(*args: object) -> Result:
+    """Run navlearn's command line in this process (click's runner): faster than a
+    subprocess, and an exception that escapes the command is kept, not printed."""
+    from click.testing import CliRunner
+
+    from navlearn.cli import main
+
+    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
+
+
+def cli_process(*args: object, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run navlearn's command line in a fresh interpreter."""
+    return subprocess.run(
+        [sys.executable, "-m", "navlearn.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "RERUN_ANALYTICS": "0"},
+    )
+
+
+def no_traceback(r: Result | subprocess.CompletedProcess) -> None:
+    """No exception escaped the command (of ``cli``) and no traceback was printed."""
+    if not isinstance(r, subprocess.CompletedProcess):
+        assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    assert "Traceback" not in r.stdout + r.stderr, r.stderr
+
+
+def one_line_error(r: Result | subprocess.CompletedProcess) -> str:
+    """The command (of ``cli`` or ``cli_process``) failed with exactly one line on stderr,
+    ``navlearn: error: ...``, and no traceback; that line."""
+    if isinstance(r, subprocess.CompletedProcess):
+        assert r.returncode != 0, r.stdout
+    else:
+        assert r.exit_code != 0, r.output
+        assert isinstance(r.exception, SystemExit), repr(r.exception)
+    no_traceback(r)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("navlearn: error: "), lines[0]
+    return lines[0]
+
+
+def reference_replay(
+    q0: np.ndarray, transitions: Iterable, alpha: float, gamma: float
+) -> np.ndarray:
+    """The Q-learning rule written out here, not taken from navlearn: from ``q0`` through
+    each (s, a, r, s', terminated) in order, Q <- (1-a) Q + a (r + g max Q(s')), with no
+    bootstrap from a terminal state."""
+    q = np.array(q0, dtype=np.float64, copy=True)
+    for s, a, r, s2, terminated in transitions:
+        target = r if terminated else r + gamma * float(np.max(q[s2]))
+        q[s, a] = (1.0 - alpha) * q[s, a] + alpha * target
+    return q
+
+
+def learned_transitions(decisions: Iterable[dict]) -> list[tuple[int, int, float, int, bool]]:
+    """(s, a, r, s', terminated) of each learned decision, in the order given; a decision is
+    a dict with state, action, reward, next_state, terminated and learned."""
+    return [
+        (d["state"], d["action"], d["reward"], d["next_state"], d["terminated"])
+        for d in decisions
+        if d["learned"]
+    ]
 
 
 def make_crowded_world(seed: int = 7, n: int = 30, size: float = 6.0) -> World:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import cli, cli_process, one_line_error, reference_replay
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
@@ -31,51 +32,6 @@ ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 CLI = [sys.executable, "-m", "navlearn.cli"]
 BUDGET = ["--trials", "40", "--eval-every", "20", "--eval-trials", "20"]
 OUTCOMES = ("REACHED", "COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
-
-
-def navlearn(*args: object, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [*CLI, *map(str, args)], capture_output=True, text=True, timeout=timeout, env=ENV
-    )
-
-
-def one_line_error(p: subprocess.CompletedProcess) -> str:
-    """The command failed with one line on stderr and no traceback; that line."""
-    assert p.returncode != 0, p.stdout
-    assert "Traceback" not in p.stderr + p.stdout, p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1, p.stderr
-    assert lines[0].startswith("navlearn: error: "), lines[0]
-    return lines[0]
-
-
-def cli(*args: object):
-    """Run the command line in this process (click's runner): faster than a subprocess,
-    and an exception that escapes the command is kept, not printed."""
-    from click.testing import CliRunner
-
-    from navlearn.cli import main
-
-    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
-
-
-def cli_one_line_error(result) -> str:
-    """In-process twin of one_line_error: no escaped exception, one line on stderr."""
-    assert result.exit_code != 0, result.stdout
-    assert isinstance(result.exception, SystemExit), repr(result.exception)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert lines[0].startswith("navlearn: error: "), lines[0]
-    return lines[0]
-
-
-def reference_replay(q0, transitions, alpha: float, gamma: float) -> np.ndarray:
-    """Q <- (1-a) Q + a (r + g max Q(s')), no bootstrap from a terminal state."""
-    q = np.array(q0, dtype=np.float64, copy=True)
-    for s, a, r, s2, terminated in transitions:
-        target = r if terminated else r + gamma * float(np.max(q[s2]))
-        q[s, a] = (1.0 - alpha) * q[s, a] + alpha * target
-    return q
 
 
 def stream_salvage(path: Path) -> tuple[int, list]:
@@ -129,7 +85,7 @@ def stream_salvage(path: Path) -> tuple[int, list]:
 def trained(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli")
     out = d / "p1.mcap"
-    p = navlearn("train", "-w", "E1", *BUDGET, "--seed", 2, "-o", out, "--json")
+    p = cli_process("train", "-w", "E1", *BUDGET, "--seed", 2, "-o", out, "--json")
     assert p.returncode == 0, p.stderr
     assert "Traceback" not in p.stderr
     return out, json.loads(p.stdout)
@@ -142,7 +98,7 @@ def test_train_json_matches_the_recording(trained):
     assert s["interrupted"] is False
     assert [c["trials"] for c in s["curve"]] == [20, 40]
     assert s["greedy_success_rate"] == s["curve"][-1]["success_rate"]
-    p = navlearn("inspect", out, "--json")
+    p = cli_process("inspect", out, "--json")
     assert p.returncode == 0, p.stderr
     ins = json.loads(p.stdout)
     assert ins["truncated"] is False
@@ -161,7 +117,7 @@ def test_train_json_matches_the_recording(trained):
     assert ins["states"] == 3060
     assert ins["result"]["trials"] == 40
     # the human form says the same
-    p = navlearn("inspect", out)
+    p = cli_process("inspect", out)
     assert p.returncode == 0 and "learning in E1" in p.stdout and "CUT OFF" not in p.stdout
 
 
@@ -180,7 +136,7 @@ def test_printed_greedy_rate_is_that_of_the_saved_q_table(trained):
 def test_run_json_matches_the_recording(trained, tmp_path):
     out, _ = trained
     run = tmp_path / "p1_e2.mcap"
-    p = navlearn(
+    p = cli_process(
         "run", "-w", "E2", "--policy", out, "--trials", 8, "--seed", 4, "-o", run, "--json"
     )
     assert p.returncode == 0, p.stderr
@@ -206,7 +162,7 @@ def test_run_json_matches_the_recording(trained, tmp_path):
     npy = tmp_path / "q.npy"
     np.save(npy, open_recording(out).attachment("q_final.npy"))
     run2 = tmp_path / "from_npy.mcap"
-    p = navlearn(
+    p = cli_process(
         "run", "-w", "E2", "--policy", npy, "--trials", 8, "--seed", 4, "-o", run2, "--json"
     )
     assert p.returncode == 0, p.stderr
@@ -221,7 +177,7 @@ def test_run_json_matches_the_recording(trained, tmp_path):
 def test_train_from_a_policy_and_until(trained, tmp_path):
     out, _ = trained
     child = tmp_path / "p1b.mcap"
-    p = navlearn(
+    p = cli_process(
         "train", "-w", "E1", *BUDGET, "--until", 0.0, "--init", out, "-o", child, "--json", "-q"
     )
     assert p.returncode == 0, p.stderr
@@ -237,7 +193,7 @@ def test_train_from_a_policy_and_until(trained, tmp_path):
     assert rebuild_faithful([out, child]).matches is True
     # --min-trials holds --until back: evaluations at 20 and 40 pass, the stop waits for 60
     held = tmp_path / "held.mcap"
-    p = navlearn(
+    p = cli_process(
         "train", "-w", "E1", *BUDGET, "--trials", 100, "--until", 0.0, "--min-trials", 50,
         "-o", held, "--json", "-q",
     )  # fmt: skip
@@ -288,9 +244,9 @@ def test_train_in_another_state_space(trained, tmp_path):
     assert rebuild_faithful([out]).matches is True
     src, _ = trained
     bad = tmp_path / "bad.mcap"
-    msg = cli_one_line_error(cli("train", *BUDGET, "--features", "g_h,loudness", "-o", bad))
+    msg = one_line_error(cli("train", *BUDGET, "--features", "g_h,loudness", "-o", bad))
     assert "loudness" in msg and "theta_min" in msg  # names the known ones
-    msg = cli_one_line_error(cli("train", *BUDGET, "--features", "g_h", "--init", src, "-o", bad))
+    msg = one_line_error(cli("train", *BUDGET, "--features", "g_h", "--init", src, "-o", bad))
     assert "--init" in msg
     assert not bad.exists()
 
@@ -467,12 +423,12 @@ def test_a_killed_run_leaves_a_salvageable_recording(stopped, name, tmp_path):
         # a Chunk (an episode's /episode) and the message index that follows it
         assert at == len(data) and opcodes[-2:] == [0x06, 0x07]
     # the tools say it was cut off, and it still serves as a policy
-    p = navlearn("inspect", out, "--json")
+    p = cli_process("inspect", out, "--json")
     assert p.returncode == 0, p.stderr
     ins = json.loads(p.stdout)
     assert ins["truncated"] is True and ins["episodes"] == len(eps)
     run = tmp_path / "from_killed.mcap"
-    p = navlearn("run", "-w", "E1", "--policy", out, "--trials", 2, "-o", run, "-q")
+    p = cli_process("run", "-w", "E1", "--policy", out, "--trials", 2, "-o", run, "-q")
     assert p.returncode == 0, p.stderr
     assert np.array_equal(open_recording(run).attachment("q_initial.npy"), rb.q)
 
@@ -485,13 +441,13 @@ def test_existing_output_is_refused_without_force(trained, tmp_path):
     out = tmp_path / "taken.mcap"
     out.write_bytes(src.read_bytes())
     before = out.read_bytes()
-    msg = one_line_error(navlearn("train", *BUDGET, "-o", out, "--seed", 7))
+    msg = one_line_error(cli_process("train", *BUDGET, "-o", out, "--seed", 7))
     assert "exists" in msg and "--force" in msg
     assert out.read_bytes() == before
-    msg = one_line_error(navlearn("run", "-w", "E1", "--policy", src, "--trials", 2, "-o", out))
+    msg = one_line_error(cli_process("run", "-w", "E1", "--policy", src, "--trials", 2, "-o", out))
     assert "exists" in msg
     assert out.read_bytes() == before
-    p = navlearn("train", *BUDGET, "-o", out, "--seed", 7, "--force", "--json")
+    p = cli_process("train", *BUDGET, "-o", out, "--seed", 7, "--force", "--json")
     assert p.returncode == 0, p.stderr
     assert out.read_bytes() != before
     assert open_recording(out).metadata["seed"] == 7
@@ -556,11 +512,11 @@ BAD_POLICY_CASES = [
 def test_a_bad_policy_is_one_line(tmp_path, name):
     files = _bad_policies(tmp_path)
     out = tmp_path / "out.mcap"
-    msg = cli_one_line_error(cli("run", "-w", "E1", "--policy", files[name], "-o", out, "-q"))
+    msg = one_line_error(cli("run", "-w", "E1", "--policy", files[name], "-o", out, "-q"))
     assert files[name].name in msg
     assert not out.exists()  # no half-made recording is left behind
     if name in ("few_states.npy", "random.mcap", "missing.mcap"):
-        msg = cli_one_line_error(cli("train", *BUDGET, "--init", files[name], "-o", out, "-q"))
+        msg = one_line_error(cli("train", *BUDGET, "--init", files[name], "-o", out, "-q"))
         assert files[name].name in msg
         assert not out.exists()
 
@@ -569,7 +525,7 @@ def test_a_bad_policy_is_one_line_in_a_real_process(tmp_path):
     files = _bad_policies(tmp_path)
     out = tmp_path / "out.mcap"
     for name in ("random.mcap", "eight_actions.npy"):
-        msg = one_line_error(navlearn("run", "-w", "E1", "--policy", files[name], "-o", out))
+        msg = one_line_error(cli_process("run", "-w", "E1", "--policy", files[name], "-o", out))
         assert name in msg
     assert not out.exists()
 
@@ -577,11 +533,11 @@ def test_a_bad_policy_is_one_line_in_a_real_process(tmp_path):
 def test_unknown_world_is_one_line(trained, tmp_path):
     src, _ = trained
     out = tmp_path / "out.mcap"
-    msg = one_line_error(navlearn("train", "-w", "Atlantis", *BUDGET, "-o", out))
+    msg = one_line_error(cli_process("train", "-w", "Atlantis", *BUDGET, "-o", out))
     assert "Atlantis" in msg
-    msg = cli_one_line_error(cli("run", "-w", "Atlantis", "--policy", src, "-o", out))
+    msg = one_line_error(cli("run", "-w", "Atlantis", "--policy", src, "-o", out))
     assert "Atlantis" in msg
-    msg = cli_one_line_error(cli("train", "-w", tmp_path / "nowhere.toml", *BUDGET, "-o", out))
+    msg = one_line_error(cli("train", "-w", tmp_path / "nowhere.toml", *BUDGET, "-o", out))
     assert "nowhere.toml" in msg
     assert not out.exists()
 
@@ -623,7 +579,7 @@ def test_an_output_under_a_file_is_one_line(trained, tmp_path, command):
     blocked = tmp_path / "notafolder"
     blocked.write_text("a file")
     args = [str(a).format(rec=rec, blocked=blocked) for a in command]
-    msg = cli_one_line_error(cli(*args))
+    msg = one_line_error(cli(*args))
     assert str(blocked) in msg and "Errno" not in msg
     assert blocked.read_text() == "a file"
 

@@ -11,19 +11,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from click.testing import CliRunner
+from conftest import cli
 
 from navlearn import export
 from navlearn import messages as m
-from navlearn.cli import main
 from navlearn.replay import open_recording
 
 pd = pytest.importorskip("pandas")
-
-
-def cli(*args: object) -> tuple[int, str]:
-    r = CliRunner().invoke(main, [str(a) for a in args])
-    return r.exit_code, r.output
 
 
 @pytest.fixture(scope="module")
@@ -33,9 +27,9 @@ def exported(small_runs, tmp_path_factory) -> dict[str, Path]:
     out = {}
     for name, path in small_runs.items():
         dec, eps = d / f"{name}.parquet", d / f"{name}_episodes.parquet"
-        code, text = cli("export", path, "-o", dec, "--episodes-table", eps, "--json")
-        assert code == 0, text
-        assert json.loads(text)["decisions"] > 0
+        r = cli("export", path, "-o", dec, "--episodes-table", eps, "--json")
+        assert r.exit_code == 0, r.output
+        assert json.loads(r.output)["decisions"] > 0
         out[name], out[name + "_episodes"] = dec, eps
     return out
 
@@ -143,12 +137,12 @@ def duckdb_s_r(decisions_parquet: Path) -> set[int]:
 
 @pytest.mark.parametrize("name", ["train", "app", "relearn"])
 def test_pandas_and_duckdb_give_inspects_success_rate_and_states_s_r(small_runs, exported, name):
-    code, text = cli("inspect", small_runs[name], "--json")
-    assert code == 0, text
-    rate = json.loads(text)["success_rate"]
-    code, text = cli("states", small_runs[name], "--json")
-    assert code == 0, text
-    s_r = {x["state"] for x in json.loads(text)["s_r"]}
+    r = cli("inspect", small_runs[name], "--json")
+    assert r.exit_code == 0, r.output
+    rate = json.loads(r.output)["success_rate"]
+    r = cli("states", small_runs[name], "--json")
+    assert r.exit_code == 0, r.output
+    s_r = {x["state"] for x in json.loads(r.output)["s_r"]}
     if name == "app":
         assert s_r, "the application run collides, so S_r is not empty"
     assert pandas_success_rate(exported[name + "_episodes"]) == rate
@@ -196,9 +190,9 @@ def test_a_cut_off_recording_exports_its_complete_episodes_and_says_so(small_run
     cut.write_bytes(data[: (chunks[0].chunk_start_offset + chunks[-1].chunk_start_offset) // 2])
     want = list(open_recording(cut).episodes())
     assert want, "the cut leaves some episodes"
-    code, text = cli("export", cut, "-o", tmp_path / "cut.parquet")
-    assert code == 0, text
-    assert "CUT OFF: exported the complete episodes" in text
+    r = cli("export", cut, "-o", tmp_path / "cut.parquet")
+    assert r.exit_code == 0, r.output
+    assert "CUT OFF: exported the complete episodes" in r.output
     t = pq.read_table(tmp_path / "cut.parquet")
     assert t.num_rows == sum(e.steps for e in want)
     meta = json.loads(t.schema.metadata[b"navlearn"])
@@ -209,25 +203,25 @@ def test_bad_inputs_and_outputs_are_one_line_errors(small_runs, tmp_path):
     rec = tmp_path / "r.mcap"
     rec.write_bytes(small_runs["train"].read_bytes())
     before = rec.read_bytes()
-    code, text = cli("export", rec, "-o", rec)
-    assert code == 1 and "is an input recording" in text
-    code, text = cli("export", rec, "-o", tmp_path / "a.parquet", "--episodes-table", rec)
-    assert code == 1 and "is an input recording" in text
+    r = cli("export", rec, "-o", rec)
+    assert r.exit_code == 1 and "is an input recording" in r.output
+    r = cli("export", rec, "-o", tmp_path / "a.parquet", "--episodes-table", rec)
+    assert r.exit_code == 1 and "is an input recording" in r.output
     assert rec.read_bytes() == before
-    code, text = cli(
-        "export", rec, "-o", tmp_path / "a.parquet", "--episodes-table", tmp_path / "a.parquet"
-    )
-    assert code == 1 and "one file" in text
+    r = cli("export", rec, "-o", tmp_path / "a.parquet", "--episodes-table", tmp_path / "a.parquet")
+    assert r.exit_code == 1 and "one file" in r.output
     (tmp_path / "b.parquet").write_bytes(b"keep")
-    code, text = cli("export", rec, "-o", tmp_path / "b.parquet")
-    assert code == 1 and "exists (use --force" in text
+    r = cli("export", rec, "-o", tmp_path / "b.parquet")
+    assert r.exit_code == 1 and "exists (use --force" in r.output
     assert (tmp_path / "b.parquet").read_bytes() == b"keep"
-    code, text = cli("export", tmp_path / "missing.mcap", "-o", tmp_path / "c.parquet")
-    assert code == 1 and text.startswith("navlearn: error: ") and text.count("\n") == 1
+    r = cli("export", tmp_path / "missing.mcap", "-o", tmp_path / "c.parquet")
+    assert (
+        r.exit_code == 1 and r.output.startswith("navlearn: error: ") and r.output.count("\n") == 1
+    )
     assert not (tmp_path / "c.parquet").exists()
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file")
-    code, text = cli("export", rec, tmp_path / "junk.mcap", "-o", tmp_path / "d.parquet")
-    assert code == 1 and "not an MCAP file" in text and "Traceback" not in text
+    r = cli("export", rec, tmp_path / "junk.mcap", "-o", tmp_path / "d.parquet")
+    assert r.exit_code == 1 and "not an MCAP file" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "d.parquet").exists()
     assert not list(tmp_path.glob(".*export*")), "no temporary file left"
 

@@ -20,29 +20,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from conftest import cli, cli_process, one_line_error
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from navlearn.cli import main
 from navlearn.errors import RecordingError
 from navlearn.replay import open_recording
 from navlearn.runs import graceful_stop, record_application, record_training
 
 ENV = {**os.environ, "RERUN_ANALYTICS": "0", "MPLBACKEND": "Agg"}
-
-
-def cli(*args: object):
-    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
-
-
-def one_line_error(r) -> str:
-    """The command failed with exactly one line, ``navlearn: error: ...``, no traceback."""
-    assert r.exit_code not in (0, None), r.output
-    assert isinstance(r.exception, SystemExit), repr(r.exception)
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("navlearn: error: "), r.stderr
-    return lines[0]
 
 
 def usage_error(r) -> str:
@@ -327,10 +313,7 @@ def test_a_second_writer_is_refused_before_it_truncates_the_first(recs, tmp_path
     before = digest(out)
     with open(out, "rb+") as f:  # another process writing it holds this lock
         fcntl.flock(f.fileno(), fcntl.LOCK_EX)
-        r = subprocess.run(
-            [sys.executable, "-m", "navlearn.cli", "train", "-o", out, "--force",
-             "--trials", "5", "-q"], capture_output=True, text=True, env=ENV, timeout=120,
-        )  # fmt: skip
+        r = cli_process("train", "-o", out, "--force", "--trials", 5, "-q")
     assert r.returncode == 1 and "another process is writing" in r.stderr, r.stderr
     assert digest(out) == before
 

@@ -18,11 +18,11 @@ import json
 import math
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import cli_process
 
 from navlearn import messages as m
 from navlearn.replay import open_recording
@@ -64,15 +64,6 @@ def read_with_node(*paths: Path) -> list[dict]:
     return [json.loads(line) for line in p.stdout.splitlines()]
 
 
-def navlearn(*args: object) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "navlearn.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-
-
 def cut_before_last_episode(src: Path, dst: Path) -> int:
     """``src`` cut 10 bytes into its last ``/episode`` chunk: the last episode's decision
     chunk is whole, its ``/episode`` is not (the cut a salvage must clean up)."""
@@ -93,7 +84,7 @@ def files(small_runs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory)
     cut = d / "cut.mcap"
     cut_before_last_episode(small_runs["train"], cut)
     salvaged = d / "salvaged.mcap"
-    p = navlearn("repack", cut, "-o", salvaged, "--json")
+    p = cli_process("repack", cut, "-o", salvaged, "--json")
     assert p.returncode == 0, p.stderr
     summary = json.loads(p.stdout)
     assert summary["truncated"] and summary["dropped_chunks"] == 1
@@ -171,7 +162,7 @@ def test_the_compact_layout_is_refused_by_the_indexed_reader_and_repack_fixes_it
     node_modules, files, tmp_path
 ):
     compact = tmp_path / "compact.mcap"
-    p = navlearn("repack", files["train"], "-o", compact, "--compact")
+    p = cli_process("repack", files["train"], "-o", compact, "--compact")
     assert p.returncode == 0, p.stderr
     # what the message indexes cost: 16 bytes a message at least
     messages = sum(open_recording(files["train"]).scan()["channels"].values())
@@ -182,6 +173,6 @@ def test_the_compact_layout_is_refused_by_the_indexed_reader_and_repack_fixes_it
     assert r.returncode == 1
     assert "chunk index without message indexes" in r.stderr
     back = tmp_path / "indexed.mcap"
-    assert navlearn("repack", compact, "-o", back).returncode == 0
+    assert cli_process("repack", compact, "-o", back).returncode == 0
     (got,) = read_with_node(back)
     assert got["topics"]["/state"] == expected(files["train"])["/state"]

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from conftest import cli, no_traceback, one_line_error, reference_replay
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -22,7 +22,6 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from navlearn import messages as m
 from navlearn.adaptation import collision_states
-from navlearn.cli import main
 from navlearn.errors import RecordingError
 from navlearn.learner import LearnConfig
 from navlearn.quantizer import auto_spec
@@ -35,28 +34,10 @@ CFG = LearnConfig(eval_every=20, eval_trials=20)
 TRAIN = ["--trials", 40, "--eval-every", 20, "--eval-trials", 20, "--quiet"]
 
 
-def cli(*args: object):
-    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
-
-
 def ok(result):
-    assert result.exception is None or isinstance(result.exception, SystemExit), repr(
-        result.exception
-    )
+    no_traceback(result)
     assert result.exit_code == 0, result.output + result.stderr
     return result
-
-
-def one_line_error(result) -> str:
-    assert result.exception is None or isinstance(result.exception, SystemExit), repr(
-        result.exception
-    )
-    assert "Traceback" not in result.output + result.stderr
-    assert result.exit_code != 0, result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert lines[0].startswith("navlearn: error: "), lines[0]
-    return lines[0]
 
 
 def attachments(path: Path) -> dict[str, np.ndarray]:
@@ -121,10 +102,10 @@ def npy(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def reference_replay(q0, episodes, alpha=0.25, gamma=0.9, rewards=None):
-    """Q from q0 through every learned decision (own implementation of the update rule);
-    also the (episode, step) of each learned update per (s, a)."""
-    q = np.array(q0, dtype=np.float64, copy=True)
+def replay_episodes(q0, episodes, rewards=None):
+    """reference_replay through every learned decision of ``episodes`` (``rewards`` replaces
+    the reward of some (episode, step)); also the (episode, step) of each update per (s, a)."""
+    transitions = []
     when: dict[tuple[int, int], list[tuple[int, int]]] = defaultdict(list)
     for e in episodes:
         for i in range(e.steps):
@@ -132,10 +113,9 @@ def reference_replay(q0, episodes, alpha=0.25, gamma=0.9, rewards=None):
                 continue
             s, a, s2 = int(e.states[i]), int(e.actions[i]), int(e.next_states[i])
             r = float(e.rewards[i]) if rewards is None else rewards.get((e.index, i), e.rewards[i])
-            terminal = e.terminated and i == e.steps - 1
-            q[s, a] = (1 - alpha) * q[s, a] + alpha * (r if terminal else r + gamma * q[s2].max())
+            transitions.append((s, a, r, s2, e.terminated and i == e.steps - 1))
             when[(s, a)].append((e.index, i))
-    return q, when
+    return reference_replay(q0, transitions, 0.25, 0.9), when
 
 
 @pytest.fixture(scope="module")
@@ -169,7 +149,7 @@ def test_faithful_rebuild_equals_q_final(runs, phase):
     assert np.max(np.abs(r.q - att["q_final.npy"])) <= 1e-12
     assert r.files[0]["max_error"] <= 1e-12
     eps = list(rec.episodes())
-    ref, _ = reference_replay(att["q_initial.npy"], eps)
+    ref, _ = replay_episodes(att["q_initial.npy"], eps)
     assert np.max(np.abs(ref - att["q_final.npy"])) <= 1e-12
     n_learned = sum(int(e.learned.sum()) for e in eps)
     assert r.updates == n_learned
@@ -245,7 +225,7 @@ def test_a_tampered_reward_is_a_mismatch_at_the_first_divergence(runs, tmp_path)
     q0, qf = attachments(src)["q_initial.npy"], attachments(src)["q_final.npy"]
     e0 = next(e for e in eps if e.index == at[0])
     s, a = int(e0.states[at[1]]), int(e0.actions[at[1]])
-    ref, _ = reference_replay(q0, eps, rewards={at: float(e0.rewards[at[1]]) + 0.5})
+    ref, _ = replay_episodes(q0, eps, rewards={at: float(e0.rewards[at[1]]) + 0.5})
     assert abs(ref[s, a] - qf[s, a]) > 1e-9  # the change reaches the final table
     r = rebuild_faithful([bad])
     assert r.matches is False
@@ -272,7 +252,7 @@ def test_a_tampered_reward_later_on_is_reported_no_later_than_it_happened(runs, 
     copy_recording(src, bad, edit_episode=_tamper_reward(at, 1.0))
     att = attachments(src)
     e0 = next(e for e in eps if e.index == at[0])
-    ref, when = reference_replay(
+    ref, when = replay_episodes(
         att["q_initial.npy"], eps, rewards={at: float(e0.rewards[at[1]]) + 1.0}
     )
     wrong = {tuple(x) for x in np.argwhere(np.abs(ref - att["q_final.npy"]) > 1e-12)}

@@ -25,6 +25,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from conftest import cli_process, learned_transitions, reference_replay  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from mcap.records import Channel, Message  # noqa: E402
 from mcap.stream_reader import StreamReader  # noqa: E402
@@ -48,17 +49,6 @@ BUDGET = ["--trials", "40", "--eval-every", "20", "--eval-trials", "20"]
 
 
 # -- helpers: a plain-mcap view of a recording ---------------------------------------------
-
-
-def navlearn(*args: object, timeout: float = 120) -> subprocess.CompletedProcess:
-    """Run the navlearn command line in a fresh interpreter."""
-    return subprocess.run(
-        [sys.executable, "-m", "navlearn.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=ENV,
-    )
 
 
 def enum_name(msg, field: str, allowed: tuple[str, ...]) -> str:
@@ -134,23 +124,7 @@ class Plain:
 
     def learned_transitions(self) -> list[tuple[int, int, float, int, bool]]:
         """(s, a, r, s', terminated) of every learned decision, in log order of /reward."""
-        d = self.decisions()
-        rows = sorted(d.values(), key=lambda x: x["t1"])
-        return [
-            (x["state"], x["action"], x["reward"], x["next_state"], x["terminated"])
-            for x in rows
-            if x["learned"]
-        ]
-
-
-def reference_replay(q0: np.ndarray, transitions, alpha: float, gamma: float) -> np.ndarray:
-    """The paper's rule, written out here: Q <- (1-a) Q + a (r + g max Q(s')), no bootstrap
-    from a terminal state."""
-    q = np.array(q0, dtype=np.float64, copy=True)
-    for s, a, r, s2, terminated in transitions:
-        target = r if terminated else r + gamma * float(np.max(q[s2]))
-        q[s, a] = (1.0 - alpha) * q[s, a] + alpha * target
-    return q
+        return learned_transitions(sorted(self.decisions().values(), key=lambda x: x["t1"]))
 
 
 def file_order_messages(path: Path) -> list[tuple[str, int, bytes]]:
@@ -205,7 +179,7 @@ def runs(tmp_path_factory):
         assert p.returncode == 0, stderr
         result[name] = (out, json.loads(stdout))
     run_out = d / "run.mcap"
-    p = navlearn(
+    p = cli_process(
         "run", "-w", "E1", "--policy", result["train"][0], "--trials", 15, "-o", run_out, "--json"
     )
     assert p.returncode == 0, p.stderr
@@ -565,7 +539,7 @@ def test_run_from_npy_breaks_ties_to_the_lowest_action(tmp_path):
     policy = tmp_path / "ties.npy"
     np.save(policy, q)
     out = tmp_path / "ties_run.mcap"
-    p = navlearn("run", "-w", "E1", "--policy", policy, "--trials", 6, "-o", out, "--json")
+    p = cli_process("run", "-w", "E1", "--policy", policy, "--trials", 6, "-o", out, "--json")
     assert p.returncode == 0, p.stderr
     plain = Plain(out)
     assert np.array_equal(plain.npy("q_initial.npy"), q)

@@ -16,13 +16,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from conftest import cli, learned_transitions, no_traceback, one_line_error, reference_replay
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
 from navlearn.adaptation import collision_states, desired_rate
-from navlearn.cli import main
 from navlearn.learner import LearnConfig
 from navlearn.rebuild import rebuild_faithful
 from navlearn.relearning import RELEARN_CONFIG, NothingToRelearn, relearn
@@ -95,36 +94,6 @@ def plain_decisions(path: Path) -> tuple[list[dict], list[dict]]:
 def policy_of(q: np.ndarray) -> np.ndarray:
     """P(s) = argmax Q(s, .), lowest index on ties, computed without np.argmax."""
     return np.array([int(np.flatnonzero(row == row.max())[0]) for row in q])
-
-
-def reference_replay(q0: np.ndarray, decisions: list[dict]) -> np.ndarray:
-    q = np.array(q0, dtype=np.float64, copy=True)
-    for d in decisions:
-        if d["learned"]:
-            s, a, s2 = d["state"], d["action"], d["next_state"]
-            target = d["reward"] if d["terminated"] else d["reward"] + GAMMA * float(q[s2].max())
-            q[s, a] = (1 - ALPHA) * q[s, a] + ALPHA * target
-    return q
-
-
-def cli(*args: object):
-    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
-
-
-def no_traceback(result) -> None:
-    assert result.exception is None or isinstance(result.exception, SystemExit), repr(
-        result.exception
-    )
-    assert "Traceback" not in result.output + result.stderr
-
-
-def one_line_error(result) -> str:
-    no_traceback(result)
-    assert result.exit_code != 0, result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert lines[0].startswith("navlearn: error: "), lines[0]
-    return lines[0]
 
 
 # -- the lineage: train in E1 -> apply P in E2 -> relearn -----------------------------------
@@ -246,7 +215,8 @@ def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(
     assert not np.array_equal(q1[mask], q0[mask]), "nothing learned outside S_r"
     changed = np.argwhere(q1 != q0)
     assert all(a == p[s] for s, a in changed if s not in s_r)  # only P's actions there
-    assert np.max(np.abs(reference_replay(q0, dec) - q1)) <= 1e-12
+    ref = reference_replay(q0, learned_transitions(dec), ALPHA, GAMMA)
+    assert np.max(np.abs(ref - q1)) <= 1e-12
     rb = rebuild_faithful([out])
     assert rb.matches is True
     handed = att[rs["policy"]]
@@ -347,7 +317,9 @@ def test_relearning_starts_from_p_and_replays_to_its_q_final(lineage):
     src = plain_attachments(app)
     assert np.array_equal(att["q_initial.npy"], src["q_final.npy"])
     assert np.array_equal(att["visits_initial.npy"], src["visits_final.npy"])
-    ref = reference_replay(att["q_initial.npy"], lineage["decisions"])
+    ref = reference_replay(
+        att["q_initial.npy"], learned_transitions(lineage["decisions"]), ALPHA, GAMMA
+    )
     assert np.max(np.abs(ref - att["q_final.npy"])) <= 1e-12
     rb = rebuild_faithful([lineage["rel"]])
     assert rb.matches is True
@@ -519,7 +491,7 @@ def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path,
     # q_best is the Q after the first 40 episodes: replaying them gives it
     dec, _ = plain_decisions(out)
     first = [d for d in dec if d["episode"] < 40]
-    ref = reference_replay(att["q_initial.npy"], first)
+    ref = reference_replay(att["q_initial.npy"], learned_transitions(first), ALPHA, GAMMA)
     assert np.max(np.abs(ref - att["q_best.npy"])) <= 1e-12
     assert not np.array_equal(att["q_best.npy"], att["q_final.npy"])  # learning went on
     # still P outside S_r and S_u

@@ -9,15 +9,13 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 import struct
-import subprocess
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import cli_process, one_line_error
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
@@ -26,19 +24,8 @@ from navlearn.errors import RecordingError
 from navlearn.rebuild import rebuild_faithful
 from navlearn.replay import open_recording
 
-ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 MAGIC = b"\x89MCAP0\r\n"
 MODE_NUMBER = {"POLICY": 1, "GREEDY": 2, "EXPLORE": 3}
-
-
-def navlearn(*args: object, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "navlearn.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=ENV,
-    )
 
 
 def enum_name(msg, field: str) -> str:
@@ -117,7 +104,7 @@ def same_episode(a, b) -> None:
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("replay") / "train.mcap"
-    p = navlearn(
+    p = cli_process(
         "train",
         "--trials",
         40,
@@ -312,14 +299,14 @@ def test_inspect_says_a_file_was_cut(recording, tmp_path):
     for cut, k in ((ep_end[2], 3), (ep_end[2] - 1, 2), ((ep_end[10] + ep_end[11]) // 2, 11)):
         cut_file = tmp_path / f"cut_{cut}.mcap"
         cut_file.write_bytes(data[:cut])
-        p = navlearn("inspect", cut_file, "--json")
+        p = cli_process("inspect", cut_file, "--json")
         assert p.returncode == 0, p.stderr
         out = json.loads(p.stdout)
         assert out["truncated"] is True
         assert out["episodes"] == k
-        p = navlearn("inspect", cut_file)
+        p = cli_process("inspect", cut_file)
         assert p.returncode == 0 and "CUT OFF" in p.stdout
-    p = navlearn("inspect", path, "--json")
+    p = cli_process("inspect", path, "--json")
     assert p.returncode == 0 and json.loads(p.stdout)["truncated"] is False
 
 
@@ -349,15 +336,6 @@ def test_cut_before_the_metadata_is_a_recording_error(recording, tmp_path):
             open_recording(cut_file)
 
 
-def _one_line_error(p: subprocess.CompletedProcess) -> str:
-    assert p.returncode != 0
-    assert "Traceback" not in p.stderr + p.stdout
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1, p.stderr
-    assert lines[0].startswith("navlearn: error:"), lines[0]
-    return lines[0]
-
-
 def _foreign_mcap(path: Path) -> None:
     with open(path, "wb") as f:
         w = Writer(f)
@@ -385,13 +363,13 @@ def test_inspect_rejects_what_is_not_a_recording(recording, tmp_path):
     with open(tmp_path / "foreign.mcap", "rb") as f:  # a valid MCAP file, to the plain reader
         assert make_reader(f).get_summary().statistics.message_count == 5
     for name in [*cases, "foreign.mcap"]:
-        msg = _one_line_error(navlearn("inspect", tmp_path / name))
+        msg = one_line_error(cli_process("inspect", tmp_path / name))
         assert name in msg
         with pytest.raises(RecordingError):
             open_recording(tmp_path / name)
-    assert "navlearn" in _one_line_error(navlearn("inspect", tmp_path / "foreign.mcap"))
-    _one_line_error(navlearn("inspect", tmp_path / "missing.mcap"))
-    _one_line_error(navlearn("inspect", tmp_path))  # a directory
+    assert "navlearn" in one_line_error(cli_process("inspect", tmp_path / "foreign.mcap"))
+    one_line_error(cli_process("inspect", tmp_path / "missing.mcap"))
+    one_line_error(cli_process("inspect", tmp_path))  # a directory
 
 
 def _garbage_after_magic() -> list[bytes]:
@@ -409,13 +387,13 @@ def test_inspect_rejects_damaged_records_after_the_magic(tmp_path):
     for i, content in enumerate(_garbage_after_magic()):
         f = tmp_path / f"garbage{i}.mcap"
         f.write_bytes(content)
-        _one_line_error(navlearn("inspect", f))
+        one_line_error(cli_process("inspect", f))
 
 
 def test_rebuild_follows_one_lineage(recording, tmp_path):
     path, _ = recording
     run = tmp_path / "run.mcap"
-    p = navlearn("run", "-w", "E1", "--policy", path, "--trials", 3, "-o", run, "-q")
+    p = cli_process("run", "-w", "E1", "--policy", path, "--trials", 3, "-o", run, "-q")
     assert p.returncode == 0, p.stderr
     rb = rebuild_faithful([path, run])
     assert rb.matches is True and rb.updates == rebuild_faithful([path]).updates

@@ -15,13 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from conftest import cli
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from navlearn import sequence
 from navlearn.adaptation import ChangeMonitor
-from navlearn.cli import main
 from navlearn.learner import LearnConfig
 from navlearn.replay import open_recording
 from navlearn.runs import record_training
@@ -48,10 +47,6 @@ def plain_outcomes(path: Path) -> list[str]:
 def plain_rate(path: Path) -> float:
     o = plain_outcomes(path)
     return sum(x == "REACHED" for x in o) / len(o)
-
-
-def cli(*args: object):
-    return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
 
 
 def run_adapt(out: Path, worlds, monitor, *, config=ACFG, lcfg=LCFG, seed=0):
