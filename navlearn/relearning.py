@@ -65,7 +65,7 @@ def relearn_config(base: LearnConfig | None = None, eval_trials: int | None = No
 # batched evaluations (one world each) per attempt at most, and attempts per relearning
 # before its budget runs out (one more when it does)
 CONSOLIDATE_BLOCK = 3
-CONSOLIDATE_EVALUATIONS = 120
+CONSOLIDATE_EVALUATIONS = 240
 CONSOLIDATE_ATTEMPTS = 3
 
 
