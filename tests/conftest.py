@@ -156,3 +156,34 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             break
     assert modes - {MODE_POLICY}, "no seed's relearning met a state of S_r"
     return {"train": train, "app": app, "relearn": rel}
+
+
+# -- the fast subset: ``python -m pytest -m "not slow"`` ------------------------------------
+# Integration tests are marked slow: whole modules that drive the command line, a browser,
+# Node, Ray or sweeps, and every test that uses a fixture recording real runs. The rest
+# (the pure parts and single phases) is the subset a newcomer runs in seconds.
+SLOW_MODULES = {
+    "test_browser", "test_cli_runs", "test_demo", "test_experiments", "test_fuzz",
+    "test_js_readers", "test_sequence",
+}  # fmt: skip
+SLOW_FIXTURES = {"changed", "exported", "lineage", "noisy_run", "recs", "runs", "small_runs"}
+# and single tests elsewhere that run the command line in a subprocess, kill processes or
+# simulate every start of a world (each takes about a second or more here)
+SLOW_TESTS = {
+    "test_cut_files_yield_the_complete_episodes", "test_inspect_says_a_file_was_cut",
+    "test_inspect_rejects_what_is_not_a_recording", "test_rebuild_follows_one_lineage",
+    "test_inspect_rejects_damaged_records_after_the_magic", "test_reader_agrees_with_plain_mcap",
+    "test_outcomes_and_decisions_equal_the_scalar_env", "test_sonar_matches_pymunk_ray_fan",
+    "test_a_writer_process_that_stops_answering_is_killed_and_the_file_is_readable",
+    "test_a_sigkilled_run_leaves_its_episodes_where_inspect_finds_them",
+    "test_run_from_npy_breaks_ties_to_the_lowest_action",
+}  # fmt: skip
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        module = item.module.__name__ if item.module else ""
+        name = getattr(item, "originalname", item.name)
+        fixtures = set(getattr(item, "fixturenames", ()))
+        if module in SLOW_MODULES or name in SLOW_TESTS or SLOW_FIXTURES & fixtures:
+            item.add_marker(pytest.mark.slow)
