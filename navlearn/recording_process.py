@@ -46,6 +46,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from navlearn.episode_file import DECISION_FIELDS, READING_FIELDS, EpisodeEnd, EpisodeFile
 from navlearn.errors import RecordingError
 
 OPEN, EPISODE, FINISH = 1, 2, 3
@@ -107,7 +108,10 @@ class WriterProcess:
         return self._proc.pid
 
     def episode(self, r: np.ndarray, d: np.ndarray, end: Any) -> None:
-        head = _EPISODE.pack(*end, len(d))
+        head = _EPISODE.pack(  # by name: EpisodeEnd may gain or reorder fields
+            end.index, end.seed, end.outcome, end.terminated, end.truncated, end.world_time,
+            end.ticks, len(d),
+        )  # fmt: skip
         self._write(EPISODE, b"".join((head, r.tobytes(), d.tobytes())))
 
     def flush(self) -> None:
@@ -213,8 +217,6 @@ class PolledPipe:
 
 def serve(fd: int, pipe: Any) -> None:
     """The child's loop: frames from ``pipe`` (``read(n)``) into the file open on ``fd``."""
-    from navlearn.recording import DECISION_FIELDS, READING_FIELDS, EpisodeEnd, EpisodeFile
-
     out = None
     with os.fdopen(fd, "wb") as file:
         while True:
@@ -237,7 +239,10 @@ def serve(fd: int, pipe: Any) -> None:
                 split = READING_FIELDS * (n + 1)
                 r = values[:split].reshape(n + 1, READING_FIELDS)
                 d = values[split:].reshape(n, DECISION_FIELDS)
-                end = EpisodeEnd(index, seed, outcome, bool(term), bool(trunc), world_time, ticks)
+                end = EpisodeEnd(
+                    index=index, seed=seed, outcome=outcome, terminated=bool(term),
+                    truncated=bool(trunc), world_time=world_time, ticks=ticks,
+                )  # fmt: skip
                 out.episode(r, d, end)
                 out.flush()
             elif kind == FINISH:

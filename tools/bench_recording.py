@@ -359,7 +359,7 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
 
     from navlearn import messages as m
     from navlearn.env import Reading
-    from navlearn.recording import (
+    from navlearn.episode_file import (
         DECISION_TOPICS,
         FLOAT_COLUMNS,
         INT_COLUMNS,
