@@ -1171,14 +1171,13 @@ def adapt_cmd(
     """The whole algorithm over a sequence of worlds; writes Table 2 into the run folder."""
     from navlearn.learner import LearnConfig
     from navlearn.runs import graceful_stop
-    from navlearn.sequence import AdaptConfig, adapt, table_markdown
+    from navlearn.sequence import adapt, table_markdown
     from navlearn.world import load_world
 
     names = _world_list(worlds)
     for w in names:
         load_world(w)  # unknown worlds fail before any work
-    _check_consolidate(consolidate, judge_drop, values)
-    cfg = AdaptConfig(
+    cfg = _adapt_config(
         beta=beta,
         learn_trials=learn_trials,
         relearn_trials=relearn_trials,

@@ -69,10 +69,15 @@ CONSOLIDATE_EVALUATIONS = 240
 CONSOLIDATE_ATTEMPTS = 3
 
 
+def floors_kept(judge_rates: Sequence[float], floors: Sequence[float]) -> bool:
+    """Whether every judge's world keeps its floor."""
+    return all(r >= f for r, f in zip(judge_rates, floors, strict=True))
+
+
 def judged_rank(rate: float, judge_rates: Sequence[float], floors: Sequence[float]) -> tuple:
     """What "better" means in a judged relearning: the floors kept, then this world's rate
     (or, with a floor missed, the smaller sum of shortfalls); without floors, the rate."""
-    if all(r >= f for r, f in zip(judge_rates, floors, strict=True)):
+    if floors_kept(judge_rates, floors):
         return (1, rate)
     return (0, -sum(max(0.0, f - r) for r, f in zip(judge_rates, floors, strict=True)))
 
@@ -153,7 +158,7 @@ def consolidate_policy(
     best: Consolidation | None = None
     while rank[0] == 0:
         changed = np.array([s for s in np.flatnonzero(acts != p) if s not in tried], np.int64)
-        score = failed[changed] / (1.0 + passed[changed]) if changed.size else np.zeros(0)
+        score = failed[changed] / (1.0 + passed[changed])
         by_score = np.argsort(-score, kind="stable")
         order = changed[by_score][score[by_score] > 0]
         given = False
@@ -414,7 +419,7 @@ def relearn(
     floors = [floor for _, floor in judged]
 
     def kept(judge_rates: list[float]) -> bool:
-        return all(r >= floor for r, floor in zip(judge_rates, floors, strict=True))
+        return floors_kept(judge_rates, floors)
 
     def rank(rate: float, judge_rates: list[float]) -> tuple:
         return judged_rank(rate, judge_rates, floors)
@@ -432,6 +437,10 @@ def relearn(
 
     def consolidations_from() -> float:  # the highest rate a consolidation started from
         return max((a["from"] for a in consolidations), default=-1.0)
+
+    def wants_consolidation(rate: float, judge_rates: list[float]) -> bool:
+        """The candidate reaches RS_d but misses a floor (and consolidation is on)."""
+        return consolidate and rate >= inp["rs_d"] and not kept(judge_rates)
 
     def try_consolidation(rate: float, judge_rates: list[float]) -> bool:
         """Consolidate the current candidate; whether that reached RS_d and kept the
@@ -495,9 +504,7 @@ def relearn(
                 )  # fmt: skip
                 reverted = ()
             done = (
-                consolidate
-                and rate >= inp["rs_d"]
-                and not kept(judge_rates)
+                wants_consolidation(rate, judge_rates)
                 and len(consolidations) < CONSOLIDATE_ATTEMPTS
                 and rate > consolidations_from()
                 and try_consolidation(rate, judge_rates)
@@ -517,9 +524,7 @@ def relearn(
             # the budget ran out: the relearning has converged where it has, so its last
             # candidate is consolidated too unless one already reached RS_d and the floors
             if (
-                consolidate
-                and rate >= inp["rs_d"]
-                and not kept(judge_rates)
+                wants_consolidation(rate, judge_rates)
                 and not (best["rate"] >= inp["rs_d"] and best["rank"][0] == 1)
                 and not (consolidations and consolidations[-1]["trials"] == trials)
             ):
