@@ -10,7 +10,7 @@ import sys as _sys
 
 def _quiet_stop(signum: int, _frame: object) -> None:
     """Ctrl-C or SIGTERM while the ``navlearn`` command is still importing: stop in one
-    line (``navlearn.cli.Main`` puts the usual handling back once it runs)."""
+    line (``navlearn.cli.main.Main`` puts the usual handling back once it runs)."""
     _sys.stderr.write("\nnavlearn: stopped\n")
     _os._exit(128 + signum)
 
@@ -26,4 +26,4 @@ __version__ = "0.1.0"
 ENV_ID = "navlearn/Navigation-v0"
 
 if ENV_ID not in registry:
-    register(id=ENV_ID, entry_point="navlearn.env:NavigationEnv")
+    register(id=ENV_ID, entry_point="navlearn.sim.env:NavigationEnv")

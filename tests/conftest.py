@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from navlearn.world import BUILTIN_WORLDS, Circle, StartRegion, World, load_world  # noqa: E402
+from navlearn.sim.world import BUILTIN_WORLDS, Circle, StartRegion, World, load_world  # noqa: E402
 
 if TYPE_CHECKING:
     from click.testing import Result
@@ -28,7 +28,7 @@ def cli(*args: object) -> Result:
     subprocess, and an exception that escapes the command is kept, not printed."""
     from click.testing import CliRunner
 
-    from navlearn.cli import main
+    from navlearn.cli.main import main
 
     return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
 
@@ -129,9 +129,9 @@ def write_toml(tmp_path: Path) -> Callable[..., Path]:
 def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Every kind of recording navlearn writes, tiny: a training run in E1, its policy
     applied in E2 (with a collision), and the relearning run made from that application."""
-    from navlearn.learner import LearnConfig
-    from navlearn.relearning import relearn, relearn_config
-    from navlearn.runs import record_application, record_training
+    from navlearn.adapt.relearn import relearn, relearn_config
+    from navlearn.learn.learner import LearnConfig
+    from navlearn.learn.runs import record_application, record_training
 
     d = tmp_path_factory.mktemp("small_runs")
     train = d / "train_e1.mcap"
@@ -144,8 +144,8 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         if a["outcomes"]["COLLIDED"]:
             break
     assert a["outcomes"]["COLLIDED"], "no seed gave a collision of P1 in E2"
-    from navlearn.messages import MODE_POLICY
-    from navlearn.replay import open_recording
+    from navlearn.record.messages import MODE_POLICY
+    from navlearn.replay.reader import open_recording
 
     rel = d / "p2_e2.mcap"
     cfg = relearn_config(LearnConfig(eval_every=10, eval_trials=10))

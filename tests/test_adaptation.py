@@ -12,15 +12,15 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from navlearn.adaptation import (
+from navlearn.adapt.monitor import (
     ChangeMonitor,
     collision_states,
     desired_rate,
     simulate_monitor,
     unexperienced_states,
 )
-from navlearn.learner import EpisodeResult
-from navlearn.robot import Outcome
+from navlearn.learn.learner import EpisodeResult
+from navlearn.sim.robot import Outcome
 
 # -- RS_d = RS_c + beta (RS_p - RS_c) (paper eq. 2) ----------------------------------------
 
@@ -308,8 +308,8 @@ def test_default_monitor_stays_quiet_on_an_unchanged_world():
 
 
 def test_state_neighbours_in_the_default_space():
-    from navlearn.adaptation import state_neighbours
-    from navlearn.quantizer import Quantizer, default_spec
+    from navlearn.adapt.monitor import state_neighbours
+    from navlearn.state.quantizer import Quantizer, default_spec
 
     spec = default_spec()
     qz = Quantizer(spec)

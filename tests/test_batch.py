@@ -22,9 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from navlearn import batch
-from navlearn.env import NavigationEnv
-from navlearn.learner import (
+from navlearn.learn.learner import (
     EVAL_SEED,
     LearnConfig,
     apply_policy,
@@ -34,12 +32,14 @@ from navlearn.learner import (
     evaluation_visits,
     make_env,
 )
-from navlearn.noise import BLOCK, DEFAULT, OFF, NoiseSpec, draw_block, episode_generator
-from navlearn.quantizer import Quantizer, auto_spec, default_spec
-from navlearn.recording import episode_rows
-from navlearn.robot import Outcome
-from navlearn.sensors import SensorGeometry, sense
-from navlearn.world import BUILTIN_WORLDS, load_world
+from navlearn.record.recorder import episode_rows
+from navlearn.sim import batch
+from navlearn.sim.env import NavigationEnv
+from navlearn.sim.noise import BLOCK, DEFAULT, OFF, NoiseSpec, draw_block, episode_generator
+from navlearn.sim.robot import Outcome
+from navlearn.sim.sensors import SensorGeometry, sense
+from navlearn.sim.world import BUILTIN_WORLDS, load_world
+from navlearn.state.quantizer import Quantizer, auto_spec, default_spec
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 from bench_env import steering_policy  # noqa: E402
@@ -328,9 +328,9 @@ def _q_of(policy: np.ndarray) -> np.ndarray:
     "kind", ["evaluation", "run", "monitored"], ids=["eval-starts", "random-starts", "monitor"]
 )
 def test_recordings_are_the_scalar_paths_byte_for_byte(tmp_path, monkeypatch, kind) -> None:
-    from navlearn import learner
-    from navlearn.adaptation import ChangeMonitor
-    from navlearn.runs import record_application
+    from navlearn.adapt.monitor import ChangeMonitor
+    from navlearn.learn import learner
+    from navlearn.learn.runs import record_application
 
     # the one wall-clock field of a recording is the result's wall_time: make it 0
     monkeypatch.setattr(learner, "time", types.SimpleNamespace(perf_counter=lambda: 0.0))
@@ -373,7 +373,7 @@ def test_apply_policy_counts_the_same_visits() -> None:
 
 
 def test_the_batch_setting_is_not_part_of_a_result() -> None:
-    from navlearn.experiments import stored_params
+    from navlearn.experiments.jobs import stored_params
 
     assert "batch" not in LearnConfig().to_dict()
     on = stored_params({"learn_config": LearnConfig(), "seed": 1})

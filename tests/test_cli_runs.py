@@ -23,10 +23,10 @@ from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 from navlearn.errors import RecordingError
-from navlearn.learner import LearnConfig, evaluate
-from navlearn.rebuild import rebuild_faithful
-from navlearn.replay import open_recording
-from navlearn.world import load_world
+from navlearn.learn.learner import LearnConfig, evaluate
+from navlearn.replay.reader import open_recording
+from navlearn.replay.rebuild import rebuild_faithful
+from navlearn.sim.world import load_world
 
 ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 CLI = [sys.executable, "-m", "navlearn.cli"]
@@ -205,7 +205,7 @@ def test_train_from_a_policy_and_until(trained, tmp_path):
 def test_progress_goes_to_a_log_as_lines(monkeypatch, capsys, tmp_path):
     """Off a terminal (stderr a file or pipe) a long run prints a line per tenth of its
     budget, with the latest greedy rate; --quiet prints none; stdout stays the JSON."""
-    from navlearn.cli import ProgressBar
+    from navlearn.cli.main import ProgressBar
 
     monkeypatch.setattr(ProgressBar, "LINE_EVERY", 0.0)
     bar = ProgressBar(100, "x", quiet=False)
@@ -228,7 +228,7 @@ def test_progress_goes_to_a_log_as_lines(monkeypatch, capsys, tmp_path):
 
 
 def test_train_in_another_state_space(trained, tmp_path):
-    from navlearn.quantizer import auto_spec
+    from navlearn.state.quantizer import auto_spec
 
     out, run = tmp_path / "gh.mcap", tmp_path / "gh_run.mcap"
     r = cli("train", "-w", "E1", *BUDGET, "--features", "g_h, theta_min,d_diff", "-o", out, "-q")
@@ -254,8 +254,8 @@ def test_train_in_another_state_space(trained, tmp_path):
 def _train_interrupted_at(monkeypatch, tmp_path, method: str, when) -> tuple[Path, dict]:
     """A short learning run in this process in which ``Recorder.<method>`` raises
     KeyboardInterrupt, as a second Ctrl-C does (``graceful_stop``), once ``when(rec)``."""
-    from navlearn.recording import Recorder
-    from navlearn.runs import record_training
+    from navlearn.learn.runs import record_training
+    from navlearn.record.recorder import Recorder
 
     orig = getattr(Recorder, method)
 

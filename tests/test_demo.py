@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from navlearn.demo import run_demo
-from navlearn.replay import open_recording
-from navlearn.runs import load_policy
+from navlearn.experiments.demo import run_demo
+from navlearn.learn.runs import load_policy
+from navlearn.replay.reader import open_recording
 
 TINY = {"learn_trials": 40, "apply_trials": 20, "relearn_trials": 40}
 STEPS = ["demo_1_learn_E1", "demo_2_apply_P1_E2", "demo_3_relearn_E2", "demo_4_apply_P2_E2"]
@@ -90,11 +90,11 @@ def test_the_demo_command(tmp_path, monkeypatch):
     """`navlearn demo --json`: one JSON object on stdout, the steps on stderr, exit 0."""
     from click.testing import CliRunner
 
-    import navlearn.demo
-    from navlearn.cli import main
+    import navlearn.experiments.demo
+    from navlearn.cli.main import main
 
-    monkeypatch.setattr(navlearn.demo.run_demo, "__kwdefaults__", {
-        **navlearn.demo.run_demo.__kwdefaults__, **TINY
+    monkeypatch.setattr(navlearn.experiments.demo.run_demo, "__kwdefaults__", {
+        **navlearn.experiments.demo.run_demo.__kwdefaults__, **TINY
     })  # fmt: skip
     r = CliRunner().invoke(main, ["demo", "-o", str(tmp_path), "--json", "-q"])
     assert r.exit_code == 0, r.output
@@ -108,13 +108,13 @@ def test_a_stopped_demo_command_exits_as_interrupted(tmp_path, monkeypatch):
     """The command says what it kept and exits 128 + the signal (130: Ctrl-C)."""
     from click.testing import CliRunner
 
-    import navlearn.demo
-    from navlearn.cli import main
+    import navlearn.experiments.demo
+    from navlearn.cli.main import main
 
     def stopped_demo(out, *, should_stop, **kw):
         return run_demo(out, should_stop=lambda: True, **{**kw, **TINY})
 
-    monkeypatch.setattr(navlearn.demo, "run_demo", stopped_demo)
+    monkeypatch.setattr(navlearn.experiments.demo, "run_demo", stopped_demo)
     r = CliRunner().invoke(main, ["demo", "-o", str(tmp_path)])
     assert r.exit_code == 130, r.output
     assert r.stderr.strip().splitlines()[-1] == (
@@ -136,7 +136,7 @@ def test_the_demo_is_the_readme_loop(demo, tmp_path):
     ]
     from click.testing import CliRunner
 
-    from navlearn.cli import main
+    from navlearn.cli.main import main
 
     for args in steps:
         res = CliRunner().invoke(main, [str(a) for a in [*args, "-q"]])

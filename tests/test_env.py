@@ -14,11 +14,11 @@ from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 
 import navlearn
-from navlearn.env import NavigationEnv
-from navlearn.quantizer import auto_spec
-from navlearn.robot import ACTIONS, TREAD, WHEEL_SPEED, Outcome
-from navlearn.sensors import SensorGeometry, camera, sonar
-from navlearn.world import OBJECT_RADIUS, ROBOT_RADIUS, load_world
+from navlearn.sim.env import NavigationEnv
+from navlearn.sim.robot import ACTIONS, TREAD, WHEEL_SPEED, Outcome
+from navlearn.sim.sensors import SensorGeometry, camera, sonar
+from navlearn.sim.world import OBJECT_RADIUS, ROBOT_RADIUS, load_world
+from navlearn.state.quantizer import auto_spec
 
 # SPEC 1: robot radius 0.2 m, tread 0.4 m, wheel speed 0.3 m/s, objects of radius 0.2 m,
 # sensing every 0.2 s, time limit 60 s

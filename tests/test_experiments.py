@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from navlearn import experiments as ex
-from navlearn.learner import LearnConfig
-from navlearn.replay import open_recording
-from navlearn.sequence import AdaptConfig
+from navlearn.adapt.sequence import AdaptConfig
+from navlearn.experiments import jobs as ex
+from navlearn.learn.learner import LearnConfig
+from navlearn.replay.reader import open_recording
 
 SEEDS = (0, 1)
 # two small world files (written below) where P1 learns fast and the second world breaks
@@ -121,7 +121,7 @@ def test_feature_spaces_are_figure_4() -> None:
     assert ex.space_features(
         {"image": ["g_x", "g_h"], "direction": "theta_min", "range": "d_min"}
     ) == ["g_x", "g_h", "theta_min", "d_min"]
-    from navlearn.quantizer import auto_spec
+    from navlearn.state.quantizer import auto_spec
 
     assert max(auto_spec(ex.space_features(s)).n_states for s in spaces) <= 3060
 
@@ -171,7 +171,7 @@ def my_pid(out_dir: Path, *, n: int, should_stop) -> dict:
 
 @pytest.mark.parametrize("cpus", [1, 2])
 def test_the_default_workers_are_the_cpus_this_process_may_use(tmp_path, monkeypatch, cpus):
-    from navlearn import recording
+    from navlearn.record import recorder as recording
 
     monkeypatch.setattr(recording, "usable_cpus", lambda: cpus)  # as under taskset
     jobs = [ex.Job(f"j{n}", my_pid, {"n": n}) for n in range(2)]
@@ -503,7 +503,7 @@ def test_a_ray_address_where_nothing_listens_fails_in_seconds(tmp_path: Path) ->
 
     from click.testing import CliRunner
 
-    from navlearn.cli import main
+    from navlearn.cli.main import main
 
     pytest.importorskip("ray")
     with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
@@ -528,7 +528,7 @@ def test_a_ray_address_where_nothing_listens_fails_in_seconds(tmp_path: Path) ->
 def test_cli_experiment_features(tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from navlearn.cli import main
+    from navlearn.cli.main import main
 
     args = [
         "experiment",

@@ -13,9 +13,9 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import cli
 
-from navlearn import export
-from navlearn import messages as m
-from navlearn.replay import open_recording
+from navlearn.record import messages as m
+from navlearn.replay import export
+from navlearn.replay.reader import open_recording
 
 pd = pytest.importorskip("pandas")
 
@@ -241,7 +241,7 @@ def _same_batches(a: list, b: list) -> None:
 
 @pytest.mark.parametrize("name", ["train", "app", "relearn"])
 def test_the_indexed_reader_gives_what_the_episode_reader_gives(small_runs, name, tmp_path):
-    from navlearn.indexed_columns import column_batches
+    from navlearn.replay.indexed import column_batches
 
     rec = open_recording(small_runs[name])
     fast = list(column_batches(rec, batch_bytes=20_000))  # several batches
@@ -268,7 +268,7 @@ def test_a_cut_at_a_decision_chunks_indexes_reads_as_cut(small_runs, tmp_path):
     # compact layout and refused the file), with the episode reader's complete episodes
     from mcap.reader import make_reader
 
-    from navlearn.indexed_columns import column_batches
+    from navlearn.replay.indexed import column_batches
 
     data = small_runs["train"].read_bytes()
     with open(small_runs["train"], "rb") as f:
@@ -289,9 +289,9 @@ def test_a_cut_at_a_decision_chunks_indexes_reads_as_cut(small_runs, tmp_path):
 
 
 def test_the_compact_layout_is_exported_through_the_episode_reader(small_runs, tmp_path):
-    from navlearn.indexed_columns import column_batches
-    from navlearn.repack import repack
-    from navlearn.replay_columns import Unsupported
+    from navlearn.record.repack import repack
+    from navlearn.replay.columns import Unsupported
+    from navlearn.replay.indexed import column_batches
 
     compact = tmp_path / "compact.mcap"
     repack(small_runs["app"], compact, message_indexes=False)

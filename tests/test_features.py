@@ -6,7 +6,13 @@ import itertools
 
 import pytest
 
-from navlearn.features import FEATURES, IMAGE_FEATURES, SONAR_FEATURES, all_features, sonar_features
+from navlearn.state.features import (
+    FEATURES,
+    IMAGE_FEATURES,
+    SONAR_FEATURES,
+    all_features,
+    sonar_features,
+)
 
 
 def _profile(nearest: int, farthest: int, near: float = 0.5, far: float = 2.5) -> list[float]:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from navlearn import messages as m
-from navlearn.replay import open_recording
+from navlearn.record import messages as m
+from navlearn.replay.reader import open_recording
 
 LAYOUT = Path(__file__).resolve().parent.parent / "docs" / "foxglove-layout.json"
 SCHEMAS = {

@@ -34,10 +34,10 @@ from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from navlearn.cli import main
+from navlearn.cli.main import main
 from navlearn.errors import EXPECTED
-from navlearn.runs import record_application, record_training
-from navlearn.world import MAX_OBSTACLES, MAX_TIME_LIMIT, load_world
+from navlearn.learn.runs import record_application, record_training
+from navlearn.sim.world import MAX_OBSTACLES, MAX_TIME_LIMIT, load_world
 
 LONG = os.environ.get("NAVLEARN_FUZZ", "") == "long"
 CASE_SECONDS = 30.0  # one command on one hostile input, on a loaded 2-core machine

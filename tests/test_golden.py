@@ -13,9 +13,9 @@ import pytest
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from navlearn.learner import LearnConfig
-from navlearn.noise import OFF
-from navlearn.runs import record_application, record_training
+from navlearn.learn.learner import LearnConfig
+from navlearn.learn.runs import record_application, record_training
+from navlearn.sim.noise import OFF
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 import golden  # noqa: E402
@@ -136,7 +136,7 @@ def test_parent_hashes_are_checked_not_compared(recs, tmp_path, monkeypatch):
 
 
 def test_an_rrd_saved_twice_has_the_same_digest(recs, tmp_path):
-    from navlearn import viewer
+    from navlearn.view import viewer
 
     rrds = [tmp_path / "1.rrd", tmp_path / "2.rrd"]
     for p in rrds:

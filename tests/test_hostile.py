@@ -25,8 +25,8 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from navlearn.errors import RecordingError
-from navlearn.replay import open_recording
-from navlearn.runs import graceful_stop, record_application, record_training
+from navlearn.learn.runs import graceful_stop, record_application, record_training
+from navlearn.replay.reader import open_recording
 
 ENV = {**os.environ, "RERUN_ANALYTICS": "0", "MPLBACKEND": "Agg"}
 
@@ -376,9 +376,9 @@ def test_ctrl_c_while_the_command_imports_is_one_line():
 def test_a_writer_process_that_stops_answering_is_killed_and_the_file_is_readable(
     tmp_path, monkeypatch
 ):
-    import navlearn.recording_process as rp
-    from navlearn.env import NavigationEnv
-    from navlearn.recording import Recorder
+    import navlearn.record.writer_process as rp
+    from navlearn.record.recorder import Recorder
+    from navlearn.sim.env import NavigationEnv
 
     monkeypatch.setattr(rp, "FINISH_WITHIN", 1.0)
     out = tmp_path / "w.mcap"
@@ -419,7 +419,7 @@ def _counts(path: Path, tmp: Path) -> dict[str, int]:
     assert r.exit_code in (0, 1), r.output
     if r.exit_code == 0:
         out["rebuild"] = json.loads(r.stdout)["episodes"]
-    from navlearn.viewer import view
+    from navlearn.view.viewer import view
 
     out["view"] = view([path], save=tmp / "v.rrd", spawn=False)["episodes"]
     return out

@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 from conftest import cli_process
 
-from navlearn import messages as m
-from navlearn.replay import open_recording
+from navlearn.record import messages as m
+from navlearn.replay.reader import open_recording
 
 JS = Path(__file__).parent / "js"
 NODE = shutil.which("node")

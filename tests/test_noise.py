@@ -14,10 +14,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from navlearn.cli import main
-from navlearn.env import NavigationEnv
-from navlearn.learner import LearnConfig, evaluate, evaluation_seeds, make_env
-from navlearn.noise import (
+from navlearn.cli.main import main
+from navlearn.learn.learner import LearnConfig, evaluate, evaluation_seeds, make_env
+from navlearn.learn.runs import record_application, record_training
+from navlearn.replay.reader import open_recording
+from navlearn.sim.env import NavigationEnv
+from navlearn.sim.noise import (
     BLOCK,
     DEFAULT,
     OFF,
@@ -28,10 +30,8 @@ from navlearn.noise import (
     load_noise,
     resolve_noise,
 )
-from navlearn.replay import open_recording
-from navlearn.runs import record_application, record_training
-from navlearn.sensors import SensorGeometry, sense
-from navlearn.world import WorldError, load_world, world_from_dict
+from navlearn.sim.sensors import SensorGeometry, sense
+from navlearn.sim.world import WorldError, load_world, world_from_dict
 
 # -- the spec -------------------------------------------------------------------------------
 

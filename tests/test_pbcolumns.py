@@ -10,9 +10,9 @@ import pytest
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
 
-from navlearn import messages as m
-from navlearn.pbcolumns import RowTemplate, varint
-from navlearn.recording import (
+from navlearn.record import messages as m
+from navlearn.record.pbcolumns import RowTemplate, varint
+from navlearn.record.recorder import (
     DECISION_TOPICS,
     FLOAT_COLUMNS,
     INT_COLUMNS,
@@ -108,7 +108,7 @@ def test_small_values_and_positive_sides_use_narrow_varints() -> None:
 
 
 def test_columns_of_a_real_episode_encode_like_the_readings_say() -> None:
-    from navlearn.env import NavigationEnv
+    from navlearn.sim.env import NavigationEnv
 
     env = NavigationEnv("E1")
     _, info = env.reset(seed=4)
@@ -166,7 +166,7 @@ def test_only_fields_with_a_one_byte_key_can_be_left_out() -> None:
 
 @pytest.mark.parametrize("n", [1, 3, 40])
 def test_episode_message_is_byte_identical_to_protobuf(n: int) -> None:
-    from navlearn.recording import episode_message
+    from navlearn.record.recorder import episode_message
 
     rng = np.random.default_rng(n)
     states = rng.integers(0, 3060, n).tolist()  # two-byte varints among them

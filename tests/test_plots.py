@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from navlearn import plots
-from navlearn.cli import main
-from navlearn.learner import LearnConfig
-from navlearn.replay import open_recording
-from navlearn.runs import record_application, record_training
+from navlearn.cli.main import main
+from navlearn.learn.learner import LearnConfig
+from navlearn.learn.runs import record_application, record_training
+from navlearn.replay.reader import open_recording
+from navlearn.view import plots
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TABLE = {

@@ -9,8 +9,8 @@ from bisect import bisect_right
 import numpy as np
 import pytest
 
-from navlearn.features import IMAGE_FEATURES, sonar_features
-from navlearn.quantizer import (
+from navlearn.state.features import IMAGE_FEATURES, sonar_features
+from navlearn.state.quantizer import (
     FEATURE_RANGES,
     FeatureBins,
     Quantizer,

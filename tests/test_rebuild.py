@@ -20,15 +20,15 @@ from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from navlearn import messages as m
-from navlearn.adaptation import collision_states
+from navlearn.adapt.monitor import collision_states
+from navlearn.adapt.relearn import RELEARN_CONFIG, relearn
 from navlearn.errors import RecordingError
-from navlearn.learner import LearnConfig
-from navlearn.quantizer import auto_spec
-from navlearn.rebuild import rebuild_faithful, rebuild_offline
-from navlearn.relearning import RELEARN_CONFIG, relearn
-from navlearn.replay import open_recording
-from navlearn.runs import record_application, record_training
+from navlearn.learn.learner import LearnConfig
+from navlearn.learn.runs import record_application, record_training
+from navlearn.record import messages as m
+from navlearn.replay.reader import open_recording
+from navlearn.replay.rebuild import rebuild_faithful, rebuild_offline
+from navlearn.state.quantizer import auto_spec
 
 CFG = LearnConfig(eval_every=20, eval_trials=20)
 TRAIN = ["--trials", 40, "--eval-every", 20, "--eval-trials", 20, "--quiet"]

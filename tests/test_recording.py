@@ -223,7 +223,7 @@ def test_the_proto_text_is_the_schema_in_the_file(train):
     exactly the fields, numbers, types and labels of the descriptors a recording embeds."""
     from google.protobuf import descriptor_pb2
 
-    from navlearn.messages import proto_source
+    from navlearn.record.messages import proto_source
 
     text = proto_source()
     F = descriptor_pb2.FieldDescriptorProto
@@ -407,7 +407,7 @@ def test_log_time_is_simulation_time(train):
 
 
 def test_world_scene(train):
-    from navlearn.world import load_world
+    from navlearn.sim.world import load_world
 
     plain, _ = train
     [(t, scene)] = plain.topic("/world")
@@ -427,7 +427,7 @@ def test_world_scene(train):
 
 
 def test_metadata_record(train, run):
-    from navlearn.quantizer import QuantizerSpec
+    from navlearn.state.quantizer import QuantizerSpec
 
     for plain, phase, seed in ((train[0], "learning", 3), (run[0], "application", 0)):
         meta = plain.metadata["navlearn"]
@@ -579,11 +579,11 @@ def test_same_seed_same_recording(runs):
 
 @pytest.mark.parametrize("writer", ["inline", "process"])
 def test_recorder_wraps_a_plain_random_agent(tmp_path, writer):
-    from navlearn.env import NavigationEnv
-    from navlearn.messages import MODE_EXPLORE, MODE_GREEDY, MODE_POLICY
-    from navlearn.recording import Recorder
-    from navlearn.replay import open_recording
-    from navlearn.wrappers import HoldAction
+    from navlearn.record.messages import MODE_EXPLORE, MODE_GREEDY, MODE_POLICY
+    from navlearn.record.recorder import Recorder
+    from navlearn.replay.reader import open_recording
+    from navlearn.sim.env import NavigationEnv
+    from navlearn.sim.wrappers import HoldAction
 
     path = tmp_path / "random.mcap"
     env = Recorder(
@@ -678,8 +678,8 @@ def test_recorder_wraps_a_plain_random_agent(tmp_path, writer):
 
 
 def test_recorder_refuses_to_overwrite(tmp_path):
-    from navlearn.env import NavigationEnv
-    from navlearn.recording import Recorder
+    from navlearn.record.recorder import Recorder
+    from navlearn.sim.env import NavigationEnv
 
     path = tmp_path / "taken.mcap"
     path.write_bytes(b"keep me")
@@ -739,9 +739,9 @@ def test_rerun_converts_a_recording(train, tmp_path):
 
 def _small_recorder(path, writer: str):
     """A Recorder over the held-action E1 env, for the tests of the writer itself."""
-    from navlearn.env import NavigationEnv
-    from navlearn.recording import Recorder
-    from navlearn.wrappers import HoldAction
+    from navlearn.record.recorder import Recorder
+    from navlearn.sim.env import NavigationEnv
+    from navlearn.sim.wrappers import HoldAction
 
     env = HoldAction(NavigationEnv("E1", observation="state"))
     return Recorder(env, path, metadata={"phase": "x"}, writer=writer)
@@ -819,9 +819,9 @@ def test_a_writer_process_that_writes_much_to_stderr_does_not_hang(tmp_path, mon
 
 
 def test_the_writer_choice(tmp_path, monkeypatch):
-    from navlearn import recording
-    from navlearn.env import NavigationEnv
-    from navlearn.recording import Recorder
+    from navlearn.record import recorder as recording
+    from navlearn.record.recorder import Recorder
+    from navlearn.sim.env import NavigationEnv
 
     def make(name: str, **kw):
         env = NavigationEnv("E1", observation="state")

@@ -21,13 +21,13 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
-from navlearn.adaptation import collision_states, desired_rate
-from navlearn.learner import LearnConfig
-from navlearn.rebuild import rebuild_faithful
-from navlearn.relearning import RELEARN_CONFIG, NothingToRelearn, relearn
-from navlearn.replay import open_recording
-from navlearn.runs import load_policy, record_application, record_training
-from navlearn.world import load_world
+from navlearn.adapt.monitor import collision_states, desired_rate
+from navlearn.adapt.relearn import RELEARN_CONFIG, NothingToRelearn, relearn
+from navlearn.learn.learner import LearnConfig
+from navlearn.learn.runs import load_policy, record_application, record_training
+from navlearn.replay.reader import open_recording
+from navlearn.replay.rebuild import rebuild_faithful
+from navlearn.sim.world import load_world
 
 CFG = LearnConfig(eval_every=20, eval_trials=20)
 REL_CFG = replace(RELEARN_CONFIG, eval_trials=20)
@@ -259,7 +259,7 @@ def test_a_confirmed_rs_d_stops_after_that_many_evaluations_in_a_row(lineage, tm
 def test_s_r_falls_back_to_time_outs_where_p_never_collides(lineage, tmp_path):
     # a world whose trials end after 3 sensing periods: every trial times out, so S_r
     # from collisions is empty, and fallback_on makes it from the time-outs instead
-    from navlearn.world import world_from_dict
+    from navlearn.sim.world import world_from_dict
 
     d = load_world("E2").to_dict()
     d.update(name="E2-short", time_limit=0.6)
@@ -462,7 +462,7 @@ def test_a_cut_off_application_recording_still_relearns(lineage, tmp_path):
 def _relearn_scripted(lineage, out, monkeypatch, rates, max_trials: int) -> dict:
     """relearn in batches of 20 with every greedy evaluation's rate taken from ``rates``
     (P's own first), RS_p 0.9 so that RS_d stays out of reach."""
-    import navlearn.relearning as relearning_module
+    import navlearn.adapt.relearn as relearning_module
 
     script = iter(rates)
     monkeypatch.setattr(
@@ -478,7 +478,7 @@ def _relearn_scripted(lineage, out, monkeypatch, rates, max_trials: int) -> dict
 
 
 def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path, monkeypatch):
-    from navlearn.runs import load_policy
+    from navlearn.learn.runs import load_policy
 
     # P itself, then after 20, 40, 60, 80 trials: the second batch is the best; RS_d not met
     out = tmp_path / "best.mcap"
@@ -512,7 +512,7 @@ def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path,
 
 
 def test_p_itself_is_handed_on_when_no_evaluation_beats_it(lineage, tmp_path, monkeypatch):
-    from navlearn.runs import load_policy
+    from navlearn.learn.runs import load_policy
 
     out = tmp_path / "p_kept.mcap"
     rs = _relearn_scripted(lineage, out, monkeypatch, [0.3, 0.1, 0.2], 40)  # P, then lower
@@ -610,8 +610,8 @@ def test_relearn_without_an_output_writes_beside_its_recording(lineage, tmp_path
 def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, monkeypatch):
     """widen_stuck=2: two evaluations in a row below the best (P's 0.3) make time-outs
     widen S_r from then on; without it, the same relearning never widens by them."""
-    import navlearn.relearning as relearning_module
-    from navlearn.world import world_from_dict
+    import navlearn.adapt.relearn as relearning_module
+    from navlearn.sim.world import world_from_dict
 
     d = load_world("E2").to_dict()
     d.update(name="E2-short", time_limit=1.0)  # most relearning trials time out
@@ -647,7 +647,7 @@ def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, m
 
 def _scripted(monkeypatch, scripts: dict[str, list[float]]) -> None:
     """evaluate() answers from a script per world, in call order."""
-    import navlearn.relearning as relearning_module
+    import navlearn.adapt.relearn as relearning_module
 
     its = {name: iter(rates) for name, rates in scripts.items()}
     monkeypatch.setattr(
@@ -710,7 +710,7 @@ def test_a_judge_floor_outside_0_1_is_refused(lineage, tmp_path):
 def _fake_visits(monkeypatch, model) -> list[list[int]]:
     """evaluation_visits answered by ``model(actions, world_name)`` -> (rate, passed,
     failed); the actions of every call are kept, in order."""
-    import navlearn.relearning as relearning_module
+    import navlearn.adapt.relearn as relearning_module
 
     calls: list[list[int]] = []
 
@@ -736,7 +736,7 @@ def test_consolidation_gives_back_the_states_the_judges_fail_through(monkeypatch
     needs, stays relearned, and 2, which no failure passes through, is never tried."""
     from types import SimpleNamespace
 
-    from navlearn.relearning import consolidate_policy
+    from navlearn.adapt.relearn import consolidate_policy
 
     def model(acts, name):
         if name == "A":
@@ -766,7 +766,7 @@ def test_a_block_that_drops_rs_d_or_does_not_raise_the_rank_is_not_given_back(mo
     is tried twice; 4, which B's floor needs, does."""
     from types import SimpleNamespace
 
-    from navlearn.relearning import consolidate_policy
+    from navlearn.adapt.relearn import consolidate_policy
 
     def model(acts, name):
         if name == "A":
@@ -799,8 +799,8 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
     consolidation gives two relearned states back to P, keeps the floor, and ends the
     relearning. The policy handed on has P's rows there and the learned ones elsewhere
     in S_r, and rebuild and the next phase of the lineage read it so."""
-    import navlearn.relearning as relearning_module
-    from navlearn.relearning import Consolidation, relearn_inputs
+    import navlearn.adapt.relearn as relearning_module
+    from navlearn.adapt.relearn import Consolidation, relearn_inputs
 
     _scripted(monkeypatch, {"E2": [0.3, 0.95], "E1": [0.9, 0.5]})
     s_r = sorted(relearn_inputs(lineage["app"], rs_prev=0.9)["s_r"])

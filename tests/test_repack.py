@@ -16,8 +16,8 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message, MessageIndex
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from navlearn.cli import main
-from navlearn.replay import open_recording
+from navlearn.cli.main import main
+from navlearn.replay.reader import open_recording
 
 
 def messages(path: Path) -> list[tuple[int, int, bytes]]:
@@ -112,8 +112,8 @@ def test_repack_salvages_a_cut_off_file(small_runs, tmp_path, cut):
     # every decision message belongs to a whole episode
     assert rec.scan()["channels"].get("/state", 0) == sum(e.steps for e in want)
     meta = {m.name: m.metadata for m in make_reader(open(out, "rb")).iter_metadata()}
-    assert meta["navlearn.repack"]["source_truncated"] == "true"
-    assert meta["navlearn.repack"]["source"] == "cut.mcap"
+    assert meta["navlearn.record.repack"]["source_truncated"] == "true"
+    assert meta["navlearn.record.repack"]["source"] == "cut.mcap"
     r = CliRunner().invoke(main, ["inspect", str(out)])
     assert "repacked     from cut.mcap (cut off: its complete episodes, salvaged)" in r.output
     assert "CUT OFF" not in r.output
@@ -139,7 +139,7 @@ def test_the_seeking_reader_gives_navlearns_decisions(small_runs):
     the file: the same states, actions, modes and outcomes as navlearn's reader."""
     from mcap_protobuf.decoder import DecoderFactory
 
-    from navlearn import messages as m
+    from navlearn.record import messages as m
 
     for name in ("train", "app", "relearn"):
         got: dict[str, list] = {"/state": [], "/action": [], "/episode": []}

@@ -1,4 +1,4 @@
-"""navlearn's reader (``navlearn.replay``) against the plain ``mcap`` reader, on whole files
+"""navlearn's reader (``navlearn.replay.reader``) against the plain ``mcap`` reader, on whole files
 and on files cut off at hundreds of bytes (SPEC 5: a cut file yields every episode that
 ended before its last complete chunk, and the tools say it was cut off), plus files that
 are not recordings at all, and the faithful rebuild.
@@ -21,8 +21,8 @@ from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
 from navlearn.errors import RecordingError
-from navlearn.rebuild import rebuild_faithful
-from navlearn.replay import open_recording
+from navlearn.replay.reader import open_recording
+from navlearn.replay.rebuild import rebuild_faithful
 
 MAGIC = b"\x89MCAP0\r\n"
 MODE_NUMBER = {"POLICY": 1, "GREEDY": 2, "EXPLORE": 3}

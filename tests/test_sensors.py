@@ -8,7 +8,7 @@ import numpy as np
 import pymunk
 import pytest
 
-from navlearn.sensors import (
+from navlearn.sim.sensors import (
     CAMERA_HALF_FOV,
     N_SONAR,
     SONAR_ANGLES,
@@ -19,7 +19,7 @@ from navlearn.sensors import (
     camera,
     sonar,
 )
-from navlearn.world import BUILTIN_WORLDS, ROBOT_RADIUS, Circle, StartRegion, World, load_world
+from navlearn.sim.world import BUILTIN_WORLDS, ROBOT_RADIUS, Circle, StartRegion, World, load_world
 
 # The reference is built from SPEC 1, not from the module's constants: 12 sonars every
 # 30 degrees counter-clockwise from the heading, each a 30-degree cone, range 0-3 m.

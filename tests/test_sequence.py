@@ -19,13 +19,13 @@ from conftest import cli
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from navlearn import sequence
-from navlearn.adaptation import ChangeMonitor
-from navlearn.learner import LearnConfig
-from navlearn.replay import open_recording
-from navlearn.runs import record_training
-from navlearn.sequence import AdaptConfig, adapt, table_from_recordings
-from navlearn.world import load_world
+from navlearn.adapt import sequence
+from navlearn.adapt.monitor import ChangeMonitor
+from navlearn.adapt.sequence import AdaptConfig, adapt, table_from_recordings
+from navlearn.learn.learner import LearnConfig
+from navlearn.learn.runs import record_training
+from navlearn.replay.reader import open_recording
+from navlearn.sim.world import load_world
 
 ACFG = AdaptConfig(
     learn_trials=40, apply_trials=30, min_apply=10, relearn_trials=40, eval_trials=20
@@ -233,7 +233,7 @@ def test_a_policy_that_never_succeeded_cannot_drop(zero_rate_p1):
 
 def test_a_world_file_in_the_sequence_names_its_recordings_by_its_stem(changed, tmp_path):
     import navlearn
-    from navlearn.sequence import world_slug
+    from navlearn.adapt.sequence import world_slug
 
     world_file = tmp_path / "maps" / "my_e2.toml"
     world_file.parent.mkdir()
@@ -251,7 +251,7 @@ def test_a_world_file_in_the_sequence_names_its_recordings_by_its_stem(changed, 
 def test_table_2_keeps_the_order_of_the_sequence(changed, tmp_path):
     """A world file whose name sorts before E1 is still the second world (column 2)."""
     import navlearn
-    from navlearn.experiments import aggregate_table2
+    from navlearn.experiments.jobs import aggregate_table2
 
     world_file = tmp_path / "second.toml"
     text = (Path(navlearn.__file__).parent / "worlds" / "E2.toml").read_text()
@@ -278,7 +278,7 @@ def test_table_2_keeps_the_order_of_the_sequence(changed, tmp_path):
 def test_relearn_on_time_outs_makes_s_r_of_their_last_states(changed, tmp_path, widen_on):
     from dataclasses import replace
 
-    from navlearn.adaptation import collision_states
+    from navlearn.adapt.monitor import collision_states
 
     out = tmp_path / "run"
     cfg = replace(ACFG, relearn_on=("TIMEOUT",), widen_on=widen_on)
@@ -329,7 +329,7 @@ def test_every_phase_reports_progress(changed, tmp_path):
 
 
 def test_adapt_prints_progress_lines_in_a_log(tmp_path, monkeypatch):
-    from navlearn.cli import ProgressBar
+    from navlearn.cli.main import ProgressBar
 
     monkeypatch.setattr(ProgressBar, "LINE_EVERY", 0.0)
     r = cli("adapt", "--worlds", "E1", "-o", tmp_path / "run", "--learn-trials", 40,
@@ -406,9 +406,9 @@ def test_judge_drop_judges_a_relearning_on_the_earlier_worlds(changed, tmp_path,
     import shutil
     from dataclasses import replace
 
-    from navlearn.learner import evaluate
-    from navlearn.relearning import relearn_config
-    from navlearn.runs import load_policy
+    from navlearn.adapt.relearn import relearn_config
+    from navlearn.learn.learner import evaluate
+    from navlearn.learn.runs import load_policy
 
     seen: list = []
     real = sequence.relearn
@@ -483,7 +483,7 @@ def test_judge_floors_come_from_the_worlds_first_policy_on_resume(changed, tmp_p
     import shutil
     from dataclasses import replace
 
-    from navlearn.runs import load_policy
+    from navlearn.learn.runs import load_policy
 
     used: list = []
     real = sequence._judges

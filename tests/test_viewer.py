@@ -1,4 +1,4 @@
-"""The rerun viewer: its pure helpers, its fast reader against navlearn.replay, and the
+"""The rerun viewer: its pure helpers, its fast reader against navlearn.replay.reader, and the
 .rrd it writes, read back with rerun's own reader and held against the MCAP recording.
 
 No test spawns a viewer, opens a window or a port: every view goes to an .rrd file.
@@ -15,15 +15,16 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from navlearn import messages as m
-from navlearn import replay_columns, viewer
-from navlearn.cli import main
+from navlearn.cli.main import main
 from navlearn.errors import RecordingError
-from navlearn.learner import LearnConfig
-from navlearn.noise import OFF
-from navlearn.quantizer import default_spec
-from navlearn.replay import open_recording
-from navlearn.runs import record_training
+from navlearn.learn.learner import LearnConfig
+from navlearn.learn.runs import record_training
+from navlearn.record import messages as m
+from navlearn.replay import columns as replay_columns
+from navlearn.replay.reader import open_recording
+from navlearn.sim.noise import OFF
+from navlearn.state.quantizer import default_spec
+from navlearn.view import viewer
 
 os.environ.pop("FORCE_RERUN_ANALYTICS", None)  # rerun 0.41's only analytics switch; keep it off
 
@@ -293,8 +294,8 @@ def _view(paths: list[Path], out: Path, **kw) -> tuple[dict, Rrd]:
 def test_view_draws_the_true_sonar_beside_the_sensed(runs: dict[str, Path], tmp_path: Path):
     """A noisy recording (the default) shows the true ranges, exact from the pose, beside
     the sensed ones; a recording made with noise off has nothing to show beside them."""
-    from navlearn.sensors import SensorGeometry, sonar_ranges
-    from navlearn.world import world_from_dict
+    from navlearn.sim.sensors import SensorGeometry, sonar_ranges
+    from navlearn.sim.world import world_from_dict
 
     rec = open_recording(runs["train"])
     world = world_from_dict(rec.world_data())
@@ -519,7 +520,7 @@ def test_the_readers_record_layout_is_the_mcap_librarys() -> None:
     from mcap.opcode import Opcode
     from mcap.writer import CompressionType, Writer
 
-    from navlearn import replay
+    from navlearn.replay import reader as replay
 
     for name in ("HEADER", "FOOTER", "SCHEMA", "CHANNEL", "MESSAGE", "CHUNK", "MESSAGE_INDEX",
                  "ATTACHMENT", "METADATA", "DATA_END", "ATTACHMENT_INDEX", "METADATA_INDEX"):  # fmt: skip

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from navlearn.cli import main
-from navlearn.world import (
+from navlearn.cli.main import main
+from navlearn.sim.world import (
     BUILTIN_WORLDS,
     EARLIER_WORLDS,
     OBJECT_RADIUS,

@@ -35,13 +35,13 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from navlearn.adaptation import collision_states
-from navlearn.learner import evaluate
-from navlearn.messages import MODE_EXPLORE
-from navlearn.relearning import NothingToRelearn, relearn
-from navlearn.replay import open_recording
-from navlearn.runs import load_policy
-from navlearn.world import load_world
+from navlearn.adapt.monitor import collision_states
+from navlearn.adapt.relearn import NothingToRelearn, relearn
+from navlearn.learn.learner import evaluate
+from navlearn.learn.runs import load_policy
+from navlearn.record.messages import MODE_EXPLORE
+from navlearn.replay.reader import open_recording
+from navlearn.sim.world import load_world
 
 EVERY_FAILURE = ("COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
 

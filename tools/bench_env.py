@@ -1,5 +1,5 @@
 """Environment steps per second: navlearn's NavigationEnv against Gymnasium's CartPole-v1,
-and fixed-policy evaluation: the scalar env against the batched simulator (navlearn.batch).
+and fixed-policy evaluation: the scalar env against the batched simulator (navlearn.sim.batch).
 
 Every env step is a full environment step with a random action: pymunk motion and
 contacts, the 12 sonars, the camera, the quantiser and the Gymnasium bookkeeping.
@@ -35,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 import navlearn
-from navlearn.env import NavigationEnv
+from navlearn.sim.env import NavigationEnv
 
 TARGET_STEPS_PER_S = 20_000
 TARGET_RATIO = 0.15
@@ -89,7 +89,7 @@ def steering_policy(seed: int = 5, mix: float = 0.1, spec: Any = None) -> np.nda
     turn from a near obstacle ahead, a random action in a fraction ``mix`` of the states
     (it reaches, collides and times out, as a learned policy in a changed world does;
     tests/test_batch.py holds the batched simulator to the env with it)."""
-    from navlearn.quantizer import Quantizer, default_spec
+    from navlearn.state.quantizer import Quantizer, default_spec
 
     q = Quantizer(spec or default_spec())
     pol = np.zeros(q.n_states, np.int64)
@@ -111,10 +111,16 @@ def steering_policy(seed: int = 5, mix: float = 0.1, spec: Any = None) -> np.nda
 
 def _evaluations(world: str) -> tuple[dict[str, tuple[int, Callable[[], Any]]], dict[int, int]]:
     """name -> (starts, run), and the sensing periods the first N starts simulate."""
-    from navlearn.learner import EVAL_SEED, LearnConfig, evaluate, evaluation_seeds, simulate_batch
-    from navlearn.noise import DEFAULT
-    from navlearn.quantizer import default_spec
-    from navlearn.world import load_world
+    from navlearn.learn.learner import (
+        EVAL_SEED,
+        LearnConfig,
+        evaluate,
+        evaluation_seeds,
+        simulate_batch,
+    )
+    from navlearn.sim.noise import DEFAULT
+    from navlearn.sim.world import load_world
+    from navlearn.state.quantizer import default_spec
 
     w = load_world(world)
     policy = steering_policy().tolist()

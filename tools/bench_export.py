@@ -35,7 +35,7 @@ def _child(recording: str, out: str) -> None:
     """One timed export in this process; prints JSON (seconds, cpu, decisions, peak RSS)."""
     before = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
-    from navlearn.export import export_parquet
+    from navlearn.replay.export import export_parquet
 
     r = export_parquet([recording], out, episodes_output=out + ".episodes", force=True)
     dt = time.perf_counter() - t0
@@ -58,11 +58,11 @@ def _child(recording: str, out: str) -> None:
 
 def _split(recording: str, out: str) -> None:
     """The two halves of an export timed apart (CPU seconds): decoding the recording into
-    columns (navlearn.indexed_columns), then the columns into Parquet row groups."""
+    columns (navlearn.replay.indexed), then the columns into Parquet row groups."""
     import pyarrow.parquet as pq
 
-    from navlearn import export
-    from navlearn.replay import open_recording
+    from navlearn.replay import export
+    from navlearn.replay.reader import open_recording
 
     rec = open_recording(recording)
     c0 = time.process_time()
@@ -92,8 +92,8 @@ def _chunk_floor(recording: str) -> dict[str, float]:
     import struct
     import zlib
 
-    from navlearn.repack import _read_records
-    from navlearn.replay import OP_CHUNK, _decompress
+    from navlearn.record.repack import _read_records
+    from navlearn.replay.reader import OP_CHUNK, _decompress
 
     chunks = []
     with open(recording, "rb") as f:
@@ -114,7 +114,7 @@ def _chunk_floor(recording: str) -> dict[str, float]:
 
 
 def run_once(recording: Path, out: Path, kind: str = "--child") -> dict[str, Any]:
-    """Time one export in a fresh interpreter (the import of navlearn.export included)."""
+    """Time one export in a fresh interpreter (the import of navlearn.replay.export included)."""
     cmd = [sys.executable, __file__, kind, str(recording), str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])

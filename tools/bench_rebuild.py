@@ -1,6 +1,6 @@
 """Faithful rebuild speed on a recording of at least 1,000,000 decisions (issue 4).
 
-Times :func:`navlearn.rebuild.rebuild_faithful` (replay every recorded ``learned``
+Times :func:`navlearn.replay.rebuild.rebuild_faithful` (replay every recorded ``learned``
 transition from ``q_initial.npy`` through ``td_update`` and compare with ``q_final.npy``)
 on a real recorded training run, median of ``--repeats``, in decisions per second
 (target >= 200,000). Then shows where the time goes, each part timed on its own in the
@@ -9,7 +9,7 @@ same process, interleaved repeat by repeat:
   (i)   the plain ``mcap`` library reader (``make_reader(f).iter_messages()``) iterating
         every message, no decoding;
   (ii)  the same reader asked for ``/episode`` only (``topics=["/episode"]``);
-  (iii) ``navlearn.replay``: ``open_recording`` + ``Recording.episodes()`` (the columns
+  (iii) ``navlearn.replay.reader``: ``open_recording`` + ``Recording.episodes()`` (the columns
         of every episode as arrays), no replay;
   (iv)  the replay loop alone (the loop body of ``rebuild_faithful``) on episodes
         already in memory;
@@ -44,9 +44,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from navlearn.qlearning import to_rows
-from navlearn.rebuild import rebuild_faithful, replay_episode
-from navlearn.replay import open_recording
+from navlearn.learn.qlearning import to_rows
+from navlearn.replay.reader import open_recording
+from navlearn.replay.rebuild import rebuild_faithful, replay_episode
 
 TARGET = 200_000  # decisions per second
 MIN_DECISIONS = 1_000_000
@@ -104,7 +104,7 @@ def mcap_episodes(path: Path) -> int:
 
 
 def replay_episodes(path: Path) -> list:
-    """(iii) navlearn.replay: open, then every episode's columns, no replay."""
+    """(iii) navlearn.replay.reader: open, then every episode's columns, no replay."""
     return list(open_recording(path).episodes())
 
 
@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         "rebuild_faithful (whole)": lambda: rebuild_faithful([path]),
         "(i) mcap reader, all messages": lambda: mcap_all(path),
         "(ii) mcap reader, /episode only": lambda: mcap_episodes(path),
-        "(iii) navlearn.replay episodes (no replay)": lambda: replay_episodes(path),
+        "(iii) navlearn.replay.reader episodes (no replay)": lambda: replay_episodes(path),
         "open_recording + 3 attachments": lambda: open_and_attachments(path),
         "(iv) replay loop on in-memory columns": lambda: replay_loop(
             episodes, q0, v0, alpha, gamma

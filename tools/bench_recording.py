@@ -3,8 +3,8 @@
 (a) overhead: the same training run (same seed, same trials, E1,
     ``LearnConfig(eval_every=10**9, eval_trials=1)`` so that greedy evaluation does not
     dominate: the one evaluation ``train`` runs at its last trial has a single trial) with
-    and without the :class:`navlearn.recording.Recorder`, attached exactly as
-    ``navlearn.runs.record_training`` does it (``runs.recorder_factory``), interleaved
+    and without the :class:`navlearn.record.recorder.Recorder`, attached exactly as
+    ``navlearn.learn.runs.record_training`` does it (``runs.recorder_factory``), interleaved
     repeat by repeat. Times are end to end: the recorded run includes opening the file,
     the initial attachments and ``Recorder.finish`` (final attachments, summary, fsync).
     Reported: decisions/s of each and the cost ratio 1 - rec/plain (target <= 25 %).
@@ -21,10 +21,10 @@
 (f) where the recording time goes (``--breakdown``), in microseconds per decision, each
     part of ``Recorder._end_episode`` timed alone on the episodes of the (a) recording:
     the columns from the readings, the columnar encoding of the six decision topics
-    (``navlearn.pbcolumns``), zstd, the ``/episode`` message; and, for comparison, the
+    (``navlearn.record.pbcolumns``), zstd, the ``/episode`` message; and, for comparison, the
     six protobuf objects a decision that the Recorder serialised before; set against the
     measured cost 1/rec - 1/plain of (a).
-(e) layout ablation, for the reasons in ``navlearn/recording.py``: the largest recording
+(e) layout ablation, for the reasons in ``navlearn/record/recorder.py``: the largest recording
     rewritten message for message with the mcap library's Writer in other layouts (with
     per-message indexes; one 4 MiB chunk for many episodes instead of two chunks per
     episode; lz4 and no compression), bytes per decision of each.
@@ -61,12 +61,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from navlearn.learner import LearnConfig, train
-from navlearn.qlearning import new_q, new_visits
-from navlearn.quantizer import default_spec
-from navlearn.recording import Recorder
-from navlearn.runs import recorder_factory, run_metadata
-from navlearn.world import load_world
+from navlearn.learn.learner import LearnConfig, train
+from navlearn.learn.qlearning import new_q, new_visits
+from navlearn.learn.runs import recorder_factory, run_metadata
+from navlearn.record.recorder import Recorder
+from navlearn.sim.world import load_world
+from navlearn.state.quantizer import default_spec
 
 TARGET_COST = 0.25  # recording may cost at most 25 % of the decision rate
 TARGET_BYTES = 150  # bytes per recorded decision
@@ -347,7 +347,7 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
     The episodes of ``path`` are read back (sensors included) and turned into the
     readings and decisions the Recorder holds when an episode ends; each part of
     ``Recorder._end_episode`` is then timed alone over all of them: the columns, the
-    columnar encoding of the six decision topics (``navlearn.pbcolumns``), zstd, and the
+    columnar encoding of the six decision topics (``navlearn.record.pbcolumns``), zstd, and the
     ``/episode`` message. For comparison, the per-message path the Recorder used before
     (six protobuf objects serialised a decision) on the same values.
     """
@@ -357,9 +357,8 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
     from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
 
-    from navlearn import messages as m
-    from navlearn.env import Reading
-    from navlearn.episode_file import (
+    from navlearn.record import messages as m
+    from navlearn.record.episode_file import (
         DECISION_TOPICS,
         FLOAT_COLUMNS,
         INT_COLUMNS,
@@ -368,7 +367,8 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
         decision_template,
         episode_rows,
     )
-    from navlearn.replay import open_recording
+    from navlearn.replay.reader import open_recording
+    from navlearn.sim.env import Reading
 
     episodes = []
     for ep in open_recording(path).episodes(sensors=True):
@@ -665,7 +665,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.trials <= 0 or args.repeats <= 0:
         parser.error("--trials and --repeats must be positive")
     args.dir.mkdir(parents=True, exist_ok=True)
-    from navlearn.recording import usable_cpus
+    from navlearn.record.recorder import usable_cpus
 
     writer = args.writer
     if writer == "auto":  # as navlearn train decides it, on this machine before pinning
@@ -743,7 +743,7 @@ def main(argv: list[str] | None = None) -> int:
 
     say("(b) bytes per decision (zstd, default layout; compact: the same file repacked without")
     say("    message indexes, navlearn repack --compact)")
-    from navlearn.repack import repack
+    from navlearn.record.repack import repack
 
     out["sizes"] = []
     for p in files:

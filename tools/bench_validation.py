@@ -2,14 +2,14 @@
 
 A whole-machine benchmark run against an earlier commit (``tools/bench_against.py``)
 swings by tens of percent between repeats on a shared 2-core machine, far more than
-the 3 % to be shown. The checks live in the reader (``navlearn.replay``), so this
+the 3 % to be shown. The checks live in the reader (``navlearn.replay.reader``), so this
 loads the earlier commit's ``replay.py`` beside this one, in the same process pinned to
 one CPU, and times both readers listing every episode of one recording, interleaved
 repeat by repeat; then the faithful rebuild with this reader, so the reader's change
 can be put against the rebuild's whole time.
 
-    git archive REV navlearn/replay.py | tar -x -C /tmp/base
-    python tools/bench_validation.py RECORDING.mcap /tmp/base/navlearn/replay.py
+    git archive REV navlearn/replay/reader.py | tar -x -C /tmp/base
+    python tools/bench_validation.py RECORDING.mcap /tmp/base/navlearn/replay/reader.py
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ import statistics
 import sys
 import time
 
-import navlearn.replay as new
-from navlearn.rebuild import rebuild_faithful
+import navlearn.replay.reader as new
+from navlearn.replay.rebuild import rebuild_faithful
 
 
 def load(path: str):

@@ -3,8 +3,8 @@
 A recording of a million decisions takes minutes to learn, so the benchmark writes a
 synthetic but valid one: 40 E1 episodes are sensed once by the real environment (a noisy
 steer-to-target rule over held actions), then a replay environment plays them back, over
-and over, through the real :class:`navlearn.recording.Recorder`. The file is a navlearn recording like any
-other (it opens with ``navlearn.replay`` and ``navlearn inspect``); only the physics was
+and over, through the real :class:`navlearn.record.recorder.Recorder`. The file is a navlearn recording like any
+other (it opens with ``navlearn.replay.reader`` and ``navlearn inspect``); only the physics was
 skipped for the copies.
 
 Each repeat runs ``view`` end to end in a fresh process (importing rerun, reading the
@@ -60,7 +60,7 @@ class ReplayEnv(gym.Env):
         return r.state, {"state": r.state, "reading": r}
 
     def step(self, action: Any):
-        from navlearn.robot import Outcome
+        from navlearn.sim.robot import Outcome
 
         readings, _actions, outcome = self._episodes[self._k]
         self._i += 1
@@ -87,8 +87,8 @@ def _steer(visible: bool, g_x: float) -> int:
 
 def sense_episodes(world: str, n: int, seed: int) -> list[tuple[list[Any], list[int], Any]]:
     """``n`` real episodes of a noisy steer-to-target rule: (readings, actions, outcome) each."""
-    from navlearn.env import NavigationEnv
-    from navlearn.wrappers import HoldAction
+    from navlearn.sim.env import NavigationEnv
+    from navlearn.sim.wrappers import HoldAction
 
     env = HoldAction(NavigationEnv(world))
     rng = np.random.default_rng(seed)
@@ -110,13 +110,13 @@ def sense_episodes(world: str, n: int, seed: int) -> list[tuple[list[Any], list[
 
 def write_synthetic(path: Path, decisions: int, world: str = "E1", seed: int = 0) -> int:
     """A valid navlearn recording of at least ``decisions`` decisions; the count written."""
-    from navlearn import messages as m
-    from navlearn.learner import LearnConfig
-    from navlearn.qlearning import new_q, new_visits
-    from navlearn.quantizer import default_spec
-    from navlearn.recording import Recorder
-    from navlearn.runs import run_metadata
-    from navlearn.world import load_world
+    from navlearn.learn.learner import LearnConfig
+    from navlearn.learn.qlearning import new_q, new_visits
+    from navlearn.learn.runs import run_metadata
+    from navlearn.record import messages as m
+    from navlearn.record.recorder import Recorder
+    from navlearn.sim.world import load_world
+    from navlearn.state.quantizer import default_spec
 
     w = load_world(world)
     config = LearnConfig()
@@ -150,7 +150,7 @@ def write_synthetic(path: Path, decisions: int, world: str = "E1", seed: int = 0
 
 def _child(recording: str, out: str, stride: int) -> None:
     """One timed ``view`` in this process; prints JSON (seconds, cpu, decisions, peak RSS)."""
-    from navlearn.viewer import view
+    from navlearn.view.viewer import view
 
     before = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()

@@ -22,11 +22,18 @@ from typing import Any
 
 import numpy as np
 
-from navlearn.learner import Agent, LearnConfig, curriculum_pose, evaluate, make_env, run_episode
-from navlearn.noise import resolve_noise
-from navlearn.qlearning import greedy_action
-from navlearn.quantizer import default_spec
-from navlearn.world import load_world
+from navlearn.learn.learner import (
+    Agent,
+    LearnConfig,
+    curriculum_pose,
+    evaluate,
+    make_env,
+    run_episode,
+)
+from navlearn.learn.qlearning import greedy_action
+from navlearn.sim.noise import resolve_noise
+from navlearn.sim.world import load_world
+from navlearn.state.quantizer import default_spec
 
 
 def one(job: tuple[int, list[str], int, int, str, str]) -> list[dict[str, Any]]:

@@ -1,6 +1,6 @@
 """Which learning choices of SPEC 3 hold up in E1: curriculum, hold, epsilon schedule (issue 3).
 
-For each configuration of :class:`navlearn.learner.LearnConfig` below, over seeds, train
+For each configuration of :class:`navlearn.learn.learner.LearnConfig` below, over seeds, train
 in E1 with a fixed budget (default 10,000 trials; the run does NOT stop at the first
 90 %, so the whole curve is seen), evaluating the greedy policy every 250 trials on 200
 fixed evaluation starts (SPEC 3 says 500; 200 keeps the study affordable, standard error
@@ -50,9 +50,9 @@ from typing import Any
 
 import numpy as np
 
-from navlearn.learner import EVAL_SEED, LearnConfig, make_env, train
-from navlearn.quantizer import default_spec
-from navlearn.world import load_world
+from navlearn.learn.learner import EVAL_SEED, LearnConfig, make_env, train
+from navlearn.sim.world import load_world
+from navlearn.state.quantizer import default_spec
 
 # Every configuration is spelled out against LearnConfig's fields, not its defaults, so
 # that a later change of a default does not silently change a row. The study was run at

@@ -1,6 +1,6 @@
 """The change monitor's false alarms and detection delays (issue 4, SPEC 4 step 3).
 
-:class:`navlearn.adaptation.ChangeMonitor`: a one-sided Bernoulli CUSUM of each trial's
+:class:`navlearn.adapt.monitor.ChangeMonitor`: a one-sided Bernoulli CUSUM of each trial's
 outcome against RS_p, drop 0.2. Every table is given for each threshold of
 ``--thresholds`` (default 5, the default when the study was asked for, and 10, the default
 since commit 0f4ee58); the monitor is always built with explicit ``drop`` and
@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from navlearn.adaptation import ChangeMonitor, simulate_monitor
+from navlearn.adapt.monitor import ChangeMonitor, simulate_monitor
 
 DROP = 0.2
 RS_PS = (0.85, 0.9, 0.95)
@@ -175,9 +175,9 @@ def alarm_on(outcomes: list[bool], rs_p: float, h: float) -> tuple[int | None, f
 def real_run(task: tuple[int, str, int, int, list[float]]) -> dict[str, Any]:
     """P1 in E1 (until 0.9), then P1 applied under the monitor in E1 and in E2."""
     seed, out_dir, learn_trials, learn_min, thresholds = task
-    from navlearn.learner import LearnConfig
-    from navlearn.replay import open_recording
-    from navlearn.runs import record_application, record_training
+    from navlearn.learn.learner import LearnConfig
+    from navlearn.learn.runs import record_application, record_training
+    from navlearn.replay.reader import open_recording
 
     d = Path(out_dir)
     p1 = d / f"P1_E1_s{seed}_min{learn_min}.mcap"
@@ -276,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dir", type=Path, default=Path("recordings/monitor_study"))
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     args = parser.parse_args(argv)
-    from navlearn.learner import LearnConfig
+    from navlearn.learn.learner import LearnConfig
 
     learn_min = (
         LearnConfig().epsilon_decay_trials

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from navlearn.learner import LearnConfig, evaluate, train
-from navlearn.noise import DEFAULT, OFF, NoiseSpec
-from navlearn.world import load_world
+from navlearn.learn.learner import LearnConfig, evaluate, train
+from navlearn.sim.noise import DEFAULT, OFF, NoiseSpec
+from navlearn.sim.world import load_world
 
 # levels within physically plausible ranges (docs/noise.md says why these)
 LEVELS: dict[str, NoiseSpec] = {

@@ -17,8 +17,8 @@ import json
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from navlearn.relearning import relearn
-from navlearn.runs import record_application
+from navlearn.adapt.relearn import relearn
+from navlearn.learn.runs import record_application
 
 
 def one(policy: str, world: str, out: str, max_trials: int) -> dict:

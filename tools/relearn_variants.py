@@ -23,10 +23,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from navlearn.learner import LearnConfig, evaluate
-from navlearn.relearning import relearn, relearn_config
-from navlearn.runs import load_policy
-from navlearn.world import load_world
+from navlearn.adapt.relearn import relearn, relearn_config
+from navlearn.learn.learner import LearnConfig, evaluate
+from navlearn.learn.runs import load_policy
+from navlearn.sim.world import load_world
 
 # name -> (keyword arguments of relearn, changes to the relearning's LearnConfig)
 VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {

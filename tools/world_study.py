@@ -32,10 +32,10 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from navlearn.learner import LearnConfig, evaluate, train
-from navlearn.noise import resolve_noise
-from navlearn.runs import load_policy
-from navlearn.world import BUILTIN_WORLDS, EARLIER_WORLDS, World, load_world, world_from_dict
+from navlearn.learn.learner import LearnConfig, evaluate, train
+from navlearn.learn.runs import load_policy
+from navlearn.sim.noise import resolve_noise
+from navlearn.sim.world import BUILTIN_WORLDS, EARLIER_WORLDS, World, load_world, world_from_dict
 
 BUILT_IN = (*BUILTIN_WORLDS[1:], *EARLIER_WORLDS)  # as shipped (navlearn/worlds)
 E2_OBSTACLES = [(o.x, o.y) for o in load_world("E2-near").obstacles]  # the layouts' E2

@@ -1,0 +1,617 @@
+"""The adaptation step from a recording: ``navlearn relearn`` (paper section 4, SPEC 4 steps 4-6).
+
+From a recording of policy P applied in a world: RS_c from its episodes, RS_p from its
+lineage, RS_d by equation (2), S_r from its collisions, S_u from its visit counts. Then
+relearn in the simulator: Q-learning's action selection only in S_r and S_u, P's action
+elsewhere, Q-updates only from transitions that start in S_r or S_u; evaluate; while the
+rate is below RS_d, widen S_r with the states around the new collisions and go on. The
+whole relearning is recorded (phase ``relearning``), lineage included.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from navlearn.adapt.monitor import (
+    collision_states,
+    desired_rate,
+    state_neighbours,
+    unexperienced_states,
+)
+from navlearn.errors import RecordingError
+from navlearn.learn.learner import (
+    Agent,
+    LearnConfig,
+    Progress,
+    evaluate,
+    evaluation_visits,
+    make_env,
+    run_episode,
+)
+from navlearn.learn.qlearning import greedy_action, to_array, to_rows
+from navlearn.learn.runs import (
+    check_output,
+    load_policy,
+    noise_note,
+    recorder_factory,
+    run_metadata,
+)
+from navlearn.replay.reader import open_recording
+from navlearn.sim.noise import NoiseSpec
+from navlearn.sim.world import World, load_world, world_from_dict
+
+# exploration inside S_r and S_u while relearning (ours; docs/design.md)
+RELEARN_CONFIG = LearnConfig(
+    epsilon_start=0.3, epsilon_end=0.0, epsilon_decay_trials=1000, curriculum_trials=0
+)
+
+
+def relearn_config(base: LearnConfig | None = None, eval_trials: int | None = None) -> LearnConfig:
+    """RELEARN_CONFIG's exploration with ``base``'s sensing, holding and evaluation."""
+    b = base or LearnConfig()
+    return replace(
+        RELEARN_CONFIG,
+        hold=b.hold,
+        max_hold=b.max_hold,
+        dt=b.dt,
+        eval_seed=b.eval_seed,
+        eval_trials=eval_trials if eval_trials is not None else b.eval_trials,
+        noise=b.noise,
+        batch=b.batch,
+    )
+
+
+# consolidation (``relearn(consolidate=True)``): states given back P's action at a time,
+# batched evaluations (one world each) per attempt at most, and attempts per relearning
+# before its budget runs out (one more when it does)
+CONSOLIDATE_BLOCK = 3
+CONSOLIDATE_EVALUATIONS = 240
+CONSOLIDATE_ATTEMPTS = 3
+
+
+def floors_kept(judge_rates: Sequence[float], floors: Sequence[float]) -> bool:
+    """Whether every judge's world keeps its floor."""
+    return all(r >= f for r, f in zip(judge_rates, floors, strict=True))
+
+
+def judged_rank(rate: float, judge_rates: Sequence[float], floors: Sequence[float]) -> tuple:
+    """What "better" means in a judged relearning: the floors kept, then this world's rate
+    (or, with a floor missed, the smaller sum of shortfalls); without floors, the rate."""
+    if floors_kept(judge_rates, floors):
+        return (1, rate)
+    return (0, -sum(max(0.0, f - r) for r, f in zip(judge_rates, floors, strict=True)))
+
+
+@dataclass(frozen=True)
+class Consolidation:
+    """A candidate policy with some of its relearned states given back P's action."""
+
+    reverted: tuple[int, ...]
+    """the states given back P's action, in the order they were"""
+    rate: float
+    """its rate in the world relearned"""
+    judges: tuple[float, ...]
+    """its rate in each judge's world"""
+    blocks: int
+    """blocks of states given back"""
+    evaluations: int
+    """batched evaluations it took (one world each)"""
+
+    def rank(self, floors: Sequence[float]) -> tuple:
+        return judged_rank(self.rate, self.judges, floors)
+
+
+def consolidate_policy(
+    policy: Sequence[int],
+    candidate: Sequence[int],
+    world: World,
+    judges: Sequence[tuple[World, float]],
+    rs_d: float,
+    spec: Any,
+    config: LearnConfig,
+    *,
+    block: int = CONSOLIDATE_BLOCK,
+    evaluations: int = CONSOLIDATE_EVALUATIONS,
+) -> Consolidation | None:
+    """Give P's action back to the candidate's relearned states that the judges' worlds
+    fail through, a block at a time, where that keeps RS_d here and raises the rank.
+
+    ``candidate`` reaches RS_d in ``world`` but misses a floor of ``judges`` ((world,
+    floor) pairs): its relearning changed states that the earlier worlds' paths pass
+    through. Every state whose action differs from P's (``policy``) is scored by the
+    judge evaluation episodes that failed through it over one plus this world's
+    successful episodes through it. The blocks of ``block`` states, highest score first,
+    are tried in turn: a block is given back if, with it, this world keeps RS_d and the
+    judges' shortfall falls (:func:`judged_rank` rises). A block that is not is never
+    tried again; after one that is, the scores are made again from the new policy's
+    evaluations. It stops once the floors are kept, when no block with a score is left,
+    or after ``evaluations`` batched evaluations (one world each, on the evaluation
+    starts). Returns the last policy given back to (None if none was). Not the paper's
+    method (docs/REPRODUCTION.md).
+    """
+    if block < 1 or evaluations < 1:
+        raise ValueError(f"block and evaluations must be at least 1, got {block}, {evaluations}")
+    p = np.asarray(policy, dtype=np.int64)
+    acts = np.array(candidate, dtype=np.int64, copy=True)
+    if acts.shape != p.shape:
+        raise ValueError(f"candidate has {acts.size} states, policy {p.size}")
+    floors = [f for _, f in judges]
+    used = 0
+
+    def judged(actions: np.ndarray) -> tuple[list[float], np.ndarray]:
+        nonlocal used
+        rates, failed = [], np.zeros(p.size, np.int64)
+        for jw, _ in judges:
+            r, _, f = evaluation_visits(actions, jw, spec, config)
+            rates.append(r)
+            failed += f
+        used += len(judges)
+        return rates, failed
+
+    rate, passed, _ = evaluation_visits(acts, world, spec, config)
+    used += 1
+    judge_rates, failed = judged(acts)
+    rank = judged_rank(rate, judge_rates, floors)
+    reverted: list[int] = []
+    blocks = 0
+    tried: set[int] = set()  # states of blocks that were not given back
+    best: Consolidation | None = None
+    while rank[0] == 0:
+        changed = np.array([s for s in np.flatnonzero(acts != p) if s not in tried], np.int64)
+        score = failed[changed] / (1.0 + passed[changed])
+        by_score = np.argsort(-score, kind="stable")
+        order = changed[by_score][score[by_score] > 0]
+        given = False
+        for i in range(0, order.size, block):
+            if used + 1 + len(judges) > evaluations:
+                break
+            pick = order[i : i + block]
+            trial = acts.copy()
+            trial[pick] = p[pick]
+            r, pz, _ = evaluation_visits(trial, world, spec, config)
+            used += 1
+            if r >= rs_d:
+                jr, fz = judged(trial)
+                rk = judged_rank(r, jr, floors)
+                if rk > rank:
+                    acts, rate, passed, judge_rates, failed, rank = trial, r, pz, jr, fz, rk
+                    reverted.extend(int(s) for s in pick)
+                    blocks += 1
+                    best = Consolidation(tuple(reverted), rate, tuple(judge_rates), blocks, used)
+                    given = True
+                    break
+            tried.update(int(s) for s in pick)
+        if not given:
+            break
+    return best
+
+
+class NothingToRelearn(Exception):
+    """The recording holds no episode with an outcome S_r is made from (a collision, by
+    default): S_r is empty."""
+
+
+def relearn_inputs(
+    path: str | Path,
+    k: int = 3,
+    rs_prev: float | None = None,
+    beta: float = 0.5,
+    outcomes: tuple[str, ...] = ("COLLIDED",),
+    fallback: tuple[str, ...] = (),
+) -> dict[str, Any]:
+    """RS_p, RS_c, RS_d, S_r and S_u from an application recording alone; S_r from the
+    episodes ending in one of ``outcomes``, or in one of ``fallback`` where none of the
+    first make any (``s_r_from`` says which)."""
+    rec = open_recording(path)
+    if rec.phase != "application":
+        raise RecordingError(
+            f"{rec.path}: a {rec.phase or 'unknown'}-phase recording; relearn needs a recording "
+            "of a fixed policy applied in a world (navlearn run)"
+        )
+    episodes = list(rec.episodes())
+    if not episodes:
+        raise RecordingError(f"{rec.path}: holds no complete episode")
+    reached = sum(e.reached for e in episodes)
+    rs_c = reached / len(episodes)
+    rs_p = rs_prev if rs_prev is not None else rec.metadata.get("rs_p")
+    if rs_p is None:
+        raise RecordingError(f"{rec.path}: RS_p is not in its lineage; pass --rs-prev")
+    s_r = collision_states(episodes, k, outcomes)
+    if not s_r and fallback:
+        outcomes = tuple(fallback)
+        s_r = collision_states(episodes, k, outcomes)
+    # S_u: states never experienced in any world so far, the application included
+    # (docs/design.md: counting only the training visits made relearning fail)
+    visits = rec.visits(episodes)  # cut off: the initial visits plus what the episodes show
+    return {
+        "recording": rec,
+        "episodes": len(episodes),
+        "rs_p": float(rs_p),
+        "rs_c": rs_c,
+        "rs_d": desired_rate(float(rs_p), rs_c, beta),
+        "s_r": s_r,
+        "s_r_from": outcomes,
+        "s_u": unexperienced_states(visits),
+        "visits": visits,
+        "truncated": rec.truncated,
+    }
+
+
+def relearn(
+    source: str | Path,
+    out: str | Path,
+    *,
+    beta: float = 0.5,
+    k: int = 3,
+    max_trials: int = 5000,
+    batch: int = 100,
+    world: str | World | None = None,
+    rs_prev: float | None = None,
+    seed: int = 0,
+    config: LearnConfig | None = None,
+    widen_on: tuple[str, ...] | None = None,
+    s_r_from: tuple[str, ...] = ("COLLIDED",),
+    radius: int = 0,
+    use_s_u: bool = False,
+    protect: Iterable[int] = (),
+    force: bool = False,
+    progress: Progress | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    writer: str = "inline",
+    noise: NoiseSpec | None = None,
+    values: str = "s_r",
+    confirm: int = 1,
+    fallback_on: tuple[str, ...] = (),
+    widen_stuck: int = 0,
+    judges: Sequence[tuple[str | World, float]] = (),
+    consolidate: bool = False,
+) -> dict[str, Any]:
+    """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
+    (``writer``: where the recording is encoded and written, ``recording.Recorder``).
+
+    ``noise``: the robot's noise while relearning (None: that of the recording, as its
+    world was recorded, or ``config.noise`` where the config sets one).
+
+    ``s_r_from`` and ``widen_on``: the outcomes whose last ``k`` states make S_r and widen
+    it between evaluations (``widen_on=None``: those of ``s_r_from``). Collisions, as
+    SPEC 4 reads the paper; adding time-outs was measured to make things worse on an
+    early E2 (docs/design.md) and over Table 2 (docs/REPRODUCTION.md).
+
+    ``use_s_u``: also learn in S_u, the never-experienced states (the paper's rule; off
+    by default: here S_u is about three quarters of the state space, and learning in it
+    was measured to undo P within the first 100 trials, docs/design.md).
+
+    ``protect``: states that are never relearned, neither in S_r nor by its widening
+    (e.g. the states of P's successful paths in an earlier world, so that those paths
+    stay as they were; ``tools/aliasing_study.py`` measures what that leaves to relearn).
+
+    ``values``: where Q-values are updated. ``"s_r"`` (SPEC 4 step 5): only in S_r and
+    S_u, so Q outside them stays P's, and a relearned state bootstraps from what the
+    states around it were worth in the earlier worlds. ``"all"``: every transition
+    updates Q (outside S_r and S_u only Q(s, P(s)), as P's action is taken there), so
+    those values become what P's actions are worth in this world; the policy still
+    changes only in S_r and S_u: the Q handed on (``q_policy.npy``) is the learned Q in
+    S_r and S_u and P's own Q elsewhere, while ``q_final.npy`` is the Q the updates
+    made (docs/REPRODUCTION.md, "Why relearning failed under noise, and `--values all`").
+
+    ``fallback_on``: the outcomes S_r is made from when ``s_r_from``'s give none (e.g.
+    time-outs, where P fails a world only by looping and never collides); S_r is still
+    widened by ``widen_on``'s.
+
+    ``confirm``: stop once this many evaluations in a row reach RS_d (1: the first one,
+    SPEC 4; an evaluation on 500 starts is +-2 points, so one may reach RS_d by chance).
+
+    ``widen_stuck``: once this many evaluations in a row have not beaten the best so far
+    (P's own rate to begin with), widen S_r by the relearning's time-outs too, for the
+    rest of the relearning (0: never). A relearning that is making progress keeps the
+    S_r of ``widen_on``; one that is stuck in loops gets the states they pass through
+    (docs/REPRODUCTION.md).
+
+    ``judges``: (world, floor) pairs, each an earlier world with the success rate the
+    relearned policy must keep in it. Every evaluation also evaluates the candidate in
+    those worlds (on the same evaluation starts); one that keeps every floor ranks above
+    one that does not, and among those that keep them the higher rate in this world
+    ranks first (among those that do not, the smaller sum of shortfalls). The relearning
+    stops only on evaluations that reach RS_d and keep the floors, and hands on the best
+    by that rank. Not the paper's method: its robot is in one world and judges P there
+    only (docs/REPRODUCTION.md). Empty (the default): the rank is this world's rate.
+
+    ``consolidate`` (with ``judges`` and ``values="all"``): at an evaluation that reaches
+    RS_d, higher than every earlier one consolidated, but misses a floor (at most
+    ``CONSOLIDATE_ATTEMPTS`` times, and once more on the last candidate if the budget
+    runs out), :func:`consolidate_policy` gives P's action back to relearned states the
+    judges' worlds fail through. A result that ranks above the best so far becomes it
+    (``policy_states.npy`` without the states given back), and one that reaches RS_d
+    and keeps the floors ends the relearning. Not the paper's method either
+    (docs/REPRODUCTION.md).
+    """
+    if values not in ("s_r", "all"):
+        raise ValueError(f"values must be 's_r' or 'all', not {values!r}")
+    if confirm < 1:
+        raise ValueError(f"confirm must be at least 1, got {confirm}")
+    if widen_stuck < 0:
+        raise ValueError(f"widen_stuck must be 0 or more, got {widen_stuck}")
+    if consolidate and (not judges or values != "all"):
+        raise ValueError("consolidate needs judges and values='all'")
+    out = check_output(out, force, (source, world))
+    protected = {int(s) for s in protect}
+    widen_on = s_r_from if widen_on is None else widen_on
+    inp = relearn_inputs(source, k, rs_prev, beta, s_r_from, fallback_on)
+    s_r_from = inp["s_r_from"]
+    rec = inp["recording"]
+    pol = load_policy(source)
+    spec = pol.spec
+
+    def around(states: set[int]) -> set[int]:
+        return state_neighbours(states, spec, radius) if radius else set(states)
+
+    s_r: set[int] = around(set(inp["s_r"])) - protected
+    if not s_r:
+        what = "collision" if s_r_from == ("COLLIDED",) else "/".join(s_r_from).lower()
+        why = f"no {what} in {inp['episodes']} episodes"
+        if inp["s_r"]:
+            why = f"every state around its {what}s is protected"
+        raise NothingToRelearn(f"{rec.path}: {why}: nothing to relearn")
+    if world is None:
+        wd = rec.world_data()
+        w = world_from_dict(wd, str(rec.path)) if wd else load_world(rec.world)
+    else:
+        w = load_world(world) if isinstance(world, str | Path) else world
+    config = config or relearn_config()
+    if noise is not None:
+        config = replace(config, noise=noise)
+    judged = [
+        (load_world(jw) if isinstance(jw, str | Path) else jw, float(floor)) for jw, floor in judges
+    ]
+    for jw, floor in judged:
+        if not 0.0 <= floor <= 1.0:
+            raise ValueError(f"judge {jw.name}: floor must be in 0..1, got {floor}")
+    s_u = set(int(s) for s in inp["s_u"]) - protected if use_s_u else set()
+    meta = run_metadata(
+        "relearning", w, seed, config, spec, pol,
+        beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
+        max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
+        radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]), protected=len(protected),
+        values=values, confirm=confirm, s_r_from=list(s_r_from), widen_stuck=widen_stuck,
+        # only when set, so that a relearning without judges records what it did before
+        **({"judges": [[jw.name, floor] for jw, floor in judged]} if judged else {}),
+        **({"consolidate": True} if consolidate else {}),
+    )  # fmt: skip
+    q0 = pol.q
+    v0 = inp["visits"]
+    # S_u at the start travels with the file from the first byte on
+    s_u_file = {"unexperienced_states.npy": np.array(sorted(s_u), np.int64)}
+    wrap, holder = recorder_factory(out, meta, q0, v0, force, s_u_file, writer=writer)
+    seq = np.random.SeedSequence(seed)
+    start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
+    q = to_rows(q0)
+    visits = np.asarray(v0).tolist()
+    learnable = s_r | s_u
+    p_actions = [int(a) for a in pol.actions]
+    agent = Agent(
+        q, visits, config, explore_rng, policy=p_actions, learnable=learnable,
+        update_outside=values == "all",
+    )  # fmt: skip
+    env = wrap(make_env(w, spec, config))
+    recorder = holder[0]
+    t0 = time.perf_counter()
+    trials = 0
+    rate = float("nan")
+    curve: list[dict[str, Any]] = []
+    outcomes = {"REACHED": 0, "COLLIDED": 0, "TIMEOUT": 0, "OUT_OF_FIELD": 0}
+    widenings = 0
+    interrupted = False
+    consolidations: list[dict[str, Any]] = []
+    reverted: tuple[int, ...] = ()  # the states the best so far gave back to P
+    in_a_row = 0  # evaluations in a row at or above RS_d
+    since_best = 0  # evaluations in a row that did not beat the best so far
+    stuck_at: int | None = None  # trials when time-outs joined the widening
+
+    # the best evaluated Q so far, P itself to begin with: the policy handed on (the
+    # greedy rate swings by tens of points between batches and often stays below P's;
+    # docs/design.md)
+    def evaluation() -> tuple[float, list[float]]:
+        """The candidate's rate in this world and in each judge's."""
+        actions = policy_actions()
+        rate = evaluate(actions, w, spec, config)["success_rate"]
+        return rate, [evaluate(actions, jw, spec, config)["success_rate"] for jw, _ in judged]
+
+    floors = [floor for _, floor in judged]
+
+    def kept(judge_rates: list[float]) -> bool:
+        return floors_kept(judge_rates, floors)
+
+    def rank(rate: float, judge_rates: list[float]) -> tuple:
+        return judged_rank(rate, judge_rates, floors)
+
+    def policy_actions() -> list[int]:  # greedy in S_r and S_u, P's elsewhere
+        if values == "s_r":  # Q outside them is P's: its greedy actions are P's
+            return [greedy_action(row) for row in q]
+        return [greedy_action(q[s]) if s in learnable else a for s, a in enumerate(p_actions)]
+
+    def policy_q(rows: list[int]) -> np.ndarray:  # the Q handed on: learned in ``rows``
+        out = np.array(q0, dtype=np.float64, copy=True)  # (S_r and S_u), P's elsewhere
+        if rows:
+            out[rows] = to_array(q)[rows]
+        return out
+
+    def consolidations_from() -> float:  # the highest rate a consolidation started from
+        return max((a["from"] for a in consolidations), default=-1.0)
+
+    def wants_consolidation(rate: float, judge_rates: list[float]) -> bool:
+        """The candidate reaches RS_d but misses a floor (and consolidation is on)."""
+        return consolidate and rate >= inp["rs_d"] and not kept(judge_rates)
+
+    def try_consolidation(rate: float, judge_rates: list[float]) -> bool:
+        """Consolidate the current candidate; whether that reached RS_d and kept the
+        floors. A result that ranks above the best so far becomes it."""
+        nonlocal reverted
+        c = consolidate_policy(p_actions, policy_actions(), w, judged, inp["rs_d"], spec, config)
+        attempt: dict[str, Any] = {"trials": trials, "from": rate, "from_judges": judge_rates}
+        consolidations.append(attempt)
+        if c is None:
+            return False
+        attempt.update(reverted=len(c.reverted), blocks=c.blocks, evaluations=c.evaluations,
+                       success_rate=c.rate, judges=list(c.judges))  # fmt: skip
+        if c.rank(floors) > best["rank"]:
+            rows = sorted(learnable - set(c.reverted))
+            best.update(
+                rate=c.rate, trials=trials, episodes=recorder.episodes_written,
+                q=policy_q(rows), name="q_best.npy", states=rows, rank=c.rank(floors),
+                judges=list(c.judges),
+            )  # fmt: skip
+            reverted = c.reverted
+        return c.rate >= inp["rs_d"] and kept(list(c.judges))
+
+    initial_rate, judge_rates = evaluation()
+    best: dict[str, Any] = {
+        "rate": initial_rate, "trials": 0, "episodes": 0, "q": None, "name": "q_initial.npy",
+        "rank": rank(initial_rate, judge_rates), "judges": judge_rates,
+    }  # fmt: skip
+    try:
+        while trials < max_trials:
+            batch_eps = []
+            for _ in range(min(batch, max_trials - trials)):
+                if should_stop is not None and should_stop():
+                    interrupted = True
+                    break
+                agent.epsilon = config.epsilon(trials)
+                pose = w.sample_start(start_rng)
+                while not w.pose_is_free(pose[0], pose[1]):
+                    pose = w.sample_start(start_rng)
+                res = run_episode(env, agent, pose, int(seed_rng.integers(2**63)), recorder)
+                outcomes[res.outcome.name] += 1
+                trials += 1
+                batch_eps.append(res)
+            if interrupted:
+                break
+            rate, judge_rates = evaluation()
+            point = {"trials": trials, "success_rate": rate, "s_r": len(s_r)}
+            curve.append({**point, "judges": judge_rates} if judged else point)
+            ranked = rank(rate, judge_rates)
+            improved = ranked > best["rank"]
+            since_best = 0 if improved else since_best + 1
+            if widen_stuck and stuck_at is None and since_best >= widen_stuck:
+                stuck_at = trials
+                if "TIMEOUT" not in widen_on:
+                    widen_on = (*widen_on, "TIMEOUT")
+            if improved:
+                rows = sorted(learnable)
+                best.update(
+                    rate=rate, trials=trials, episodes=recorder.episodes_written,
+                    q=to_array(q) if values == "s_r" else policy_q(rows), name="q_best.npy",
+                    states=rows, rank=ranked, judges=judge_rates,
+                )  # fmt: skip
+                reverted = ()
+            done = (
+                wants_consolidation(rate, judge_rates)
+                and len(consolidations) < CONSOLIDATE_ATTEMPTS
+                and rate > consolidations_from()
+                and try_consolidation(rate, judge_rates)
+            )
+            if progress:
+                progress(trials, rate)
+            in_a_row = in_a_row + 1 if rate >= inp["rs_d"] and kept(judge_rates) else 0
+            if in_a_row >= confirm or done:
+                break
+            # widen S_r with the states around the new collisions (SPEC 4 step 6)
+            new = around(set(collision_states(batch_eps, k, widen_on))) - s_r - protected
+            if new:
+                s_r |= new
+                learnable |= new
+                widenings += 1
+        else:
+            # the budget ran out: the relearning has converged where it has, so its last
+            # candidate is consolidated too unless one already reached RS_d and the floors
+            if (
+                wants_consolidation(rate, judge_rates)
+                and not (best["rate"] >= inp["rs_d"] and best["rank"][0] == 1)
+                and not (consolidations and consolidations[-1]["trials"] == trials)
+            ):
+                try_consolidation(rate, judge_rates)
+    except KeyboardInterrupt:
+        interrupted = True
+    q_final = to_array(q)
+    # hand on the best evaluated Q (P itself if nothing beat it) when the last evaluation
+    # fell below it
+    # (also when no evaluation ran: rate is NaN)
+    keep_best = not (rate == rate and rank(rate, judge_rates) >= best["rank"])
+    policy_rate = best["rate"] if keep_best else rate
+    policy_judges = best["judges"] if keep_best else judge_rates
+    last = "q_final.npy" if values == "s_r" else "q_policy.npy"
+    summary = {
+        "output": str(out),
+        "phase": "relearning",
+        "world": w.name,
+        "noise": meta["noise"],
+        "noise_note": noise_note(meta["noise"], pol),
+        "source": str(rec.path),
+        "rs_p": inp["rs_p"],
+        "rs_c": inp["rs_c"],
+        "rs_d": inp["rs_d"],
+        "beta": beta,
+        "k": k,
+        "s_r_initial": meta["s_r_initial"],
+        "s_r": len(s_r),
+        "s_u": len(s_u),
+        "trials": trials,
+        "episodes": recorder.episodes_written,
+        "success_rate": outcomes["REACHED"] / trials if trials else 0.0,
+        "final_success_rate": None if rate != rate else rate,
+        "reached_rs_d": bool(policy_rate is not None and policy_rate >= inp["rs_d"]),
+        # the policy this relearning hands on (runs.load_policy): the Q at the end, or the
+        # Q after the first policy_episodes episodes when an earlier evaluation was better
+        "initial_success_rate": initial_rate,
+        "policy": best["name"] if keep_best else last,
+        "values": values,
+        "policy_success_rate": policy_rate,
+        "policy_trials": best["trials"] if keep_best else trials,
+        "policy_episodes": best["episodes"] if keep_best else recorder.episodes_written,
+        "widenings": widenings,
+        "stuck_at": stuck_at,
+        **(
+            {"consolidations": consolidations, "policy_reverted": len(reverted) if keep_best else 0}
+            if consolidate
+            else {}
+        ),
+        **(
+            {
+                "judges": [
+                    {"world": jw.name, "floor": floor, "success_rate": r}
+                    for (jw, floor), r in zip(judged, policy_judges, strict=True)
+                ]
+            }
+            if judged
+            else {}
+        ),
+        "curve": curve,
+        "outcomes": outcomes,
+        "wall_time": time.perf_counter() - t0,
+        "interrupted": interrupted,
+        "source_truncated": inp["truncated"],
+    }
+    attachments = {
+        "q_final.npy": q_final,
+        "visits_final.npy": np.array(visits, dtype=np.int64),
+        "relearn_states.npy": np.array(sorted(s_r), dtype=np.int64),
+    }
+    if values == "all":
+        rows = sorted(learnable)
+        attachments["q_policy.npy"] = policy_q(rows)
+        # the states whose learned rows the policy handed on has (rebuild.rebuild_faithful
+        # makes it from the replayed Q and q_initial.npy)
+        handed = best.get("states", []) if keep_best else rows
+        attachments["policy_states.npy"] = np.array(handed, dtype=np.int64)
+    if keep_best and best["q"] is not None:
+        attachments["q_best.npy"] = best["q"]
+    recorder.finish(
+        attachments=attachments,
+        result={k_: v for k_, v in summary.items() if k_ != "output"},
+    )
+    return summary

@@ -1,0 +1,1 @@
+"""The ``navlearn`` command line: parse the options, call one library function, print."""

@@ -1,0 +1,1 @@
+"""Looking at runs: the rerun viewer and the matplotlib figures."""
