@@ -129,7 +129,7 @@ def write_toml(tmp_path: Path) -> Callable[..., Path]:
 def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Every kind of recording navlearn writes, tiny: a training run in E1, its policy
     applied in E2 (with a collision), and the relearning run made from that application."""
-    from navlearn.adapt.relearn import relearn, relearn_config
+    from navlearn.adapt.relearn import RelearnConfig, relearn, relearn_config
     from navlearn.learn.learner import LearnConfig
     from navlearn.learn.runs import record_application, record_training
 
@@ -150,7 +150,7 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     rel = d / "p2_e2.mcap"
     cfg = relearn_config(LearnConfig(eval_every=10, eval_trials=10))
     for seed in range(2, 12):  # a relearning that meets S_r, so it has both kinds of mode
-        relearn(app, rel, max_trials=20, batch=10, config=cfg, seed=seed, force=True)
+        relearn(app, rel, RelearnConfig(max_trials=20, batch=10), learn=cfg, seed=seed, force=True)
         modes = {int(k) for e in open_recording(rel).episodes() for k in e.modes}
         if modes - {MODE_POLICY}:
             break

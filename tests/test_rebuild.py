@@ -21,7 +21,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
 from navlearn.adapt.monitor import collision_states
-from navlearn.adapt.relearn import RELEARN_CONFIG, relearn
+from navlearn.adapt.relearn import RELEARN_CONFIG, RelearnConfig, relearn
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import record_application, record_training
@@ -130,7 +130,12 @@ def runs(tmp_path_factory) -> dict[str, Path]:
         if a["outcomes"]["COLLIDED"]:
             break
     assert a["outcomes"]["COLLIDED"], "no collision of P1 in E2"
-    relearn(app, rel, max_trials=40, batch=20, config=replace(RELEARN_CONFIG, eval_trials=20))
+    relearn(
+        app,
+        rel,
+        RelearnConfig(max_trials=40, batch=20),
+        learn=replace(RELEARN_CONFIG, eval_trials=20),
+    )
     ok(cli("train", "--world", "E1", "--init", train, "-o", second, "--seed", 5, *TRAIN))
     return {"learning": train, "application": app, "relearning": rel, "second": second, "dir": d}
 

@@ -22,7 +22,7 @@ from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
 from navlearn.adapt.monitor import collision_states, desired_rate
-from navlearn.adapt.relearn import RELEARN_CONFIG, NothingToRelearn, relearn
+from navlearn.adapt.relearn import RELEARN_CONFIG, NothingToRelearn, RelearnConfig, relearn
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import load_policy, record_application, record_training
 from navlearn.replay.reader import open_recording
@@ -110,7 +110,9 @@ def lineage(tmp_path_factory) -> dict:
             break
     assert a["outcomes"]["COLLIDED"] >= 2, "no seed gave collisions of P1 in E2"
     # the paper's rule, S_u included (the default leaves S_u out: see the test below)
-    rs = relearn(app, rel, max_trials=40, batch=20, config=REL_CFG, seed=2, use_s_u=True)
+    rs = relearn(
+        app, rel, RelearnConfig(max_trials=40, batch=20, use_s_u=True), learn=REL_CFG, seed=2
+    )
     dec, eps = plain_decisions(rel)
     return {
         "dir": d,
@@ -139,8 +141,14 @@ def test_a_writer_process_writes_the_same_relearning(lineage, tmp_path):
             ]
 
     out = tmp_path / "p2_process.mcap"
-    relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2, use_s_u=True,
-            writer="process")  # fmt: skip
+    relearn(
+        lineage["app"],
+        out,
+        RelearnConfig(max_trials=40, batch=20, use_s_u=True),
+        learn=REL_CFG,
+        seed=2,
+        writer="process",
+    )
     assert records(out) == records(lineage["rel"])  # the same decisions, Q and S_r, byte for byte
     assert plain_metadata(out)["navlearn"] == lineage["meta"]
 
@@ -201,8 +209,13 @@ def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(
     # the recording still replays to its q_final, and the Q handed on is the learned Q in
     # S_r and P's own Q elsewhere, so the policy changes only in S_r
     out = tmp_path / "p2_values_all.mcap"
-    rs = relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2,
-                 values="all")  # fmt: skip
+    rs = relearn(
+        lineage["app"],
+        out,
+        RelearnConfig(max_trials=40, batch=20, values="all"),
+        learn=REL_CFG,
+        seed=2,
+    )
     att, dec = plain_attachments(out), plain_decisions(out)[0]
     q0, q1 = att["q_initial.npy"], att["q_final.npy"]
     p = policy_of(q0)
@@ -234,7 +247,7 @@ def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(
         assert np.array_equal(att["q_policy.npy"][~mask], q1[~mask])
     assert plain_metadata(out)["navlearn"]["values"] == "all"
     with pytest.raises(ValueError, match="values"):
-        relearn(lineage["app"], tmp_path / "x.mcap", values="everywhere")
+        relearn(lineage["app"], tmp_path / "x.mcap", RelearnConfig(values="everywhere"))
     r = cli("relearn", lineage["app"], "-o", tmp_path / "cli.mcap", "--values", "all",
             "--max-trials", 20, "-q")  # fmt: skip
     no_traceback(r)
@@ -247,13 +260,19 @@ def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(
 def test_a_confirmed_rs_d_stops_after_that_many_evaluations_in_a_row(lineage, tmp_path, confirm):
     # RS_p = 0 and beta = 1 make RS_d = 0, which every evaluation reaches
     out = tmp_path / f"confirm{confirm}.mcap"
-    rs = relearn(lineage["app"], out, max_trials=100, batch=10, config=REL_CFG, seed=2,
-                 rs_prev=0.0, beta=1.0, confirm=confirm)  # fmt: skip
+    rs = relearn(
+        lineage["app"],
+        out,
+        RelearnConfig(max_trials=100, batch=10, beta=1.0, confirm=confirm),
+        learn=REL_CFG,
+        seed=2,
+        rs_prev=0.0,
+    )
     assert rs["rs_d"] == 0.0 and rs["reached_rs_d"]
     assert rs["trials"] == 10 * confirm and len(rs["curve"]) == confirm
     assert plain_metadata(out)["navlearn"]["confirm"] == confirm
     with pytest.raises(ValueError, match="confirm"):
-        relearn(lineage["app"], tmp_path / "x.mcap", confirm=0)
+        relearn(lineage["app"], tmp_path / "x.mcap", RelearnConfig(confirm=0))
 
 
 def test_s_r_falls_back_to_time_outs_where_p_never_collides(lineage, tmp_path):
@@ -268,9 +287,11 @@ def test_s_r_falls_back_to_time_outs_where_p_never_collides(lineage, tmp_path):
     a = record_application(short, lineage["train"], app, seed=1, trials=10)
     assert a["outcomes"]["TIMEOUT"] == 10
     with pytest.raises(NothingToRelearn):
-        relearn(app, tmp_path / "none.mcap", max_trials=20, batch=10, config=REL_CFG)
+        relearn(app, tmp_path / "none.mcap", RelearnConfig(max_trials=20, batch=10), learn=REL_CFG)
     out = tmp_path / "fallback.mcap"
-    rs = relearn(app, out, max_trials=20, batch=10, config=REL_CFG, fallback_on=("TIMEOUT",))
+    rs = relearn(
+        app, out, RelearnConfig(max_trials=20, batch=10, fallback_on=("TIMEOUT",)), learn=REL_CFG
+    )
     eps = list(open_recording(app).episodes())
     want = set(collision_states(eps, k=3, outcomes=("TIMEOUT",)))
     assert want and rs["s_r_initial"] == len(want)
@@ -340,7 +361,7 @@ def test_lineage_names_the_parent_and_its_sha256(lineage):
 
 def test_relearning_does_not_write_over_a_recording(lineage):
     with pytest.raises(FileExistsError):
-        relearn(lineage["app"], lineage["rel"], max_trials=1, config=REL_CFG)
+        relearn(lineage["app"], lineage["rel"], RelearnConfig(max_trials=1), learn=REL_CFG)
 
 
 # -- honest cases: navlearn relearn ---------------------------------------------------------
@@ -353,7 +374,7 @@ def test_a_recording_without_collisions_has_nothing_to_relearn(lineage, tmp_path
     s = record_application(w, lineage["train"], src, seed=0, trials=3)
     assert s["outcomes"]["COLLIDED"] == 0
     with pytest.raises(NothingToRelearn):
-        relearn(src, tmp_path / "never.mcap", max_trials=5, config=REL_CFG)
+        relearn(src, tmp_path / "never.mcap", RelearnConfig(max_trials=5), learn=REL_CFG)
     out = tmp_path / "p2.mcap"
     r = cli("relearn", src, "-o", out, "--max-trials", 5, "--json", "--quiet")
     no_traceback(r)
@@ -470,9 +491,13 @@ def _relearn_scripted(lineage, out, monkeypatch, rates, max_trials: int) -> dict
     )
     try:
         return relearn(
-            lineage["app"], out, max_trials=max_trials, batch=20, config=REL_CFG, seed=2,
+            lineage["app"],
+            out,
+            RelearnConfig(max_trials=max_trials, batch=20),
+            learn=REL_CFG,
+            seed=2,
             rs_prev=0.9,
-        )  # fmt: skip
+        )
     finally:
         monkeypatch.undo()
 
@@ -542,7 +567,7 @@ def test_the_policy_handed_on_is_the_best_evaluation(lineage):
 
 def test_by_default_relearning_stays_inside_s_r(lineage, tmp_path):
     out = tmp_path / "no_su.mcap"
-    rs = relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2)
+    rs = relearn(lineage["app"], out, RelearnConfig(max_trials=40, batch=20), learn=REL_CFG, seed=2)
     att = plain_attachments(out)
     meta = plain_metadata(out)["navlearn"]
     assert rs["s_u"] == 0 and att["unexperienced_states.npy"].size == 0
@@ -565,8 +590,14 @@ def test_protected_states_are_never_relearned(lineage, tmp_path):
     assert len(s_r0) >= 2, "too few collision states: the test is vacuous"
     protect = set(s_r0[: len(s_r0) // 2])
     out = tmp_path / "protected.mcap"
-    rs = relearn(lineage["app"], out, max_trials=60, batch=20, config=REL_CFG, seed=2,
-                 protect=protect, use_s_u=True)  # fmt: skip
+    rs = relearn(
+        lineage["app"],
+        out,
+        RelearnConfig(max_trials=60, batch=20, use_s_u=True),
+        learn=REL_CFG,
+        seed=2,
+        protect=protect,
+    )
     att = plain_attachments(out)
     s_r = set(att["relearn_states.npy"].tolist())
     assert rs["s_r_initial"] == len(s_r0) - len(protect)
@@ -585,8 +616,13 @@ def test_protected_states_are_never_relearned(lineage, tmp_path):
 def test_protecting_every_collision_state_leaves_nothing_to_relearn(lineage, tmp_path):
     eps = list(open_recording(lineage["app"]).episodes())
     with pytest.raises(NothingToRelearn, match="is protected: nothing to relearn"):
-        relearn(lineage["app"], tmp_path / "none.mcap", max_trials=20, batch=20,
-                config=REL_CFG, protect=set(collision_states(eps, k=3)))  # fmt: skip
+        relearn(
+            lineage["app"],
+            tmp_path / "none.mcap",
+            RelearnConfig(max_trials=20, batch=20),
+            learn=REL_CFG,
+            protect=set(collision_states(eps, k=3)),
+        )
 
 
 def test_relearn_without_an_output_writes_beside_its_recording(lineage, tmp_path):
@@ -624,9 +660,14 @@ def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, m
         )
         try:
             return relearn(
-                lineage["app"], out, max_trials=80, batch=20, config=REL_CFG, seed=2,
-                rs_prev=0.9, widen_stuck=widen_stuck, world=short,
-            )  # fmt: skip
+                lineage["app"],
+                out,
+                RelearnConfig(max_trials=80, batch=20, widen_stuck=widen_stuck),
+                learn=REL_CFG,
+                seed=2,
+                rs_prev=0.9,
+                world=short,
+            )
         finally:
             monkeypatch.undo()
 
@@ -665,11 +706,24 @@ def test_judges_stop_a_relearning_only_where_the_earlier_world_keeps_its_floor(
     judges, the same E2 rates stop it at 20."""
     e2 = [0.3, 0.95, 0.4, 0.95]  # RS_d is at least 0.45 (RS_p 0.9, beta 0.5)
     _scripted(monkeypatch, {"E2": list(e2), "E1": [0.9, 0.5, 0.85, 0.82]})
-    judged = relearn(lineage["app"], tmp_path / "judged.mcap", max_trials=100, batch=20,
-                     config=REL_CFG, seed=2, rs_prev=0.9, judges=[("E1", 0.8)])  # fmt: skip
+    judged = relearn(
+        lineage["app"],
+        tmp_path / "judged.mcap",
+        RelearnConfig(max_trials=100, batch=20),
+        learn=REL_CFG,
+        seed=2,
+        rs_prev=0.9,
+        judges=[("E1", 0.8)],
+    )
     _scripted(monkeypatch, {"E2": list(e2)})
-    plain = relearn(lineage["app"], tmp_path / "plain.mcap", max_trials=100, batch=20,
-                    config=REL_CFG, seed=2, rs_prev=0.9)  # fmt: skip
+    plain = relearn(
+        lineage["app"],
+        tmp_path / "plain.mcap",
+        RelearnConfig(max_trials=100, batch=20),
+        learn=REL_CFG,
+        seed=2,
+        rs_prev=0.9,
+    )
     assert 0.4 < judged["rs_d"] < 0.95
     assert plain["trials"] == 20 and plain["reached_rs_d"] and "judges" not in plain
     assert judged["trials"] == 60 and judged["reached_rs_d"]
@@ -687,8 +741,15 @@ def test_judges_hand_on_the_best_policy_that_keeps_the_floors(lineage, tmp_path,
     policy handed on is the earlier one that kept it, as rebuild and load_policy read."""
     _scripted(monkeypatch, {"E2": [0.3, 0.4, 0.95], "E1": [0.9, 0.85, 0.5]})
     out = tmp_path / "judged.mcap"
-    r = relearn(lineage["app"], out, max_trials=40, batch=20, config=REL_CFG, seed=2,
-                rs_prev=0.9, judges=[("E1", 0.8)])  # fmt: skip
+    r = relearn(
+        lineage["app"],
+        out,
+        RelearnConfig(max_trials=40, batch=20),
+        learn=REL_CFG,
+        seed=2,
+        rs_prev=0.9,
+        judges=[("E1", 0.8)],
+    )
     assert r["final_success_rate"] == 0.95
     assert r["policy"] == "q_best.npy" and r["policy_trials"] == 20
     assert r["policy_success_rate"] == 0.4 and not r["reached_rs_d"]
@@ -699,12 +760,17 @@ def test_judges_hand_on_the_best_policy_that_keeps_the_floors(lineage, tmp_path,
 
 def test_a_judge_floor_outside_0_1_is_refused(lineage, tmp_path):
     with pytest.raises(ValueError, match="judge E1: floor must be in 0..1"):
-        relearn(lineage["app"], tmp_path / "x.mcap", max_trials=20, batch=20,
-                config=REL_CFG, judges=[("E1", 1.5)])  # fmt: skip
+        relearn(
+            lineage["app"],
+            tmp_path / "x.mcap",
+            RelearnConfig(max_trials=20, batch=20),
+            learn=REL_CFG,
+            judges=[("E1", 1.5)],
+        )
     assert not (tmp_path / "x.mcap").exists()
 
 
-# -- consolidation (relearn(consolidate=True); not the paper's method) ------------------------
+# -- consolidation (relearn(RelearnConfig(consolidate=True)); not the paper's method) ------------------------
 
 
 def _fake_visits(monkeypatch, model) -> list[list[int]]:
@@ -813,8 +879,15 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
 
     monkeypatch.setattr(relearning_module, "consolidate_policy", fake)
     out = tmp_path / "consolidated.mcap"
-    r = relearn(lineage["app"], out, max_trials=100, batch=20, config=REL_CFG, seed=2,
-                rs_prev=0.9, judges=[("E1", 0.8)], values="all", consolidate=True)  # fmt: skip
+    r = relearn(
+        lineage["app"],
+        out,
+        RelearnConfig(max_trials=100, batch=20, values="all", consolidate=True),
+        learn=REL_CFG,
+        seed=2,
+        rs_prev=0.9,
+        judges=[("E1", 0.8)],
+    )
     monkeypatch.undo()
     assert seen == [("E2", [("E1", 0.8)], r["rs_d"])]
     assert r["trials"] == 20 and r["reached_rs_d"] and r["policy"] == "q_best.npy"
@@ -839,8 +912,13 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
 
 
 def test_consolidation_needs_judges_and_values_all(lineage, tmp_path):
-    for kw in ({"values": "all"}, {"judges": [("E1", 0.8)]}):
-        with pytest.raises(ValueError, match="consolidate needs judges and values='all'"):
-            relearn(lineage["app"], tmp_path / "x.mcap", max_trials=20, batch=20,
-                    config=REL_CFG, consolidate=True, **kw)  # fmt: skip
+    with pytest.raises(ValueError, match="consolidate needs values='all'"):
+        RelearnConfig(consolidate=True)
+    with pytest.raises(ValueError, match="consolidate needs judges"):
+        relearn(
+            lineage["app"],
+            tmp_path / "x.mcap",
+            RelearnConfig(max_trials=20, batch=20, values="all", consolidate=True),
+            learn=REL_CFG,
+        )
     assert not (tmp_path / "x.mcap").exists()

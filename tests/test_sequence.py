@@ -451,7 +451,7 @@ def test_consolidate_reaches_each_relearning(changed, tmp_path, monkeypatch):
     real = sequence.relearn
 
     def spy(*a, **kw):
-        seen.append((kw["consolidate"], kw["values"], bool(kw["judges"])))
+        seen.append((a[2].consolidate, a[2].values, bool(kw["judges"])))
         return real(*a, **kw)
 
     monkeypatch.setattr(sequence, "relearn", spy)
@@ -473,7 +473,9 @@ def test_consolidate_without_judges_and_values_all_is_a_one_line_error(tmp_path,
         assert r.exit_code != 0
         assert "--consolidate needs --judge-drop and --values all" in r.output
         assert "Traceback" not in r.output and not (tmp_path / "run").exists()
-    with pytest.raises(ValueError, match="consolidate needs judge_drop"):
+    # AdaptConfig checks the judges, RelearnConfig the values
+    why = "consolidate needs judge_drop" if not extra else "consolidate needs values='all'"
+    with pytest.raises(ValueError, match=why):
         AdaptConfig(consolidate=True, judge_drop=None if not extra else 0.1, values="s_r")
 
 

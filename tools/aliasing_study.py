@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from navlearn.adapt.monitor import collision_states
-from navlearn.adapt.relearn import NothingToRelearn, relearn
+from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn
 from navlearn.learn.learner import evaluate
 from navlearn.learn.runs import load_policy
 from navlearn.record.messages import MODE_EXPLORE
@@ -83,8 +83,12 @@ def one(args: tuple[Path, bool, int, bool, float]) -> dict[str, Any]:
     if do_relearn:
         with tempfile.TemporaryDirectory() as tmp:
             try:
-                r = relearn(app, Path(tmp) / "relearn.mcap", max_trials=max_trials,
-                            s_r_from=EVERY_FAILURE, protect=kept if protect else ())  # fmt: skip
+                r = relearn(
+                    app,
+                    Path(tmp) / "relearn.mcap",
+                    RelearnConfig(max_trials=max_trials, s_r_from=EVERY_FAILURE),
+                    protect=kept if protect else (),
+                )
             except NothingToRelearn:
                 row["relearn"] = None
             else:

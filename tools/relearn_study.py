@@ -17,7 +17,7 @@ import json
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from navlearn.adapt.relearn import relearn
+from navlearn.adapt.relearn import RelearnConfig, relearn
 from navlearn.learn.runs import record_application
 
 
@@ -27,8 +27,12 @@ def one(policy: str, world: str, out: str, max_trials: int) -> dict:
     d.mkdir(parents=True, exist_ok=True)
     stem = Path(policy).stem
     app = record_application(world, policy, d / f"apply_{stem}.mcap", trials=300, force=True)
-    rel = relearn(d / f"apply_{stem}.mcap", d / f"relearn_{stem}.mcap", force=True,
-                  max_trials=max_trials)  # fmt: skip
+    rel = relearn(
+        d / f"apply_{stem}.mcap",
+        d / f"relearn_{stem}.mcap",
+        RelearnConfig(max_trials=max_trials),
+        force=True,
+    )
     return {
         "policy": policy,
         "rs_c": app["success_rate"],

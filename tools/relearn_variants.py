@@ -23,7 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from navlearn.adapt.relearn import relearn, relearn_config
+from navlearn.adapt.relearn import RelearnConfig, relearn, relearn_config
 from navlearn.learn.learner import LearnConfig, evaluate
 from navlearn.learn.runs import load_policy
 from navlearn.sim.world import load_world
@@ -80,7 +80,8 @@ def one(job: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, Any]:
     config = replace(relearn_config(LearnConfig(), eval_trials), **changes)
     out = Path(out_dir) / f"{Path(source).parent.name}_{Path(source).stem}_{variant}.mcap"
     t0 = time.perf_counter()
-    summary = relearn(source, out, max_trials=max_trials, config=config, force=True, **kwargs)
+    method = RelearnConfig(max_trials=max_trials, **kwargs)
+    summary = relearn(source, out, method, learn=config, force=True)
     pol = load_policy(out)
     kept = {w: evaluate(pol.actions, load_world(w), pol.spec, config)["success_rate"] for w in keep}
     return {

@@ -67,6 +67,75 @@ def relearn_config(base: LearnConfig | None = None, eval_trials: int | None = No
     )
 
 
+@dataclass(frozen=True)
+class RelearnConfig:
+    """The settings of one relearning (SPEC 4 steps 4-6): the one place their defaults
+    are written (``AdaptConfig`` and the command line take theirs from here)."""
+
+    beta: float = 0.5
+    """adaptability rate of eq. (2) (paper: 0.5)"""
+    k: int = 3
+    """decisions before a collision whose states join S_r"""
+    max_trials: int = 5_000
+    """trial budget"""
+    batch: int = 100
+    """trials between evaluations (and widenings of S_r)"""
+    values: str = "s_r"
+    """where Q-values are updated. ``"s_r"`` (SPEC 4 step 5): only in S_r and S_u, so Q
+    outside them stays P's, and a relearned state bootstraps from what the states around
+    it were worth in the earlier worlds. ``"all"``: every transition updates Q (outside
+    S_r and S_u only Q(s, P(s)), as P's action is taken there), so those values become
+    what P's actions are worth in this world; the policy still changes only in S_r and
+    S_u: the Q handed on (``q_policy.npy``) is the learned Q in S_r and S_u and P's own Q
+    elsewhere, while ``q_final.npy`` is the Q the updates made (docs/REPRODUCTION.md,
+    "Why relearning failed under noise, and `--values all`")"""
+    confirm: int = 1
+    """stop once this many evaluations in a row reach RS_d (1: the first one, SPEC 4; an
+    evaluation on 500 starts is +-2 points, so one may reach RS_d by chance)"""
+    s_r_from: tuple[str, ...] = ("COLLIDED",)
+    """the outcomes whose last ``k`` states make S_r: collisions, as SPEC 4 reads the
+    paper; adding time-outs was measured to make things worse on an early E2
+    (docs/design.md) and over Table 2 (docs/REPRODUCTION.md)"""
+    widen_on: tuple[str, ...] | None = None
+    """the outcomes whose last ``k`` states widen S_r between evaluations (None: those of
+    ``s_r_from``)"""
+    fallback_on: tuple[str, ...] = ()
+    """the outcomes S_r is made from when ``s_r_from``'s give none (e.g. time-outs, where
+    P fails a world only by looping and never collides); S_r is still widened by
+    ``widen_on``'s"""
+    radius: int = 0
+    """S_r grows by the states within this many quantisation steps (0: S_r as made)"""
+    use_s_u: bool = False
+    """also learn in S_u, the never-experienced states (the paper's rule; off by default:
+    here S_u is about three quarters of the state space, and learning in it was measured
+    to undo P within the first 100 trials, docs/design.md)"""
+    widen_stuck: int = 0
+    """once this many evaluations in a row have not beaten the best so far (P's own rate
+    to begin with), widen S_r by the relearning's time-outs too, for the rest of the
+    relearning (0: never). A relearning that is making progress keeps the S_r of
+    ``widen_on``; one that is stuck in loops gets the states they pass through
+    (docs/REPRODUCTION.md)"""
+    consolidate: bool = False
+    """(with judges and ``values="all"``) at an evaluation that reaches RS_d, higher than
+    every earlier one consolidated, but misses a floor (at most ``CONSOLIDATE_ATTEMPTS``
+    times, and once more on the last candidate if the budget runs out),
+    :func:`consolidate_policy` gives P's action back to relearned states the judges'
+    worlds fail through. A result that ranks above the best so far becomes it
+    (``policy_states.npy`` without the states given back), and one that reaches RS_d and
+    keeps the floors ends the relearning. Not the paper's method either
+    (docs/REPRODUCTION.md)"""
+
+    def __post_init__(self) -> None:
+        if self.values not in ("s_r", "all"):
+            raise ValueError(f"values must be 's_r' or 'all', not {self.values!r}")
+        if self.confirm < 1:
+            raise ValueError(f"confirm must be at least 1, got {self.confirm}")
+        if self.widen_stuck < 0:
+            raise ValueError(f"widen_stuck must be 0 or more, got {self.widen_stuck}")
+        if self.consolidate and self.values != "all":
+            raise ValueError("consolidate needs values='all'")
+
+
 # consolidation (``relearn(consolidate=True)``): states given back P's action at a time,
 # batched evaluations (one world each) per attempt at most, and attempts per relearning
 # before its budget runs out (one more when it does)
@@ -199,10 +268,10 @@ class NothingToRelearn(Exception):
 
 def relearn_inputs(
     path: str | Path,
-    k: int = 3,
+    k: int = RelearnConfig.k,
     rs_prev: float | None = None,
-    beta: float = 0.5,
-    outcomes: tuple[str, ...] = ("COLLIDED",),
+    beta: float = RelearnConfig.beta,
+    outcomes: tuple[str, ...] = RelearnConfig.s_r_from,
     fallback: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """RS_p, RS_c, RS_d, S_r and S_u from an application recording alone; S_r from the
@@ -246,72 +315,32 @@ def relearn_inputs(
 def relearn(
     source: str | Path,
     out: str | Path,
+    config: RelearnConfig | None = None,
     *,
-    beta: float = 0.5,
-    k: int = 3,
-    max_trials: int = 5000,
-    batch: int = 100,
+    learn: LearnConfig | None = None,
     world: str | World | None = None,
     rs_prev: float | None = None,
     seed: int = 0,
-    config: LearnConfig | None = None,
-    widen_on: tuple[str, ...] | None = None,
-    s_r_from: tuple[str, ...] = ("COLLIDED",),
-    radius: int = 0,
-    use_s_u: bool = False,
     protect: Iterable[int] = (),
+    judges: Sequence[tuple[str | World, float]] = (),
+    noise: NoiseSpec | None = None,
     force: bool = False,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
     writer: str = "inline",
-    noise: NoiseSpec | None = None,
-    values: str = "s_r",
-    confirm: int = 1,
-    fallback_on: tuple[str, ...] = (),
-    widen_stuck: int = 0,
-    judges: Sequence[tuple[str | World, float]] = (),
-    consolidate: bool = False,
 ) -> dict[str, Any]:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
 
+    ``config``: the method's settings (:class:`RelearnConfig`); ``learn``: exploration,
+    sensing and evaluation (:func:`relearn_config`'s by default).
+
     ``noise``: the robot's noise while relearning (None: that of the recording, as its
-    world was recorded, or ``config.noise`` where the config sets one).
-
-    ``s_r_from`` and ``widen_on``: the outcomes whose last ``k`` states make S_r and widen
-    it between evaluations (``widen_on=None``: those of ``s_r_from``). Collisions, as
-    SPEC 4 reads the paper; adding time-outs was measured to make things worse on an
-    early E2 (docs/design.md) and over Table 2 (docs/REPRODUCTION.md).
-
-    ``use_s_u``: also learn in S_u, the never-experienced states (the paper's rule; off
-    by default: here S_u is about three quarters of the state space, and learning in it
-    was measured to undo P within the first 100 trials, docs/design.md).
+    world was recorded, or ``learn.noise`` where the config sets one).
 
     ``protect``: states that are never relearned, neither in S_r nor by its widening
     (e.g. the states of P's successful paths in an earlier world, so that those paths
     stay as they were; ``tools/aliasing_study.py`` measures what that leaves to relearn).
-
-    ``values``: where Q-values are updated. ``"s_r"`` (SPEC 4 step 5): only in S_r and
-    S_u, so Q outside them stays P's, and a relearned state bootstraps from what the
-    states around it were worth in the earlier worlds. ``"all"``: every transition
-    updates Q (outside S_r and S_u only Q(s, P(s)), as P's action is taken there), so
-    those values become what P's actions are worth in this world; the policy still
-    changes only in S_r and S_u: the Q handed on (``q_policy.npy``) is the learned Q in
-    S_r and S_u and P's own Q elsewhere, while ``q_final.npy`` is the Q the updates
-    made (docs/REPRODUCTION.md, "Why relearning failed under noise, and `--values all`").
-
-    ``fallback_on``: the outcomes S_r is made from when ``s_r_from``'s give none (e.g.
-    time-outs, where P fails a world only by looping and never collides); S_r is still
-    widened by ``widen_on``'s.
-
-    ``confirm``: stop once this many evaluations in a row reach RS_d (1: the first one,
-    SPEC 4; an evaluation on 500 starts is +-2 points, so one may reach RS_d by chance).
-
-    ``widen_stuck``: once this many evaluations in a row have not beaten the best so far
-    (P's own rate to begin with), widen S_r by the relearning's time-outs too, for the
-    rest of the relearning (0: never). A relearning that is making progress keeps the
-    S_r of ``widen_on``; one that is stuck in loops gets the states they pass through
-    (docs/REPRODUCTION.md).
 
     ``judges``: (world, floor) pairs, each an earlier world with the success rate the
     relearned policy must keep in it. Every evaluation also evaluates the candidate in
@@ -321,27 +350,21 @@ def relearn(
     stops only on evaluations that reach RS_d and keep the floors, and hands on the best
     by that rank. Not the paper's method: its robot is in one world and judges P there
     only (docs/REPRODUCTION.md). Empty (the default): the rank is this world's rate.
-
-    ``consolidate`` (with ``judges`` and ``values="all"``): at an evaluation that reaches
-    RS_d, higher than every earlier one consolidated, but misses a floor (at most
-    ``CONSOLIDATE_ATTEMPTS`` times, and once more on the last candidate if the budget
-    runs out), :func:`consolidate_policy` gives P's action back to relearned states the
-    judges' worlds fail through. A result that ranks above the best so far becomes it
-    (``policy_states.npy`` without the states given back), and one that reaches RS_d
-    and keeps the floors ends the relearning. Not the paper's method either
-    (docs/REPRODUCTION.md).
     """
-    if values not in ("s_r", "all"):
-        raise ValueError(f"values must be 's_r' or 'all', not {values!r}")
-    if confirm < 1:
-        raise ValueError(f"confirm must be at least 1, got {confirm}")
-    if widen_stuck < 0:
-        raise ValueError(f"widen_stuck must be 0 or more, got {widen_stuck}")
-    if consolidate and (not judges or values != "all"):
-        raise ValueError("consolidate needs judges and values='all'")
+    cfg = config or RelearnConfig()
+    beta, k, max_trials, batch, radius = cfg.beta, cfg.k, cfg.max_trials, cfg.batch, cfg.radius
+    values, confirm, widen_stuck, consolidate = (
+        cfg.values,
+        cfg.confirm,
+        cfg.widen_stuck,
+        cfg.consolidate,
+    )
+    s_r_from, fallback_on, use_s_u = cfg.s_r_from, cfg.fallback_on, cfg.use_s_u
+    widen_on = s_r_from if cfg.widen_on is None else cfg.widen_on
+    if consolidate and not judges:
+        raise ValueError("consolidate needs judges")
     out = check_output(out, force, (source, world))
     protected = {int(s) for s in protect}
-    widen_on = s_r_from if widen_on is None else widen_on
     inp = relearn_inputs(source, k, rs_prev, beta, s_r_from, fallback_on)
     s_r_from = inp["s_r_from"]
     rec = inp["recording"]
@@ -363,7 +386,7 @@ def relearn(
         w = world_from_dict(wd, str(rec.path)) if wd else load_world(rec.world)
     else:
         w = load_world(world) if isinstance(world, str | Path) else world
-    config = config or relearn_config()
+    config = learn or relearn_config()
     if noise is not None:
         config = replace(config, noise=noise)
     judged = [

@@ -17,12 +17,14 @@ from pathlib import Path
 from typing import Any
 
 from navlearn.adapt.monitor import ChangeMonitor
-from navlearn.adapt.relearn import NothingToRelearn, relearn, relearn_config
+from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn, relearn_config
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import LearnConfig, Progress, evaluate
 from navlearn.learn.runs import load_policy, record_application, record_training
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
+
+_R = RelearnConfig  # the relearning's defaults, written once there
 
 
 @dataclass(frozen=True)
@@ -40,31 +42,31 @@ class AdaptConfig:
     """trials P is applied in a new world at most, under the monitor"""
     min_apply: int = 200
     """trials applied at least, so that RS_c is measured on enough trials"""
-    beta: float = 0.5
+    beta: float = _R.beta
     """adaptability rate (paper: 0.5)"""
-    k: int = 3
+    k: int = _R.k
     """decisions before a collision whose states join S_r"""
-    relearn_trials: int = 5_000
+    relearn_trials: int = _R.max_trials
     """trial budget of one relearning"""
-    eval_trials: int = 500
+    eval_trials: int = LearnConfig.eval_trials
     """trials of every evaluation of P_i on E_j"""
-    use_s_u: bool = False
+    use_s_u: bool = _R.use_s_u
     """relearn in S_u too (the paper's rule; off: measured to undo P here, docs/design.md)"""
-    relearn_on: tuple[str, ...] = ("COLLIDED",)
+    relearn_on: tuple[str, ...] = _R.s_r_from
     """the outcomes whose last ``k`` states make S_r (SPEC 4: collisions; the paper's
     words, "the states where it fails to achieve the goal", also cover ``TIMEOUT`` and
     ``OUT_OF_FIELD``: docs/REPRODUCTION.md measures both)"""
-    widen_on: tuple[str, ...] | None = None
+    widen_on: tuple[str, ...] | None = _R.widen_on
     """the outcomes of relearning episodes whose last ``k`` states widen S_r between
     evaluations (None: those of ``relearn_on``)"""
-    values: str = "s_r"
+    values: str = _R.values
     """where relearning updates Q (``relearning.relearn``'s ``values``): ``s_r`` (SPEC 4)
     or ``all``"""
-    confirm: int = 1
+    confirm: int = _R.confirm
     """evaluations in a row at or above RS_d that stop a relearning (1: SPEC 4)"""
-    fallback_on: tuple[str, ...] = ()
+    fallback_on: tuple[str, ...] = _R.fallback_on
     """the outcomes S_r is made from when ``relearn_on``'s give none"""
-    widen_stuck: int = 0
+    widen_stuck: int = _R.widen_stuck
     """evaluations without a new best after which a relearning widens S_r by its
     time-outs too (``relearning.relearn``'s ``widen_stuck``; 0: never)"""
     cycles: int = 1
@@ -83,14 +85,31 @@ class AdaptConfig:
     each of them the rate P had there before this world's first relearning, less this
     much (``relearning.relearn``'s ``judges``; None: judged in its own world only, as
     the paper's robot is)"""
-    consolidate: bool = False
+    consolidate: bool = _R.consolidate
     """with ``judge_drop`` and ``values="all"``: give a candidate that reaches RS_d but
     misses a floor P's actions back in the relearned states the earlier worlds fail
     through (``relearning.relearn``'s ``consolidate``)"""
 
     def __post_init__(self) -> None:
-        if self.consolidate and (self.judge_drop is None or self.values != "all"):
-            raise ValueError("consolidate needs judge_drop and values='all'")
+        if self.consolidate and self.judge_drop is None:
+            raise ValueError("consolidate needs judge_drop")
+        self.relearning()  # RelearnConfig checks the relearning's settings
+
+    def relearning(self) -> RelearnConfig:
+        """The settings of each relearning of the run."""
+        return RelearnConfig(
+            beta=self.beta,
+            k=self.k,
+            max_trials=self.relearn_trials,
+            use_s_u=self.use_s_u,
+            s_r_from=tuple(self.relearn_on),
+            widen_on=None if self.widen_on is None else tuple(self.widen_on),
+            values=self.values,
+            confirm=self.confirm,
+            fallback_on=tuple(self.fallback_on),
+            widen_stuck=self.widen_stuck,
+            consolidate=self.consolidate,
+        )
 
 
 def _complete(path: Path) -> dict[str, Any] | None:
@@ -264,23 +283,13 @@ def adapt(
                     rres = relearn(
                         app,
                         rel,
-                        beta=cfg.beta,
-                        k=cfg.k,
-                        max_trials=cfg.relearn_trials,
-                        use_s_u=cfg.use_s_u,
-                        s_r_from=tuple(cfg.relearn_on),
-                        widen_on=None if cfg.widen_on is None else tuple(cfg.widen_on),
-                        values=cfg.values,
-                        confirm=cfg.confirm,
-                        fallback_on=tuple(cfg.fallback_on),
-                        widen_stuck=cfg.widen_stuck,
+                        cfg.relearning(),
                         judges=judges,
-                        consolidate=cfg.consolidate,
                         seed=seed + 100 + i + 1000 * cycle,
                         force=True,
                         writer=writer,
                         should_stop=should_stop,
-                        config=relearn_config(lcfg, cfg.eval_trials),
+                        learn=relearn_config(lcfg, cfg.eval_trials),
                         progress=bar(f"relearn {w}", cfg.relearn_trials),
                     )
                 except NothingToRelearn:

@@ -1051,7 +1051,7 @@ def relearn_cmd(
     writer: str,
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
-    from navlearn.adapt.relearn import NothingToRelearn, relearn, relearn_config
+    from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn, relearn_config
     from navlearn.learn.learner import LearnConfig
     from navlearn.learn.runs import graceful_stop, rate_text
 
@@ -1064,25 +1064,27 @@ def relearn_cmd(
             s = relearn(
                 recording,
                 output,
-                beta=beta,
-                k=k,
-                max_trials=max_trials,
+                RelearnConfig(
+                    beta=beta,
+                    k=k,
+                    max_trials=max_trials,
+                    use_s_u=use_s_u,
+                    s_r_from=relearn_on,
+                    widen_on=widen_on,
+                    values=values,
+                    confirm=confirm,
+                    fallback_on=fallback_on,
+                    widen_stuck=widen_stuck,
+                ),
                 world=world,
                 rs_prev=rs_prev,
-                use_s_u=use_s_u,
                 seed=seed,
                 force=force,
                 progress=bar,
                 should_stop=flag,
-                s_r_from=relearn_on,
-                widen_on=widen_on,
-                values=values,
-                confirm=confirm,
-                fallback_on=fallback_on,
-                widen_stuck=widen_stuck,
                 writer=writer,
                 noise=_noise(noise),
-                config=relearn_config(LearnConfig(batch=batch == "on")),
+                learn=relearn_config(LearnConfig(batch=batch == "on")),
             )
     except NothingToRelearn as exc:
         bar.close()

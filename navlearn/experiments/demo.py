@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from navlearn.adapt.relearn import relearn
+from navlearn.adapt.relearn import RelearnConfig, relearn
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import rate_text, record_application, record_training
 from navlearn.sim.noise import NoiseSpec
@@ -83,11 +83,14 @@ def run_demo(
         return _stopped(files, ["learn", "apply"], t0)
     say(f"3/5 navlearn relearn --values {values}: relearning around the collisions of P1 in E2 ...")
     rel = relearn(
-        files["apply"], files["relearn"], seed=seed, max_trials=relearn_trials, force=True,
-        values=values,
+        files["apply"],
+        files["relearn"],
+        RelearnConfig(max_trials=relearn_trials, values=values),
+        seed=seed,
+        force=True,
         progress=progress("relearn E2", relearn_trials) if progress else None,
         should_stop=should_stop,
-    )  # fmt: skip
+    )
     say(f"    RS_p {rel['rs_p']:.1%}, RS_c {rel['rs_c']:.1%}, RS_d {rel['rs_d']:.1%}; "
         f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; {rel['trials']} trials")  # fmt: skip
     say(f"    P2: {_handed_on(rel)}")
