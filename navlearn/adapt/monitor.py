@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+K = 3  # decisions before a failure whose states join S_r (the paper's k)
+
 
 def desired_rate(rs_p: float, rs_c: float, beta: float = 0.5) -> float:
     """RS_d = RS_c + beta (RS_p - RS_c) (paper eq. 2); beta is the adaptability rate."""
@@ -27,7 +29,7 @@ def desired_rate(rs_p: float, rs_c: float, beta: float = 0.5) -> float:
 
 
 def collision_states(
-    episodes: Iterable[object], k: int = 3, outcomes: tuple[str, ...] = ("COLLIDED",)
+    episodes: Iterable[object], k: int = K, outcomes: tuple[str, ...] = ("COLLIDED",)
 ) -> Counter[int]:
     """S_r with counts: the states of the last ``k`` decisions of every episode that
     ended in one of ``outcomes`` (a collision, by default).

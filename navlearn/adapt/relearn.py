@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from navlearn.adapt.monitor import (
+    K,
     collision_states,
     desired_rate,
     state_neighbours,
@@ -74,7 +75,7 @@ class RelearnConfig:
 
     beta: float = 0.5
     """adaptability rate of eq. (2) (paper: 0.5)"""
-    k: int = 3
+    k: int = K
     """decisions before a collision whose states join S_r"""
     max_trials: int = 5_000
     """trial budget"""

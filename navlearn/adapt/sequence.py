@@ -19,7 +19,7 @@ from typing import Any
 from navlearn.adapt.monitor import ChangeMonitor
 from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn, relearn_config
 from navlearn.errors import RecordingError
-from navlearn.learn.learner import LearnConfig, Progress, evaluate
+from navlearn.learn.learner import TRAIN_TRIALS, LearnConfig, Progress, evaluate
 from navlearn.learn.runs import load_policy, record_application, record_training
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
@@ -33,7 +33,7 @@ class AdaptConfig:
 
     rs: float = 0.9
     """success rate that ends learning in the first world (paper: RS)"""
-    learn_trials: int = 20_000
+    learn_trials: int = TRAIN_TRIALS
     """trial budget of learning in the first world"""
     learn_min_trials: int | None = None
     """trials learned at least before RS may end learning (None: the epsilon decay, so that

@@ -35,6 +35,8 @@ from navlearn.sim.wrappers import HoldAction
 from navlearn.state.quantizer import QuantizerSpec, default_spec
 
 EVAL_SEED = 20240601  # the fixed seed of the evaluation starts (SPEC 3)
+TRAIN_TRIALS = 20_000  # the trial budget of learning in a world (SPEC 3)
+APPLY_TRIALS = 500  # trials a fixed policy is applied for (an evaluation's worth, SPEC 3)
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,7 @@ class LearnConfig:
     """seconds per sensing period"""
     eval_every: int = 500
     """trials between greedy evaluations"""
-    eval_trials: int = 500
+    eval_trials: int = APPLY_TRIALS
     """trials per greedy evaluation (SPEC 3: 500)"""
     eval_seed: int = EVAL_SEED
     """seed of the fixed evaluation starts"""
@@ -384,7 +386,7 @@ def train(
     spec: QuantizerSpec | None = None,
     config: LearnConfig | None = None,
     seed: int = 0,
-    trials: int = 20_000,
+    trials: int = TRAIN_TRIALS,
     until: float | None = None,
     min_trials: int = 0,
     q_init: np.ndarray | None = None,
@@ -472,7 +474,7 @@ def apply_policy(
     spec: QuantizerSpec | None = None,
     config: LearnConfig | None = None,
     seed: int = 0,
-    trials: int = 500,
+    trials: int = APPLY_TRIALS,
     q: np.ndarray | None = None,
     visits_init: np.ndarray | None = None,
     env_wrap: Callable[[Any], Any] | None = None,

@@ -19,7 +19,14 @@ import numpy as np
 
 from navlearn import __version__
 from navlearn.errors import PolicyError, RecordingError
-from navlearn.learn.learner import LearnConfig, Progress, apply_policy, train
+from navlearn.learn.learner import (
+    APPLY_TRIALS,
+    TRAIN_TRIALS,
+    LearnConfig,
+    Progress,
+    apply_policy,
+    train,
+)
 from navlearn.learn.qlearning import greedy_policy, new_q, new_visits
 from navlearn.record.recorder import Recorder, sha256_file
 from navlearn.sim.noise import OFF, NoiseSpec
@@ -243,7 +250,7 @@ def record_training(
     out: str | Path,
     *,
     seed: int = 0,
-    trials: int = 20_000,
+    trials: int = TRAIN_TRIALS,
     until: float | None = None,
     min_trials: int = 0,
     config: LearnConfig | None = None,
@@ -316,7 +323,7 @@ def record_application(
     out: str | Path,
     *,
     seed: int = 0,
-    trials: int = 500,
+    trials: int = APPLY_TRIALS,
     config: LearnConfig | None = None,
     force: bool = False,
     progress: Progress | None = None,
