@@ -770,13 +770,13 @@ def test_a_judge_floor_outside_0_1_is_refused(lineage, tmp_path):
     assert not (tmp_path / "x.mcap").exists()
 
 
-# -- consolidation (relearn(RelearnConfig(consolidate=True)); not the paper's method) ------------------------
+# -- consolidation (RelearnConfig(consolidate=True); not the paper's method) ----------
 
 
 def _fake_visits(monkeypatch, model) -> list[list[int]]:
     """evaluation_visits answered by ``model(actions, world_name)`` -> (rate, passed,
     failed); the actions of every call are kept, in order."""
-    import navlearn.adapt.relearn as relearning_module
+    import navlearn.adapt.consolidate as consolidate_module
 
     calls: list[list[int]] = []
 
@@ -784,7 +784,7 @@ def _fake_visits(monkeypatch, model) -> list[list[int]]:
         calls.append([int(a) for a in actions])
         return model(np.asarray(actions), world.name)
 
-    monkeypatch.setattr(relearning_module, "evaluation_visits", visits)
+    monkeypatch.setattr(consolidate_module, "evaluation_visits", visits)
     return calls
 
 
@@ -802,7 +802,7 @@ def test_consolidation_gives_back_the_states_the_judges_fail_through(monkeypatch
     needs, stays relearned, and 2, which no failure passes through, is never tried."""
     from types import SimpleNamespace
 
-    from navlearn.adapt.relearn import consolidate_policy
+    from navlearn.adapt.consolidate import consolidate_policy
 
     def model(acts, name):
         if name == "A":
@@ -832,7 +832,7 @@ def test_a_block_that_drops_rs_d_or_does_not_raise_the_rank_is_not_given_back(mo
     is tried twice; 4, which B's floor needs, does."""
     from types import SimpleNamespace
 
-    from navlearn.adapt.relearn import consolidate_policy
+    from navlearn.adapt.consolidate import consolidate_policy
 
     def model(acts, name):
         if name == "A":
@@ -866,10 +866,11 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
     relearning. The policy handed on has P's rows there and the learned ones elsewhere
     in S_r, and rebuild and the next phase of the lineage read it so."""
     import navlearn.adapt.relearn as relearning_module
-    from navlearn.adapt.relearn import Consolidation, relearn_inputs
+    from navlearn.adapt.consolidate import Consolidation
+    from navlearn.adapt.relearn import relearn_inputs
 
     _scripted(monkeypatch, {"E2": [0.3, 0.95], "E1": [0.9, 0.5]})
-    s_r = sorted(relearn_inputs(lineage["app"], rs_prev=0.9)["s_r"])
+    s_r = sorted(relearn_inputs(lineage["app"], rs_prev=0.9).s_r)
     back = (s_r[0], s_r[-1])
     seen = []
 

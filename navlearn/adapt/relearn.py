@@ -11,13 +11,21 @@ whole relearning is recorded (phase ``relearning``), lineage included.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, replace
+from itertools import count
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from navlearn.adapt.consolidate import (
+    CONSOLIDATE_ATTEMPTS,
+    consolidate_policy,
+    floors_kept,
+    judged_rank,
+)
 from navlearn.adapt.monitor import (
     K,
     collision_states,
@@ -28,22 +36,24 @@ from navlearn.adapt.monitor import (
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import (
     Agent,
+    EpisodeResult,
     LearnConfig,
     Progress,
     evaluate,
-    evaluation_visits,
     make_env,
     run_episode,
 )
+from navlearn.learn.loop import TrialCounts, free_start, run_trials
 from navlearn.learn.qlearning import greedy_action, to_array, to_rows
 from navlearn.learn.runs import (
     check_output,
+    initial_attachments,
     load_policy,
     noise_note,
-    recorder_factory,
     run_metadata,
 )
-from navlearn.replay.reader import open_recording
+from navlearn.record.recorder import Recorder
+from navlearn.replay.reader import Recording, open_recording
 from navlearn.sim.noise import NoiseSpec
 from navlearn.sim.world import World, load_world, world_from_dict
 
@@ -137,129 +147,26 @@ class RelearnConfig:
             raise ValueError("consolidate needs values='all'")
 
 
-# consolidation (``relearn(consolidate=True)``): states given back P's action at a time,
-# batched evaluations (one world each) per attempt at most, and attempts per relearning
-# before its budget runs out (one more when it does)
-CONSOLIDATE_BLOCK = 3
-CONSOLIDATE_EVALUATIONS = 240
-CONSOLIDATE_ATTEMPTS = 3
-
-
-def floors_kept(judge_rates: Sequence[float], floors: Sequence[float]) -> bool:
-    """Whether every judge's world keeps its floor."""
-    return all(r >= f for r, f in zip(judge_rates, floors, strict=True))
-
-
-def judged_rank(rate: float, judge_rates: Sequence[float], floors: Sequence[float]) -> tuple:
-    """What "better" means in a judged relearning: the floors kept, then this world's rate
-    (or, with a floor missed, the smaller sum of shortfalls); without floors, the rate."""
-    if floors_kept(judge_rates, floors):
-        return (1, rate)
-    return (0, -sum(max(0.0, f - r) for r, f in zip(judge_rates, floors, strict=True)))
-
-
 @dataclass(frozen=True)
-class Consolidation:
-    """A candidate policy with some of its relearned states given back P's action."""
+class RelearnInputs:
+    """What a relearning starts from, read from an application recording alone."""
 
-    reverted: tuple[int, ...]
-    """the states given back P's action, in the order they were"""
-    rate: float
-    """its rate in the world relearned"""
-    judges: tuple[float, ...]
-    """its rate in each judge's world"""
-    blocks: int
-    """blocks of states given back"""
-    evaluations: int
-    """batched evaluations it took (one world each)"""
-
-    def rank(self, floors: Sequence[float]) -> tuple:
-        return judged_rank(self.rate, self.judges, floors)
-
-
-def consolidate_policy(
-    policy: Sequence[int],
-    candidate: Sequence[int],
-    world: World,
-    judges: Sequence[tuple[World, float]],
-    rs_d: float,
-    spec: Any,
-    config: LearnConfig,
-    *,
-    block: int = CONSOLIDATE_BLOCK,
-    evaluations: int = CONSOLIDATE_EVALUATIONS,
-) -> Consolidation | None:
-    """Give P's action back to the candidate's relearned states that the judges' worlds
-    fail through, a block at a time, where that keeps RS_d here and raises the rank.
-
-    ``candidate`` reaches RS_d in ``world`` but misses a floor of ``judges`` ((world,
-    floor) pairs): its relearning changed states that the earlier worlds' paths pass
-    through. Every state whose action differs from P's (``policy``) is scored by the
-    judge evaluation episodes that failed through it over one plus this world's
-    successful episodes through it. The blocks of ``block`` states, highest score first,
-    are tried in turn: a block is given back if, with it, this world keeps RS_d and the
-    judges' shortfall falls (:func:`judged_rank` rises). A block that is not is never
-    tried again; after one that is, the scores are made again from the new policy's
-    evaluations. It stops once the floors are kept, when no block with a score is left,
-    or after ``evaluations`` batched evaluations (one world each, on the evaluation
-    starts). Returns the last policy given back to (None if none was). Not the paper's
-    method (docs/REPRODUCTION.md).
-    """
-    if block < 1 or evaluations < 1:
-        raise ValueError(f"block and evaluations must be at least 1, got {block}, {evaluations}")
-    p = np.asarray(policy, dtype=np.int64)
-    acts = np.array(candidate, dtype=np.int64, copy=True)
-    if acts.shape != p.shape:
-        raise ValueError(f"candidate has {acts.size} states, policy {p.size}")
-    floors = [f for _, f in judges]
-    used = 0
-
-    def judged(actions: np.ndarray) -> tuple[list[float], np.ndarray]:
-        nonlocal used
-        rates, failed = [], np.zeros(p.size, np.int64)
-        for jw, _ in judges:
-            r, _, f = evaluation_visits(actions, jw, spec, config)
-            rates.append(r)
-            failed += f
-        used += len(judges)
-        return rates, failed
-
-    rate, passed, _ = evaluation_visits(acts, world, spec, config)
-    used += 1
-    judge_rates, failed = judged(acts)
-    rank = judged_rank(rate, judge_rates, floors)
-    reverted: list[int] = []
-    blocks = 0
-    tried: set[int] = set()  # states of blocks that were not given back
-    best: Consolidation | None = None
-    while rank[0] == 0:
-        changed = np.array([s for s in np.flatnonzero(acts != p) if s not in tried], np.int64)
-        score = failed[changed] / (1.0 + passed[changed])
-        by_score = np.argsort(-score, kind="stable")
-        order = changed[by_score][score[by_score] > 0]
-        given = False
-        for i in range(0, order.size, block):
-            if used + 1 + len(judges) > evaluations:
-                break
-            pick = order[i : i + block]
-            trial = acts.copy()
-            trial[pick] = p[pick]
-            r, pz, _ = evaluation_visits(trial, world, spec, config)
-            used += 1
-            if r >= rs_d:
-                jr, fz = judged(trial)
-                rk = judged_rank(r, jr, floors)
-                if rk > rank:
-                    acts, rate, passed, judge_rates, failed, rank = trial, r, pz, jr, fz, rk
-                    reverted.extend(int(s) for s in pick)
-                    blocks += 1
-                    best = Consolidation(tuple(reverted), rate, tuple(judge_rates), blocks, used)
-                    given = True
-                    break
-            tried.update(int(s) for s in pick)
-        if not given:
-            break
-    return best
+    recording: Recording
+    episodes: int
+    """complete episodes in the recording"""
+    rs_p: float
+    rs_c: float
+    rs_d: float
+    """eq. (2): RS_c + beta (RS_p - RS_c)"""
+    s_r: Counter[int]
+    """S_r: each state of the last k decisions before a failure, with its count"""
+    s_r_from: tuple[str, ...]
+    """the outcomes S_r was made from"""
+    s_u: np.ndarray
+    """S_u: the states never experienced in any world so far"""
+    visits: np.ndarray
+    truncated: bool
+    """the recording was cut off"""
 
 
 class NothingToRelearn(Exception):
@@ -274,7 +181,7 @@ def relearn_inputs(
     beta: float = RelearnConfig.beta,
     outcomes: tuple[str, ...] = RelearnConfig.s_r_from,
     fallback: tuple[str, ...] = (),
-) -> dict[str, Any]:
+) -> RelearnInputs:
     """RS_p, RS_c, RS_d, S_r and S_u from an application recording alone; S_r from the
     episodes ending in one of ``outcomes``, or in one of ``fallback`` where none of the
     first make any (``s_r_from`` says which)."""
@@ -299,18 +206,18 @@ def relearn_inputs(
     # S_u: states never experienced in any world so far, the application included
     # (docs/design.md: counting only the training visits made relearning fail)
     visits = rec.visits(episodes)  # cut off: the initial visits plus what the episodes show
-    return {
-        "recording": rec,
-        "episodes": len(episodes),
-        "rs_p": float(rs_p),
-        "rs_c": rs_c,
-        "rs_d": desired_rate(float(rs_p), rs_c, beta),
-        "s_r": s_r,
-        "s_r_from": outcomes,
-        "s_u": unexperienced_states(visits),
-        "visits": visits,
-        "truncated": rec.truncated,
-    }
+    return RelearnInputs(
+        recording=rec,
+        episodes=len(episodes),
+        rs_p=float(rs_p),
+        rs_c=rs_c,
+        rs_d=desired_rate(float(rs_p), rs_c, beta),
+        s_r=s_r,
+        s_r_from=tuple(outcomes),
+        s_u=unexperienced_states(visits),
+        visits=visits,
+        truncated=rec.truncated,
+    )
 
 
 def relearn(
@@ -367,19 +274,19 @@ def relearn(
     out = check_output(out, force, (source, world))
     protected = {int(s) for s in protect}
     inp = relearn_inputs(source, k, rs_prev, beta, s_r_from, fallback_on)
-    s_r_from = inp["s_r_from"]
-    rec = inp["recording"]
+    s_r_from = inp.s_r_from
+    rec = inp.recording
     pol = load_policy(source)
     spec = pol.spec
 
     def around(states: set[int]) -> set[int]:
         return state_neighbours(states, spec, radius) if radius else set(states)
 
-    s_r: set[int] = around(set(inp["s_r"])) - protected
+    s_r: set[int] = around(set(inp.s_r)) - protected
     if not s_r:
         what = "collision" if s_r_from == ("COLLIDED",) else "/".join(s_r_from).lower()
-        why = f"no {what} in {inp['episodes']} episodes"
-        if inp["s_r"]:
+        why = f"no {what} in {inp.episodes} episodes"
+        if inp.s_r:
             why = f"every state around its {what}s is protected"
         raise NothingToRelearn(f"{rec.path}: {why}: nothing to relearn")
     if world is None:
@@ -396,22 +303,25 @@ def relearn(
     for jw, floor in judged:
         if not 0.0 <= floor <= 1.0:
             raise ValueError(f"judge {jw.name}: floor must be in 0..1, got {floor}")
-    s_u = set(int(s) for s in inp["s_u"]) - protected if use_s_u else set()
+    s_u = set(int(s) for s in inp.s_u) - protected if use_s_u else set()
     meta = run_metadata(
         "relearning", w, seed, config, spec, pol,
-        beta=beta, k=k, rs_p=inp["rs_p"], rs_c=inp["rs_c"], rs_d=inp["rs_d"],
+        beta=beta, k=k, rs_p=inp.rs_p, rs_c=inp.rs_c, rs_d=inp.rs_d,
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
-        radius=radius, use_s_u=use_s_u, s_u_available=len(inp["s_u"]), protected=len(protected),
+        radius=radius, use_s_u=use_s_u, s_u_available=len(inp.s_u), protected=len(protected),
         values=values, confirm=confirm, s_r_from=list(s_r_from), widen_stuck=widen_stuck,
         # only when set, so that a relearning without judges records what it did before
         **({"judges": [[jw.name, floor] for jw, floor in judged]} if judged else {}),
         **({"consolidate": True} if consolidate else {}),
     )  # fmt: skip
     q0 = pol.q
-    v0 = inp["visits"]
+    v0 = inp.visits
     # S_u at the start travels with the file from the first byte on
     s_u_file = {"unexperienced_states.npy": np.array(sorted(s_u), np.int64)}
-    wrap, holder = recorder_factory(out, meta, q0, v0, force, s_u_file, writer=writer)
+    recorder = Recorder(
+        make_env(w, spec, config), out, metadata=meta,
+        attachments=initial_attachments(q0, v0, **s_u_file), force=force, writer=writer,
+    )  # fmt: skip
     seq = np.random.SeedSequence(seed)
     start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
     q = to_rows(q0)
@@ -422,15 +332,11 @@ def relearn(
         q, visits, config, explore_rng, policy=p_actions, learnable=learnable,
         update_outside=values == "all",
     )  # fmt: skip
-    env = wrap(make_env(w, spec, config))
-    recorder = holder[0]
     t0 = time.perf_counter()
     trials = 0
     rate = float("nan")
     curve: list[dict[str, Any]] = []
-    outcomes = {"REACHED": 0, "COLLIDED": 0, "TIMEOUT": 0, "OUT_OF_FIELD": 0}
     widenings = 0
-    interrupted = False
     consolidations: list[dict[str, Any]] = []
     reverted: tuple[int, ...] = ()  # the states the best so far gave back to P
     in_a_row = 0  # evaluations in a row at or above RS_d
@@ -470,13 +376,13 @@ def relearn(
 
     def wants_consolidation(rate: float, judge_rates: list[float]) -> bool:
         """The candidate reaches RS_d but misses a floor (and consolidation is on)."""
-        return consolidate and rate >= inp["rs_d"] and not kept(judge_rates)
+        return consolidate and rate >= inp.rs_d and not kept(judge_rates)
 
     def try_consolidation(rate: float, judge_rates: list[float]) -> bool:
         """Consolidate the current candidate; whether that reached RS_d and kept the
         floors. A result that ranks above the best so far becomes it."""
         nonlocal reverted
-        c = consolidate_policy(p_actions, policy_actions(), w, judged, inp["rs_d"], spec, config)
+        c = consolidate_policy(p_actions, policy_actions(), w, judged, inp.rs_d, spec, config)
         attempt: dict[str, Any] = {"trials": trials, "from": rate, "from_judges": judge_rates}
         consolidations.append(attempt)
         if c is None:
@@ -491,74 +397,76 @@ def relearn(
                 judges=list(c.judges),
             )  # fmt: skip
             reverted = c.reverted
-        return c.rate >= inp["rs_d"] and kept(list(c.judges))
+        return c.rate >= inp.rs_d and kept(list(c.judges))
 
     initial_rate, judge_rates = evaluation()
     best: dict[str, Any] = {
         "rate": initial_rate, "trials": 0, "episodes": 0, "q": None, "name": "q_initial.npy",
         "rank": rank(initial_rate, judge_rates), "judges": judge_rates,
     }  # fmt: skip
+
+    def episodes() -> Iterator[EpisodeResult]:
+        for trial in count():
+            agent.epsilon = config.epsilon(trial)
+            pose = free_start(w, start_rng)
+            yield run_episode(recorder, agent, pose, int(seed_rng.integers(2**63)), recorder)
+
+    def evaluated(ran: TrialCounts, batch_eps: list[EpisodeResult]) -> bool:
+        """Evaluate the candidate, keep the best, consolidate; whether to stop; else widen."""
+        nonlocal trials, rate, judge_rates, since_best, stuck_at, widen_on, reverted
+        nonlocal in_a_row, widenings
+        trials = ran.trials
+        rate, judge_rates = evaluation()
+        point = {"trials": trials, "success_rate": rate, "s_r": len(s_r)}
+        curve.append({**point, "judges": judge_rates} if judged else point)
+        ranked = rank(rate, judge_rates)
+        improved = ranked > best["rank"]
+        since_best = 0 if improved else since_best + 1
+        if widen_stuck and stuck_at is None and since_best >= widen_stuck:
+            stuck_at = trials
+            if "TIMEOUT" not in widen_on:
+                widen_on = (*widen_on, "TIMEOUT")
+        if improved:
+            rows = sorted(learnable)
+            best.update(
+                rate=rate, trials=trials, episodes=recorder.episodes_written,
+                q=to_array(q) if values == "s_r" else policy_q(rows), name="q_best.npy",
+                states=rows, rank=ranked, judges=judge_rates,
+            )  # fmt: skip
+            reverted = ()
+        done = (
+            wants_consolidation(rate, judge_rates)
+            and len(consolidations) < CONSOLIDATE_ATTEMPTS
+            and rate > consolidations_from()
+            and try_consolidation(rate, judge_rates)
+        )
+        if progress:
+            progress(trials, rate)
+        in_a_row = in_a_row + 1 if rate >= inp.rs_d and kept(judge_rates) else 0
+        if in_a_row >= confirm or done:
+            return True
+        # widen S_r with the states around the new collisions (SPEC 4 step 6)
+        new = around(set(collision_states(batch_eps, k, widen_on))) - s_r - protected
+        if new:  # in place: the agent's learnable states are these
+            s_r.update(new)
+            learnable.update(new)
+            widenings += 1
+        return False
+
+    ran = run_trials(
+        episodes(), max_trials, should_stop=should_stop, every=batch, on_batch=evaluated
+    )
+    outcomes, interrupted = ran.outcomes, ran.interrupted
     try:
-        while trials < max_trials:
-            batch_eps = []
-            for _ in range(min(batch, max_trials - trials)):
-                if should_stop is not None and should_stop():
-                    interrupted = True
-                    break
-                agent.epsilon = config.epsilon(trials)
-                pose = w.sample_start(start_rng)
-                while not w.pose_is_free(pose[0], pose[1]):
-                    pose = w.sample_start(start_rng)
-                res = run_episode(env, agent, pose, int(seed_rng.integers(2**63)), recorder)
-                outcomes[res.outcome.name] += 1
-                trials += 1
-                batch_eps.append(res)
-            if interrupted:
-                break
-            rate, judge_rates = evaluation()
-            point = {"trials": trials, "success_rate": rate, "s_r": len(s_r)}
-            curve.append({**point, "judges": judge_rates} if judged else point)
-            ranked = rank(rate, judge_rates)
-            improved = ranked > best["rank"]
-            since_best = 0 if improved else since_best + 1
-            if widen_stuck and stuck_at is None and since_best >= widen_stuck:
-                stuck_at = trials
-                if "TIMEOUT" not in widen_on:
-                    widen_on = (*widen_on, "TIMEOUT")
-            if improved:
-                rows = sorted(learnable)
-                best.update(
-                    rate=rate, trials=trials, episodes=recorder.episodes_written,
-                    q=to_array(q) if values == "s_r" else policy_q(rows), name="q_best.npy",
-                    states=rows, rank=ranked, judges=judge_rates,
-                )  # fmt: skip
-                reverted = ()
-            done = (
-                wants_consolidation(rate, judge_rates)
-                and len(consolidations) < CONSOLIDATE_ATTEMPTS
-                and rate > consolidations_from()
-                and try_consolidation(rate, judge_rates)
-            )
-            if progress:
-                progress(trials, rate)
-            in_a_row = in_a_row + 1 if rate >= inp["rs_d"] and kept(judge_rates) else 0
-            if in_a_row >= confirm or done:
-                break
-            # widen S_r with the states around the new collisions (SPEC 4 step 6)
-            new = around(set(collision_states(batch_eps, k, widen_on))) - s_r - protected
-            if new:
-                s_r |= new
-                learnable |= new
-                widenings += 1
-        else:
-            # the budget ran out: the relearning has converged where it has, so its last
-            # candidate is consolidated too unless one already reached RS_d and the floors
-            if (
-                wants_consolidation(rate, judge_rates)
-                and not (best["rate"] >= inp["rs_d"] and best["rank"][0] == 1)
-                and not (consolidations and consolidations[-1]["trials"] == trials)
-            ):
-                try_consolidation(rate, judge_rates)
+        # the budget ran out: the relearning has converged where it has, so its last
+        # candidate is consolidated too unless one already reached RS_d and the floors
+        if (
+            not (ran.interrupted or ran.ended)
+            and wants_consolidation(rate, judge_rates)
+            and not (best["rate"] >= inp.rs_d and best["rank"][0] == 1)
+            and not (consolidations and consolidations[-1]["trials"] == trials)
+        ):
+            try_consolidation(rate, judge_rates)
     except KeyboardInterrupt:
         interrupted = True
     q_final = to_array(q)
@@ -576,9 +484,9 @@ def relearn(
         "noise": meta["noise"],
         "noise_note": noise_note(meta["noise"], pol),
         "source": str(rec.path),
-        "rs_p": inp["rs_p"],
-        "rs_c": inp["rs_c"],
-        "rs_d": inp["rs_d"],
+        "rs_p": inp.rs_p,
+        "rs_c": inp.rs_c,
+        "rs_d": inp.rs_d,
         "beta": beta,
         "k": k,
         "s_r_initial": meta["s_r_initial"],
@@ -588,7 +496,7 @@ def relearn(
         "episodes": recorder.episodes_written,
         "success_rate": outcomes["REACHED"] / trials if trials else 0.0,
         "final_success_rate": None if rate != rate else rate,
-        "reached_rs_d": bool(policy_rate is not None and policy_rate >= inp["rs_d"]),
+        "reached_rs_d": bool(policy_rate is not None and policy_rate >= inp.rs_d),
         # the policy this relearning hands on (runs.load_policy): the Q at the end, or the
         # Q after the first policy_episodes episodes when an earlier evaluation was better
         "initial_success_rate": initial_rate,
@@ -618,7 +526,7 @@ def relearn(
         "outcomes": outcomes,
         "wall_time": time.perf_counter() - t0,
         "interrupted": interrupted,
-        "source_truncated": inp["truncated"],
+        "source_truncated": inp.truncated,
     }
     attachments = {
         "q_final.npy": q_final,

@@ -20,12 +20,21 @@ import math
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
-from itertools import islice
+from itertools import count, islice
 from typing import Any
 
 import numpy as np
 
-from navlearn.learn.qlearning import epsilon_greedy, greedy_action, td_update, to_array, to_rows
+from navlearn.learn.loop import Pose, TrialCounts, free_start, run_trials
+from navlearn.learn.qlearning import (
+    epsilon_greedy,
+    greedy_action,
+    new_q,
+    new_visits,
+    td_update,
+    to_array,
+    to_rows,
+)
 from navlearn.record import messages as msg
 from navlearn.sim.env import DEFAULT_DT, NavigationEnv
 from navlearn.sim.noise import NoiseSpec
@@ -312,30 +321,24 @@ def _apply_batched(
     world: World,
     agent: Agent,
     spec: QuantizerSpec,
-    starts: Iterator[tuple[tuple[float, float, float], int]],
+    starts: Iterator[tuple[Pose, int]],
     recorder: Any,
-    episode_done: Callable[[EpisodeResult], bool],
-    stop_asked: Callable[[], bool],
-) -> bool:
+) -> Iterator[EpisodeResult]:
     """:func:`apply_policy`'s trials, :data:`APPLY_CHUNK` at a time with the batched
     simulator, each handed on in start order as :func:`run_episode` would have finished
-    it (its visits counted, the recorder given its records); whether it was stopped."""
+    it (its visits counted, the recorder given its records)."""
     visits = agent.visits
     collect = "readings" if recorder is not None else "decisions"
     while chunk := list(islice(starts, APPLY_CHUNK)):
         poses, seeds = [p for p, _ in chunk], [s for _, s in chunk]
-        res = simulate_batch(world, agent.policy, poses, seeds, spec, agent.config, collect)
+        res = simulate_batch(world, agent.policy or [], poses, seeds, spec, agent.config, collect)
         for i, episode_seed in enumerate(seeds):
-            if stop_asked():
-                return True
             states, actions = res.episode_states(i).tolist(), res.episode_actions(i).tolist()
             for s, a in zip(states, actions, strict=True):
                 visits[s][a] += 1
             if recorder is not None:
                 recorder.write_episode(episode_seed, *res.episode_rows(i), res.outcome(i))
-            if episode_done(EpisodeResult(res.outcome(i), len(states), states)):
-                return False
-    return False
+            yield EpisodeResult(res.outcome(i), len(states), states)
 
 
 def curriculum_pose(
@@ -391,7 +394,7 @@ def train(
     min_trials: int = 0,
     q_init: np.ndarray | None = None,
     visits_init: np.ndarray | None = None,
-    env_wrap: Callable[[Any], Any] | None = None,
+    env: Any = None,
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> TrainResult:
@@ -399,9 +402,11 @@ def train(
 
     With ``until`` it stops at the first evaluation whose success rate reaches it, once
     at least ``min_trials`` trials were run.
-    ``env_wrap`` wraps the learner's env (the recorder). ``should_stop`` is asked after
-    every trial (a signal handler sets it); it, or a KeyboardInterrupt, ends the run
-    early with what was learned in the complete trials (``interrupted``).
+    ``env``: the environment stack to act on (default :func:`make_env`'s), e.g. a
+    :class:`navlearn.record.recorder.Recorder` around it, which then records every trial.
+    ``should_stop`` is asked before every trial (a signal handler sets it); it, or a
+    KeyboardInterrupt, ends the run early with what was learned in the complete trials
+    (``interrupted``).
     """
     world = load_world(world) if isinstance(world, str) else world
     spec = spec or default_spec()
@@ -409,61 +414,52 @@ def train(
     # one seeding block: every random draw of the run comes from these generators
     seq = np.random.SeedSequence(seed)
     start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
-
-    n_states = spec.n_states
-    q = to_rows(q_init) if q_init is not None else [[0.0] * 9 for _ in range(n_states)]
-    visits = (
-        np.asarray(visits_init).tolist()
-        if visits_init is not None
-        else [[0] * 9 for _ in range(n_states)]
-    )
-    agent = Agent(q, visits, config, explore_rng)
-    env = make_env(world, spec, config)
-    outer = env_wrap(env) if env_wrap else env
-    recorder = outer if env_wrap else None
-    outcomes = {o.name: 0 for o in Outcome if o != Outcome.NONE}
+    q = to_rows(q_init) if q_init is not None else to_rows(new_q(spec.n_states))
+    visits = np.asarray(visits_init if visits_init is not None else new_visits(spec.n_states))
+    agent = Agent(q, visits.tolist(), config, explore_rng)
+    env = env if env is not None else make_env(world, spec, config)
+    recorder = env if hasattr(env, "episodes_written") else None
     curve: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    decisions = 0
-    done = 0
     rate = math.nan
-    interrupted = False
-    try:
-        for trial in range(trials):
-            if should_stop is not None and should_stop():
-                interrupted = True
-                break
+
+    def episodes() -> Iterator[EpisodeResult]:
+        for trial in count():
             agent.epsilon = config.epsilon(trial)
             pose = curriculum_pose(world, config.curriculum(trial), start_rng)
-            res = run_episode(outer, agent, pose, int(seed_rng.integers(2**63)), recorder)
-            outcomes[res.outcome.name] += 1
-            decisions += res.decisions
-            done = trial + 1
-            if done % config.eval_every == 0 or done == trials:
-                ev = evaluate(
-                    [greedy_action(row) for row in q], world, spec, config, config.eval_trials
-                )
-                rate = ev["success_rate"]
-                curve.append({"trials": done, "success_rate": rate})
-                if progress:
-                    progress(done, rate)
-                if until is not None and rate >= until and done >= min_trials:
-                    break
-            elif progress and done % 50 == 0:
-                progress(done, None)
-    except KeyboardInterrupt:
-        interrupted = True
+            yield run_episode(env, agent, pose, int(seed_rng.integers(2**63)), recorder)
+
+    def evaluated(ran: TrialCounts, _batch: list[EpisodeResult]) -> bool:
+        nonlocal rate
+        done = ran.trials
+        greedy = [greedy_action(row) for row in q]
+        rate = evaluate(greedy, world, spec, config, config.eval_trials)["success_rate"]
+        curve.append({"trials": done, "success_rate": rate})
+        if progress:
+            progress(done, rate)
+        return until is not None and rate >= until and done >= min_trials
+
+    def tick(ran: TrialCounts, _res: EpisodeResult) -> bool:
+        done = ran.trials
+        if progress and done % 50 == 0 and done % config.eval_every and done != trials:
+            progress(done, None)
+        return False
+
+    ran = run_trials(
+        episodes(), trials, should_stop=should_stop, on_episode=tick,
+        every=config.eval_every, on_batch=evaluated,
+    )  # fmt: skip
     return TrainResult(
         to_array(q),
-        np.array(visits, dtype=np.int64),
-        done,
+        np.array(agent.visits, dtype=np.int64),
+        ran.trials,
         rate,
         curve,
-        outcomes,
+        ran.outcomes,
         time.perf_counter() - t0,
-        decisions,
+        ran.decisions,
         agent.updates,
-        interrupted,
+        ran.interrupted,
     )
 
 
@@ -477,7 +473,7 @@ def apply_policy(
     trials: int = APPLY_TRIALS,
     q: np.ndarray | None = None,
     visits_init: np.ndarray | None = None,
-    env_wrap: Callable[[Any], Any] | None = None,
+    env: Any = None,
     progress: Progress | None = None,
     on_episode: Callable[[EpisodeResult], bool] | None = None,
     should_stop: Callable[[], bool] | None = None,
@@ -486,7 +482,8 @@ def apply_policy(
     """Apply a fixed policy P for ``trials`` trials from start-region draws (no learning).
 
     With ``eval_starts`` the starts are the fixed evaluation starts (``config.eval_seed``),
-    so the recorded success rate is the evaluation's.
+    so the recorded success rate is the evaluation's. ``env`` as for :func:`train` (with
+    ``config.batch`` the batched simulator runs the episodes, and a recorder is given them).
 
     ``on_episode`` sees every finished episode and may stop the run by returning True
     (the change monitor does).
@@ -496,73 +493,53 @@ def apply_policy(
     config = config or LearnConfig()
     seq = np.random.SeedSequence(seed)
     start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
-    n_states = spec.n_states
-    visits = (
-        np.asarray(visits_init).tolist()
-        if visits_init is not None
-        else [[0] * 9 for _ in range(n_states)]
-    )
-    qrows = to_rows(q) if q is not None else [[0.0] * 9 for _ in range(n_states)]
+    visits = np.asarray(visits_init if visits_init is not None else new_visits(spec.n_states))
+    qrows = to_rows(q if q is not None else new_q(spec.n_states))
     agent = Agent(
-        qrows, visits, config, explore_rng, policy=[int(a) for a in policy], learnable=set()
+        qrows,
+        visits.tolist(),
+        config,
+        explore_rng,
+        policy=[int(a) for a in policy],
+        learnable=set(),
     )
-    env = make_env(world, spec, config)
-    outer = env_wrap(env) if env_wrap else env
-    recorder = outer if env_wrap else None
-    outcomes = {o.name: 0 for o in Outcome if o != Outcome.NONE}
+    env = env if env is not None else make_env(world, spec, config)
+    recorder = env if hasattr(env, "episodes_written") else None
     t0 = time.perf_counter()
-    done = decisions = 0
-    interrupted = False
     fixed = world.sample_starts(config.eval_seed, trials) if eval_starts else None
     fixed_seeds = evaluation_seeds(config.eval_seed, trials) if eval_starts else None
 
-    def trial_starts() -> Iterator[tuple[tuple[float, float, float], int]]:
+    def trial_starts() -> Iterator[tuple[Pose, int]]:
         """(pose, episode seed) of each trial, drawn as they are needed."""
         for i in range(trials):
             episode_seed = int(seed_rng.integers(2**63))
-            if fixed is not None:  # the evaluation's starts and noise
+            if fixed is not None and fixed_seeds is not None:  # the evaluation's starts and noise
                 yield fixed[i], fixed_seeds[i]
                 continue
-            pose = world.sample_start(start_rng)
-            while not world.pose_is_free(pose[0], pose[1]):
-                pose = world.sample_start(start_rng)
-            yield pose, episode_seed
+            yield free_start(world, start_rng), episode_seed
 
-    def episode_done(res: EpisodeResult) -> bool:
-        """Count a finished episode; whether the run is to stop after it."""
-        nonlocal done, decisions
-        outcomes[res.outcome.name] += 1
-        done += 1
-        decisions += res.decisions
-        if progress and done % 20 == 0:
-            progress(done, outcomes["REACHED"] / done)
+    def episodes() -> Iterator[EpisodeResult]:
+        if config.batch:
+            yield from _apply_batched(world, agent, spec, trial_starts(), recorder)
+            return
+        for pose, episode_seed in trial_starts():
+            yield run_episode(env, agent, pose, episode_seed, recorder)
+
+    def episode_done(ran: TrialCounts, res: EpisodeResult) -> bool:
+        if progress and ran.trials % 20 == 0:
+            progress(ran.trials, ran.outcomes["REACHED"] / ran.trials)
         return on_episode is not None and on_episode(res)
 
-    def stop_asked() -> bool:
-        return should_stop is not None and should_stop()
-
-    try:
-        if config.batch:
-            interrupted = _apply_batched(
-                world, agent, spec, trial_starts(), recorder, episode_done, stop_asked
-            )
-        else:
-            for pose, episode_seed in trial_starts():
-                if stop_asked():
-                    interrupted = True
-                    break
-                if episode_done(run_episode(outer, agent, pose, episode_seed, recorder)):
-                    break
-    except KeyboardInterrupt:
-        interrupted = True
+    ran = run_trials(episodes(), trials, should_stop=should_stop, on_episode=episode_done)
+    done = ran.trials
     if progress and done % 20:  # the count it ended at (a monitor's stop, a Ctrl-C)
-        progress(done, outcomes["REACHED"] / done)
+        progress(done, ran.outcomes["REACHED"] / done)
     return {
         "trials": done,
-        "success_rate": outcomes["REACHED"] / done if done else 0.0,
-        "outcomes": outcomes,
-        "visits": np.array(visits, dtype=np.int64),
+        "success_rate": ran.outcomes["REACHED"] / done if done else 0.0,
+        "outcomes": ran.outcomes,
+        "visits": np.array(agent.visits, dtype=np.int64),
         "wall_time": time.perf_counter() - t0,
-        "decisions": decisions,
-        "interrupted": interrupted,
+        "decisions": ran.decisions,
+        "interrupted": ran.interrupted,
     }

@@ -25,6 +25,7 @@ from navlearn.learn.learner import (
     LearnConfig,
     Progress,
     apply_policy,
+    make_env,
     train,
 )
 from navlearn.learn.qlearning import greedy_policy, new_q, new_visits
@@ -211,30 +212,10 @@ def graceful_stop() -> Iterator[StopFlag]:
             signal.signal(s, h)
 
 
-def recorder_factory(
-    out: Path,
-    meta: dict[str, Any],
-    q0: np.ndarray,
-    v0: np.ndarray,
-    force: bool,
-    extra: dict[str, np.ndarray] | None = None,
-    writer: str = "inline",
-):
-    holder: list[Recorder] = []
-
-    def wrap(env: Any) -> Recorder:
-        rec = Recorder(
-            env,
-            out,
-            metadata=meta,
-            attachments={"q_initial.npy": q0, "visits_initial.npy": v0, **(extra or {})},
-            force=force,
-            writer=writer,
-        )
-        holder.append(rec)
-        return rec
-
-    return wrap, holder
+def initial_attachments(q0: np.ndarray, v0: np.ndarray, **extra: np.ndarray) -> dict[str, Any]:
+    """The attachments a recording starts with: the Q-table and visit counts it starts
+    from (and ``extra``, e.g. S_u), so that a file cut off at any point still has them."""
+    return {"q_initial.npy": q0, "visits_initial.npy": v0, **extra}
 
 
 def check_output(out: str | Path, force: bool, inputs: tuple[Any, ...] = ()) -> Path:
@@ -275,7 +256,10 @@ def record_training(
     meta = run_metadata(
         "learning", w, seed, config, spec, parent, trials=trials, until=until, min_trials=min_trials
     )
-    wrap, holder = recorder_factory(out, meta, q0, v0, force, writer=writer)
+    rec = Recorder(
+        make_env(w, spec, config), out, metadata=meta, attachments=initial_attachments(q0, v0),
+        force=force, writer=writer,
+    )  # fmt: skip
     res = train(
         w,
         spec=spec,
@@ -286,11 +270,10 @@ def record_training(
         min_trials=min_trials,
         q_init=q0,
         visits_init=v0,
-        env_wrap=wrap,
+        env=rec,
         progress=progress,
         should_stop=should_stop,
     )
-    rec = holder[0]
     reached = res.outcomes["REACHED"]
     summary = {
         "output": str(out),
@@ -370,7 +353,10 @@ def record_application(
         rs_p=rs_p,
         **(extra_meta or {}),
     )
-    wrap, holder = recorder_factory(out, meta, pol.q, pol.visits, force, writer=writer)
+    rec = Recorder(
+        make_env(w, pol.spec, config), out, metadata=meta,
+        attachments=initial_attachments(pol.q, pol.visits), force=force, writer=writer,
+    )  # fmt: skip
     res = apply_policy(
         w,
         pol.actions,
@@ -380,13 +366,12 @@ def record_application(
         trials=trials,
         q=pol.q,
         visits_init=pol.visits,
-        env_wrap=wrap,
+        env=rec,
         progress=progress,
         on_episode=on_episode,
         should_stop=should_stop,
         eval_starts=eval_starts,
     )
-    rec = holder[0]
     summary = {
         "output": str(out),
         "phase": "application",
