@@ -17,6 +17,7 @@ import math
 import os
 import sys
 import types
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -367,9 +368,8 @@ def test_apply_policy_counts_the_same_visits() -> None:
         for b in (True, False)
     ]
     for on, off in (runs[:2], runs[2:]):
-        assert np.array_equal(on.pop("visits"), off.pop("visits"))
-        on.pop("wall_time"), off.pop("wall_time")
-        assert on == off
+        assert np.array_equal(on.visits, off.visits)
+        assert replace(on, visits=None, wall_time=0.0) == replace(off, visits=None, wall_time=0.0)
 
 
 def test_the_batch_setting_is_not_part_of_a_result() -> None:

@@ -10,6 +10,10 @@ The earlier commit is extracted with ``git archive`` into a temporary folder.
     python tools/bench_against.py --rev 9fa029f --repeats 5 --key decisions_per_s -- \
         tools/bench_rebuild.py --input REC.mcap --repeats 1 --profile-top 0 --json
 
+``--own-tools``: each tree runs its own copy of the tool script instead (for a change
+that moved the modules the tool imports, as issue 15's subpackages did); the tool's
+path is then relative to the tree.
+
 ``--key`` names the JSON field to compare (dotted for nested keys; the default
 compares every number at the top level of the tool's JSON whose name ends in ``_per_s``
 or ``ratio_to_cartpole``, in the tool's JSON, nested ones named by their path).
@@ -45,10 +49,16 @@ def extract(rev: str, into: Path) -> Path:
     return into
 
 
-def run_tool(tree: Path, tool: list[str]) -> dict[str, Any]:
+def run_tool(tree: Path, tool: list[str], own: bool = False) -> dict[str, Any]:
     env = {**os.environ, "PYTHONPATH": str(tree), "RERUN_ANALYTICS": "0"}
+    script = str(tree / tool[0]) if own else tool[0]
     out = subprocess.run(
-        [sys.executable, *tool], check=True, capture_output=True, text=True, env=env, cwd=ROOT
+        [sys.executable, script, *tool[1:]],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
     ).stdout
     return json.loads(out[out.index("{") :])
 
@@ -84,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rev", required=True, help="the earlier commit")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--key", default=None, help="the JSON field to compare")
+    parser.add_argument("--own-tools", action="store_true", help="each tree runs its own tool")
     parser.add_argument("tool", nargs=argparse.REMAINDER, help="-- TOOL.py ARGS")
     args = parser.parse_args(argv)
     tool = args.tool[1:] if args.tool[:1] == ["--"] else args.tool
@@ -95,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(args.repeats):
             order = list(trees) if i % 2 == 0 else list(reversed(trees))
             for name in order:
-                got[name].append(rates(run_tool(trees[name], tool), args.key))
+                got[name].append(rates(run_tool(trees[name], tool, args.own_tools), args.key))
     names = sorted(set(got["before"][0]) & set(got["after"][0]))
     report = {"rev": args.rev, "tool": tool, "repeats": args.repeats, "rates": {}}
     for n in names:

@@ -130,7 +130,7 @@ class ChangeMonitor:
 
 
 def simulate_monitor(
-    rate: float, rs_p: float, trials: int, rng: np.random.Generator, **kw: float
+    rate: float, rs_p: float, trials: int, rng: np.random.Generator, **kw: Any
 ) -> int | None:
     """Trial at which a monitor raises on a Bernoulli(rate) stream, or None (for studies)."""
     mon = ChangeMonitor(rs_p, **kw)

@@ -294,9 +294,9 @@ def relearn(
         w = world_from_dict(wd, str(rec.path)) if wd else load_world(rec.world)
     else:
         w = load_world(world) if isinstance(world, str | Path) else world
-    config = learn or relearn_config()
+    learning = learn or relearn_config()
     if noise is not None:
-        config = replace(config, noise=noise)
+        learning = replace(learning, noise=noise)
     judged = [
         (load_world(jw) if isinstance(jw, str | Path) else jw, float(floor)) for jw, floor in judges
     ]
@@ -305,7 +305,7 @@ def relearn(
             raise ValueError(f"judge {jw.name}: floor must be in 0..1, got {floor}")
     s_u = set(int(s) for s in inp.s_u) - protected if use_s_u else set()
     meta = run_metadata(
-        "relearning", w, seed, config, spec, pol,
+        "relearning", w, seed, learning, spec, pol,
         beta=beta, k=k, rs_p=inp.rs_p, rs_c=inp.rs_c, rs_d=inp.rs_d,
         max_trials=max_trials, s_r_initial=len(s_r), s_u=len(s_u), widen_on=list(widen_on),
         radius=radius, use_s_u=use_s_u, s_u_available=len(inp.s_u), protected=len(protected),
@@ -319,7 +319,7 @@ def relearn(
     # S_u at the start travels with the file from the first byte on
     s_u_file = {"unexperienced_states.npy": np.array(sorted(s_u), np.int64)}
     recorder = Recorder(
-        make_env(w, spec, config), out, metadata=meta,
+        make_env(w, spec, learning), out, metadata=meta,
         attachments=initial_attachments(q0, v0, **s_u_file), force=force, writer=writer,
     )  # fmt: skip
     seq = np.random.SeedSequence(seed)
@@ -329,7 +329,7 @@ def relearn(
     learnable = s_r | s_u
     p_actions = [int(a) for a in pol.actions]
     agent = Agent(
-        q, visits, config, explore_rng, policy=p_actions, learnable=learnable,
+        q, visits, learning, explore_rng, policy=p_actions, learnable=learnable,
         update_outside=values == "all",
     )  # fmt: skip
     t0 = time.perf_counter()
@@ -349,8 +349,8 @@ def relearn(
     def evaluation() -> tuple[float, list[float]]:
         """The candidate's rate in this world and in each judge's."""
         actions = policy_actions()
-        rate = evaluate(actions, w, spec, config)["success_rate"]
-        return rate, [evaluate(actions, jw, spec, config)["success_rate"] for jw, _ in judged]
+        rate = evaluate(actions, w, spec, learning)["success_rate"]
+        return rate, [evaluate(actions, jw, spec, learning)["success_rate"] for jw, _ in judged]
 
     floors = [floor for _, floor in judged]
 
@@ -382,7 +382,7 @@ def relearn(
         """Consolidate the current candidate; whether that reached RS_d and kept the
         floors. A result that ranks above the best so far becomes it."""
         nonlocal reverted
-        c = consolidate_policy(p_actions, policy_actions(), w, judged, inp.rs_d, spec, config)
+        c = consolidate_policy(p_actions, policy_actions(), w, judged, inp.rs_d, spec, learning)
         attempt: dict[str, Any] = {"trials": trials, "from": rate, "from_judges": judge_rates}
         consolidations.append(attempt)
         if c is None:
@@ -407,7 +407,7 @@ def relearn(
 
     def episodes() -> Iterator[EpisodeResult]:
         for trial in count():
-            agent.epsilon = config.epsilon(trial)
+            agent.epsilon = learning.epsilon(trial)
             pose = free_start(w, start_rng)
             yield run_episode(recorder, agent, pose, int(seed_rng.integers(2**63)), recorder)
 

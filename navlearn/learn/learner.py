@@ -362,7 +362,7 @@ def curriculum_pose(
         f = min(1.0, f + 0.05)
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainResult:
     q: np.ndarray
     visits: np.ndarray
@@ -378,6 +378,21 @@ class TrainResult:
     @property
     def policy(self) -> np.ndarray:
         return np.argmax(self.q, axis=1)
+
+
+@dataclass(frozen=True)
+class Application:
+    """What :func:`apply_policy` ran."""
+
+    trials: int
+    success_rate: float
+    """of the trials run"""
+    outcomes: dict[str, int]
+    visits: np.ndarray
+    """N(s, a) at the end: the initial counts plus the application's"""
+    wall_time: float
+    decisions: int
+    interrupted: bool
 
 
 Progress = Callable[[int, float | None], None]
@@ -478,7 +493,7 @@ def apply_policy(
     on_episode: Callable[[EpisodeResult], bool] | None = None,
     should_stop: Callable[[], bool] | None = None,
     eval_starts: bool = False,
-) -> dict[str, Any]:
+) -> Application:
     """Apply a fixed policy P for ``trials`` trials from start-region draws (no learning).
 
     With ``eval_starts`` the starts are the fixed evaluation starts (``config.eval_seed``),
@@ -534,12 +549,12 @@ def apply_policy(
     done = ran.trials
     if progress and done % 20:  # the count it ended at (a monitor's stop, a Ctrl-C)
         progress(done, ran.outcomes["REACHED"] / done)
-    return {
-        "trials": done,
-        "success_rate": ran.outcomes["REACHED"] / done if done else 0.0,
-        "outcomes": ran.outcomes,
-        "visits": np.array(agent.visits, dtype=np.int64),
-        "wall_time": time.perf_counter() - t0,
-        "decisions": ran.decisions,
-        "interrupted": ran.interrupted,
-    }
+    return Application(
+        trials=done,
+        success_rate=ran.outcomes["REACHED"] / done if done else 0.0,
+        outcomes=ran.outcomes,
+        visits=np.array(agent.visits, dtype=np.int64),
+        wall_time=time.perf_counter() - t0,
+        decisions=ran.decisions,
+        interrupted=ran.interrupted,
+    )

@@ -379,20 +379,20 @@ def record_application(
         "noise": meta["noise"],
         "seed": seed,
         "policy": str(pol.source),
-        "trials": res["trials"],
+        "trials": res.trials,
         "episodes": rec.episodes_written,
         "decisions": rec.decisions_written,
-        "success_rate": res["success_rate"],
-        "outcomes": res["outcomes"],
-        "wall_time": res["wall_time"],
-        "interrupted": res["interrupted"],
+        "success_rate": res.success_rate,
+        "outcomes": res.outcomes,
+        "wall_time": res.wall_time,
+        "interrupted": res.interrupted,
     }
     summary["noise_note"] = noise_note(meta["noise"], pol)
     if monitor is not None:
         summary["change_detected"] = monitor.changed
         summary["detected_at"] = monitor.alarm_at
     rec.finish(
-        attachments={"q_final.npy": pol.q, "visits_final.npy": res["visits"]},
+        attachments={"q_final.npy": pol.q, "visits_final.npy": res.visits},
         result={k: v for k, v in summary.items() if k != "output"},
     )
     return summary
