@@ -373,7 +373,7 @@ def test_apply_policy_counts_the_same_visits() -> None:
 
 
 def test_the_batch_setting_is_not_part_of_a_result() -> None:
-    from navlearn.experiments.jobs import stored_params
+    from navlearn.experiments.runner import stored_params
 
     assert "batch" not in LearnConfig().to_dict()
     on = stored_params({"learn_config": LearnConfig(), "seed": 1})

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from navlearn.adapt.sequence import AdaptConfig
-from navlearn.experiments import jobs as ex
+from navlearn.experiments import baselines, defaults, features, runner, stats, table2, transfer
 from navlearn.learn.learner import LearnConfig
 from navlearn.replay.reader import open_recording
 
@@ -47,7 +47,7 @@ ADAPT = AdaptConfig(
     learn_trials=30, apply_trials=30, min_apply=10, relearn_trials=40, eval_trials=20
 )
 # two direction x two range features with both image features: theta_min and not
-SPACES = ex.feature_spaces([("g_x", "g_h")], ["d_min", None], ["theta_min", None])
+SPACES = features.feature_spaces([("g_x", "g_h")], ["d_min", None], ["theta_min", None])
 FEATURES = dict(spaces=SPACES, trials=20, learn_config=LearnConfig(eval_every=10, eval_trials=10))
 
 
@@ -69,7 +69,7 @@ def load(path: Path) -> dict:
 def results(root: Path) -> dict[str, dict]:
     """Every result.json under ``root`` without its wall time, by job folder."""
     out = {}
-    for p in sorted(root.rglob(ex.RESULT)):
+    for p in sorted(root.rglob(runner.RESULT)):
         rec = load(p)
         rec.pop("wall_time")
         out[str(p.parent.relative_to(root))] = rec
@@ -77,7 +77,7 @@ def results(root: Path) -> dict[str, dict]:
 
 
 def mtimes(root: Path) -> dict[str, int]:
-    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob(ex.RESULT)}
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob(runner.RESULT)}
 
 
 def check_stats(s: dict, values: list) -> None:
@@ -109,21 +109,27 @@ class Log(list):
 
 def test_stats_against_numpy() -> None:
     vals = [0.25, None, 0.5, 0.125, 1.0]
-    check_stats(ex.stats(vals), vals)
-    check_stats(ex.stats([0.3]), [0.3])
-    assert ex.stats([None, None]) == {"n": 0, "mean": None, "std": None, "min": None, "max": None}
+    check_stats(stats.stats(vals), vals)
+    check_stats(stats.stats([0.3]), [0.3])
+    assert stats.stats([None, None]) == {
+        "n": 0,
+        "mean": None,
+        "std": None,
+        "min": None,
+        "max": None,
+    }
 
 
 def test_feature_spaces_are_figure_4() -> None:
-    spaces = ex.feature_spaces()
+    spaces = features.feature_spaces()
     assert len(spaces) == 75
-    assert len({ex.space_name(s) for s in spaces}) == 75
-    assert ex.space_features(
+    assert len({features.space_name(s) for s in spaces}) == 75
+    assert features.space_features(
         {"image": ["g_x", "g_h"], "direction": "theta_min", "range": "d_min"}
     ) == ["g_x", "g_h", "theta_min", "d_min"]
     from navlearn.state.quantizer import auto_spec
 
-    assert max(auto_spec(ex.space_features(s)).n_states for s in spaces) <= 3060
+    assert max(auto_spec(features.space_features(s)).n_states for s in spaces) <= 3060
 
 
 # --- the runner: skipping, interrupting, failing ------------------------------------------
@@ -143,26 +149,26 @@ def fail(out_dir: Path, *, n: int, should_stop) -> dict:
 
 
 def test_a_stopped_job_writes_no_result_and_the_sweep_stops(tmp_path: Path) -> None:
-    jobs = [ex.Job(f"j{n}", stop_myself, {"n": n}) for n in range(3)]
+    jobs = [runner.Job(f"j{n}", stop_myself, {"n": n}) for n in range(3)]
     log = Log()
-    rep = ex.run_jobs(jobs, tmp_path, workers=1, log=log)
+    rep = runner.run_jobs(jobs, tmp_path, workers=1, log=log)
     assert rep.ran == ["j0"] and rep.interrupted == ["j1"] and rep.not_run == ["j2"]
     assert rep.stopped and not rep.complete
-    assert (tmp_path / "j0" / ex.RESULT).exists()
-    assert not (tmp_path / "j1" / ex.RESULT).exists()
+    assert (tmp_path / "j0" / runner.RESULT).exists()
+    assert not (tmp_path / "j1" / runner.RESULT).exists()
     # resuming runs j1 and j2 only (j1 stops again: it asks for it every time)
-    rep = ex.run_jobs(jobs, tmp_path, workers=1, log=log)
+    rep = runner.run_jobs(jobs, tmp_path, workers=1, log=log)
     assert rep.skipped == ["j0"] and rep.interrupted == ["j1"]
 
 
 def test_a_failed_job_is_reported_and_the_others_finish(tmp_path: Path) -> None:
-    jobs = [ex.Job(f"j{n}", fail, {"n": n}) for n in range(3)]
-    rep = ex.run_jobs(jobs, tmp_path, workers=2, log=Log())
+    jobs = [runner.Job(f"j{n}", fail, {"n": n}) for n in range(3)]
+    rep = runner.run_jobs(jobs, tmp_path, workers=2, log=Log())
     assert sorted(rep.ran) == ["j0", "j2"] and list(rep.failed) == ["j1"]
     assert "RuntimeError: boom" in rep.failed["j1"]
     assert "boom" in (tmp_path / "j1" / "error.txt").read_text()
-    with pytest.raises(ex.ExperimentIncomplete, match="1 failed"):
-        ex._sweep("t", jobs, tmp_path, 1, None, lambda r: "", Log())
+    with pytest.raises(runner.ExperimentIncomplete, match="1 failed"):
+        runner.run_sweep("t", jobs, tmp_path, lambda r: "", workers=1, log=Log())
 
 
 def my_pid(out_dir: Path, *, n: int, should_stop) -> dict:
@@ -174,8 +180,8 @@ def test_the_default_workers_are_the_cpus_this_process_may_use(tmp_path, monkeyp
     from navlearn.record import recorder as recording
 
     monkeypatch.setattr(recording, "usable_cpus", lambda: cpus)  # as under taskset
-    jobs = [ex.Job(f"j{n}", my_pid, {"n": n}) for n in range(2)]
-    rep = ex.run_jobs(jobs, tmp_path, log=Log())
+    jobs = [runner.Job(f"j{n}", my_pid, {"n": n}) for n in range(2)]
+    rep = runner.run_jobs(jobs, tmp_path, log=Log())
     in_here = [rep.results[f"j{n}"]["pid"] == os.getpid() for n in range(2)]
     assert in_here == [cpus == 1] * 2  # one CPU: in this process; two: a pool
 
@@ -185,18 +191,18 @@ def echo_seed(out_dir: Path, *, seed: int, config: AdaptConfig, should_stop=None
 
 
 def test_a_sweep_made_before_a_setting_was_added_resumes(tmp_path: Path) -> None:
-    jobs = ex.seed_jobs("t", echo_seed, [0], {"config": AdaptConfig()})
-    assert ex.run_jobs(jobs, tmp_path, workers=1, log=Log()).ran == ["t/seed_0"]
-    path = tmp_path / "t" / "seed_0" / ex.RESULT
+    jobs = runner.seed_jobs("t", echo_seed, [0], {"config": AdaptConfig()})
+    assert runner.run_jobs(jobs, tmp_path, workers=1, log=Log()).ran == ["t/seed_0"]
+    path = tmp_path / "t" / "seed_0" / runner.RESULT
     rec = load(path)
     for key in ("relearn_on", "widen_on"):  # as a result.json of an earlier navlearn
         del rec["params"]["config"][key]
     path.write_text(json.dumps(rec))
-    assert ex.run_jobs(jobs, tmp_path, workers=1, log=Log()).skipped == ["t/seed_0"]
+    assert runner.run_jobs(jobs, tmp_path, workers=1, log=Log()).skipped == ["t/seed_0"]
     rec["params"]["config"]["relearn_on"] = ["TIMEOUT"]  # another setting: refused
     path.write_text(json.dumps(rec))
-    with pytest.raises(ex.ExperimentError, match=r"other settings \(config\)"):
-        ex.run_jobs(jobs, tmp_path, workers=1, log=Log())
+    with pytest.raises(runner.ExperimentError, match=r"other settings \(config\)"):
+        runner.run_jobs(jobs, tmp_path, workers=1, log=Log())
 
 
 # --- Table 2 and the baselines, in one experiment folder ----------------------------------
@@ -205,7 +211,7 @@ def test_a_sweep_made_before_a_setting_was_added_resumes(tmp_path: Path) -> None
 @pytest.fixture(scope="module")
 def table2_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("table2")
-    ex.run_table2(
+    table2.run_table2(
         root, SEEDS, worlds=WORLDS, config=ADAPT, learn_config=LEARN, workers=2, log=Log()
     )
     return root
@@ -218,7 +224,7 @@ def test_table2_writes_its_files_and_aggregates_every_cell(table2_dir: Path) -> 
     per_seed = [load(table2_dir / "table2" / f"seed_{s}" / "table2.json") for s in SEEDS]
     for s, t in zip(SEEDS, per_seed, strict=True):
         assert t["seed"] == s
-        assert load(table2_dir / "table2" / f"seed_{s}" / ex.RESULT)["result"] == t
+        assert load(table2_dir / "table2" / f"seed_{s}" / runner.RESULT)["result"] == t
         assert (table2_dir / "table2" / f"seed_{s}" / "01_learn_near1.mcap").exists()
     assert agg["seeds"] == list(SEEDS)
     assert agg["policies"] == ["P1", "P2"] and agg["worlds"] == ["near1", "near2"]
@@ -256,7 +262,7 @@ def test_table2_markdown_sets_the_paper_beside_ours() -> None:
         {
             "seed": s,
             "policies": ["P1", "P2", "P3", "P4", "P5"],
-            "worlds": list(ex.WORLDS),
+            "worlds": list(defaults.WORLDS),
             "success": rng.uniform(0, 1, (5, 5)).round(3).tolist(),
             "s_r": [None, 5, 6, 7, 8],
             "steps": [
@@ -275,13 +281,13 @@ def test_table2_markdown_sets_the_paper_beside_ours() -> None:
         }
         for s in range(3)
     ]
-    agg = ex.aggregate_table2(tables, {"seed": 0, "config": {}})
+    agg = table2.aggregate_table2(tables, {"seed": 0, "config": {}})
     for i in range(5):
         for j in range(5):
             check_stats(agg["success"][i][j], [t["success"][i][j] for t in tables])
     check_stats(agg["s_r"][3], [7, 8, 9])
     assert [a["reached_rs_d"] for a in agg["adaptation"]] == [3, 3, 0, 3]
-    md = ex.table2_markdown(agg)
+    md = table2.table2_markdown(agg)
     row = next(line for line in md.splitlines() if line.startswith("| P1 |"))
     assert f"{_pm(agg['success'][0][0])} / 90.9 |" in row  # ours, then the paper's
     assert f"({_pm(agg['success'][0][4])} / 61.5) |" in row  # a world P1 has not seen
@@ -295,7 +301,7 @@ def _pm(s: dict) -> str:
 
 def test_table2_is_the_same_from_one_process(table2_dir: Path, tmp_path: Path) -> None:
     log = Log()
-    ex.run_table2(
+    table2.run_table2(
         tmp_path, SEEDS, worlds=WORLDS, config=ADAPT, learn_config=LEARN, workers=1, log=log
     )
     assert log.finished() == ["table2/seed_0", "table2/seed_1"]
@@ -305,12 +311,14 @@ def test_table2_is_the_same_from_one_process(table2_dir: Path, tmp_path: Path) -
 
 
 def test_baselines_retention_and_memory(table2_dir: Path) -> None:
-    agg = ex.run_baselines(
+    agg = baselines.run_baselines(
         table2_dir, SEEDS, worlds=WORLDS, config=ADAPT, learn_config=LEARN, workers=2, log=Log()
     )
     assert (table2_dir / "baselines.md").stat().st_size > 0
     assert load(table2_dir / "baselines.json") == json.loads(json.dumps(agg))
-    per_seed = [load(table2_dir / "baselines" / f"seed_{s}" / ex.RESULT)["result"] for s in SEEDS]
+    per_seed = [
+        load(table2_dir / "baselines" / f"seed_{s}" / runner.RESULT)["result"] for s in SEEDS
+    ]
     q = 3060 * 9 * 8
     assert all(r["q_table_bytes"] == q for r in per_seed)
     sy = agg["systems"]
@@ -351,7 +359,7 @@ def test_transfer_ratios_and_their_aggregate() -> None:
         c1 = {"trials": t1, "reached": t1 is not None, "trials_run": t1 or 9000}
         c2 = {"trials": t2, "reached": t2 is not None, "trials_run": t2 or 5000,
               "apply_trials": app, "eval_every": 100}  # fmt: skip
-        r, ra = ex.transfer_ratios(c1, c2)
+        r, ra = transfer.transfer_ratios(c1, c2)
         return {"seed": s, "target": 0.7, "rs_p": 0.9, "rs_c": 0.5, "apply_trials": app,
                 "not_relearned": None, "scratch": c1, "method": c2, "ratio": r,
                 "ratio_with_application": ra}  # fmt: skip
@@ -362,7 +370,7 @@ def test_transfer_ratios_and_their_aggregate() -> None:
                "method": None, "ratio": None, "ratio_with_application": None})  # fmt: skip
     assert rs[0]["ratio"] == 1900 / 5400 and rs[1]["ratio_with_application"] == 800 / 2000
     assert rs[2]["ratio"] is None and rs[3]["ratio"] is None
-    agg = ex.aggregate_transfer(rs, {"seed": 0})
+    agg = transfer.aggregate_transfer(rs, {"seed": 0})
     check_stats(agg["ratio"], [1900 / 5400, 500 / 2000])
     check_stats(agg["scratch_trials"], [5400, 2000, None, 3000])
     check_stats(agg["method_trials"], [1900, 500, 250, None])
@@ -371,13 +379,13 @@ def test_transfer_ratios_and_their_aggregate() -> None:
     assert agg["ratio_of_means"] == pytest.approx((1900 + 500) / (5400 + 2000))
     assert (agg["relearned"], agg["scratch_reached"], agg["method_reached"]) == (4, 3, 3)
     assert agg["not_relearned"] == {"4": "no change"}
-    md = ex.transfer_markdown(agg)
+    md = transfer.transfer_markdown(agg)
     assert "> 9000 (not reached)" in md and "35 %" in md
     assert "P1 not relearned (no change)" in md and "batch of 100 trials" in md
 
 
 def test_transfer_trials_ratio_and_curves(tmp_path: Path) -> None:
-    agg = ex.run_transfer(
+    agg = transfer.run_transfer(
         tmp_path,
         SEEDS,
         worlds=WORLDS,
@@ -390,7 +398,7 @@ def test_transfer_trials_ratio_and_curves(tmp_path: Path) -> None:
     )
     for name in ("transfer.json", "transfer.md", "transfer.png"):
         assert (tmp_path / name).stat().st_size > 0
-    per_seed = [load(tmp_path / "transfer" / f"seed_{s}" / ex.RESULT)["result"] for s in SEEDS]
+    per_seed = [load(tmp_path / "transfer" / f"seed_{s}" / runner.RESULT)["result"] for s in SEEDS]
     for r in per_seed:
         d = tmp_path / "transfer" / f"seed_{r['seed']}"
         table = load(d / "method" / "table2.json")
@@ -420,7 +428,7 @@ def test_transfer_trials_ratio_and_curves(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def features_serial(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("features_serial")
-    ex.run_features(root, SEEDS, workers=1, log=Log(), **FEATURES)
+    features.run_features(root, SEEDS, workers=1, log=Log(), **FEATURES)
     return root
 
 
@@ -431,10 +439,12 @@ def test_features_ranking_against_the_per_seed_results(features_serial: Path) ->
     finals = {}
     for sp in SPACES:
         rs = [
-            load(features_serial / "features" / ex.space_name(sp) / f"seed_{s}" / ex.RESULT)
+            load(
+                features_serial / "features" / features.space_name(sp) / f"seed_{s}" / runner.RESULT
+            )
             for s in SEEDS
         ]
-        finals[ex.space_name(sp)] = [r["result"]["final"] for r in rs]
+        finals[features.space_name(sp)] = [r["result"]["final"] for r in rs]
         assert all(r["result"]["curve"][-1]["trials"] == FEATURES["trials"] for r in rs)
     for s in agg["spaces"]:
         check_stats(s["final"], finals[s["name"]])
@@ -446,7 +456,7 @@ def test_features_ranking_against_the_per_seed_results(features_serial: Path) ->
     assert agg["theta_min"]["mean"] == pytest.approx(np.mean(tm))
     assert agg["theta_min"]["others_mean"] == pytest.approx(np.mean(other))
     rec = open_recording(
-        features_serial / "features" / ex.space_name(SPACES[0]) / "seed_0" / "learn_E1.mcap"
+        features_serial / "features" / features.space_name(SPACES[0]) / "seed_0" / "learn_E1.mcap"
     )
     assert rec.spec().label == "g_x+g_h+theta_min+d_min"
 
@@ -455,21 +465,21 @@ def test_features_pool_equals_one_process_and_resumes(
     features_serial: Path, tmp_path: Path
 ) -> None:
     log = Log()
-    ex.run_features(tmp_path, SEEDS, workers=2, log=log, **FEATURES)
+    features.run_features(tmp_path, SEEDS, workers=2, log=log, **FEATURES)
     assert len(log.finished()) == len(SPACES) * len(SEEDS)
     assert results(tmp_path) == results(features_serial)
     assert load(tmp_path / "features.json") == load(features_serial / "features.json")
 
     before = mtimes(tmp_path)
     log = Log()
-    ex.run_features(tmp_path, SEEDS, workers=2, log=log, **FEATURES)
+    features.run_features(tmp_path, SEEDS, workers=2, log=log, **FEATURES)
     assert log.finished() == [] and "8 of 8 jobs already finished" in log[0]
     assert mtimes(tmp_path) == before
 
-    gone = f"features/{ex.space_name(SPACES[2])}/seed_1"
-    (tmp_path / gone / ex.RESULT).unlink()
+    gone = f"features/{features.space_name(SPACES[2])}/seed_1"
+    (tmp_path / gone / runner.RESULT).unlink()
     log = Log()
-    ex.run_features(tmp_path, SEEDS, workers=2, log=log, **FEATURES)
+    features.run_features(tmp_path, SEEDS, workers=2, log=log, **FEATURES)
     assert log.finished() == [gone]
     after = mtimes(tmp_path)
     assert {k: v for k, v in after.items() if not k.startswith(gone)} == {
@@ -477,8 +487,8 @@ def test_features_pool_equals_one_process_and_resumes(
     }
     assert results(tmp_path) == results(features_serial)
 
-    with pytest.raises(ex.ExperimentError, match=r"other settings \(trials\)"):
-        ex.run_features(tmp_path, SEEDS, workers=2, log=Log(), **{**FEATURES, "trials": 21})
+    with pytest.raises(runner.ExperimentError, match=r"other settings \(trials\)"):
+        features.run_features(tmp_path, SEEDS, workers=2, log=Log(), **{**FEATURES, "trials": 21})
 
 
 def test_features_on_ray_equal_one_process(features_serial: Path, tmp_path: Path) -> None:
@@ -487,7 +497,9 @@ def test_features_on_ray_equal_one_process(features_serial: Path, tmp_path: Path
     try:
         log = Log()
         # not recorded: the results are the recorded runs' all the same
-        ex.run_features(tmp_path, SEEDS, ray_address="local", record=False, log=log, **FEATURES)
+        features.run_features(
+            tmp_path, SEEDS, ray_address="local", record=False, log=log, **FEATURES
+        )
     finally:
         ray.shutdown()
     assert len(log.finished()) == len(SPACES) * len(SEEDS)
@@ -519,7 +531,7 @@ def test_a_ray_address_where_nothing_listens_fails_in_seconds(tmp_path: Path) ->
     assert line.startswith(f"navlearn: error: --ray 127.0.0.1:{port}: no Ray cluster answers")
     assert not out.exists()  # nothing ran: no empty sweep folder left behind
     for other in ("auto", "local", "ray-cluster-name"):  # left to Ray's own lookup
-        assert ex._check_ray_address(other) is None
+        assert runner._check_ray_address(other) is None
 
 
 # --- the command line -----------------------------------------------------------------------
@@ -574,5 +586,5 @@ def test_cli_experiment_features(tmp_path: Path) -> None:
 
 
 def test_table2_columns_follow_the_sequence_a_world_once():
-    assert ex._in_sequence(["E1", "E2"], ["E2", "E1", "E2"]) == ["E2", "E1"]
-    assert ex._in_sequence(["E1", "E2"], ["E1", "missing/world.toml"]) == ["E1", "E2"]
+    assert table2._in_sequence(["E1", "E2"], ["E2", "E1", "E2"]) == ["E2", "E1"]
+    assert table2._in_sequence(["E1", "E2"], ["E1", "missing/world.toml"]) == ["E1", "E2"]

@@ -251,7 +251,7 @@ def test_a_world_file_in_the_sequence_names_its_recordings_by_its_stem(changed, 
 def test_table_2_keeps_the_order_of_the_sequence(changed, tmp_path):
     """A world file whose name sorts before E1 is still the second world (column 2)."""
     import navlearn
-    from navlearn.experiments.jobs import aggregate_table2
+    from navlearn.experiments.table2 import aggregate_table2
 
     world_file = tmp_path / "second.toml"
     text = (Path(navlearn.__file__).parent / "worlds" / "E2.toml").read_text()

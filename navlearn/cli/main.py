@@ -1387,7 +1387,7 @@ def _run_experiment(
     **kw: Any,
 ) -> None:
     """Call one ``navlearn.experiments.jobs.run_*``; print its report; stopped: exit 130."""
-    from navlearn.experiments.jobs import ExperimentError, ExperimentIncomplete
+    from navlearn.experiments.runner import ExperimentError, ExperimentIncomplete
     from navlearn.sim.world import load_world
 
     for w in check_worlds or kw.get("worlds", ()):
@@ -1477,7 +1477,7 @@ def experiment_table2(
     consolidate: bool,
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
-    from navlearn.experiments.jobs import run_table2
+    from navlearn.experiments.table2 import run_table2
 
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
@@ -1527,7 +1527,7 @@ def experiment_transfer(
     widen_stuck: int,
 ) -> None:
     """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %)."""
-    from navlearn.experiments.jobs import run_transfer
+    from navlearn.experiments.transfer import run_transfer
 
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials,
@@ -1588,7 +1588,7 @@ def experiment_features(
     no_record: bool,
 ) -> None:
     """Figure 4: every image x range x direction feature space learned in one world."""
-    from navlearn.experiments.jobs import (
+    from navlearn.experiments.features import (
         DIRECTION_FEATURES,
         IMAGE_SETS,
         RANGE_FEATURES,
@@ -1638,7 +1638,7 @@ def experiment_baselines(
     no_record: bool,
 ) -> None:
     """Naive transfer and one policy per world: retention on earlier worlds, memory."""
-    from navlearn.experiments.jobs import run_baselines
+    from navlearn.experiments.baselines import run_baselines
 
     cfg = _adapt_config(
         learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=eval_trials
