@@ -26,7 +26,7 @@ from navlearn.experiments.runner import (
     run_sweep,
     seed_jobs,
 )
-from navlearn.experiments.stats import pct, pm, report_head, seeds_text, stats
+from navlearn.experiments.stats import pct, pm, report_head, stats, table, text
 from navlearn.learn.learner import LearnConfig, evaluate
 from navlearn.learn.runs import load_policy, record_training
 from navlearn.sim.world import load_world
@@ -219,12 +219,15 @@ def aggregate_baselines(
 
 
 def baselines_markdown(agg: dict[str, Any], command: str = "") -> str:
+    """Each approach's final policy on every world, with its memory; then every policy of
+    both baselines on every world."""
     wor = agg["worlds"]
     prm = agg["params"]
     cfg = prm.get("config", {})
     out = report_head(
         "Baselines: what each approach keeps of earlier worlds, and its memory",
-        f"{seeds_text(agg['seeds'])}; success rates [%] on the fixed evaluation starts "
+        agg["seeds"],
+        "; success rates [%] on the fixed evaluation starts "
         f"({cfg.get('eval_trials')} trials per cell), mean ± sample std over seeds.",
         command,
     )
@@ -238,16 +241,17 @@ def baselines_markdown(agg: dict[str, Any], command: str = "") -> str:
         "",
         "## The final policy of each approach on every world",
         "",
-        "| approach | Q-tables kept | memory [bytes] | learning trials | " + " | ".join(wor) + " |",
-        "|---|---:|---:|---:|" + "---:|" * len(wor),
     ]
-    for name, s in agg["systems"].items():
-        trials = "see table2" if s["trials"] is None else pm(s["trials"], 1, 0)
-        out.append(
-            f"| {name} | {s['tables']} | {s['q_bytes']:,} | {trials} | "
-            + " | ".join(pm(c) for c in s["final"])
-            + " |"
-        )
+    out += table(
+        "approach | Q-tables kept | memory [bytes] | learning trials | " + " | ".join(wor),
+        "lrrr" + "r" * len(wor),
+        (
+            [name, s["tables"], f"{s['q_bytes']:,}",
+             "see table2" if s["trials"] is None else pm(s["trials"], 1, 0),
+             *(pm(c) for c in s["final"])]
+            for name, s in agg["systems"].items()
+        ),
+    )  # fmt: skip
     out.append("")
     for name, s in agg["systems"].items():
         out.append(f"- {name}: {s['note']}.")
@@ -265,21 +269,17 @@ def baselines_markdown(agg: dict[str, Any], command: str = "") -> str:
         ]
     for key, title in (("naive", "Naive transfer"), ("modules", "One policy per world")):
         g = agg[key]
-        out += [
-            "",
-            f"## {title}: every policy on every world",
-            "",
-            "| policy | learned in | trials | " + " | ".join(wor) + " |",
-            "|---|---|---:|" + "---:|" * len(wor),
-        ]
+        out += ["", f"## {title}: every policy on every world", ""]
+        rows = []
         for i, p in enumerate(g["policies"]):
             cells = [pm(g["success"][i][j]) for j in range(len(wor))]
             if key == "naive":
                 cells = [f"({c})" if j > i else c for j, c in enumerate(cells)]
-            out.append(
-                f"| {p} | {wor[i]} | {pm(g['trials'][i], 1, 0)} | " + " | ".join(cells) + " |"
-            )
-    return "\n".join(out) + "\n"
+            rows.append([p, wor[i], pm(g["trials"][i], 1, 0), *cells])
+        out += table(
+            "policy | learned in | trials | " + " | ".join(wor), "llr" + "r" * len(wor), rows
+        )
+    return text(out)
 
 
 def run_baselines(

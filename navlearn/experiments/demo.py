@@ -17,6 +17,8 @@ from navlearn.adapt.relearn import relearn
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import rate_text, record_application, record_training
 from navlearn.sim.noise import NoiseSpec
+from navlearn.view import plots
+from navlearn.view.viewer import view  # rerun itself is imported when a view is written
 
 # the files run_demo writes into its folder (the command refuses to overwrite them
 # without --force)
@@ -63,48 +65,54 @@ def run_demo(
         k: out / name
         for k, name in zip(("learn", "apply", "relearn", "check"), DEMO_FILES[:4], strict=True)
     }
+    done: list[str] = []  # the steps whose recordings are complete
+
+    def ended(step: str, result: dict[str, Any]) -> bool:
+        """Step ``step`` has written its recording; True when the demo stops after it."""
+        done.append(step)
+        return bool(result["interrupted"]) or stop()
+
+    def bar(label: str, total: int) -> Any:
+        return progress(label, total) if progress else None
+
+    def apply_in_e2(policy: str, step: str) -> dict[str, Any]:
+        """Apply the policy of the recording ``files[policy]`` in E2, into ``files[step]``."""
+        return record_application(
+            "E2", files[policy], files[step], seed=seed, trials=apply_trials, force=True,
+            should_stop=should_stop,
+        )  # fmt: skip
+
     say(f"1/5 learning in E1 until a 90 % greedy success rate (at most {learn_trials} trials) ...")
     learn = record_training(
         "E1", files["learn"], seed=seed, trials=learn_trials, until=0.9, force=True,
-        config=LearnConfig(noise=noise),
-        progress=progress("train E1", learn_trials) if progress else None, should_stop=should_stop,
+        config=LearnConfig(noise=noise), progress=bar("train E1", learn_trials),
+        should_stop=should_stop,
     )  # fmt: skip
     say(f"    P1: {rate_text(learn['greedy_success_rate'])} after {learn['trials']} trials "
         f"({learn['wall_time']:.0f} s; noise {NoiseSpec.from_dict(learn['noise']).label})")  # fmt: skip
-    if learn["interrupted"] or stop():
-        return _stopped(files, ["learn"], t0)
+    if ended("learn", learn):
+        return _stopped(files, done, t0)
     say(f"2/5 applying P1 in E2 for {apply_trials} trials ...")
-    app = record_application(
-        "E2", files["learn"], files["apply"], seed=seed, trials=apply_trials, force=True,
-        should_stop=should_stop,
-    )  # fmt: skip
+    app = apply_in_e2("learn", "apply")
     say(f"    P1 in E2: {app['success_rate']:.1%} (RS_c)")
-    if app["interrupted"] or stop():
-        return _stopped(files, ["learn", "apply"], t0)
+    if ended("apply", app):
+        return _stopped(files, done, t0)
     say(f"3/5 navlearn relearn --values {values}: relearning around the collisions of P1 in E2 ...")
     rel = relearn(
         files["apply"], files["relearn"], seed=seed, max_trials=relearn_trials, force=True,
-        values=values,
-        progress=progress("relearn E2", relearn_trials) if progress else None,
-        should_stop=should_stop,
+        values=values, progress=bar("relearn E2", relearn_trials), should_stop=should_stop,
     )  # fmt: skip
     say(f"    RS_p {rel['rs_p']:.1%}, RS_c {rel['rs_c']:.1%}, RS_d {rel['rs_d']:.1%}; "
         f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; {rel['trials']} trials")  # fmt: skip
     say(f"    P2: {_handed_on(rel)}")
-    if rel["interrupted"] or stop():
-        return _stopped(files, ["learn", "apply", "relearn"], t0)
+    if ended("relearn", rel):
+        return _stopped(files, done, t0)
     say("4/5 applying P2 in E2 ...")
-    chk = record_application(
-        "E2", files["relearn"], files["check"], seed=seed, trials=apply_trials, force=True,
-        should_stop=should_stop,
-    )  # fmt: skip
+    chk = apply_in_e2("relearn", "check")
     say(f"    P2 in E2: {chk['success_rate']:.1%}")
-    if chk["interrupted"] or stop():
-        return _stopped(files, list(files), t0)
+    if ended("check", chk):
+        return _stopped(files, done, t0)
     say("5/5 writing rerun files and figures ...")
-    from navlearn.view import plots
-    from navlearn.view.viewer import view
-
     rrd_runs = out / DEMO_FILES[4]
     rrd_learn = out / DEMO_FILES[5]
     view([files["apply"], files["check"]], save=rrd_runs, spawn=False)

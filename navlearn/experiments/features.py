@@ -19,7 +19,7 @@ import numpy as np
 
 from navlearn.experiments.defaults import with_sweep_noise
 from navlearn.experiments.runner import Job, SweepOptions, run_sweep
-from navlearn.experiments.stats import pct, pm, report_head, seeds_text, span, stats
+from navlearn.experiments.stats import pct, pm, report_head, span, stats, table, text
 from navlearn.learn.learner import LearnConfig, train
 from navlearn.learn.runs import record_training
 from navlearn.sim.world import load_world
@@ -80,22 +80,14 @@ def features_job(
     final greedy success rate on the evaluation starts, and the curve."""
     spec = auto_spec(space_features(space), max_states=max_states)
     w = load_world(world)
+    # recorded or not, the same learning
+    run: dict[str, Any] = {"spec": spec, "config": learn_config, "seed": seed, "trials": trials}
     if record:
-        res = record_training(
-            w,
-            out_dir / f"learn_{w.name}.mcap",
-            seed=seed,
-            trials=trials,
-            config=learn_config,
-            spec=spec,
-            force=True,
-            should_stop=should_stop,
-        )
+        path = out_dir / f"learn_{w.name}.mcap"
+        res = record_training(w, path, force=True, should_stop=should_stop, **run)
         curve, done, final = res["curve"], res["trials"], res["greedy_success_rate"]
     else:
-        tr = train(
-            w, spec=spec, config=learn_config, seed=seed, trials=trials, should_stop=should_stop
-        )
+        tr = train(w, should_stop=should_stop, **run)
         curve, done = tr.curve, tr.trials
         final = None if math.isnan(tr.greedy_success_rate) else tr.greedy_success_rate
     tail = [c["success_rate"] for c in curve[-3:]]
@@ -193,11 +185,14 @@ def _space_label(s: dict[str, Any]) -> str:
 
 
 def features_markdown(agg: dict[str, Any], command: str = "") -> str:
+    """The spaces ranked by their final rate, and each direction, range and image feature
+    over the spaces that hold it."""
     prm = agg["params"]
     tm = agg["theta_min"]
     out = report_head(
         "Figure 4: success rate of each state space",
-        f"{seeds_text(agg['seeds'])}; every space learned in {prm.get('world')} for "
+        agg["seeds"],
+        f"; every space learned in {prm.get('world')} for "
         f"{prm.get('trials')} trials with the same learner settings, quantised with "
         f"`auto_spec(features, max_states={prm.get('max_states')})`; final greedy success "
         f"rate on the fixed evaluation starts "
@@ -218,32 +213,32 @@ def features_markdown(agg: dict[str, Any], command: str = "") -> str:
             'range features".',
             "",
         ]
-    out += [
-        "| direction feature | spaces | mean final [%] | best rank | median rank |",
-        "|---|---:|---:|---:|---:|",
-    ]
-    for d, g in agg["by_direction"].items():
-        out.append(
-            f"| {d} | {g['spaces']} | {pct(g['mean'])} | {g['best_rank']} | {g['median_rank']} |"
+    out += table(
+        "direction feature | spaces | mean final [%] | best rank | median rank",
+        "lrrrr",
+        (
+            [d, g["spaces"], pct(g["mean"]), g["best_rank"], g["median_rank"]]
+            for d, g in agg["by_direction"].items()
+        ),
+    )
+    for key, what in (("by_range", "range feature"), ("by_image", "image features")):
+        out.append("")
+        out += table(
+            f"{what} | spaces | mean final [%] | best rank",
+            "lrrr",
+            ([d, g["spaces"], pct(g["mean"]), g["best_rank"]] for d, g in agg[key].items()),
         )
-    out += ["", "| range feature | spaces | mean final [%] | best rank |", "|---|---:|---:|---:|"]
-    for d, g in agg["by_range"].items():
-        out.append(f"| {d} | {g['spaces']} | {pct(g['mean'])} | {g['best_rank']} |")
-    out += ["", "| image features | spaces | mean final [%] | best rank |", "|---|---:|---:|---:|"]
-    for d, g in agg["by_image"].items():
-        out.append(f"| {d} | {g['spaces']} | {pct(g['mean'])} | {g['best_rank']} |")
-    out += [
-        "",
-        "| rank | image | direction | range | states | final [%] | min–max | last 3 [%] |",
-        "|---:|---|---|---|---:|---:|---:|---:|",
-    ]
-    for s in agg["spaces"]:
-        out.append(
-            f"| {s['rank']} | {_space_label(s)} | {s['direction'] or 'theta_none'} | "
-            f"{s['range'] or 'd_none'} | {s['states']} | {pm(s['final'])} | "
-            f"{span(s['final'])} | {pm(s['tail_mean'])} |"
-        )
-    return "\n".join(out) + "\n"
+    out.append("")
+    out += table(
+        "rank | image | direction | range | states | final [%] | min–max | last 3 [%]",
+        "rlllrrrr",
+        (
+            [s["rank"], _space_label(s), s["direction"] or "theta_none", s["range"] or "d_none",
+             s["states"], pm(s["final"]), span(s["final"]), pm(s["tail_mean"])]
+            for s in agg["spaces"]
+        ),
+    )  # fmt: skip
+    return text(out)
 
 
 def run_features(

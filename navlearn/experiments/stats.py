@@ -60,9 +60,28 @@ def seeds_text(seeds: Sequence[int]) -> str:
     return f"seeds {', '.join(map(str, s))}"
 
 
-def report_head(title: str, intro: str, command: str = "") -> list[str]:
-    """The first lines of a Markdown report: its title, what it shows, the command."""
-    out = [f"# {title}", "", intro, ""]
+def report_head(title: str, seeds: Sequence[int], intro: str, command: str = "") -> list[str]:
+    """The first lines of a Markdown report: its title, the seeds and what it shows (the
+    ``intro`` that follows :func:`seeds_text`), the command."""
+    out = [f"# {title}", "", seeds_text(seeds) + intro, ""]
     if command:
         out += [f"Command: `{command}`", ""]
     return out
+
+
+def row(*cells: object) -> str:
+    """A Markdown table row: ``| a | b |``."""
+    return "| " + " | ".join(map(str, cells)) + " |"
+
+
+def table(header: str, align: str, rows: Iterable[Sequence[object]]) -> list[str]:
+    """A Markdown table's lines: the ``header`` row (its column names between `` | ``),
+    the alignment row (``align``: ``l`` or ``r`` a column) and ``rows``, each a sequence of
+    cells."""
+    rule = "|" + "".join("---:|" if a == "r" else "---|" for a in align)
+    return [f"| {header} |", rule, *(row(*cells) for cells in rows)]
+
+
+def text(lines: Iterable[str]) -> str:
+    """A report's lines as its text, ending with a newline."""
+    return "\n".join(lines) + "\n"

@@ -15,7 +15,7 @@ from typing import Any, Unpack
 from navlearn.adapt.sequence import AdaptConfig, adapt
 from navlearn.experiments.defaults import WORLDS, adapt_configs
 from navlearn.experiments.runner import SweepOptions, run_sweep, seed_jobs
-from navlearn.experiments.stats import pct, pm, report_head, seeds_text, span, stats
+from navlearn.experiments.stats import pct, pm, report_head, span, stats, table, text
 from navlearn.learn.learner import LearnConfig
 from navlearn.sim.world import load_world
 from navlearn.view.plots import plot_table2
@@ -162,11 +162,11 @@ def _paper_cell(p: str, w: str) -> float | None:
 def table2_markdown(agg: dict[str, Any], command: str = "") -> str:
     """Table 2 beside the paper's: mean ± std over seeds / paper, in percent."""
     pol, wor = agg["policies"], agg["worlds"]
-    prm = agg["params"]
-    cfg = prm.get("config", {})
+    cfg = agg["params"].get("config", {})
     out = report_head(
         "Table 2: success rate of each policy P_i on every world [%]",
-        f"{seeds_text(agg['seeds'])}. Each cell: our mean ± sample std over seeds, then the "
+        agg["seeds"],
+        ". Each cell: our mean ± sample std over seeds, then the "
         "paper's value after the slash. Parentheses: a world P_i has not seen yet (j > i). "
         "Success rates on the fixed evaluation starts "
         f"({cfg.get('eval_trials', '?')} trials per cell).",
@@ -178,48 +178,41 @@ def table2_markdown(agg: dict[str, Any], command: str = "") -> str:
         f"{cfg.get('min_apply')}..{cfg.get('apply_trials')} trials; relearning until RS_d "
         f"(beta {cfg.get('beta')}) or {cfg.get('relearn_trials')} trials.",
         "",
-        "| policy | # of s in S_r | " + " | ".join(wor) + " |",
-        "|---|---:|" + "---:|" * len(wor),
     ]
+    header, align = "policy | # of s in S_r | " + " | ".join(wor), "lr" + "r" * len(wor)
+    means = []
     for i, p in enumerate(pol):
         sr = agg["s_r"][i]
         psr = PAPER_TABLE2["s_r"][i] if i < len(PAPER_TABLE2["s_r"]) else None
         sr_txt = "-" if sr is None else f"{pm(sr, 1, 0)} / {psr if psr is not None else '-'}"
         cells = []
         for j, w in enumerate(wor):
-            ours = pm(agg["success"][i][j])
-            paper = pct(_paper_cell(p, w))
-            txt = f"{ours} / {paper}"
+            txt = f"{pm(agg['success'][i][j])} / {pct(_paper_cell(p, w))}"
             cells.append(f"({txt})" if j > i else txt)
-        out.append(f"| {p} | {sr_txt} | " + " | ".join(cells) + " |")
-    out += [
-        "",
-        "Spread over seeds, min–max [%]:",
-        "",
-        "| policy | # of s in S_r | " + " | ".join(wor) + " |",
-        "|---|---:|" + "---:|" * len(wor),
-    ]
-    for i, p in enumerate(pol):
-        sr = agg["s_r"][i]
-        cells = [span(agg["success"][i][j]) for j in range(len(wor))]
-        out.append(f"| {p} | {'-' if sr is None else span(sr, 1, 0)} | " + " | ".join(cells) + " |")
+        means.append([p, sr_txt, *cells])
+    out += table(header, align, means)
+    out += ["", "Spread over seeds, min–max [%]:", ""]
+    spread = (
+        [p, "-" if sr is None else span(sr, 1, 0), *(span(c) for c in cells)]
+        for p, sr, cells in zip(pol, agg["s_r"], agg["success"], strict=True)
+    )
+    out += table(header, align, spread)
+    n = len(agg["seeds"])
     out += [
         "",
         "Did each relearning reach its RS_d? (RS_d = RS_c + beta (RS_p - RS_c); per seed in "
         "`table2.json` under `adaptation`)",
         "",
-        "| policy | world | change detected | relearned | reached RS_d | RS_c [%] | RS_d [%] "
-        "| final [%] | relearning trials |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    n = len(agg["seeds"])
-    for a in agg["adaptation"]:
-        out.append(
-            f"| {a['policy']} | {a['world']} | {a['changes_detected']}/{n} | "
-            f"{a['relearned']}/{n} | {a['reached_rs_d']}/{a['relearned']} | {pm(a['rs_c'])} | "
-            f"{pm(a['rs_d'])} | {pm(a['final'])} | {pm(a['trials'], 1, 0)} |"
-        )
-    return "\n".join(out) + "\n"
+    out += table(
+        "policy | world | change detected | relearned | reached RS_d | RS_c [%] | RS_d [%] "
+        "| final [%] | relearning trials",
+        "llrrrrrrr",
+        ([a["policy"], a["world"], f"{a['changes_detected']}/{n}", f"{a['relearned']}/{n}",
+          f"{a['reached_rs_d']}/{a['relearned']}", pm(a["rs_c"]), pm(a["rs_d"]), pm(a["final"]),
+          pm(a["trials"], 1, 0)] for a in agg["adaptation"]),
+    )  # fmt: skip
+    return text(out)
 
 
 def run_table2(

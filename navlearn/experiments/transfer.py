@@ -19,7 +19,7 @@ import numpy as np
 from navlearn.adapt.sequence import AdaptConfig, adapt, world_slug
 from navlearn.experiments.defaults import adapt_configs
 from navlearn.experiments.runner import SweepOptions, run_sweep, seed_jobs
-from navlearn.experiments.stats import pct, pm, pm_pct, report_head, seeds_text, stats
+from navlearn.experiments.stats import pct, pm, pm_pct, report_head, stats, table, text
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import record_training
 from navlearn.replay.reader import open_recording
@@ -186,11 +186,12 @@ def _batch(agg: dict[str, Any]) -> str:
 
 
 def transfer_markdown(agg: dict[str, Any], command: str = "") -> str:
+    """Both cases' trials to R per seed, and their ratio beside the paper's."""
     prm = agg["params"]
-    cfg = prm.get("config", {})
     out = report_head(
         "Transfer: trials to a rate R in E2, from scratch (case 1) vs. P1 + relearning (case 2)",
-        f"{seeds_text(agg['seeds'])}. R is the RS_d the method computes in E2 (RS_c + beta "
+        agg["seeds"],
+        ". R is the RS_d the method computes in E2 (RS_c + beta "
         "(RS_p - RS_c)); case 1 learns in E2 from Q = 0 until its greedy rate first reaches "
         f"the same R (evaluated every {prm.get('eval_every')} trials, budget "
         f"{prm.get('scratch_trials')}); case 2 counts the relearning trials (evaluated after "
@@ -198,29 +199,18 @@ def transfer_markdown(agg: dict[str, Any], command: str = "") -> str:
         "counted. Rates on the fixed evaluation starts.",
         command,
     )
+    cfg = prm.get("config", {})
     out += [
         f"Budgets: P1 in E1 until {pct(cfg.get('rs'), 0)} % or {cfg.get('learn_trials')} "
         f"trials; relearning at most {cfg.get('relearn_trials')} trials.",
         "",
-        "| seed | RS_p [%] | RS_c [%] | R [%] | case 1: trials to R | case 2: relearning "
-        "trials | + application trials | ratio case 2 / case 1 |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for r in agg["per_seed"]:
-        c1, c2 = r["scratch"], r["method"]
-        if c2 is None:
-            out.append(
-                f"| {r['seed']} | {pct(r['rs_p'])} | {pct(r['rs_c'])} | - | not run | "
-                f"P1 not relearned ({r['not_relearned']}) | {r['apply_trials']} | - |"
-            )
-            continue
-        t1 = str(c1["trials"]) if c1["reached"] else f"> {c1['trials_run']} (not reached)"
-        t2 = str(c2["trials"]) if c2["reached"] else f"> {c2['trials_run']} (not reached)"
-        ratio = "-" if r["ratio"] is None else f"{100 * r['ratio']:.0f} %"
-        out.append(
-            f"| {r['seed']} | {pct(r['rs_p'])} | {pct(r['rs_c'])} | {pct(r['target'])} | "
-            f"{t1} | {t2} | {c2['apply_trials']} | {ratio} |"
-        )
+    out += table(
+        "seed | RS_p [%] | RS_c [%] | R [%] | case 1: trials to R | case 2: relearning "
+        "trials | + application trials | ratio case 2 / case 1",
+        "r" * 8,
+        map(_seed_row, agg["per_seed"]),
+    )
     n = agg["relearned"]
     rom = agg["ratio_of_means"]
     out += [
@@ -239,7 +229,20 @@ def transfer_markdown(agg: dict[str, Any], command: str = "") -> str:
         f"| ratio counting case 2's application trials too | "
         f"{pm_pct(agg['ratio_with_application'])} | - |",
     ]
-    return "\n".join(out) + "\n"
+    return text(out)
+
+
+def _seed_row(r: dict[str, Any]) -> list[Any]:
+    """One seed's row of the transfer table."""
+    c1, c2 = r["scratch"], r["method"]
+    rates = [r["seed"], pct(r["rs_p"]), pct(r["rs_c"])]
+    if c2 is None:
+        why = f"P1 not relearned ({r['not_relearned']})"
+        return [*rates, "-", "not run", why, r["apply_trials"], "-"]
+    t1 = str(c1["trials"]) if c1["reached"] else f"> {c1['trials_run']} (not reached)"
+    t2 = str(c2["trials"]) if c2["reached"] else f"> {c2['trials_run']} (not reached)"
+    ratio = "-" if r["ratio"] is None else f"{100 * r['ratio']:.0f} %"
+    return [*rates, pct(r["target"]), t1, t2, c2["apply_trials"], ratio]
 
 
 def run_transfer(
