@@ -73,6 +73,7 @@ def run_demo(
         return bool(result["interrupted"]) or stop()
 
     def bar(label: str, total: int) -> Any:
+        """A step's progress display, when the caller gives one."""
         return progress(label, total) if progress else None
 
     def apply_in_e2(policy: str, step: str) -> dict[str, Any]:

@@ -92,6 +92,7 @@ class RunReport:
 
     @property
     def complete(self) -> bool:
+        """Every job finished (ran, or was found finished)."""
         return not (self.failed or self.interrupted or self.not_run)
 
 
