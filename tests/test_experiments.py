@@ -107,6 +107,20 @@ class Log(list):
 # --- the pure parts ---------------------------------------------------------------------
 
 
+def test_a_report_table_and_head_are_markdown() -> None:
+    rows = [[1, None], ["x", 2.5]]
+    assert stats.table("a | b", "lr", rows) == [
+        "| a | b |",
+        "|---|---:|",
+        "| 1 | None |",
+        "| x | 2.5 |",
+    ]
+    assert stats.report_head("T", [0, 1], ": what.") == ["# T", "", "2 seeds (0..1): what.", ""]
+    head = stats.report_head("T", [4, 7], ".", "navlearn x")
+    assert head == ["# T", "", "seeds 4, 7.", "", "Command: `navlearn x`", ""]
+    assert stats.text(["a", "b"]) == "a\nb\n"
+
+
 def test_stats_against_numpy() -> None:
     vals = [0.25, None, 0.5, 0.125, 1.0]
     check_stats(stats.stats(vals), vals)
