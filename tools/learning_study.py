@@ -26,11 +26,11 @@ prints the table over everything cached for the chosen configs and seeds.
 
 Reproduce (from the repository root):
 
-    /tmp/venv/bin/python tools/learning_study.py --configs eps_end_0.02 default \
+    python tools/learning_study.py --configs eps_end_0.02 default \
         --seeds 0 1 2 3 4 --curves
-    /tmp/venv/bin/python tools/learning_study.py --configs no_curriculum no_hold \
+    python tools/learning_study.py --configs no_curriculum no_hold \
         constant_epsilon slow_decay --seeds 0 1 2 --random-trials 0
-    /tmp/venv/bin/python tools/learning_study.py ... --json     # the same, machine-readable
+    python tools/learning_study.py ... --json     # the same, machine-readable
 """
 
 from __future__ import annotations

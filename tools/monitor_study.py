@@ -30,8 +30,8 @@ since commit 0f4ee58); the monitor is always built with explicit ``drop`` and
 
 Reproduce (from the repository root; about 12 minutes on a shared 2-core machine):
 
-    /tmp/venv/bin/python tools/monitor_study.py --streams 2000 --seeds 0 1 2 3
-    /tmp/venv/bin/python tools/monitor_study.py --streams 2000 --seeds 0 1 2 3 --json
+    python tools/monitor_study.py --streams 2000 --seeds 0 1 2 3
+    python tools/monitor_study.py --streams 2000 --seeds 0 1 2 3 --json
 """
 
 from __future__ import annotations
