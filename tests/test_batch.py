@@ -304,7 +304,7 @@ def test_evaluation_visits_count_the_scalar_episodes_through_each_state() -> Non
         want[info["outcome"] == Outcome.REACHED][sorted(seen)] += 1
     assert np.array_equal(passed, want[True]) and np.array_equal(failed, want[False])
     assert 0 < passed.max() and 0 < failed.max()  # both kinds of episode are there
-    assert rate == evaluate(policy, world, spec, config)["success_rate"]
+    assert rate == evaluate(policy, world, spec, config).success_rate
 
 
 def test_a_bad_start_or_policy_is_refused() -> None:

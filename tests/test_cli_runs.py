@@ -129,8 +129,8 @@ def test_printed_greedy_rate_is_that_of_the_saved_q_table(trained):
     config = LearnConfig(**rec.metadata["config"])  # as recorded: eval starts, dt, hold
     assert config.eval_trials == 20
     ev = evaluate(policy, load_world("E1"), rec.spec(), config)
-    assert ev["trials"] == 20
-    assert ev["success_rate"] == s["greedy_success_rate"]
+    assert ev.trials == 20
+    assert ev.success_rate == s["greedy_success_rate"]
 
 
 def test_run_json_matches_the_recording(trained, tmp_path):

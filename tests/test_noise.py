@@ -228,7 +228,7 @@ def test_evaluation_meets_the_same_noise_whatever_the_order() -> None:
     assert a == b
     # the same starts run backwards through one env: each episode meets its own noise
     env = make_env(w, None, LearnConfig())
-    counts = dict.fromkeys(a["outcomes"], 0)
+    counts = dict.fromkeys(a.outcomes, 0)
     starts, seeds = (
         w.sample_starts(LearnConfig().eval_seed, 30),
         evaluation_seeds(LearnConfig().eval_seed, 30),
@@ -240,7 +240,7 @@ def test_evaluation_meets_the_same_noise_whatever_the_order() -> None:
             if term or trunc:
                 counts[info["outcome"].name] += 1
                 break
-    assert counts == a["outcomes"]
+    assert counts == a.outcomes
 
 
 def test_run_defaults_to_the_policys_noise_and_shows_a_mismatch(noisy_run, tmp_path) -> None:

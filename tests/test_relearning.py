@@ -23,7 +23,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from navlearn.adapt.monitor import collision_states, desired_rate
 from navlearn.adapt.relearn import RELEARN_CONFIG, NothingToRelearn, RelearnConfig, relearn
-from navlearn.learn.learner import LearnConfig
+from navlearn.learn.learner import Evaluation, LearnConfig
 from navlearn.learn.runs import load_policy, record_application, record_training
 from navlearn.replay.reader import open_recording
 from navlearn.replay.rebuild import rebuild_faithful
@@ -487,7 +487,7 @@ def _relearn_scripted(lineage, out, monkeypatch, rates, max_trials: int) -> dict
 
     script = iter(rates)
     monkeypatch.setattr(
-        relearning_module, "evaluate", lambda *_a, **_k: {"success_rate": next(script)}
+        relearning_module, "evaluate", lambda *_a, **_k: Evaluation(next(script), 0, {})
     )
     try:
         return relearn(
@@ -656,7 +656,7 @@ def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, m
     def run(out: Path, widen_stuck: int) -> dict:
         script = iter([0.3, 0.1, 0.2, 0.1, 0.1])
         monkeypatch.setattr(
-            relearning_module, "evaluate", lambda *_a, **_k: {"success_rate": next(script)}
+            relearning_module, "evaluate", lambda *_a, **_k: Evaluation(next(script), 0, {})
         )
         try:
             return relearn(
@@ -694,7 +694,7 @@ def _scripted(monkeypatch, scripts: dict[str, list[float]]) -> None:
     monkeypatch.setattr(
         relearning_module,
         "evaluate",
-        lambda _actions, world, *_a, **_k: {"success_rate": next(its[world.name])},
+        lambda _actions, world, *_a, **_k: Evaluation(next(its[world.name]), 0, {}),
     )
 
 

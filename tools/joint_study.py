@@ -62,7 +62,7 @@ def one(job: tuple[int, list[str], int, int, str, str]) -> list[dict[str, Any]]:
         run_episode(envs[k], agent, pose, int(seed_rng.integers(2**63)))
         if (trial + 1) % every == 0 or trial + 1 == trials:
             pol = [greedy_action(r) for r in q]
-            rates = {w.name: evaluate(pol, w, spec, config)["success_rate"] for w in worlds}
+            rates = {w.name: evaluate(pol, w, spec, config).success_rate for w in worlds}
             row = {
                 "seed": seed,
                 "trials": trial + 1,

@@ -21,7 +21,7 @@ import argparse
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +70,7 @@ def one(args: tuple[str, int, int, int, list[str], str]) -> dict[str, Any]:
     np.save(path, r.q)
     policy = r.policy
     applied = {
-        w: evaluate(policy, load_world(w), config=replace(config, eval_trials=trials))
+        w: asdict(evaluate(policy, load_world(w), config=replace(config, eval_trials=trials)))
         for w in worlds
     }
     return {

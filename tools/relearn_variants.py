@@ -83,7 +83,7 @@ def one(job: tuple[str, str, str, int, tuple[str, ...], int]) -> dict[str, Any]:
     method = RelearnConfig(max_trials=max_trials, **kwargs)
     summary = relearn(source, out, method, learn=config, force=True)
     pol = load_policy(out)
-    kept = {w: evaluate(pol.actions, load_world(w), pol.spec, config)["success_rate"] for w in keep}
+    kept = {w: evaluate(pol.actions, load_world(w), pol.spec, config).success_rate for w in keep}
     return {
         "source": source,
         "variant": variant,

@@ -29,6 +29,7 @@ import argparse
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -213,7 +214,7 @@ def apply_one(args: tuple[str, str, int, str | None]) -> dict[str, Any]:
     p = load_policy(policy)
     config = LearnConfig(noise=resolve_noise(noise))
     r = evaluate(p.actions, candidate_world(name), p.spec, config, trials=trials)
-    return {"world": name, "policy": policy, **r}
+    return {"world": name, "policy": policy, **asdict(r)}
 
 
 def learn_one(args: tuple[str, int, int, int, str | None]) -> dict[str, Any]:

@@ -349,8 +349,8 @@ def relearn(
     def evaluation() -> tuple[float, list[float]]:
         """The candidate's rate in this world and in each judge's."""
         actions = policy_actions()
-        rate = evaluate(actions, w, spec, learning)["success_rate"]
-        return rate, [evaluate(actions, jw, spec, learning)["success_rate"] for jw, _ in judged]
+        rate = evaluate(actions, w, spec, learning).success_rate
+        return rate, [evaluate(actions, jw, spec, learning).success_rate for jw, _ in judged]
 
     floors = [floor for _, floor in judged]
 

@@ -139,7 +139,7 @@ def _judges(
     config = relearn_config(lcfg, cfg.eval_trials)
     out = []
     for name in earlier:
-        rate = evaluate(pol.actions, load_world(name), pol.spec, config)["success_rate"]
+        rate = evaluate(pol.actions, load_world(name), pol.spec, config).success_rate
         out.append((name, max(0.0, rate - cfg.judge_drop)))
     return out
 

@@ -125,7 +125,7 @@ def baselines_job(
             else:
                 pol = load_policy(out_dir / p["file"])
                 ev = evaluate(pol.actions, loaded[j], pol.spec, learn_config, config.eval_trials)
-                rates[(p["file"], j)] = ev["success_rate"]
+                rates[(p["file"], j)] = ev.success_rate
             if stop():
                 raise JobInterrupted(p["file"])
         return rates[(p["file"], j)]

@@ -275,6 +275,16 @@ def evaluation_visits(
     return rate, passed, failed
 
 
+@dataclass(frozen=True)
+class Evaluation:
+    """A fixed policy's episodes from the evaluation starts."""
+
+    success_rate: float
+    trials: int
+    outcomes: dict[str, int]
+    """trials of each outcome, by name"""
+
+
 def evaluate(
     policy: Iterable[int] | np.ndarray,
     world: World,
@@ -282,7 +292,7 @@ def evaluate(
     config: LearnConfig | None = None,
     trials: int | None = None,
     seed: int | None = None,
-) -> dict[str, Any]:
+) -> Evaluation:
     """Success rate of a fixed policy over the evaluation starts (greedy, no learning).
 
     All starts at once with the batched simulator unless ``config.batch`` is False.
@@ -298,11 +308,7 @@ def evaluate(
         for o, k in enumerate(np.bincount(res.outcomes, minlength=len(Outcome))):
             if o != Outcome.NONE:
                 counts[Outcome(o).name] += int(k)
-        return {
-            "success_rate": counts["REACHED"] / n if n else 0.0,
-            "trials": n,
-            "outcomes": counts,
-        }
+        return Evaluation(counts["REACHED"] / n if n else 0.0, n, counts)
     env = make_env(world, spec, config)
     for pose, episode_seed in zip(starts, seeds, strict=True):
         s, _ = env.reset(seed=episode_seed, options={"pose": pose})
@@ -311,7 +317,7 @@ def evaluate(
             if terminated or truncated:
                 counts[info["outcome"].name] += 1
                 break
-    return {"success_rate": counts["REACHED"] / n if n else 0.0, "trials": n, "outcomes": counts}
+    return Evaluation(counts["REACHED"] / n if n else 0.0, n, counts)
 
 
 APPLY_CHUNK = 500  # episodes simulated at once by a batched application
@@ -448,7 +454,7 @@ def train(
         nonlocal rate
         done = ran.trials
         greedy = [greedy_action(row) for row in q]
-        rate = evaluate(greedy, world, spec, config, config.eval_trials)["success_rate"]
+        rate = evaluate(greedy, world, spec, config, config.eval_trials).success_rate
         curve.append({"trials": done, "success_rate": rate})
         if progress:
             progress(done, rate)

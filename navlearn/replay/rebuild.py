@@ -293,11 +293,11 @@ def rebuild_offline(
         off = evaluate(greedy_policy(out["q"]), w, use_spec)
         comp: dict[str, Any] = {
             "world": w.name,
-            "offline": off["success_rate"],
-            "trials": off["trials"],
+            "offline": off.success_rate,
+            "trials": off.trials,
         }
         online = open_recording(paths[-1]).attachment("q_final.npy")
         if online is not None and online.shape == (n, 9) and spec is None:
-            comp["online"] = evaluate(greedy_policy(online), w, use_spec)["success_rate"]
+            comp["online"] = evaluate(greedy_policy(online), w, use_spec).success_rate
         out["comparison"] = comp
     return out
