@@ -33,7 +33,8 @@ from navlearn.learn.learner import (
     make_env,
 )
 from navlearn.record.recorder import episode_rows
-from navlearn.sim import batch
+from navlearn.sim import batch, batch_noise, batch_sensors
+from navlearn.sim.batch_sensors import py_hypot
 from navlearn.sim.env import NavigationEnv
 from navlearn.sim.noise import BLOCK, DEFAULT, OFF, NoiseSpec, draw_block, episode_generator
 from navlearn.sim.robot import Outcome
@@ -78,10 +79,10 @@ def test_py_hypot_is_math_hypot_bit_for_bit() -> None:
         x = rng.uniform(-scale, scale, 200_000)
         y = rng.uniform(-scale, scale, 200_000)
         want = np.array([math.hypot(a, b) for a, b in zip(x.tolist(), y.tolist(), strict=True)])
-        assert np.array_equal(batch.py_hypot(x, y), want)
+        assert np.array_equal(py_hypot(x, y), want)
     # NumPy's own hypot is not math.hypot: the reason py_hypot exists
     assert not np.array_equal(np.hypot(x, y), want)
-    assert batch.py_hypot(np.array([0.0, 0.0, 3.0]), np.array([0.0, 2.0, 4.0])).tolist() == [
+    assert py_hypot(np.array([0.0, 0.0, 3.0]), np.array([0.0, 2.0, 4.0])).tolist() == [
         0.0,
         2.0,
         5.0,
@@ -101,7 +102,7 @@ def test_senses_equal_the_scalar_sensors(crowded_world, builtin_worlds, noisy) -
         block = draw_block(spec, rng, n) if noisy else None
         sn = np.array(block.sonar) if noisy else None
         cn = np.array(block.camera) if noisy else None
-        got = batch.sense_batch(geom, x, y, h, sn, cn)
+        got = batch_sensors.sense_batch(geom, x, y, h, sn, cn)
         for i in range(n):
             ranges, vis, g_x, g_h, side = sense(
                 geom,
@@ -126,7 +127,7 @@ def test_noise_rows_are_the_env_blocks(keep: int) -> None:
     # blocks 0..keep-1 kept in the stream, the later ones drawn from copies of its
     # generators: the same rows as the env's blocks either way, and twice over
     seeds = [3, 2**62 + 17, 99]
-    noise = batch._Noise(DEFAULT, seeds, keep)
+    noise = batch_noise.NoiseStream(DEFAULT, seeds, keep)
     for _ in range(2):  # a second simulation of the same seeds reads what the first kept
         ids = np.arange(len(seeds))
         rngs = [episode_generator(s) for s in seeds]
@@ -148,26 +149,27 @@ def test_evaluation_noise_is_kept_between_simulations(monkeypatch) -> None:
     pol = rule_policy()
     starts = world.sample_starts(EVAL_SEED, 40)
     seeds = evaluation_seeds(EVAL_SEED, 40)
-    batch._NOISE_CACHE.clear()
+    cache = batch_noise._NOISE_CACHE
+    cache.clear()
     first = batch.simulate(world, pol, starts, seeds, noise=DEFAULT, collect="decisions")
-    assert len(batch._NOISE_CACHE) == 1  # kept ...
+    assert len(cache) == 1  # kept ...
     again = batch.simulate(world, pol, starts, seeds, noise=DEFAULT, collect="decisions")
-    batch._NOISE_CACHE.clear()
+    cache.clear()
     fresh = batch.simulate(world, pol, starts, seeds, noise=DEFAULT, collect="decisions")
     for r in (again, fresh):  # ... and read back as drawn
         assert r.outcomes.tolist() == first.outcomes.tolist()
         assert r.states.tolist() == first.states.tolist()
     # other seed sets push the oldest out once the kept blocks would pass the bound
-    monkeypatch.setattr(batch, "_NOISE_KEEP_BYTES", 2 * 40 * 5 * batch._BLOCK_BYTES)
+    monkeypatch.setattr(batch_noise, "_NOISE_KEEP_BYTES", 2 * 40 * 5 * batch_noise._BLOCK_BYTES)
     batch.simulate(world, pol, starts, evaluation_seeds(1, 40), noise=DEFAULT)
-    assert (DEFAULT, tuple(seeds)) in batch._NOISE_CACHE and len(batch._NOISE_CACHE) == 2
+    assert (DEFAULT, tuple(seeds)) in cache and len(cache) == 2
     batch.simulate(world, pol, starts, evaluation_seeds(2, 40), noise=DEFAULT)
-    assert (DEFAULT, tuple(seeds)) not in batch._NOISE_CACHE and len(batch._NOISE_CACHE) == 2
+    assert (DEFAULT, tuple(seeds)) not in cache and len(cache) == 2
     # a seed set too large to keep any block of is not kept at all
-    monkeypatch.setattr(batch, "_NOISE_KEEP_BYTES", 10 * batch._BLOCK_BYTES)
-    batch._NOISE_CACHE.clear()
+    monkeypatch.setattr(batch_noise, "_NOISE_KEEP_BYTES", 10 * batch_noise._BLOCK_BYTES)
+    cache.clear()
     big = batch.simulate(world, pol, starts, seeds, noise=DEFAULT, collect="decisions")
-    assert not batch._NOISE_CACHE and big.states.tolist() == first.states.tolist()
+    assert not cache and big.states.tolist() == first.states.tolist()
 
 
 @pytest.mark.parametrize(
@@ -186,7 +188,7 @@ def test_quantizer_equals_the_scalar_index(spec) -> None:
     n = 3000
     ranges = rng.choice([0.0, 0.4, 1.0, 2.2, 3.0], (n, 12))  # ties in min and max
     ranges[: n // 2] = rng.uniform(0.0, 3.0, (n // 2, 12))
-    s = batch.Senses(
+    s = batch_sensors.Senses(
         ranges,
         rng.random(n) < 0.7,
         rng.uniform(-1, 1, n),

@@ -29,7 +29,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 import browser_shot  # noqa: E402
 
-from navlearn.view.viewer import OUTCOME_COLORS, START_COLOR  # noqa: E402
+from navlearn.view.scene import OUTCOME_COLORS, START_COLOR  # noqa: E402
 
 CHROMIUM = browser_shot.find_chromium()
 pytestmark = pytest.mark.skipif(

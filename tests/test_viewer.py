@@ -7,24 +7,41 @@ No test spawns a viewer, opens a window or a port: every view goes to an .rrd fi
 from __future__ import annotations
 
 import collections
+import io
 import os
+import shutil
 import struct
+import subprocess
+import sys
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
+import pyarrow as pa
 import pytest
+import rerun as rr
 from click.testing import CliRunner
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from mcap.opcode import Opcode
+from mcap.writer import CompressionType, Writer
+from rerun.chunk import RrdReader
 
 from navlearn.cli.main import main
-from navlearn.errors import RecordingError
+from navlearn.errors import RecordingError, ViewerError
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import record_training
 from navlearn.record import messages as m
 from navlearn.replay import columns as replay_columns
+from navlearn.replay import reader as replay
 from navlearn.replay.reader import open_recording
 from navlearn.sim.noise import OFF
+from navlearn.sim.sensors import SensorGeometry, sonar_ranges
+from navlearn.sim.world import world_from_dict
 from navlearn.state.quantizer import default_spec
-from navlearn.view import viewer
+from navlearn.view import drawing, scene, viewer
 
 os.environ.pop("FORCE_RERUN_ANALYTICS", None)  # rerun 0.41's only analytics switch; keep it off
 
@@ -99,12 +116,12 @@ def test_entity_prefixes() -> None:
 def test_running_success_matches_a_plain_loop() -> None:
     rng = np.random.default_rng(1)
     reached = rng.random(300) < 0.6
-    cum, win = viewer.running_success(
+    cum, win = drawing.running_success(
         reached[100:], (int(reached[:100].sum()), 100), reached[50:100]
     )
     for k in range(100, 300):
         assert cum[k - 100] == pytest.approx(reached[: k + 1].mean())
-        lo = max(0, k + 1 - viewer.SUCCESS_WINDOW)
+        lo = max(0, k + 1 - drawing.SUCCESS_WINDOW)
         assert win[k - 100] == pytest.approx(reached[lo : k + 1].mean())
 
 
@@ -112,7 +129,7 @@ def test_sonar_rays_start_at_the_surface_and_end_at_the_reading() -> None:
     rng = np.random.default_rng(2)
     pose = np.column_stack([rng.uniform(0, 6, 50), rng.uniform(0, 6, 50), rng.uniform(-4, 4, 50)])
     sonar = rng.uniform(0, 3, (50, 12))
-    rays = viewer.sonar_rays(pose, sonar)
+    rays = drawing.sonar_rays(pose, sonar)
     ang = pose[:, 2:3] + np.radians(30.0) * np.arange(12)
     u = np.stack([np.cos(ang), np.sin(ang)], axis=-1)
     assert np.allclose(rays[:, :, 0], pose[:, None, :2] + 0.2 * u, atol=1e-5)
@@ -123,12 +140,12 @@ def test_q_pictures() -> None:
     q = np.zeros((3060, 9))
     q[10, 4] = 0.7
     q[11, [2, 5]] = 0.3  # a tie: the lowest index wins
-    cls = viewer.greedy_classes(q)
-    assert cls[10] == 4 and cls[11] == 2 and cls[0] == viewer.UNLEARNED
-    grid = viewer.q_grid(np.arange(3060), default_spec().radices)
+    cls = drawing.greedy_classes(q)
+    assert cls[10] == 4 and cls[11] == 2 and cls[0] == drawing.UNLEARNED
+    grid = drawing.q_grid(np.arange(3060), default_spec().radices)
     assert grid.shape == (17, 180)
     assert grid[1, 0] == 180  # the image block is the most significant digit
-    rgb = viewer.colormap(np.array([0.0, 0.5, 1.0]))
+    rgb = drawing.colormap(np.array([0.0, 0.5, 1.0]))
     assert rgb.dtype == np.uint8 and rgb.shape == (3, 3)
     assert tuple(rgb[0]) == (68, 1, 84) and tuple(rgb[2]) == (253, 231, 37)
 
@@ -248,8 +265,6 @@ class Rrd:
     """An .rrd read back with rerun's reader: per entity, static and temporal record batches."""
 
     def __init__(self, path: Path) -> None:
-        from rerun.chunk import RrdReader
-
         reader = RrdReader(path)
         self.blueprints = reader.blueprints()
         self.static: dict[str, list] = collections.defaultdict(list)
@@ -273,8 +288,6 @@ class Rrd:
 
     def times(self, entity: str, timeline: str) -> np.ndarray:
         """A timeline's values (sim_time in nanoseconds), in step order."""
-        import pyarrow as pa
-
         values, steps = [], []
         for b in self.temporal[entity]:
             col = b.column(timeline)
@@ -294,9 +307,6 @@ def _view(paths: list[Path], out: Path, **kw) -> tuple[dict, Rrd]:
 def test_view_draws_the_true_sonar_beside_the_sensed(runs: dict[str, Path], tmp_path: Path):
     """A noisy recording (the default) shows the true ranges, exact from the pose, beside
     the sensed ones; a recording made with noise off has nothing to show beside them."""
-    from navlearn.sim.sensors import SensorGeometry, sonar_ranges
-    from navlearn.sim.world import world_from_dict
-
     rec = open_recording(runs["train"])
     world = world_from_dict(rec.world_data())
     assert world.noise.enabled
@@ -311,7 +321,8 @@ def test_view_draws_the_true_sonar_beside_the_sensed(runs: dict[str, Path], tmp_
     assert np.allclose(length, true, atol=2e-6)
     assert not np.allclose(true, sensed, atol=1e-4)  # the noise is there to be seen
     near = np.array(rrd.column("/sonar", "Scalars:scalars"))
-    assert np.allclose(near, np.stack([sensed.min(1), true.min(1)], axis=1))
+    # the true ranges are the scalar sensor's, to the bit (the viewer computes them batched)
+    assert np.array_equal(near, np.stack([sensed.min(1), true.min(1)], axis=1))
     quiet = tmp_path / "quiet.mcap"
     record_training("E1", quiet, trials=3, config=LearnConfig(eval_every=10**6, noise=OFF))
     _, rrd = _view([quiet], tmp_path / "quiet.rrd")
@@ -361,7 +372,7 @@ def test_view_matches_the_recording(runs: dict[str, Path], tmp_path: Path) -> No
     # the episode timeline: one outcome per episode, the running success rate
     assert rrd.rows("/episodes/outcome") == len(eps)
     codes = np.array(rrd.column("/episodes/outcome", "Scalars:scalars"))[:, 0]
-    assert list(codes) == [viewer.OUTCOME_CODES[e.outcome] for e in eps]
+    assert list(codes) == [scene.OUTCOME_CODES[e.outcome] for e in eps]
     assert sorted(set(rrd.times("/episodes/outcome", "episode"))) == [e.index for e in eps]
     rate = np.array(rrd.column("/episodes/success_rate", "Scalars:scalars"))
     assert rate[-1, 0] == pytest.approx(np.mean([e.reached for e in eps]))
@@ -441,8 +452,6 @@ def test_view_refuses_bad_input(runs: dict[str, Path], tmp_path: Path) -> None:
 
 
 def _write_foreign_mcap(path: Path) -> None:
-    from mcap.writer import Writer
-
     with open(path, "wb") as f:
         w = Writer(f)
         w.start(profile="", library="test")
@@ -490,11 +499,6 @@ def test_cli_view_errors_are_one_line(
 
 
 def test_field_numbers_match_the_schemas() -> None:
-    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-    from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
-    from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
-    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
-
     def number(cls, name: str) -> int:
         return cls.DESCRIPTOR.fields_by_name[name].number
 
@@ -515,13 +519,6 @@ def test_the_readers_record_layout_is_the_mcap_librarys() -> None:
     """The hand-written readers' layout (replay, which replay_columns takes it from)
     against the mcap library: its opcodes, the magic its writer opens and closes a file
     with, and a message record it writes, unchunked, parsed with replay's layout."""
-    import io
-
-    from mcap.opcode import Opcode
-    from mcap.writer import CompressionType, Writer
-
-    from navlearn.replay import reader as replay
-
     for name in ("HEADER", "FOOTER", "SCHEMA", "CHANNEL", "MESSAGE", "CHUNK", "MESSAGE_INDEX",
                  "ATTACHMENT", "METADATA", "DATA_END", "ATTACHMENT_INDEX", "METADATA_INDEX"):  # fmt: skip
         assert getattr(replay, f"OP_{name}") == Opcode[name].value, name
@@ -549,9 +546,6 @@ def test_reruns_own_mcap_importer_decodes_a_recording(
     """`rerun mcap convert` (rerun's importer, not navlearn's viewer) reads a recording
     through its embedded schemas: every topic, every decision, the same states, actions
     and outcomes as navlearn's reader (SPEC 5: rerun can decode them)."""
-    import subprocess
-    import sys
-
     out = tmp_path / "converted.rrd"
     p = subprocess.run(
         [sys.executable, "-m", "rerun", "mcap", "convert", str(runs["relearn"]), "-o", str(out)],
@@ -561,8 +555,6 @@ def test_reruns_own_mcap_importer_decodes_a_recording(
         timeout=120,
     )
     assert p.returncode == 0, p.stderr
-    from rerun.chunk import RrdReader
-
     rows: dict[str, list] = collections.defaultdict(list)
     for chunk in RrdReader(out).stream():
         if chunk.is_empty or chunk.is_static:
@@ -593,8 +585,6 @@ def test_reruns_own_mcap_importer_decodes_a_recording(
 @pytest.fixture
 def no_viewer_started(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
     """rerun.spawn replaced by a recorder of its arguments: nothing is started."""
-    import rerun as rr
-
     calls: list[dict] = []
     monkeypatch.setattr(rr, "spawn", lambda **kw: calls.append(kw))
     return calls
@@ -617,11 +607,6 @@ def test_the_viewer_is_found_beside_python_when_not_on_path(
     runs: dict[str, Path], monkeypatch: pytest.MonkeyPatch, no_viewer_started: list[dict]
 ) -> None:
     """A venv used without activating it: rerun's own lookup (PATH only) fails there."""
-    import shutil
-    import sys
-
-    from navlearn.errors import ViewerError
-
     monkeypatch.setenv("DISPLAY", ":0")
     monkeypatch.setenv("PATH", "/nonexistent")
     beside = Path(sys.executable).parent
@@ -638,8 +623,6 @@ def test_the_viewer_is_found_beside_python_when_not_on_path(
 def test_a_viewer_that_dies_is_one_line(
     runs: dict[str, Path], monkeypatch: pytest.MonkeyPatch, no_viewer_started: list[dict]
 ) -> None:
-    import rerun as rr
-
     def lost(self, *a, **k):
         raise RuntimeError("gRPC has been unable to connect for 6s\nmore detail")
 
@@ -657,8 +640,6 @@ def test_a_viewer_that_dies_is_one_line(
 def test_the_web_viewer_page_is_told_where_the_stream_is() -> None:
     """The page `view --web` prints: rerun's web viewer with the gRPC address as ?url=,
     its '+' escaped (a bare '+' in a query string reads as a space)."""
-    from urllib.parse import parse_qs, urlsplit
-
     grpc = "rerun+http://127.0.0.1:9876/proxy"
     page = urlsplit(viewer.web_viewer_url(grpc))
     assert (page.scheme, page.port) == ("http", viewer.WEB_PORT)
@@ -668,8 +649,6 @@ def test_the_web_viewer_page_is_told_where_the_stream_is() -> None:
 def test_a_save_that_fails_names_the_file(
     runs: dict[str, Path], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    import rerun as rr
-
     def full(self, *a, **k):
         raise RuntimeError("No space left on device (os error 28)")
 

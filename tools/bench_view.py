@@ -34,6 +34,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
+
+from navlearn.sim.robot import Outcome
+from navlearn.view.viewer import view
 
 TARGET_DECISIONS_PER_S = 100_000
 
@@ -42,8 +46,6 @@ class ReplayEnv(gym.Env):
     """Plays back pre-sensed episodes (lists of Readings) with no physics."""
 
     def __init__(self, world: Any, episodes: list[tuple[list[Any], list[int], Any]], dt: float):
-        from gymnasium import spaces
-
         self.world = world
         self.dt = dt  # seconds per sensing period
         self.action_space = spaces.Discrete(9)
@@ -60,8 +62,6 @@ class ReplayEnv(gym.Env):
         return r.state, {"state": r.state, "reading": r}
 
     def step(self, action: Any):
-        from navlearn.sim.robot import Outcome
-
         readings, _actions, outcome = self._episodes[self._k]
         self._i += 1
         r = readings[self._i]
@@ -87,6 +87,7 @@ def _steer(visible: bool, g_x: float) -> int:
 
 def sense_episodes(world: str, n: int, seed: int) -> list[tuple[list[Any], list[int], Any]]:
     """``n`` real episodes of a noisy steer-to-target rule: (readings, actions, outcome) each."""
+    # lazy: the timed child process (_child) imports none of the recording side
     from navlearn.sim.env import NavigationEnv
     from navlearn.sim.wrappers import HoldAction
 
@@ -110,6 +111,7 @@ def sense_episodes(world: str, n: int, seed: int) -> list[tuple[list[Any], list[
 
 def write_synthetic(path: Path, decisions: int, world: str = "E1", seed: int = 0) -> int:
     """A valid navlearn recording of at least ``decisions`` decisions; the count written."""
+    # lazy: the timed child process imports none of the recording side (its peak RSS is view's)
     from navlearn.learn.learner import LearnConfig
     from navlearn.learn.qlearning import new_q, new_visits
     from navlearn.learn.runs import run_metadata
@@ -150,8 +152,6 @@ def write_synthetic(path: Path, decisions: int, world: str = "E1", seed: int = 0
 
 def _child(recording: str, out: str, stride: int) -> None:
     """One timed ``view`` in this process; prints JSON (seconds, cpu, decisions, peak RSS)."""
-    from navlearn.view.viewer import view
-
     before = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     stats = view([recording], stride=stride, save=out, spawn=False)

@@ -34,30 +34,29 @@ TARGET_HEIGHT = 0.6  # metres, the target's physical height
 
 @dataclass(frozen=True)
 class SensorGeometry:
-    """The world's circles as arrays, prepared once per world for fast sensing."""
+    """The world's circles, prepared once per world for fast sensing."""
 
-    xs: np.ndarray  # (n,) metres, centres of target then obstacles
-    ys: np.ndarray
-    radii: np.ndarray
-    target: tuple[float, float, float]  # x, y, radius
+    target: tuple[float, float, float]  # x, y, radius, metres
     obstacles: tuple[tuple[float, float, float], ...]
     circles: tuple[tuple[float, float, float], ...] = field(init=False, repr=False)
     """Target then obstacles, as (x, y, radius): made once, read at every sensing"""
     centres: np.ndarray = field(init=False, repr=False)
-    """The centres as a (2, 1, n) array, x then y: the batched sensors broadcast it over
-    robots (:mod:`navlearn.sim.batch`)"""
+    """The centres as a (2, 1, n) array, x then y, metres: the batched sensors broadcast
+    it over robots (:mod:`navlearn.sim.batch_sensors`)"""
+    radii: np.ndarray = field(init=False, repr=False)
+    """The radii as an (n,) array, metres, in the order of ``circles``"""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "circles", (self.target, *self.obstacles))
-        object.__setattr__(self, "centres", np.stack((self.xs, self.ys))[:, None, :])
+        circles = (self.target, *self.obstacles)
+        object.__setattr__(self, "circles", circles)
+        xyr = np.array(circles, dtype=np.float64).reshape(-1, 3)
+        object.__setattr__(self, "centres", np.ascontiguousarray(xyr[:, :2].T)[:, None, :])
+        object.__setattr__(self, "radii", xyr[:, 2].copy())
 
     @classmethod
     def of(cls, world: World) -> SensorGeometry:
-        circles = [world.target, *world.obstacles]
+        """The geometry of ``world``'s target and obstacles."""
         return cls(
-            np.array([c.x for c in circles]),
-            np.array([c.y for c in circles]),
-            np.array([c.radius for c in circles]),
             (world.target.x, world.target.y, world.target.radius),
             tuple((o.x, o.y, o.radius) for o in world.obstacles),
         )

@@ -28,11 +28,13 @@ from navlearn.errors import (
     PlotError,  # noqa: F401 - raised here, caught by the CLI
     RecordingError,
 )
+from navlearn.replay.reader import open_recording
+from navlearn.sim.world import world_from_dict
 
 PANEL_INCHES = 4.0  # width and height of one trajectory panel
 DPI = 100
 FEATURES_DPI = 110  # plot_features' resolution, as the feature sweep has always drawn it
-OUTCOME_COLORS = {  # as navlearn.view.viewer.OUTCOME_COLORS, as matplotlib colours
+OUTCOME_COLORS = {  # as navlearn.view.scene.OUTCOME_COLORS, as matplotlib colours
     "REACHED": "#28aa3c",
     "COLLIDED": "#dc2828",
     "TIMEOUT": "#969696",
@@ -42,6 +44,7 @@ OUTCOME_COLORS = {  # as navlearn.view.viewer.OUTCOME_COLORS, as matplotlib colo
 
 def _figure(width: float, height: float, dpi: int = DPI) -> Any:
     """A matplotlib Figure on an Agg canvas (no pyplot state)."""
+    # lazy: matplotlib is heavy, and only drawing needs it
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -65,7 +68,7 @@ def grid_shape(n: int, max_cols: int = 3) -> tuple[int, int]:
 
 def _draw_world(ax: Any, world: Any) -> None:
     """The field, the start region, the target and the obstacles, in metres."""
-    from matplotlib.patches import Circle, Rectangle
+    from matplotlib.patches import Circle, Rectangle  # lazy: matplotlib is heavy
 
     ax.add_patch(Rectangle((0, 0), world.width, world.height, fill=False, color="0.35", lw=1.0))
     s = world.start
@@ -90,9 +93,6 @@ def plot_trajectories(
 ) -> dict[str, Any]:
     """One panel per recording: its world from the metadata, every episode's path
     (decision poses, then the end pose) coloured by outcome. Returns a summary."""
-    from navlearn.replay.reader import open_recording
-    from navlearn.sim.world import world_from_dict
-
     if not recordings:
         raise PlotError("plot trajectories: no recording given")
     recs = [open_recording(p) for p in recordings]
@@ -128,8 +128,6 @@ def plot_trajectories(
 
 def curves_from_recordings(paths: Sequence[str | Path]) -> dict[str, list[dict[str, Any]]]:
     """The learning curves in recordings' results, labelled by file stem and world."""
-    from navlearn.replay.reader import open_recording
-
     out: dict[str, list[dict[str, Any]]] = {}
     for p in paths:
         rec = open_recording(p)

@@ -1,0 +1,338 @@
+"""The per-decision and per-episode columns of a recording, sent to a rerun stream.
+
+:func:`log_recording` reads a recording episode by episode and sends its columns with
+``send_columns`` in batches of about ``batch`` decisions, so memory stays bounded for
+files of any size; the static parts come from :mod:`navlearn.view.scene`. Timelines:
+``sim_time`` (the log time of the decision, seconds on the file's clock), ``step`` (the
+global decision index in the file) and ``episode`` (the episode index).
+
+Sensor columns are read by the batch decoder of the public format
+(:mod:`navlearn.replay.columns`: MCAP records, the protobuf wire format and the SPEC 5
+schemas), several times faster than ``Recording.episodes(sensors=True)``; it is held
+equal to that reader by the tests, and hands over to it wherever a file does not look
+the way it expects. Line strips are built as one Arrow array of rerun's public
+``LineStrip2D.arrow_type()``, not strip by strip.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from navlearn.replay.reader import Episode, Recording
+from navlearn.sim.batch_sensors import sonar_ranges_batch
+from navlearn.sim.sensors import N_SONAR, SensorGeometry
+from navlearn.sim.world import World
+from navlearn.view.drawing import (
+    SUCCESS_WINDOW,
+    heading_vectors,
+    pack_colors,
+    running_success,
+    sonar_rays,
+)
+from navlearn.view.scene import (
+    MODE_COLORS,
+    OUTCOME_CODES,
+    OUTCOME_COLORS,
+    OUTCOME_LEVELS,
+    attachment,
+    entity_path,
+    info_text,
+    log_q,
+    log_series_styles,
+    log_world,
+)
+
+
+@dataclass
+class RecordingStats:
+    """What was logged of one recording."""
+
+    path: str
+    prefix: str
+    episodes: int = 0
+    decisions: int = 0  # decisions read
+    rows: int = 0  # decisions logged (after the stride)
+    fast: bool = True  # whether the batch sensor decoder (replay_columns) served every episode
+    truncated: bool = False
+
+
+def _times(rr: Any, t_ns: np.ndarray, step: np.ndarray, episode: np.ndarray) -> list:
+    return [
+        rr.TimeColumn("sim_time", duration=np.asarray(t_ns, np.int64).astype("timedelta64[ns]")),
+        rr.TimeColumn("step", sequence=np.asarray(step, np.int64)),
+        rr.TimeColumn("episode", sequence=np.asarray(episode, np.int64)),
+    ]
+
+
+def _strips(rr: Any, points: np.ndarray, lengths: np.ndarray) -> Any:
+    """A LineStrip2D arrow array: ``points`` (k, 2) float32 cut into strips of ``lengths``."""
+    import pyarrow as pa  # lazy: heavy, and needed only once rerun is
+
+    dtype = rr.components.LineStrip2D.arrow_type()
+    flat = pa.array(np.ascontiguousarray(points, np.float32).reshape(-1))
+    values = pa.FixedSizeListArray.from_arrays(flat, type=dtype.value_type)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    return pa.ListArray.from_arrays(pa.array(offsets), values, type=dtype)
+
+
+def _sonar_column(rr: Any, pose: np.ndarray, ranges: np.ndarray) -> Any:
+    """The 12 rays of each decision, from ``pose`` (n, 3) to ``ranges`` (n, 12) metres, as
+    a LineStrips2D column of one row per decision."""
+    n = len(pose)
+    rays = sonar_rays(pose, ranges).reshape(-1, 2)
+    strips = _strips(rr, rays, np.full(n * N_SONAR, 2))
+    return rr.LineStrips2D.columns(strips=strips).partition(np.full(n, N_SONAR))
+
+
+def _concat(eps: list[Episode], name: str) -> np.ndarray:
+    return np.concatenate([getattr(e, name) for e in eps])
+
+
+class _RecordingLogger:
+    """Logs one recording's episodes under its prefix, a batch of episodes at a time."""
+
+    def __init__(
+        self, rr: Any, stream: Any, prefix: str, rec: Recording, stride: int, world: World
+    ) -> None:
+        self.rr, self.stream, self.prefix, self.rec, self.stride = rr, stream, prefix, rec, stride
+        # with noise, the true ranges are drawn beside the sensed ones (from the true pose)
+        self.geom = SensorGeometry.of(world) if world.noise.enabled else None
+        sr = attachment(rec, "relearn_states.npy")
+        self.sr = None if sr is None else np.asarray(sr, np.int64).ravel()
+        self.in_sr = None
+        if self.sr is not None:
+            self.in_sr = np.zeros(max(rec.spec().n_states, int(self.sr.max(initial=-1)) + 1), bool)
+            self.in_sr[self.sr] = True
+        self.queue: list[Episode] = []
+        self.g0: list[int] = []  # global index of each queued episode's first decision
+        self.queued = 0  # decisions queued
+        self.rows = 0  # decisions logged
+        self.reached = 0
+        self.seen = 0
+        self.window: list[bool] = []
+        self.counts: dict[str, int] = {}
+
+    def add(self, ep: Episode, g0: int) -> None:
+        """Queue one episode whose first decision has global index ``g0``."""
+        self.queue.append(ep)
+        self.g0.append(g0)
+        self.queued += ep.steps
+        self.counts[ep.outcome] = self.counts.get(ep.outcome, 0) + 1
+
+    def flush(self) -> None:
+        """Send the queued episodes' columns."""
+        if self.queue:
+            self._send_decisions(self.queue, np.array(self.g0, np.int64))
+            self._send_episodes(self.queue, np.array(self.g0, np.int64))
+        self.queue, self.g0, self.queued = [], [], 0
+
+    def _send_decisions(self, eps: list[Episode], g0: np.ndarray) -> None:
+        rr, send, p = self.rr, self.stream.send_columns, self.prefix
+        steps = np.array([e.steps for e in eps], np.int64)
+        # global decision index and episode index of every decision
+        step = np.repeat(g0 - np.concatenate([[0], np.cumsum(steps)[:-1]]), steps)
+        step += np.arange(len(step))
+        episode = np.repeat(np.array([e.index for e in eps], np.int64), steps)
+        keep = slice(None) if self.stride == 1 else np.flatnonzero(step % self.stride == 0)
+        step, episode = step[keep], episode[keep]
+        n = len(step)
+        self.rows += n
+        if n == 0:
+            return
+        t_ns = np.round(_concat(eps, "t")[keep] * 1e9).astype(np.int64)
+        idx = _times(rr, t_ns, step, episode)
+        pose = _concat(eps, "pose")[keep]
+        xy = pose[:, :2].astype(np.float32)
+        mode = _concat(eps, "modes")[keep]
+        colors = pack_colors(MODE_COLORS[np.clip(mode, 0, 3)])
+        send(
+            entity_path(p, "world/robot"),
+            indexes=idx,
+            columns=rr.Points2D.columns(positions=xy, colors=colors),
+            strict=True,
+        )
+        send(
+            entity_path(p, "world/robot/heading"),
+            indexes=idx,
+            columns=rr.Arrows2D.columns(origins=xy, vectors=heading_vectors(pose)),
+            strict=True,
+        )
+        sensed = _concat(eps, "sonar")[keep]
+        send(
+            entity_path(p, "world/sonar"),
+            indexes=idx,
+            columns=_sonar_column(rr, pose, sensed),
+            strict=True,
+        )
+        if self.geom is not None:
+            # a damaged chunk's rows have no pose (NaN): nothing to draw there either
+            true = np.full_like(sensed, np.nan)
+            ok = np.isfinite(pose).all(axis=1)
+            true[ok] = sonar_ranges_batch(self.geom, *pose[ok].astype(np.float64, copy=False).T)
+            send(
+                entity_path(p, "world/sonar_true"),
+                indexes=idx,
+                columns=_sonar_column(rr, pose, true),
+                strict=True,
+            )
+            send(
+                entity_path(p, "sonar"),
+                indexes=idx,
+                columns=rr.Scalars.columns(
+                    scalars=np.stack([sensed.min(axis=1), true.min(axis=1)], axis=1)
+                ),
+                strict=True,
+            )
+        cam = _concat(eps, "camera")[keep]
+        state = _concat(eps, "states")[keep]
+        series = {
+            "camera": np.stack([cam[:, 1], cam[:, 2], cam[:, 0]], axis=1),
+            "state": state.astype(np.float64),
+            "action": np.stack([_concat(eps, "actions")[keep], mode], axis=1).astype(np.float64),
+            "reward": np.stack(
+                [_concat(eps, "rewards")[keep], _concat(eps, "learned")[keep]], axis=1
+            ).astype(np.float64),
+        }
+        if self.in_sr is not None:
+            series["relearn/in_s_r"] = self.in_sr[np.clip(state, 0, len(self.in_sr) - 1)].astype(
+                np.float64
+            )
+        for name, values in series.items():
+            send(
+                entity_path(p, name),
+                indexes=idx,
+                columns=rr.Scalars.columns(scalars=values),
+                strict=True,
+            )
+
+    def _send_episodes(self, eps: list[Episode], g0: np.ndarray) -> None:
+        rr, send, p = self.rr, self.stream.send_columns, self.prefix
+        index = np.array([e.index for e in eps], np.int64)
+        outcome = [e.outcome for e in eps]
+        steps = np.array([e.steps for e in eps], np.int64)
+        t1 = np.array([e.end_time_ns for e in eps], np.int64)
+        t0 = np.array(
+            [int(round(e.t[0] * 1e9)) if e.steps else e.end_time_ns for e in eps], np.int64
+        )
+        g1 = g0 + np.maximum(steps - 1, 0)
+        reached = np.array([o == "REACHED" for o in outcome])
+        cum, win = running_success(reached, (self.reached, self.seen), self.window)
+        self.reached += int(reached.sum())
+        self.seen += len(reached)
+        self.window = (self.window + reached.tolist())[-SUCCESS_WINDOW:]
+        at_end = _times(rr, t1, g1, index)
+        send(
+            entity_path(p, "episodes/outcome"),
+            indexes=at_end,
+            columns=rr.Scalars.columns(
+                scalars=np.array([OUTCOME_CODES.get(o, 0) for o in outcome], np.float64)
+            ),
+            strict=True,
+        )
+        send(
+            entity_path(p, "episodes/success_rate"),
+            indexes=at_end,
+            columns=rr.Scalars.columns(scalars=np.stack([cum, win], axis=1)),
+            strict=True,
+        )
+        text = [
+            f"episode {e.index}: {e.outcome} after {e.steps} decisions ({e.duration:.1f} s)"
+            for e in eps
+        ]
+        send(
+            entity_path(p, "episodes/log"),
+            indexes=at_end,
+            columns=rr.TextLog.columns(
+                text=text, level=[OUTCOME_LEVELS.get(o, "INFO") for o in outcome]
+            ),
+            strict=True,
+        )
+        # the trajectories, each at the start of its episode, coloured by outcome:
+        # every stride-th pose and the end pose
+        trajs = [np.vstack([e.pose[:: self.stride, :2], [e.end_pose[:2]]]) for e in eps]
+        colors = pack_colors(
+            np.array([OUTCOME_COLORS.get(o, (255, 255, 255, 255)) for o in outcome])
+        )
+        send(
+            entity_path(p, "world/trajectory"),
+            indexes=_times(rr, t0, g0, index),
+            columns=rr.LineStrips2D.columns(
+                strips=_strips(rr, np.vstack(trajs), [len(t) for t in trajs]), colors=colors
+            ),
+            strict=True,
+        )
+        hit = np.flatnonzero([o == "COLLIDED" for o in outcome])
+        if hit.size:
+            ends = np.array([eps[i].end_pose[:2] for i in hit], np.float32)
+            send(
+                entity_path(p, "world/collisions"),
+                indexes=_times(rr, t1[hit], g1[hit], index[hit]),
+                columns=rr.Points2D.columns(positions=ends),
+                strict=True,
+            )
+
+    def finish(self, stats: RecordingStats) -> None:
+        """The static pictures and the summary, once every episode is logged."""
+        rr, p = self.rr, self.prefix
+        log_q(rr, self.stream, p, self.rec, self.sr)
+        curve = self.rec.result.get("curve") or []
+        pts = [(int(c["trials"]), float(c["success_rate"])) for c in curve if "trials" in c]
+        if pts:
+            self.stream.log(
+                entity_path(p, "episodes/greedy_success"),
+                rr.SeriesLines(names=["greedy success (evaluation)"]),
+                static=True,
+            )
+            self.stream.send_columns(
+                entity_path(p, "episodes/greedy_success"),
+                indexes=[rr.TimeColumn("episode", sequence=[max(t - 1, 0) for t, _ in pts])],
+                columns=rr.Scalars.columns(scalars=[r for _, r in pts]),
+                strict=True,
+            )
+        self.stream.log(
+            entity_path(p, "info"),
+            rr.TextDocument(
+                info_text(
+                    self.rec, self.sr, (stats.episodes, stats.decisions, stats.rows), self.counts
+                ),
+                media_type="text/markdown",
+            ),
+            static=True,
+        )
+
+
+def log_recording(
+    rr: Any,
+    stream: Any,
+    prefix: str,
+    rec: Recording,
+    world: World,
+    episodes: slice | None,
+    stride: int,
+    batch: int,
+    fast: bool,
+) -> RecordingStats:
+    """Log one recording, whose world is ``world``, under ``prefix``; what was logged."""
+    stats = RecordingStats(str(rec.path), prefix)
+    log_world(rr, stream, prefix, world)
+    log = _RecordingLogger(rr, stream, prefix, rec, stride, world)
+    log_series_styles(rr, stream, prefix, log.sr is not None)
+    start = (episodes.start or 0) if episodes is not None else 0
+    stop = episodes.stop if episodes is not None else None
+    g = sum(ep.steps for ep in rec.episodes(stop=start)) if start else 0
+    for ep in rec.episodes(sensors=True, start=start, stop=stop, fast=fast):
+        log.add(ep, g)
+        g += ep.steps
+        stats.episodes += 1
+        stats.decisions += ep.steps
+        if log.queued >= batch:
+            log.flush()
+    log.flush()
+    stats.rows = log.rows
+    stats.truncated = rec.truncated
+    stats.fast = fast and rec.fast_sensors
+    log.finish(stats)
+    return stats
