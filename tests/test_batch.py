@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from navlearn.adapt.monitor import ChangeMonitor
+from navlearn.learn import learner
 from navlearn.learn.learner import (
     EVAL_SEED,
     LearnConfig,
@@ -32,6 +34,7 @@ from navlearn.learn.learner import (
     evaluation_visits,
     make_env,
 )
+from navlearn.learn.runs import record_application
 from navlearn.record.recorder import episode_rows
 from navlearn.sim import batch, batch_noise, batch_sensors
 from navlearn.sim.batch_sensors import py_hypot
@@ -330,10 +333,6 @@ def _q_of(policy: np.ndarray) -> np.ndarray:
     "kind", ["evaluation", "run", "monitored"], ids=["eval-starts", "random-starts", "monitor"]
 )
 def test_recordings_are_the_scalar_paths_byte_for_byte(tmp_path, monkeypatch, kind) -> None:
-    from navlearn.adapt.monitor import ChangeMonitor
-    from navlearn.learn import learner
-    from navlearn.learn.runs import record_application
-
     # the one wall-clock field of a recording is the result's wall_time: make it 0
     monkeypatch.setattr(learner, "time", types.SimpleNamespace(perf_counter=lambda: 0.0))
     policy_file = tmp_path / "rule.npy"
@@ -375,7 +374,7 @@ def test_apply_policy_counts_the_same_visits() -> None:
 
 
 def test_the_batch_setting_is_not_part_of_a_result() -> None:
-    from navlearn.experiments.jobs import stored_params
+    from navlearn.experiments.jobs import stored_params  # lazy: about 2 s to import
 
     assert "batch" not in LearnConfig().to_dict()
     on = stored_params({"learn_config": LearnConfig(), "seed": 1})

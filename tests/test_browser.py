@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 import browser_shot  # noqa: E402
@@ -53,8 +54,6 @@ def free_ports(n: int) -> list[int]:
 
 def colour_pixels(png: bytes, rgb: tuple[int, ...], tol: int = 30) -> int:
     """Pixels of the viewer's views within ``tol`` of ``rgb`` (the title bar left out)."""
-    from PIL import Image
-
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
     views = img[40:]  # rerun's top bar has an orange warning sign of its own
     return int(np.all(np.abs(views - np.array(rgb[:3])) <= tol, axis=2).sum())
@@ -127,8 +126,6 @@ def test_the_web_view_shows_the_recording_in_a_browser(small_runs, tmp_path):
 
 
 def test_the_check_fails_on_a_blank_page():
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.new("RGB", SIZE, (13, 16, 17)).save(buf, format="PNG")  # rerun's dark background
     assert not shows_our_layers(buf.getvalue())

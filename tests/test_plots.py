@@ -38,7 +38,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 def read_png(path: Path) -> np.ndarray:
     """The PNG's pixels, after checking its signature; matplotlib must read it back."""
-    import matplotlib.image as mpimg  # lazy: matplotlib is heavy, and only this test reads PNGs
+    import matplotlib.image as mpimg  # lazy: matplotlib is heavy
 
     assert path.read_bytes()[:8] == PNG_SIGNATURE
     return mpimg.imread(path)
