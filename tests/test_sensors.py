@@ -124,6 +124,19 @@ def test_sonar_matches_pymunk_ray_fan(world_name: str, crowded_world: World) -> 
     assert 0 < n_edge < np.sum(readings_a < SONAR_MAX_RANGE)
 
 
+@pytest.mark.parametrize("world_name", [*BUILTIN_WORLDS, "crowded"])
+def test_geometry_arrays_are_the_worlds_circles(world_name: str, crowded_world: World) -> None:
+    """The arrays the batched sensors read: target first, then the obstacles in order."""
+    world = crowded_world if world_name == "crowded" else load_world(world_name)
+    geom = SensorGeometry.of(world)
+    circles = [world.target, *world.obstacles]
+    assert geom.circles == tuple((c.x, c.y, c.radius) for c in circles)
+    assert geom.centres.shape == (2, 1, len(circles))
+    assert geom.centres[0, 0].tolist() == [c.x for c in circles]
+    assert geom.centres[1, 0].tolist() == [c.y for c in circles]
+    assert geom.radii.tolist() == [c.radius for c in circles]
+
+
 def test_sonar_constants_are_spec_1() -> None:
     assert N_SONAR == 12
     assert SONAR_HALF_CONE == pytest.approx(SPEC_HALF_CONE)
