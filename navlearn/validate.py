@@ -69,7 +69,9 @@ def _npy_header(data: bytes) -> tuple[tuple[int, ...], np.dtype, bool, int]:
     return shape, dtype, fortran, at + hlen
 
 
-def load_npy_file(path: str | Path, where: str, error: type[Exception] = RecordingError):
+def load_npy_file(
+    path: str | Path, where: str, error: type[Exception] = RecordingError
+) -> np.ndarray:
     """The array in an ``.npy`` file, checked as :func:`load_npy` checks bytes, before
     more than its header is read."""
     with open(path, "rb") as f:
@@ -80,10 +82,7 @@ def load_npy_file(path: str | Path, where: str, error: type[Exception] = Recordi
     except ValueError as exc:
         raise error(f"{where}: not a .npy array: {exc}") from None
     _check_npy(shape, dtype, size - start, where, error)
-    try:
-        return np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise error(f"{where}: not a .npy array: {exc}") from None
+    return _load_checked(path, where, error)
 
 
 def _check_npy(shape: tuple[int, ...], dtype: np.dtype, have: int, where: str, error: type) -> None:
@@ -97,6 +96,18 @@ def _check_npy(shape: tuple[int, ...], dtype: np.dtype, have: int, where: str, e
         )
 
 
+def _load_checked(
+    source: str | Path | io.BytesIO, where: str, error: type[Exception]
+) -> np.ndarray:
+    """``np.load`` of ``.npy`` bytes whose header :func:`_check_npy` accepted."""
+    try:
+        # an ndarray: np.load returns something else only for .npz or pickles, refused above
+        array: np.ndarray = np.load(source, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise error(f"{where}: not a .npy array: {exc}") from None
+    return array
+
+
 def load_npy(data: bytes, where: str) -> np.ndarray:
     """The array in ``.npy`` bytes, refused (:class:`RecordingError`) when the header is
     malformed, names an object or structured dtype, or claims more bytes than follow it."""
@@ -105,16 +116,15 @@ def load_npy(data: bytes, where: str) -> np.ndarray:
     except ValueError as exc:
         raise RecordingError(f"{where}: not a .npy array: {exc}") from None
     _check_npy(shape, dtype, len(data) - start, where, RecordingError)
-    try:
-        return np.load(io.BytesIO(data), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise RecordingError(f"{where}: not a .npy array: {exc}") from None
+    return _load_checked(io.BytesIO(data), where, RecordingError)
 
 
 # -- tables --------------------------------------------------------------------------
 
 
-def q_table(q: Any, n_states: int, where: str, error: type[Exception] = RecordingError):
+def q_table(
+    q: Any, n_states: int, where: str, error: type[Exception] = RecordingError
+) -> np.ndarray:
     """``q`` as float64 (n_states, 9), or ``error``: not a float array of that shape, or
     not finite (a NaN Q-value has no greedy action)."""
     if not isinstance(q, np.ndarray) or q.dtype.kind != "f" or q.shape != (n_states, N_ACTIONS):

@@ -95,7 +95,7 @@ class NavigationEnv(gym.Env):
         quantizer: QuantizerSpec | None = None,
         dt: float = DEFAULT_DT,
         render_mode: str | None = None,
-        noise: str | Path | NoiseSpec | dict | None = None,
+        noise: str | Path | NoiseSpec | dict[str, Any] | None = None,
     ) -> None:
         if observation not in ("raw", "state"):
             raise ValueError(f"observation must be 'raw' or 'state', got {observation!r}")
@@ -133,21 +133,25 @@ class NavigationEnv(gym.Env):
         self._steps = 0
         self.reading: Reading | None = None
 
-    def _noise_row(self, k: int) -> int:
-        """The row of sensing period ``k`` in the current block, drawing the next block."""
+    def _noise_row(self, k: int) -> tuple[NoiseBlock, int]:
+        """The current block of noise and the row of sensing period ``k`` in it, drawing
+        the next block when ``k`` is past this one."""
+        block, rng = self._block, self._noise_rng
+        if block is None or rng is None:  # reset draws the episode's first block
+            raise RuntimeError("call reset() before sense() or step()")
         row = k - self._block_start
         if row >= BLOCK:
-            self._block = draw_block(self.noise, self._noise_rng)
+            self._block = block = draw_block(self.noise, rng)
             self._block_start = k
             row = 0
-        return row
+        return block, row
 
     def sense(self) -> Reading:
         """Read the sonar ring and the camera at the robot's current pose (as sensed)."""
         x, y, h = self.robot.pose
         if self._noisy:
-            row = self._noise_row(self._steps)
-            reading = sense(self._geom, x, y, h, self._block.sonar[row], self._block.camera[row])
+            block, row = self._noise_row(self._steps)
+            reading = sense(self._geom, x, y, h, block.sonar[row], block.camera[row])
         else:
             reading = sense(self._geom, x, y, h)
         ranges, vis, g_x, g_h, side = reading
@@ -171,10 +175,7 @@ class NavigationEnv(gym.Env):
         noise_seed = int(self.np_random.integers(2**63)) if self._noisy else 0
         pose = (options or {}).get("pose")
         if pose is None:
-            for _ in range(1000):
-                pose = self.world.sample_start(self.np_random)
-                if self.world.pose_is_free(pose[0], pose[1]):
-                    break
+            pose = self._draw_start()
         x, y, h = (float(v) for v in pose)
         if not self.world.pose_is_free(x, y):
             raise ValueError(f"start pose ({x:.3f}, {y:.3f}) touches an object or leaves the field")
@@ -187,12 +188,22 @@ class NavigationEnv(gym.Env):
         self.reading = r = self.sense()
         return self._observe(r), {"state": r.state, "outcome": Outcome.NONE, "t": 0.0, "reading": r}
 
+    def _draw_start(self) -> tuple[float, float, float]:
+        """A start pose from the world's start region, drawn again while it touches an
+        object, 1000 draws at most (reset refuses the last if it still does)."""
+        pose = self.world.sample_start(self.np_random)
+        for _ in range(999):
+            if self.world.pose_is_free(pose[0], pose[1]):
+                break
+            pose = self.world.sample_start(self.np_random)
+        return pose
+
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         if self.reading is None:
             raise RuntimeError("call reset() before step()")
         if self._noisy:
-            row = self._noise_row(self._steps)
-            outcome = self.robot.step(int(action), self.dt, self._block.wheel[row])
+            block, row = self._noise_row(self._steps)
+            outcome = self.robot.step(int(action), self.dt, block.wheel[row])
         else:
             outcome = self.robot.step(int(action), self.dt)
         self._steps += 1

@@ -126,7 +126,7 @@ def load_noise(path: str | Path) -> NoiseSpec:
         raise NoiseError(f"{p}: {exc}") from None
 
 
-def resolve_noise(value: str | Path | NoiseSpec | dict | None) -> NoiseSpec | None:
+def resolve_noise(value: str | Path | NoiseSpec | dict[str, Any] | None) -> NoiseSpec | None:
     """``--noise`` / ``noise=`` to a spec: ``off``, ``default``, a file, a dict or a spec.
 
     None stays None (the world's own noise applies).

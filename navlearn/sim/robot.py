@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from enum import IntEnum
+from typing import Any
 
 import pymunk
 
@@ -69,10 +70,10 @@ class Robot:
         self._cb = self.body._body if fast else None
         self._cs = self.space._space if fast else None
 
-    def _on_target(self, arbiter, space, data) -> None:
+    def _on_target(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
         self._touched_target = True
 
-    def _on_obstacle(self, arbiter, space, data) -> None:
+    def _on_obstacle(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
         self._touched_obstacle = True
 
     def place(self, x: float, y: float, heading: float) -> None:

@@ -36,10 +36,11 @@ the field and the problem.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -157,8 +158,11 @@ _TOP_KEYS = {
     "noise",
 }
 
+_Fail = Callable[[str, str], NoReturn]
+"""``fail(where, problem)``: raise the parse's :class:`WorldError` for that field."""
 
-def _number(where: str, value: Any, fail) -> float:
+
+def _number(where: str, value: Any, fail: _Fail) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         fail(where, f"must be a number, got {value!r}")
     if not math.isfinite(value):
@@ -166,7 +170,9 @@ def _number(where: str, value: Any, fail) -> float:
     return float(value)
 
 
-def _table(where: str, value: Any, keys: set[str], required: set[str], fail) -> dict:
+def _table(
+    where: str, value: Any, keys: set[str], required: set[str], fail: _Fail
+) -> dict[str, Any]:
     if not isinstance(value, dict):
         fail(where, f"must be a table, got {type(value).__name__}")
     for k in value:
@@ -178,7 +184,7 @@ def _table(where: str, value: Any, keys: set[str], required: set[str], fail) -> 
     return value
 
 
-def _circle(where: str, value: Any, fail) -> Circle:
+def _circle(where: str, value: Any, fail: _Fail) -> Circle:
     t = _table(where, value, {"x", "y", "radius"}, {"x", "y"}, fail)
     r = _number(f"{where}.radius", t.get("radius", OBJECT_RADIUS), fail)
     if r <= 0:
@@ -186,7 +192,7 @@ def _circle(where: str, value: Any, fail) -> Circle:
     return Circle(_number(f"{where}.x", t["x"], fail), _number(f"{where}.y", t["y"], fail), r)
 
 
-def _interval(where: str, value: Any, fail) -> tuple[float, float]:
+def _interval(where: str, value: Any, fail: _Fail) -> tuple[float, float]:
     if not isinstance(value, list) or len(value) != 2:
         fail(where, f"must be [low, high], got {value!r}")
     lo, hi = (_number(where, v, fail) for v in value)
@@ -203,7 +209,7 @@ def parse_world(
     A world without a ``noise`` table gets ``default_noise``.
     """
 
-    def fail(where: str, problem: str):
+    def fail(where: str, problem: str) -> NoReturn:
         raise WorldError(f"{source}: {where}: {problem}")
 
     _table("", data, _TOP_KEYS, {"field", "target", "start"}, fail)
