@@ -145,7 +145,8 @@ def baselines_job(
 def _total(values: Iterable[int | None]) -> int | None:
     """The sum, or None when a part is missing."""
     vs = list(values)
-    return None if any(v is None for v in vs) else sum(vs)
+    known = [v for v in vs if v is not None]
+    return None if len(known) < len(vs) else sum(known)
 
 
 def _last_row_cell(table: dict[str, Any], world: str, j: int) -> float | None:
@@ -323,7 +324,7 @@ def run_baselines(
         )
 
     sweep = run_sweep("baselines", jobs, out_dir, describe, **how)
-    method = []
+    method: list[dict[str, Any]] = []
     for s in seeds:
         rec = read_result(sweep.root / "table2" / f"seed_{s}" / RESULT)
         if rec is None or rec["params"].get("worlds") != list(worlds):

@@ -43,7 +43,7 @@ def run_demo(
     relearn_trials: int = 3000,
     say: Callable[[str], None] = print,
     should_stop: Callable[[], bool] | None = None,
-    progress: Callable[[str], Any] | None = None,
+    progress: Callable[[str, int], Any] | None = None,
     noise: NoiseSpec | None = None,
     values: str = "all",
 ) -> dict[str, Any]:

@@ -174,7 +174,7 @@ def aggregate_transfer(results: list[dict[str, Any]], params: dict[str, Any]) ->
         "ratio": stats(r["ratio"] for r in rs),
         "ratio_with_application": stats(r["ratio_with_application"] for r in rs),
         # over the seeds where both cases reached R
-        "ratio_of_means": None if not paired else float(m2 / m1),
+        "ratio_of_means": None if m1 is None or m2 is None else float(m2 / m1),
         "per_seed": rs,
         "paper": PAPER_TRANSFER,
     }

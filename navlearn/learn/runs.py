@@ -113,13 +113,15 @@ def load_policy(path: str | Path) -> Policy:
         raise PolicyError(f"unusable policy: {exc}") from None
     spec = rec.spec()
     # a relearning may hand on an earlier, better evaluated Q (relearning.relearn)
-    q = rec.attachment(rec.policy_name)
-    visits = rec.attachment("visits_final.npy")
-    if q is None:  # cut off before it was closed: rebuild from what it holds
+    q_rec: np.ndarray | None = rec.attachment(rec.policy_name)
+    visits: np.ndarray | None = rec.attachment("visits_final.npy")
+    if q_rec is None:  # cut off before it was closed: rebuild from what it holds
         from navlearn.replay.rebuild import rebuild_faithful
 
         rb = rebuild_faithful([p])
         q, visits = rb.q, rb.visits
+    else:
+        q = q_rec
     if visits is None:
         visits = new_visits(spec.n_states)
     if q.shape != (spec.n_states, 9):

@@ -86,12 +86,13 @@ def quantize_batch(q: Quantizer, s: Senses, plan: tuple | None = None) -> np.nda
     """:meth:`navlearn.state.quantizer.Quantizer.index` for N readings: (N,) int64 states.
     ``plan``: ``_plan(q.spec)``, which a caller quantising every period looks up once."""
     image, sonar, names, n_vis, paper = plan or _plan(q.spec)
-    idx = None  # the mixed-radix index so far (0 before the first feature)
+    idx: np.ndarray | None = None  # the mixed-radix index so far (0 before the first feature)
     if image:
-        img = None
+        img: np.ndarray | None = None
         for feature, bins, edges, _ in image:
             b = edges.searchsorted(s.g_x if feature == "g_x" else s.g_h, side="right")
             img = b if img is None else img * bins + b
+        assert img is not None  # image lists at least one feature
         idx = np.where(s.visible, img, np.where(s.side > 0, n_vis, n_vis + 1))
     if sonar:
         if paper:  # d_min and theta_min (the first of equal minima, as list.index finds)
@@ -171,15 +172,19 @@ class BatchResult:
 
     def episode_states(self, i: int) -> np.ndarray:
         """The state of each decision of episode ``i``."""
+        assert self.states is not None, "collected without decisions"
         return self.states[self.offsets[i] : self.offsets[i + 1]]
 
     def episode_actions(self, i: int) -> np.ndarray:
+        assert self.actions is not None, "collected without decisions"
         return self.actions[self.offsets[i] : self.offsets[i + 1]]
 
     def episode_rows(self, i: int, mode: int = msg.MODE_POLICY) -> tuple[np.ndarray, np.ndarray]:
         """Episode ``i`` as :func:`navlearn.record.recorder.episode_rows`' (r, d) matrices, its
         actions of ``mode``, none learned."""
         a, b = self.offsets[i], self.offsets[i + 1]
+        assert self.actions is not None and self.ticks is not None and self.rewards is not None
+        assert self.readings is not None, "collected without readings"
         d = np.empty((b - a, 5))
         d[:, 0] = self.actions[a:b]
         d[:, 1] = mode

@@ -110,6 +110,7 @@ def plot_trajectories(
         _draw_world(ax, world)
         counts = dict.fromkeys(OUTCOME_COLORS, 0)
         for ep in rec.episodes(sensors=True, start=start, stop=stop):
+            assert ep.pose is not None  # read with its sensors
             xy = np.vstack([ep.pose[:, :2], [ep.end_pose[:2]]])
             color = OUTCOME_COLORS.get(ep.outcome, "k")
             ax.plot(xy[:, 0], xy[:, 1], color=color, lw=0.7, alpha=0.6, zorder=2)

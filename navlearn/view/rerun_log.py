@@ -67,6 +67,18 @@ def _times(rr: Any, t_ns: np.ndarray, step: np.ndarray, episode: np.ndarray) -> 
     ]
 
 
+def _t(e: Episode) -> np.ndarray:
+    """The decision times of an episode read with its sensors."""
+    assert e.t is not None, "episode read without sensors"
+    return e.t
+
+
+def _pose(e: Episode) -> np.ndarray:
+    """The poses of an episode read with its sensors."""
+    assert e.pose is not None, "episode read without sensors"
+    return e.pose
+
+
 def _strips(rr: Any, points: np.ndarray, lengths: np.ndarray) -> Any:
     """A LineStrip2D arrow array: ``points`` (k, 2) float32 cut into strips of ``lengths``."""
     import pyarrow as pa  # lazy: heavy, and needed only once rerun is
@@ -215,7 +227,8 @@ class _RecordingLogger:
         steps = np.array([e.steps for e in eps], np.int64)
         t1 = np.array([e.end_time_ns for e in eps], np.int64)
         t0 = np.array(
-            [int(round(e.t[0] * 1e9)) if e.steps else e.end_time_ns for e in eps], np.int64
+            [int(round(_t(e)[0] * 1e9)) if e.steps else e.end_time_ns for e in eps],
+            np.int64,
         )
         g1 = g0 + np.maximum(steps - 1, 0)
         reached = np.array([o == "REACHED" for o in outcome])
@@ -252,7 +265,7 @@ class _RecordingLogger:
         )
         # the trajectories, each at the start of its episode, coloured by outcome:
         # every stride-th pose and the end pose
-        trajs = [np.vstack([e.pose[:: self.stride, :2], [e.end_pose[:2]]]) for e in eps]
+        trajs = [np.vstack([_pose(e)[:: self.stride, :2], [e.end_pose[:2]]]) for e in eps]
         colors = pack_colors(
             np.array([OUTCOME_COLORS.get(o, (255, 255, 255, 255)) for o in outcome])
         )
@@ -260,7 +273,8 @@ class _RecordingLogger:
             entity_path(p, "world/trajectory"),
             indexes=_times(rr, t0, g0, index),
             columns=rr.LineStrips2D.columns(
-                strips=_strips(rr, np.vstack(trajs), [len(t) for t in trajs]), colors=colors
+                strips=_strips(rr, np.vstack(trajs), np.array([len(t) for t in trajs])),
+                colors=colors,
             ),
             strict=True,
         )
