@@ -28,7 +28,7 @@ def cli(*args: object) -> Result:
     subprocess, and an exception that escapes the command is kept, not printed."""
     from click.testing import CliRunner
 
-    from navlearn.cli.main import main
+    from navlearn.cli.app import main
 
     return CliRunner().invoke(main, [str(a) for a in args], env={"RERUN_ANALYTICS": "0"})
 

@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import click
 import numpy as np
 import pytest
 from conftest import cli, cli_process, one_line_error, reference_replay
@@ -205,7 +206,7 @@ def test_train_from_a_policy_and_until(trained, tmp_path):
 def test_progress_goes_to_a_log_as_lines(monkeypatch, capsys, tmp_path):
     """Off a terminal (stderr a file or pipe) a long run prints a line per tenth of its
     budget, with the latest greedy rate; --quiet prints none; stdout stays the JSON."""
-    from navlearn.cli.main import ProgressBar
+    from navlearn.cli.progress import ProgressBar
 
     monkeypatch.setattr(ProgressBar, "LINE_EVERY", 0.0)
     bar = ProgressBar(100, "x", quiet=False)
@@ -590,3 +591,95 @@ def test_view_save_makes_its_folder(trained, tmp_path):
     r = cli("view", rec, "--save", out)
     assert r.exit_code == 0, r.output
     assert out.stat().st_size > 0
+
+
+def test_help_lists_every_command_without_importing_any():
+    """``navlearn --help`` lists every command with its own summary, and imports none of
+    the command modules (nor the library behind them); a command's --help imports its
+    module only."""
+    script = (
+        "import sys\n"
+        "from navlearn.cli.app import main\n"
+        "try:\n"
+        "    main(sys.argv[1:], prog_name='navlearn')\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print(sorted(m for m in sys.modules if m.startswith('navlearn.')), file=sys.stderr)\n"
+    )
+    for args, modules in ((["--help"], []), (["worlds", "--help"], ["worlds"])):
+        p = subprocess.run(
+            [sys.executable, "-c", script, *args], capture_output=True, text=True, env=ENV
+        )
+        assert p.returncode == 0, p.stderr
+        loaded = eval(p.stderr.strip().splitlines()[-1])  # noqa: S307 - our own list
+        cli_modules = {m.split(".")[2] for m in loaded if m.startswith("navlearn.cli.")}
+        assert cli_modules == {"app", *modules}, (args, loaded)
+        for heavy in ("navlearn.learn.runs", "navlearn.replay.reader", "navlearn.adapt.relearn"):
+            assert heavy not in loaded, (args, heavy)
+    listing = cli("--help").output.split("Commands:\n")[1].splitlines()
+    from navlearn.cli.app import COMMANDS, Main, main
+
+    assert [ln.split()[0] for ln in listing] == sorted(COMMANDS)
+    lazy = Main("navlearn", lazy=COMMANDS)  # none loaded: it lists the summaries
+    eager = click.Group("navlearn")  # the commands themselves
+    ctx = click.Context(main, info_name="navlearn")
+    for name, (_target, summary) in COMMANDS.items():
+        command = main.get_command(ctx, name)
+        assert " ".join(command.help.split("\n\n")[0].split()) == summary, name
+        eager.add_command(command, name)
+    for width in (60, 80, 120):
+        listed = [ctx.make_formatter(), ctx.make_formatter()]
+        for group, formatter in zip((lazy, eager), listed, strict=True):
+            formatter.width = width
+            group.format_commands(ctx, formatter)
+        assert listed[0].getvalue() == listed[1].getvalue(), width
+    assert not lazy.commands
+
+
+def test_unknown_command_suggests_one_not_yet_loaded():
+    msg = one_line_error(cli_process("trian"))
+    assert "No such command 'trian'" in msg and "Did you mean 'train'?" in msg
+
+
+def test_option_defaults_are_the_library_s():
+    """Every default a library config holds is the config's, as --help shows it."""
+    from navlearn.adapt.monitor import K
+    from navlearn.adapt.relearn import RelearnConfig
+    from navlearn.adapt.sequence import AdaptConfig
+    from navlearn.cli.app import main
+    from navlearn.learn.learner import APPLY_TRIALS, TRAIN_TRIALS
+
+    ctx = click.Context(main, info_name="navlearn")
+    experiment = main.get_command(ctx, "experiment")
+    expected = {
+        ("train", "trials"): TRAIN_TRIALS,
+        ("train", "eval_every"): LearnConfig.eval_every,
+        ("train", "eval_trials"): LearnConfig.eval_trials,
+        ("run", "trials"): APPLY_TRIALS,
+        ("states", "k"): K,
+        ("relearn", "beta"): RelearnConfig.beta,
+        ("relearn", "k"): RelearnConfig.k,
+        ("relearn", "max_trials"): RelearnConfig.max_trials,
+        ("relearn", "confirm"): RelearnConfig.confirm,
+        ("relearn", "values"): RelearnConfig.values,
+        ("relearn", "widen_stuck"): RelearnConfig.widen_stuck,
+        ("relearn", "use_s_u"): RelearnConfig.use_s_u,
+        ("adapt", "learn_trials"): AdaptConfig.learn_trials,
+        ("adapt", "relearn_trials"): AdaptConfig.relearn_trials,
+        ("adapt", "eval_trials"): AdaptConfig.eval_trials,
+        ("adapt", "beta"): AdaptConfig.beta,
+        ("adapt", "cycles"): AdaptConfig.cycles,
+        ("adapt", "drop"): AdaptConfig.drop,
+        ("adapt", "reference"): AdaptConfig.reference,
+        ("table2", "apply_trials"): AdaptConfig.apply_trials,
+        ("table2", "eval_trials"): LearnConfig.eval_trials,
+        ("transfer", "scratch_trials"): TRAIN_TRIALS,
+        ("transfer", "eval_every"): RelearnConfig.batch,
+    }
+    for (name, param), value in expected.items():
+        command = main.get_command(ctx, name) or experiment.get_command(ctx, name)
+        (p,) = [p for p in command.params if p.name == param]
+        assert p.default == value and (p.show_default or p.is_flag), (name, param)
+    (on,) = [p for p in main.get_command(ctx, "adapt").params if p.name == "relearn_on"]
+    assert on.default == ",".join(RelearnConfig.s_r_from).lower() == "collided"
+    assert TRAIN_TRIALS == 20_000 and APPLY_TRIALS == 500 and K == 3  # the help's figures

@@ -91,7 +91,7 @@ def test_the_demo_command(tmp_path, monkeypatch):
     from click.testing import CliRunner
 
     import navlearn.experiments.demo
-    from navlearn.cli.main import main
+    from navlearn.cli.app import main
 
     monkeypatch.setattr(navlearn.experiments.demo.run_demo, "__kwdefaults__", {
         **navlearn.experiments.demo.run_demo.__kwdefaults__, **TINY
@@ -109,7 +109,7 @@ def test_a_stopped_demo_command_exits_as_interrupted(tmp_path, monkeypatch):
     from click.testing import CliRunner
 
     import navlearn.experiments.demo
-    from navlearn.cli.main import main
+    from navlearn.cli.app import main
 
     def stopped_demo(out, *, should_stop, **kw):
         return run_demo(out, should_stop=lambda: True, **{**kw, **TINY})
@@ -136,7 +136,7 @@ def test_the_demo_is_the_readme_loop(demo, tmp_path):
     ]
     from click.testing import CliRunner
 
-    from navlearn.cli.main import main
+    from navlearn.cli.app import main
 
     for args in steps:
         res = CliRunner().invoke(main, [str(a) for a in [*args, "-q"]])

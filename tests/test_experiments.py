@@ -503,7 +503,7 @@ def test_a_ray_address_where_nothing_listens_fails_in_seconds(tmp_path: Path) ->
 
     from click.testing import CliRunner
 
-    from navlearn.cli.main import main
+    from navlearn.cli.app import main
 
     pytest.importorskip("ray")
     with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
@@ -528,7 +528,7 @@ def test_a_ray_address_where_nothing_listens_fails_in_seconds(tmp_path: Path) ->
 def test_cli_experiment_features(tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from navlearn.cli.main import main
+    from navlearn.cli.app import main
 
     args = [
         "experiment",

@@ -34,7 +34,7 @@ from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from navlearn.cli.main import main
+from navlearn.cli.app import main
 from navlearn.errors import EXPECTED
 from navlearn.learn.runs import record_application, record_training
 from navlearn.sim.world import MAX_OBSTACLES, MAX_TIME_LIMIT, load_world

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from navlearn.cli.main import main
+from navlearn.cli.app import main
 from navlearn.learn.learner import LearnConfig, evaluate, evaluation_seeds, make_env
 from navlearn.learn.runs import record_application, record_training
 from navlearn.replay.reader import open_recording

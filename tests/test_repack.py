@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message, MessageIndex
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from navlearn.cli.main import main
+from navlearn.cli.app import main
 from navlearn.replay.reader import open_recording
 
 

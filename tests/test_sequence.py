@@ -329,7 +329,7 @@ def test_every_phase_reports_progress(changed, tmp_path):
 
 
 def test_adapt_prints_progress_lines_in_a_log(tmp_path, monkeypatch):
-    from navlearn.cli.main import ProgressBar
+    from navlearn.cli.progress import ProgressBar
 
     monkeypatch.setattr(ProgressBar, "LINE_EVERY", 0.0)
     r = cli("adapt", "--worlds", "E1", "-o", tmp_path / "run", "--learn-trials", 40,

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from navlearn.cli.main import main
+from navlearn.cli.app import main
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import record_training

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from navlearn.cli.main import main
+from navlearn.cli.app import main
 from navlearn.sim.world import (
     BUILTIN_WORLDS,
     EARLIER_WORLDS,

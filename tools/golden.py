@@ -97,7 +97,7 @@ MCAP_EXCLUDED: dict[str, frozenset[str]] = {
     "Footer": frozenset({"summary_start", "summary_offset_start", "summary_crc"}),
 }
 
-CLI = "from navlearn.cli.main import main; main(prog_name='navlearn')"
+CLI = "from navlearn.cli.app import main; main(prog_name='navlearn')"
 QUIET = ["--noise", "off", "-q"]
 STEPS: list[tuple[str, list[str]]] = [
     (

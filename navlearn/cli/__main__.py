@@ -2,6 +2,6 @@
 
 import sys
 
-from navlearn.cli.main import main
+from navlearn.cli.app import main
 
 sys.exit(main())

@@ -1,0 +1,296 @@
+"""The commands that read recordings: ``inspect`` (what one holds), ``rebuild`` (its
+Q-table again), ``states`` (S_r and S_u), ``repack`` (rewritten with or without indexes)
+and ``export`` (as Parquet)."""
+
+from __future__ import annotations
+
+import click
+
+from navlearn.adapt.monitor import K
+from navlearn.adapt.states import state_sets
+from navlearn.cli.app import COUNT, Finite, UserError, emit, friendly
+from navlearn.cli.options import default_of, json_option
+from navlearn.learn.runs import rate_text
+from navlearn.record.repack import repack
+from navlearn.replay.export import export_parquet
+from navlearn.replay.inspect import recording_summary
+from navlearn.replay.rebuild import rebuild_offline
+from navlearn.replay.rebuild_file import differs, faithful_to_file, npy_output, offline_to_file
+from navlearn.sim.noise import NoiseSpec
+
+
+@click.command("inspect")
+@click.argument("recording", type=click.Path())
+@json_option
+@friendly
+def inspect_cmd(recording: str, as_json: bool) -> None:
+    """Channels, episodes, outcomes, success rate, phase, world, noise and lineage of a
+    recording."""
+    summary = recording_summary(recording)
+    noise, outcomes, truncated = summary["noise"], summary["outcomes"], summary["truncated"]
+    lines = [
+        f"{summary['file']}: {summary['phase']} in {summary['world']}"
+        + ("  (CUT OFF: salvaged the complete episodes)" if truncated else ""),
+        f"  episodes     {summary['episodes']} ({summary['decisions']} decisions), success rate "
+        f"{summary['success_rate']:.1%}",
+        "  outcomes     " + ", ".join(f"{k} {v}" for k, v in outcomes.items()),
+        f"  state space  {summary['quantizer']} ({summary['states']} states)",
+        f"  noise        {'unknown' if noise is None else NoiseSpec.from_dict(noise).label}",
+        "  channels",
+        *[f"    {t:<16} {c:>9}" for t, c in summary["channels"].items()],
+        "  attachments  " + (", ".join(summary["attachments"]) or "none"),
+    ]
+    if summary["damaged_chunks"]:
+        lines.insert(
+            1,
+            f"  DAMAGED: {summary['damaged_chunks']} decision chunk(s) failed their check; "
+            "their sensor rows are lost, their episodes stand",
+        )
+    if summary["repack"]:
+        cut = summary["repack"].get("source_truncated") == "true"
+        lines.append(
+            f"  repacked     from {summary['repack'].get('source')}"
+            + (" (cut off: its complete episodes, salvaged)" if cut else "")
+        )
+    if summary["lineage"]:
+        lines.append(
+            "  lineage      "
+            + " -> ".join(
+                f"{x.get('file')} ({x.get('phase')} {x.get('world')})" for x in summary["lineage"]
+            )
+        )
+    for k in ("rs_p", "rs_c", "rs_d"):
+        if k in summary and summary[k] is not None:
+            lines.append(f"  {k.upper():<12} {float(summary[k]):.1%}")
+    emit(summary, as_json, lines)
+
+
+def _faithful_lines(summary: dict, n_recordings: int) -> list[str]:
+    """What a faithful rebuild did, a line per file's check against its q_final.npy."""
+    return [
+        f"replayed {summary['updates']} learned transitions of {summary['decisions']} "
+        f"decisions ({summary['episodes']} episodes) from {n_recordings} recording(s)",
+        *[
+            f"  {f['file']}: "
+            + (
+                "no q_final.npy (cut off): nothing to check against"
+                if f["matches"] is None
+                else (
+                    "equals q_final.npy"
+                    if f["matches"]
+                    else f"DIFFERS from q_final.npy (max error {f['max_error']:.3g}, "
+                    f"first divergence {f.get('first_divergence')})"
+                )
+            )
+            for f in summary["files"]
+        ],
+        f"  wrote {summary['output']}",
+    ]
+
+
+def _offline_lines(r: dict) -> list[str]:
+    """What an offline rebuild did: its sweeps, state space and comparison."""
+    lines = [
+        f"batch Q-learning over {r['transitions']} recorded transitions: {r['sweeps']} sweeps, "
+        f"last change {r['last_change']:.3g}" + ("" if r["converged"] else " (not converged)"),
+        f"  state space  {r['spec']} ({r['states']} states)",
+    ]
+    if "comparison" in r:
+        c = r["comparison"]
+        lines.append(
+            f"  greedy success on {c['world']}: offline {c['offline']:.1%}, "
+            f"online {rate_text(c.get('online'))}"
+        )
+    lines.append(f"  wrote {r['output']}")
+    return lines
+
+
+@click.command("rebuild")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path())
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="The Q-table to write (.npy).",
+)
+@click.option(
+    "--offline",
+    is_flag=True,
+    help="Batch off-policy Q-learning over the recorded experience instead of replay.",
+)
+@click.option(
+    "--alpha",
+    type=Finite(0, 1, min_open=True),
+    default=None,
+    help="Batch mode: learning rate (default: the recording's).",
+)
+@click.option(
+    "--gamma",
+    type=Finite(0, 1),
+    default=None,
+    help="Batch mode: discount (default: the recording's).",
+)
+@click.option(
+    "--tol",
+    type=Finite(min=0, min_open=True),
+    default=default_of(rebuild_offline, "tol"),
+    show_default=True,
+    help="Batch mode: stop when a sweep changes no value by more than this.",
+)
+@click.option(
+    "--spec",
+    "spec_path",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="Batch mode: a quantiser spec (JSON) to re-quantise the raw sensors with.",
+)
+@click.option(
+    "--evaluate",
+    "eval_world",
+    default=None,
+    help="Batch mode: compare the greedy policies on this world's evaluation starts.",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+@json_option
+@friendly
+def rebuild_cmd(
+    recordings: tuple[str, ...],
+    output: str,
+    offline: bool,
+    alpha: float | None,
+    gamma: float | None,
+    tol: float,
+    spec_path: str | None,
+    eval_world: str | None,
+    force: bool,
+    as_json: bool,
+) -> None:
+    """Rebuild the Q-table from recordings alone (faithful replay, or --offline batch)."""
+    out = npy_output(output, force, (*recordings, spec_path, eval_world))
+    if not offline:
+        if spec_path or alpha is not None or gamma is not None:
+            raise UserError("--spec, --alpha and --gamma go with --offline")
+        summary = faithful_to_file(recordings, out)
+        emit(summary, as_json, _faithful_lines(summary, len(recordings)))
+        error = differs(summary)
+        if error is not None:
+            raise error
+        return
+    r = offline_to_file(
+        recordings, out, alpha=alpha, gamma=gamma, tol=tol, spec_path=spec_path,
+        evaluate_world=eval_world,
+    )  # fmt: skip
+    emit(r, as_json, _offline_lines(r))
+
+
+@click.command("states")
+@click.argument("recording", type=click.Path())
+@click.option(
+    "--k",
+    type=COUNT,
+    default=K,
+    show_default=True,
+    help="Decisions before each collision whose states count.",
+)
+@json_option
+@friendly
+def states_cmd(recording: str, k: int, as_json: bool) -> None:
+    """The collision-adjacent states S_r (with counts) and the never-experienced states S_u."""
+    summary = state_sets(recording, k)
+    s_r = summary["s_r"]
+    lines = [
+        f"{summary['file']}: {summary['collisions']} collisions in {summary['episodes']} "
+        "episodes" + (" (cut off)" if summary["truncated"] else ""),
+        f"  S_r: {len(s_r)} states within {k} decisions of a collision",
+    ]
+    for row in s_r[:20]:
+        lines.append(f"    {row['state']:>5} x{row['count']:<4} {row['bins']}")
+    if len(s_r) > 20:
+        lines.append(f"    ... {len(s_r) - 20} more (--json lists all)")
+    lines.append(f"  S_u: {summary['n_s_u']} of {summary['n_states']} states never experienced")
+    emit(summary, as_json, lines)
+
+
+@click.command("repack")
+@click.argument("recording", type=click.Path())
+@click.option(
+    "-o", "--output", required=True, type=click.Path(dir_okay=False), help="The file to write."
+)
+@click.option(
+    "--compact",
+    is_flag=True,
+    help="Without MCAP message indexes: about half the bytes, but MCAP's indexed readers "
+    "(@mcap/core, so Foxglove; the C++ library) refuse it.",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+@json_option
+@friendly
+def repack_cmd(recording: str, output: str, compact: bool, force: bool, as_json: bool) -> None:
+    """Rewrite a recording with message indexes (or --compact, without); a cut-off file
+    becomes a complete one holding its complete episodes (salvaged)."""
+    r = repack(recording, output, message_indexes=not compact, force=force)
+    what = "salvaged" if r.truncated else "repacked"
+    emit(
+        r.__dict__,
+        as_json,
+        [
+            f"{r.source}: {what} {r.episodes} episodes ({r.messages} messages, {r.chunks} chunks)"
+            + (
+                f"; cut off at byte {r.cut_at}, {r.dropped_chunks} chunk(s) of an unfinished "
+                "episode dropped"
+                if r.truncated
+                else ""
+            ),
+            f"  wrote {r.output}: {r.bytes_out} bytes (from {r.bytes_in}), "
+            + ("with message indexes" if r.message_indexes else "compact, no message indexes"),
+        ],
+    )
+
+
+@click.command("export")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path())
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="The Parquet file to write: one row per decision.",
+)
+@click.option(
+    "--episodes-table",
+    "episodes_output",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Also write this Parquet file: one row per episode.",
+)
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+@json_option
+@friendly
+def export_cmd(
+    recordings: tuple[str, ...],
+    output: str,
+    episodes_output: str | None,
+    force: bool,
+    as_json: bool,
+) -> None:
+    """Decisions (and episodes) of recordings as Parquet, for pandas, polars or DuckDB."""
+    r = export_parquet(list(recordings), output, episodes_output=episodes_output, force=force)
+    summary = {
+        "output": r.output,
+        "episodes_output": r.episodes_output,
+        "decisions": r.decisions,
+        "episodes": r.episodes,
+        "row_groups": r.row_groups,
+        "seconds": r.seconds,
+        "recordings": [s.__dict__ for s in r.recordings],
+    }
+    lines = [
+        f"{s.file}: {s.episodes} episodes, {s.decisions} decisions"
+        + ("  (CUT OFF: exported the complete episodes)" if s.truncated else "")
+        for s in r.recordings
+    ]
+    lines.append(f"  wrote {r.output} ({r.decisions} rows, {r.row_groups} row groups)")
+    if r.episodes_output:
+        lines.append(f"  wrote {r.episodes_output} ({r.episodes} rows)")
+    emit(summary, as_json, lines)

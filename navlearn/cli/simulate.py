@@ -1,0 +1,254 @@
+"""The commands that run the simulator: ``train`` (learn in a world), ``run`` (apply a fixed
+policy) and ``demo`` (the whole loop on the built-in worlds)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+from navlearn.cli.app import COUNT, COUNT0, Finite, UserError, emit, friendly, interrupt_code
+from navlearn.cli.options import (
+    Recorded,
+    noise_option,
+    noise_spec,
+    recorded_options,
+    seed_option,
+    values_option,
+)
+from navlearn.cli.progress import PhaseBars, ProgressBar
+from navlearn.experiments.demo import DEMO_FILES, run_demo
+from navlearn.jsonvalues import jsonable
+from navlearn.learn.learner import APPLY_TRIALS, TRAIN_TRIALS, LearnConfig
+from navlearn.learn.runs import graceful_stop, rate_text, record_application, record_training
+from navlearn.sim.noise import NoiseSpec
+from navlearn.state.quantizer import SpecError, auto_spec
+
+
+def noise_label(noise: dict[str, float], note: str | None = None) -> str:
+    """A run's noise for a line of output, with the mismatch note where there is one."""
+    label = NoiseSpec.from_dict(noise).label
+    return f"{label} ({note})" if note else label
+
+
+def stopped_note(summary: dict[str, Any]) -> None:
+    """A run stopped early: the line saying what its recording holds."""
+    if summary.get("interrupted"):
+        click.echo(
+            f"navlearn: stopped early; {summary['output']} holds the {summary['episodes']} "
+            "complete episodes and the Q-table reached so far",
+            err=True,
+        )
+
+
+def _features_spec(features: str | None, init: str | None) -> Any:
+    """--features as a quantiser spec (None: the paper's, or that of --init)."""
+    if features is None:
+        return None
+    if init:
+        raise UserError("--features and --init: a run from a policy learns in its space")
+    try:
+        return auto_spec([f.strip() for f in features.split(",") if f.strip()])
+    except SpecError as e:
+        raise UserError(f"--features: {e}") from None
+
+
+def _recorded_run(
+    label: str, trials: int, run: Recorded, record: Callable, *args: Any, **kw: Any
+) -> tuple[dict[str, Any], Any]:
+    """``record(*args, output, ...)`` (record_training, record_application) under a
+    progress bar and the stop handling: (its summary, the stop flag)."""
+    bar = ProgressBar(trials, label, run.quiet)
+    try:
+        with graceful_stop() as flag:
+            s = record(
+                *args, run.output, seed=run.seed, trials=trials, force=run.force,
+                progress=bar, should_stop=flag, writer=run.writer, **kw,
+            )  # fmt: skip
+    finally:
+        bar.close()
+    stopped_note(s)
+    return s, flag
+
+
+@click.command("train")
+@click.option(
+    "--world", "-w", default="E1", show_default=True, help="Built-in world or world file."
+)
+@click.option("--trials", type=COUNT, default=TRAIN_TRIALS, show_default=True, help="Trial budget.")
+@click.option(
+    "--until",
+    type=Finite(0, 1),
+    default=None,
+    help="Stop at the first evaluation with this greedy success rate.",
+)
+@click.option(
+    "--min-trials",
+    type=COUNT0,
+    default=0,
+    show_default=True,
+    help="With --until: do not stop before this many trials (a lucky early evaluation "
+    "is not a converged policy).",
+)
+@click.option(
+    "--init",
+    "init",
+    type=click.Path(),
+    default=None,
+    help="Start from this policy (recording or .npy Q-table) instead of Q = 0.",
+)
+@click.option(
+    "--eval-every",
+    type=COUNT,
+    default=LearnConfig.eval_every,
+    show_default=True,
+    help="Trials between greedy evaluations.",
+)
+@click.option(
+    "--eval-trials",
+    type=COUNT,
+    default=LearnConfig.eval_trials,
+    show_default=True,
+    help="Trials per evaluation.",
+)
+@click.option(
+    "--features",
+    default=None,
+    help="Learn in another state space: these features, comma-separated (e.g. "
+    "g_h,theta_min,d_diff), binned as `navlearn experiment features` bins them, under "
+    "3060 states [default: the paper's g_x,g_h,theta_min,d_min].",
+)
+@recorded_options("the world's own: its [noise] table, else default")
+@friendly
+def train_cmd(
+    world: str,
+    trials: int,
+    until: float | None,
+    min_trials: int,
+    init: str | None,
+    eval_every: int,
+    eval_trials: int,
+    features: str | None,
+    run: Recorded,
+) -> None:
+    """Learn in a world by Q-learning, recording every episode to MCAP."""
+    config = run.learn_config(eval_every=eval_every, eval_trials=eval_trials)
+    spec = _features_spec(features, init)
+    s, flag = _recorded_run(
+        f"train {world}", trials, run, record_training, world,
+        until=until, min_trials=min_trials, config=config, spec=spec, init=init,
+    )  # fmt: skip
+    emit(
+        s,
+        run.as_json,
+        [
+            f"trained in {s['world']}: {s['trials']} trials, {s['decisions']} decisions, "
+            f"{s['wall_time']:.1f} s",
+            f"  noise                 {noise_label(s['noise'])}",
+            f"  greedy success rate   {rate_text(s['greedy_success_rate'])} "
+            f"({config.eval_trials} evaluation trials)",
+            f"  training episodes     {rate_text(s['success_rate'])} reached",
+            f"  wrote                 {s['output']}",
+        ],
+    )
+    if s["interrupted"]:
+        sys.exit(interrupt_code(flag))
+
+
+@click.command("run")
+@click.option("--world", "-w", required=True, help="Built-in world or world file.")
+@click.option(
+    "--policy",
+    "-p",
+    required=True,
+    type=click.Path(),
+    help="A recording (its q_final.npy) or a .npy Q-table.",
+)
+@click.option("--trials", type=COUNT, default=APPLY_TRIALS, show_default=True)
+@recorded_options("that of the policy's recording; for a .npy, the world's own")
+@friendly
+def run_cmd(world: str, policy: str, trials: int, run: Recorded) -> None:
+    """Apply a fixed policy (greedy, no learning), recording every episode."""
+    s, flag = _recorded_run(
+        f"run {world}", trials, run, record_application, world, policy,
+        config=run.learn_config(),
+    )  # fmt: skip
+    emit(
+        s,
+        run.as_json,
+        [
+            f"applied {s['policy']} in {s['world']}: {s['trials']} trials, "
+            f"success rate {rate_text(s['success_rate'])}",
+            f"  noise     {noise_label(s['noise'], s.get('noise_note'))}",
+            "  outcomes  " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()),
+            f"  wrote     {s['output']}",
+        ],
+    )
+    if s["interrupted"]:
+        sys.exit(interrupt_code(flag))
+
+
+@click.command("demo")
+@click.option(
+    "-o",
+    "--output",
+    default="recordings",
+    show_default=True,
+    type=click.Path(file_okay=False),
+    help="Folder for the demo's files.",
+)
+@seed_option()
+@click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object at the end.")
+@click.option("--force", is_flag=True, help="Overwrite the files of an earlier demo.")
+@values_option(run_demo.__kwdefaults__["values"])
+@noise_option("E1's own: default")
+@friendly
+def demo_cmd(
+    output: str,
+    seed: int,
+    quiet: bool,
+    as_json: bool,
+    force: bool,
+    values: str,
+    noise: str | None,
+) -> None:
+    """The whole loop on the built-in worlds: learn, apply, relearn, view, plot."""
+    there = [f for f in DEMO_FILES if (Path(output) / f).exists()]
+    if there and not force:
+        raise UserError(
+            f"{Path(output) / there[0]} exists, from an earlier demo (use --force to overwrite"
+            + (f" it and {len(there) - 1} more)" if len(there) > 1 else " it)")
+        )
+    bars = PhaseBars(quiet)
+    try:
+        with graceful_stop() as flag:
+            r = run_demo(
+                output,
+                seed=seed,
+                say=lambda msg: bars.echo(msg, err=as_json),
+                should_stop=flag,
+                progress=bars.progress,
+                noise=noise_spec(noise),
+                values=values,
+            )
+    finally:
+        bars.close()
+    if as_json:
+        click.echo(json.dumps(jsonable(r), default=str))
+    if r["interrupted"]:
+        kept = ", ".join(r["files"])
+        click.echo(f"navlearn: demo stopped early; kept the complete episodes in {kept}", err=True)
+        sys.exit(interrupt_code(flag))
+    if as_json:
+        return
+    click.echo(f"done in {r['wall_time']:.0f} s. Wrote:")
+    for f in r["files"]:
+        click.echo(f"  {f}")
+    rrds = [f for f in r["files"] if f.endswith(".rrd")]
+    click.echo("Open the runs with:  rerun " + "  (or)  rerun ".join(rrds))
+    click.echo("Look inside a recording with:  navlearn inspect " + r["files"][1])
