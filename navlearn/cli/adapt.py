@@ -11,10 +11,10 @@ from typing import Any
 import click
 
 from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn, relearn_config
-from navlearn.adapt.sequence import AdaptConfig, adapt, table_from_recordings, table_markdown
-from navlearn.cli.app import COUNT, Finite, emit, friendly, interrupt_code
+from navlearn.adapt.sequence import adapt, table_from_recordings, table_markdown
+from navlearn.cli.app import emit, interrupt_code
 from navlearn.cli.options import (
-    WORLDS,
+    adapt_budgets,
     adapt_config,
     batch_option,
     beta_option,
@@ -24,9 +24,12 @@ from navlearn.cli.options import (
     json_option,
     noise_option,
     noise_spec,
+    output_option,
     quiet_option,
+    rate_option,
     s_r_options,
     seed_option,
+    sequence_option,
     world_list,
     writer_option,
 )
@@ -60,36 +63,16 @@ def _relearn_lines(s: dict[str, Any], beta: float) -> list[str]:
 
 @click.command("relearn")
 @click.argument("recording", type=click.Path())
-@click.option(
-    "-o",
-    "--output",
-    default=None,
-    type=click.Path(dir_okay=False),
-    help="The relearning recording to write (.mcap) [default: beside RECORDING, named "
+@output_option(
+    "The relearning recording to write (.mcap) [default: beside RECORDING, named "
     "after it: p1_e2.mcap -> p1_e2_relearned.mcap].",
+    default=None,
 )
-@click.option(
-    "--beta",
-    type=Finite(0, 1),
-    default=RelearnConfig.beta,
-    show_default=True,
-    help="Adaptability rate: RS_d = RS_c + beta (RS_p - RS_c).",
-)
-@click.option(
-    "--k",
-    type=COUNT,
-    default=RelearnConfig.k,
-    show_default=True,
-    help="Decisions before a collision whose states join S_r.",
-)
+@beta_option("Adaptability rate: RS_d = RS_c + beta (RS_p - RS_c).")
+@budget_option("--k", RelearnConfig.k, "Decisions before a collision whose states join S_r.")
 @budget_option("--max-trials", RelearnConfig.max_trials)
 @click.option("--world", default=None, help="Relearn in this world (default: the recording's).")
-@click.option(
-    "--rs-prev",
-    type=Finite(0, 1),
-    default=None,
-    help="RS_p, when the lineage does not hold it.",
-)
+@rate_option("--rs-prev", "RS_p, when the lineage does not hold it.")
 @click.option(
     "--s-u/--no-s-u",
     "use_s_u",
@@ -106,7 +89,6 @@ def _relearn_lines(s: dict[str, Any], beta: float) -> list[str]:
 @batch_option
 @s_r_options
 @writer_option
-@friendly
 def relearn_cmd(
     recording: str,
     output: str | None,
@@ -161,24 +143,11 @@ def relearn_cmd(
 
 
 @click.command("adapt")
-@click.option(
-    "--worlds",
-    default=WORLDS,
-    show_default=True,
-    help="The sequence of worlds, comma-separated.",
-)
-@click.option(
-    "-o",
-    "--output",
-    required=True,
-    type=click.Path(file_okay=False),
-    help="The run folder (resumed if it exists).",
-)
+@sequence_option("The sequence of worlds, comma-separated.")
+@output_option("The run folder (resumed if it exists).", folder=True)
 @seed_option()
-@beta_option
-@budget_option("--learn-trials", AdaptConfig.learn_trials)
-@budget_option("--relearn-trials", AdaptConfig.relearn_trials)
-@budget_option("--eval-trials", AdaptConfig.eval_trials)
+@beta_option()
+@adapt_budgets("--learn-trials", "--relearn-trials", "--eval-trials")
 @s_r_options
 @cycle_options
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
@@ -186,15 +155,12 @@ def relearn_cmd(
 @noise_option("the first world's own: its [noise] table, else default")
 @batch_option
 @writer_option
-@friendly
 def adapt_cmd(
     worlds: str,
     output: str,
     seed: int,
     beta: float,
-    learn_trials: int,
-    relearn_trials: int,
-    eval_trials: int,
+    budgets: dict[str, int],
     s_r: dict[str, Any],
     cycle: dict[str, Any],
     as_json: bool,
@@ -207,10 +173,7 @@ def adapt_cmd(
     names = world_list(worlds)
     for w in names:
         load_world(w)  # unknown worlds fail before any work
-    cfg = adapt_config(
-        beta=beta, learn_trials=learn_trials, relearn_trials=relearn_trials,
-        eval_trials=eval_trials, **s_r, **cycle,
-    )  # fmt: skip
+    cfg = adapt_config(beta=beta, **budgets, **s_r, **cycle)
     bars = PhaseBars(quiet)
     try:
         with graceful_stop() as flag:
@@ -220,7 +183,7 @@ def adapt_cmd(
                 seed=seed,
                 config=cfg,
                 learn_config=LearnConfig(
-                    eval_trials=eval_trials, noise=noise_spec(noise), batch=batch == "on"
+                    eval_trials=cfg.eval_trials, noise=noise_spec(noise), batch=batch == "on"
                 ),
                 log=None if quiet else bars.echo,
                 should_stop=flag,
@@ -239,7 +202,6 @@ def adapt_cmd(
 @click.command("table")
 @click.argument("run_dir", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
-@friendly
 def table_cmd(run_dir: str, as_json: bool) -> None:
     """Rebuild Table 2 from the recordings of an adapt run folder alone."""
     t = table_from_recordings(run_dir)

@@ -22,14 +22,13 @@ import math
 import os
 import signal
 import sys
-from collections.abc import Callable
-from functools import wraps
 from pathlib import Path
 from typing import Any
 
 import click
 from click.exceptions import NoSuchCommand
 
+import navlearn
 from navlearn.errors import EXPECTED
 from navlearn.jsonvalues import jsonable
 from navlearn.validate import printable
@@ -138,7 +137,8 @@ COUNT0 = click.IntRange(0, MAX_COUNT)
 
 
 class Main(click.Group):
-    """The ``navlearn`` group: the one place where every command's ending is decided, and
+    """The ``navlearn`` group: the one place where every command's ending is decided (the
+    library's expected errors and OSErrors become one line here, for every command), and
     where a command's module is imported, on demand (``lazy``: name -> (module:attribute,
     summary))."""
 
@@ -212,8 +212,6 @@ class Main(click.Group):
     def main(self, *args: Any, **kwargs: Any) -> Any:
         # the package's import may have made Ctrl-C quiet (navlearn/__init__.py): from
         # here on KeyboardInterrupt is handled above
-        import navlearn
-
         quiet = getattr(navlearn, "_quiet_stop", None)
         if quiet is not None and signal.getsignal(signal.SIGINT) is quiet:
             signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -257,23 +255,6 @@ def _quiet_pipe() -> None:
         os.dup2(devnull, sys.stdout.fileno())
     except (OSError, ValueError, AttributeError):
         pass
-
-
-def friendly(fn: Callable) -> Callable:
-    """Turn the library's expected errors into one-line messages."""
-
-    @wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return fn(*args, **kwargs)
-        except BrokenPipeError:
-            raise  # a closed stdout: Main ends quietly
-        except OSError as exc:  # a missing input, an output that cannot be written, ...
-            raise UserError(_os_error_text(exc)) from None
-        except EXPECTED as exc:
-            raise UserError(str(exc)) from None
-
-    return wrapper
 
 
 def _os_error_text(exc: OSError) -> str:

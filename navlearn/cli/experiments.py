@@ -17,9 +17,9 @@ from click.core import ParameterSource
 
 from navlearn.adapt.relearn import RelearnConfig
 from navlearn.adapt.sequence import AdaptConfig
-from navlearn.cli.app import COUNT, UserError, friendly
+from navlearn.cli.app import UserError
 from navlearn.cli.options import (
-    WORLDS,
+    adapt_budgets,
     adapt_config,
     batch_option,
     beta_option,
@@ -29,7 +29,9 @@ from navlearn.cli.options import (
     default_of,
     noise_option,
     noise_spec,
+    output_option,
     s_r_options,
+    sequence_option,
     world_list,
 )
 from navlearn.experiments.jobs import (
@@ -114,14 +116,8 @@ class Sweep:
 sweep_options = bundle(
     "sweep",
     Sweep,
-    click.option(
-        "-o",
-        "--output",
-        required=True,
-        type=click.Path(file_okay=False),
-        help="The experiment folder (resumed if it exists).",
-    ),
-    click.option("--seeds", type=COUNT, default=5, show_default=True, help="Seeds 0..N-1."),
+    output_option("The experiment folder (resumed if it exists).", folder=True),
+    budget_option("--seeds", 5, "Seeds 0..N-1."),
     click.option(
         "--workers",
         type=click.IntRange(1, 1024),  # processes on this machine
@@ -146,8 +142,6 @@ sweep_options = bundle(
     noise_option("default"),
     batch_option,
 )
-
-sequence_option = click.option("--worlds", default=WORLDS, show_default=True, help="The sequence.")
 
 
 def _command_line() -> str:
@@ -174,29 +168,23 @@ def _command_line() -> str:
 
 @experiment_group.command("table2")
 @sweep_options
-@sequence_option
-@budget_option("--learn-trials", AdaptConfig.learn_trials)
-@budget_option("--relearn-trials", AdaptConfig.relearn_trials)
-@budget_option("--apply-trials", AdaptConfig.apply_trials)
-@beta_option
+@sequence_option("The sequence.")
+@adapt_budgets("--learn-trials", "--relearn-trials", "--apply-trials")
+@beta_option()
 @s_r_options
 @cycle_options
-@friendly
 def experiment_table2(
     sweep: Sweep,
     worlds: str,
-    learn_trials: int,
-    relearn_trials: int,
-    apply_trials: int,
+    budgets: dict[str, int],
     beta: float,
     s_r: dict[str, Any],
     cycle: dict[str, Any],
 ) -> None:
     """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
     cfg = adapt_config(
-        learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=sweep.eval_trials,
-        apply_trials=apply_trials, min_apply=min(AdaptConfig.min_apply, apply_trials),
-        beta=beta, **s_r, **cycle,
+        **budgets, eval_trials=sweep.eval_trials, beta=beta, **s_r, **cycle,
+        min_apply=min(AdaptConfig.min_apply, budgets["apply_trials"]),
     )  # fmt: skip
     sweep.run(
         "table2", run_table2, worlds=world_list(worlds), config=cfg,
@@ -217,7 +205,6 @@ def experiment_table2(
     "Trials between the evaluations of case 1 (as the relearning's batch).",
 )
 @s_r_options
-@friendly
 def experiment_transfer(
     sweep: Sweep,
     learn_trials: int,
@@ -265,7 +252,6 @@ def _feature_choice(values: tuple[str, ...], allowed: tuple, what: str) -> list:
 @click.option("--direction", "directions", multiple=True, metavar="FEATURE",
               help="Only these direction features (theta_min, ..., none).")  # fmt: skip
 @click.option("--no-record", is_flag=True, help="Do not record the learning runs (faster).")
-@friendly
 def experiment_features(
     sweep: Sweep,
     trials: int,
@@ -296,13 +282,12 @@ def experiment_features(
 
 @experiment_group.command("baselines")
 @sweep_options
-@sequence_option
+@sequence_option("The sequence.")
 @budget_option("--learn-trials", AdaptConfig.learn_trials, "Budget of every learning from scratch.")
 @budget_option(
     "--relearn-trials", AdaptConfig.relearn_trials, "Budget of naive transfer in every new world."
 )
 @click.option("--no-record", is_flag=True, help="Do not record the evaluations.")
-@friendly
 def experiment_baselines(
     sweep: Sweep, worlds: str, learn_trials: int, relearn_trials: int, no_record: bool
 ) -> None:

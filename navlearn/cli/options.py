@@ -31,6 +31,11 @@ def default_of(fn: Callable, name: str) -> Any:
     return inspect.signature(fn).parameters[name].default
 
 
+def shown(name: str, type: Any, default: Any, help: str | None = None, **kw: Any) -> Callable:
+    """An option whose default --help shows."""
+    return click.option(name, type=type, default=default, show_default=True, help=help, **kw)
+
+
 def bundle(name: str, build: Callable[..., Any], *options: Callable) -> Callable:
     """Add ``options`` to a command, whose values reach it as one argument,
     ``name=build(**values)``."""
@@ -64,6 +69,16 @@ def outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
         what = ", ".join(b.lower() for b in bad) or repr(value)
         raise click.BadParameter(f"{what}: choose from {', '.join(f.lower() for f in FAILURES)}")
     return names
+
+
+def sequence_option(help: str) -> Callable:
+    """--worlds: a sequence of worlds, comma-separated (read with :func:`world_list`)."""
+    return click.option("--worlds", default=WORLDS, show_default=True, help=help)
+
+
+def file_option(name: str, dest: str, help: str, **kw: Any) -> Callable:
+    """An optional file to read or write, none by default."""
+    return click.option(name, dest, type=click.Path(dir_okay=False, **kw), default=None, help=help)
 
 
 def world_list(worlds: str) -> list[str]:
@@ -109,25 +124,56 @@ def noise_option(default_text: str) -> Callable:
     )
 
 
-writer_option = click.option(
+writer_option = shown(
     "--writer",
-    type=click.Choice(["auto", "inline", "process"]),
-    default="auto",
-    show_default=True,
-    help="Where episodes are encoded and written: in this process, in a writer "
+    click.Choice(["auto", "inline", "process"]),
+    "auto",
+    "Where episodes are encoded and written: in this process, in a writer "
     "process beside it (on another core), or the latter when there are two cores.",
 )
-batch_option = click.option(
+batch_option = shown(
     "--batch",
-    type=click.Choice(["on", "off"]),
-    default="on",
-    show_default=True,
-    help="Evaluate and apply fixed policies with the batched simulator (all starts at "
+    click.Choice(["on", "off"]),
+    "on",
+    "Evaluate and apply fixed policies with the batched simulator (all starts at "
     "once, the same episodes) or, off, with the scalar pymunk env one episode at a time.",
 )
 json_option = click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 force_option = click.option("--force", is_flag=True, help="Overwrite an existing recording.")
+
+
+def budget_option(name: str, default: int, help: str | None = None) -> Callable:
+    """A trial budget (or count) from 1, its default shown."""
+    return shown(name, COUNT, default, help)
+
+
+def rate_option(name: str, help: str, dest: str | None = None) -> Callable:
+    """A success rate (or fall of one) from 0 to 1, none by default."""
+    return click.option(name, *filter(None, [dest]), type=Finite(0, 1), default=None, help=help)
+
+
+def output_option(help: str, folder: bool = False, **kw: Any) -> Callable:
+    """-o/--output: the file (or, ``folder``, the folder) to write, required unless ``kw``
+    gives a default."""
+    kw.setdefault("required", "default" not in kw)
+    path = click.Path(file_okay=False) if folder else click.Path(dir_okay=False)
+    return click.option("-o", "--output", "output", type=path, help=help, **kw)
+
+
+def adapt_budgets(*names: str) -> Callable:
+    """Budget options whose defaults are AdaptConfig's fields of the same names; as
+    ``budgets``, a dict of those names."""
+    fields = [name[2:].replace("-", "_") for name in names]
+    options = [
+        budget_option(n, getattr(AdaptConfig, f)) for n, f in zip(names, fields, strict=True)
+    ]
+    return bundle("budgets", dict, *options)
+
+
+def beta_option(help: str | None = None) -> Callable:
+    """--beta, the adaptability rate of eq. (2)."""
+    return shown("--beta", Finite(0, 1), RelearnConfig.beta, help)
 
 
 def seed_option(help: str | None = None) -> Callable:
@@ -161,14 +207,7 @@ def recorded_options(noise_default: str) -> Callable:
         Recorded,
         noise_option(noise_default),
         batch_option,
-        click.option(
-            "-o",
-            "--output",
-            "output",
-            required=True,
-            type=click.Path(dir_okay=False),
-            help="The recording to write (.mcap).",
-        ),
+        output_option("The recording to write (.mcap)."),
         force_option,
         seed_option("Run seed."),
         json_option,
@@ -179,12 +218,11 @@ def recorded_options(noise_default: str) -> Callable:
 
 def values_option(default: str) -> Callable:
     """--values: where relearning updates Q (relearning.relearn's ``values``)."""
-    return click.option(
+    return shown(
         "--values",
-        type=click.Choice(["s_r", "all"]),
-        default=default,
-        show_default=True,
-        help="Where relearning updates Q: s_r (SPEC 4: only in S_r and S_u) or all (also "
+        click.Choice(["s_r", "all"]),
+        default,
+        "Where relearning updates Q: s_r (SPEC 4: only in S_r and S_u) or all (also "
         "Q(s, P(s)) elsewhere, so relearned states bootstrap from what P's actions are "
         "worth in this world; the policy still changes only in S_r and S_u, and "
         "q_policy.npy is handed on; docs/REPRODUCTION.md).",
@@ -213,12 +251,10 @@ s_r_options = bundle(
         "evaluations [default: those of --relearn-on].",
     ),
     values_option(RelearnConfig.values),
-    click.option(
+    budget_option(
         "--confirm",
-        type=COUNT,
-        default=RelearnConfig.confirm,
-        show_default=True,
-        help="Stop relearning once this many evaluations in a row reach RS_d (1: the "
+        RelearnConfig.confirm,
+        "Stop relearning once this many evaluations in a row reach RS_d (1: the "
         f"first, SPEC 4; an evaluation on {LearnConfig.eval_trials} starts is about +-2 "
         "points).",
     ),
@@ -229,12 +265,11 @@ s_r_options = bundle(
         help="The failures whose last k states make S_r when those of --relearn-on give "
         "none (e.g. timeout: a world P fails only by looping) [default: none].",
     ),
-    click.option(
+    shown(
         "--widen-stuck",
-        type=click.IntRange(0, 10_000),
-        default=RelearnConfig.widen_stuck,
-        show_default=True,
-        help="After this many evaluations in a row without a new best, widen S_r by the "
+        click.IntRange(0, 10_000),
+        RelearnConfig.widen_stuck,
+        "After this many evaluations in a row without a new best, widen S_r by the "
         "relearning's time-outs too (0: never).",
     ),
 )
@@ -245,36 +280,31 @@ s_r_options = bundle(
 cycle_options = bundle(
     "cycle",
     dict,
-    click.option(
+    shown(
         "--cycles",
-        type=click.IntRange(1, 100),
-        default=AdaptConfig.cycles,
-        show_default=True,
-        help="Apply-and-relearn cycles per world at most: after a relearning, P is applied "
+        click.IntRange(1, 100),
+        AdaptConfig.cycles,
+        "Apply-and-relearn cycles per world at most: after a relearning, P is applied "
         "in the same world again under the monitor, against the same RS_p, and relearned "
         "while it still falls short (the paper's step 6, 'go to 3').",
     ),
-    click.option(
+    shown(
         "--drop",
-        type=Finite(0.01, 0.99),
-        default=AdaptConfig.drop,
-        show_default=True,
-        help="The fall of the success rate below RS_p that the change monitor looks for.",
+        Finite(0.01, 0.99),
+        AdaptConfig.drop,
+        "The fall of the success rate below RS_p that the change monitor looks for.",
     ),
-    click.option(
+    shown(
         "--reference",
-        type=click.Choice(["previous", "rs"]),
-        default=AdaptConfig.reference,
-        show_default=True,
-        help="RS_p, the rate the monitor compares P against and relearning aims at: "
+        click.Choice(["previous", "rs"]),
+        AdaptConfig.reference,
+        "RS_p, the rate the monitor compares P against and relearning aims at: "
         "previous (the rate P had in the world before, SPEC 4) or rs (the pre-specified "
         "rate RS that ended learning in the first world, for every world).",
     ),
-    click.option(
+    rate_option(
         "--judge-drop",
-        type=Finite(0, 1),
-        default=None,
-        help="Judge each relearning on the earlier worlds too: the relearned policy must "
+        "Judge each relearning on the earlier worlds too: the relearned policy must "
         "keep in each the rate P had there less this much, or rank below one that does "
         "(not the paper's method; docs/REPRODUCTION.md) [default: its own world only].",
     ),
@@ -288,11 +318,3 @@ cycle_options = bundle(
         "paper's method; docs/REPRODUCTION.md).",
     ),
 )
-
-
-def budget_option(name: str, default: int, help: str | None = None) -> Callable:
-    """A trial budget (or count) from 1, its default shown."""
-    return click.option(name, type=COUNT, default=default, show_default=True, help=help)
-
-
-beta_option = click.option("--beta", type=Finite(0, 1), default=AdaptConfig.beta, show_default=True)

@@ -8,8 +8,16 @@ import click
 
 from navlearn.adapt.monitor import K
 from navlearn.adapt.states import state_sets
-from navlearn.cli.app import COUNT, Finite, UserError, emit, friendly
-from navlearn.cli.options import default_of, json_option
+from navlearn.cli.app import Finite, UserError, emit
+from navlearn.cli.options import (
+    budget_option,
+    default_of,
+    file_option,
+    json_option,
+    output_option,
+    rate_option,
+    shown,
+)
 from navlearn.learn.runs import rate_text
 from navlearn.record.repack import repack
 from navlearn.replay.export import export_parquet
@@ -22,7 +30,6 @@ from navlearn.sim.noise import NoiseSpec
 @click.command("inspect")
 @click.argument("recording", type=click.Path())
 @json_option
-@friendly
 def inspect_cmd(recording: str, as_json: bool) -> None:
     """Channels, episodes, outcomes, success rate, phase, world, noise and lineage of a
     recording."""
@@ -107,13 +114,7 @@ def _offline_lines(r: dict) -> list[str]:
 
 @click.command("rebuild")
 @click.argument("recordings", nargs=-1, required=True, type=click.Path())
-@click.option(
-    "-o",
-    "--output",
-    required=True,
-    type=click.Path(dir_okay=False),
-    help="The Q-table to write (.npy).",
-)
+@output_option("The Q-table to write (.npy).")
 @click.option(
     "--offline",
     is_flag=True,
@@ -125,35 +126,23 @@ def _offline_lines(r: dict) -> list[str]:
     default=None,
     help="Batch mode: learning rate (default: the recording's).",
 )
-@click.option(
-    "--gamma",
-    type=Finite(0, 1),
-    default=None,
-    help="Batch mode: discount (default: the recording's).",
-)
-@click.option(
+@rate_option("--gamma", "Batch mode: discount (default: the recording's).")
+@shown(
     "--tol",
-    type=Finite(min=0, min_open=True),
-    default=default_of(rebuild_offline, "tol"),
-    show_default=True,
-    help="Batch mode: stop when a sweep changes no value by more than this.",
+    Finite(min=0, min_open=True),
+    default_of(rebuild_offline, "tol"),
+    "Batch mode: stop when a sweep changes no value by more than this.",
 )
-@click.option(
+@file_option(
     "--spec",
     "spec_path",
-    type=click.Path(exists=True, dir_okay=False),
-    default=None,
-    help="Batch mode: a quantiser spec (JSON) to re-quantise the raw sensors with.",
+    "Batch mode: a quantiser spec (JSON) to re-quantise the raw sensors with.",
+    exists=True,
 )
-@click.option(
-    "--evaluate",
-    "eval_world",
-    default=None,
-    help="Batch mode: compare the greedy policies on this world's evaluation starts.",
-)
+@click.option("--evaluate", "eval_world",
+              help="Batch mode: compare the greedy policies on this world's evaluation starts.")  # fmt: skip
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @json_option
-@friendly
 def rebuild_cmd(
     recordings: tuple[str, ...],
     output: str,
@@ -186,15 +175,8 @@ def rebuild_cmd(
 
 @click.command("states")
 @click.argument("recording", type=click.Path())
-@click.option(
-    "--k",
-    type=COUNT,
-    default=K,
-    show_default=True,
-    help="Decisions before each collision whose states count.",
-)
+@budget_option("--k", K, "Decisions before each collision whose states count.")
 @json_option
-@friendly
 def states_cmd(recording: str, k: int, as_json: bool) -> None:
     """The collision-adjacent states S_r (with counts) and the never-experienced states S_u."""
     summary = state_sets(recording, k)
@@ -214,9 +196,7 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 
 @click.command("repack")
 @click.argument("recording", type=click.Path())
-@click.option(
-    "-o", "--output", required=True, type=click.Path(dir_okay=False), help="The file to write."
-)
+@output_option("The file to write.")
 @click.option(
     "--compact",
     is_flag=True,
@@ -225,7 +205,6 @@ def states_cmd(recording: str, k: int, as_json: bool) -> None:
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @json_option
-@friendly
 def repack_cmd(recording: str, output: str, compact: bool, force: bool, as_json: bool) -> None:
     """Rewrite a recording with message indexes (or --compact, without); a cut-off file
     becomes a complete one holding its complete episodes (salvaged)."""
@@ -250,23 +229,14 @@ def repack_cmd(recording: str, output: str, compact: bool, force: bool, as_json:
 
 @click.command("export")
 @click.argument("recordings", nargs=-1, required=True, type=click.Path())
-@click.option(
-    "-o",
-    "--output",
-    required=True,
-    type=click.Path(dir_okay=False),
-    help="The Parquet file to write: one row per decision.",
-)
-@click.option(
+@output_option("The Parquet file to write: one row per decision.")
+@file_option(
     "--episodes-table",
     "episodes_output",
-    default=None,
-    type=click.Path(dir_okay=False),
-    help="Also write this Parquet file: one row per episode.",
+    "Also write this Parquet file: one row per episode.",
 )
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 @json_option
-@friendly
 def export_cmd(
     recordings: tuple[str, ...],
     output: str,

@@ -11,13 +11,17 @@ from typing import Any
 
 import click
 
-from navlearn.cli.app import COUNT, COUNT0, Finite, UserError, emit, friendly, interrupt_code
+from navlearn.cli.app import COUNT0, UserError, emit, interrupt_code
 from navlearn.cli.options import (
     Recorded,
+    budget_option,
     noise_option,
     noise_spec,
+    output_option,
+    rate_option,
     recorded_options,
     seed_option,
+    shown,
     values_option,
 )
 from navlearn.cli.progress import PhaseBars, ProgressBar
@@ -79,19 +83,16 @@ def _recorded_run(
 @click.option(
     "--world", "-w", default="E1", show_default=True, help="Built-in world or world file."
 )
-@click.option("--trials", type=COUNT, default=TRAIN_TRIALS, show_default=True, help="Trial budget.")
-@click.option(
+@budget_option("--trials", TRAIN_TRIALS, "Trial budget.")
+@rate_option(
     "--until",
-    type=Finite(0, 1),
-    default=None,
-    help="Stop at the first evaluation with this greedy success rate.",
+    "Stop at the first evaluation with this greedy success rate.",
 )
-@click.option(
+@shown(
     "--min-trials",
-    type=COUNT0,
-    default=0,
-    show_default=True,
-    help="With --until: do not stop before this many trials (a lucky early evaluation "
+    COUNT0,
+    0,
+    "With --until: do not stop before this many trials (a lucky early evaluation "
     "is not a converged policy).",
 )
 @click.option(
@@ -101,20 +102,8 @@ def _recorded_run(
     default=None,
     help="Start from this policy (recording or .npy Q-table) instead of Q = 0.",
 )
-@click.option(
-    "--eval-every",
-    type=COUNT,
-    default=LearnConfig.eval_every,
-    show_default=True,
-    help="Trials between greedy evaluations.",
-)
-@click.option(
-    "--eval-trials",
-    type=COUNT,
-    default=LearnConfig.eval_trials,
-    show_default=True,
-    help="Trials per evaluation.",
-)
+@budget_option("--eval-every", LearnConfig.eval_every, "Trials between greedy evaluations.")
+@budget_option("--eval-trials", LearnConfig.eval_trials, "Trials per evaluation.")
 @click.option(
     "--features",
     default=None,
@@ -123,7 +112,6 @@ def _recorded_run(
     "3060 states [default: the paper's g_x,g_h,theta_min,d_min].",
 )
 @recorded_options("the world's own: its [noise] table, else default")
-@friendly
 def train_cmd(
     world: str,
     trials: int,
@@ -168,9 +156,8 @@ def train_cmd(
     type=click.Path(),
     help="A recording (its q_final.npy) or a .npy Q-table.",
 )
-@click.option("--trials", type=COUNT, default=APPLY_TRIALS, show_default=True)
+@budget_option("--trials", APPLY_TRIALS)
 @recorded_options("that of the policy's recording; for a .npy, the world's own")
-@friendly
 def run_cmd(world: str, policy: str, trials: int, run: Recorded) -> None:
     """Apply a fixed policy (greedy, no learning), recording every episode."""
     s, flag = _recorded_run(
@@ -193,21 +180,13 @@ def run_cmd(world: str, policy: str, trials: int, run: Recorded) -> None:
 
 
 @click.command("demo")
-@click.option(
-    "-o",
-    "--output",
-    default="recordings",
-    show_default=True,
-    type=click.Path(file_okay=False),
-    help="Folder for the demo's files.",
-)
+@output_option("Folder for the demo's files.", folder=True, default="recordings", show_default=True)
 @seed_option()
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object at the end.")
 @click.option("--force", is_flag=True, help="Overwrite the files of an earlier demo.")
 @values_option(run_demo.__kwdefaults__["values"])
 @noise_option("E1's own: default")
-@friendly
 def demo_cmd(
     output: str,
     seed: int,

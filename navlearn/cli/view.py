@@ -11,8 +11,8 @@ from typing import Any
 
 import click
 
-from navlearn.cli.app import COUNT, UserError, emit, friendly
-from navlearn.cli.options import json_option
+from navlearn.cli.app import UserError, emit
+from navlearn.cli.options import budget_option, file_option, json_option, output_option, shown
 from navlearn.validate import input_files, output_path
 from navlearn.view.plots import (
     curves_from_recordings,
@@ -22,6 +22,8 @@ from navlearn.view.plots import (
     plot_trajectories,
 )
 from navlearn.view.viewer import parse_episodes, view
+
+PORT = click.IntRange(1, 65535)  # a TCP port
 
 
 def _episode_slice(value: str | None) -> Any:
@@ -44,34 +46,19 @@ def _episode_slice(value: str | None) -> Any:
     help="Episodes of each recording to show, by position from 0, STOP excluded: 0:20, "
     "100:, :50 or 7.",
 )
-@click.option(
+@budget_option(
     "--stride",
-    type=COUNT,
-    default=1,
-    show_default=True,
-    help="Log every N-th decision (by its index in the file), for very long runs.",
+    1,
+    "Log every N-th decision (by its index in the file), for very long runs.",
 )
-@click.option(
+@file_option(
     "--save",
-    type=click.Path(dir_okay=False),
-    default=None,
-    help="Write an .rrd file (open it later with `rerun FILE`) instead of a viewer.",
+    "save",
+    "Write an .rrd file (open it later with `rerun FILE`) instead of a viewer.",
 )
 @click.option("--web", is_flag=True, help="Serve a web viewer instead of the native one.")
-@click.option(
-    "--web-port",
-    type=click.IntRange(1, 65535),
-    default=9090,
-    show_default=True,
-    help="With --web: the port of the viewer's page.",
-)
-@click.option(
-    "--grpc-port",
-    type=click.IntRange(1, 65535),
-    default=9876,
-    show_default=True,
-    help="With --web: the port the data is served on.",
-)
+@shown("--web-port", PORT, 9090, "With --web: the port of the viewer's page.")
+@shown("--grpc-port", PORT, 9876, "With --web: the port the data is served on.")
 @click.option(
     "--no-browser",
     is_flag=True,
@@ -79,7 +66,6 @@ def _episode_slice(value: str | None) -> Any:
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing --save file.")
 @json_option
-@friendly
 def view_cmd(
     recordings: tuple[str, ...],
     episodes: str | None,
@@ -137,9 +123,7 @@ def plot_group() -> None:
     """Figures from recordings and tables, as PNG (matplotlib)."""
 
 
-_plot_out = click.option(
-    "-o", "--output", required=True, type=click.Path(dir_okay=False), help="The PNG to write."
-)
+_plot_out = output_option("The PNG to write.")
 _plot_force = click.option("--force", is_flag=True, help="Overwrite an existing PNG.")
 
 
@@ -155,7 +139,6 @@ def _plot_output(output: str, force: bool, inputs: tuple[str, ...]) -> None:
     "--episodes", default=None, metavar="START:STOP", help="Episodes to draw (default all)."
 )
 @_plot_force
-@friendly
 def plot_trajectories_cmd(
     recordings: tuple[str, ...], output: str, episodes: str | None, force: bool
 ) -> None:
@@ -169,7 +152,6 @@ def plot_trajectories_cmd(
 @click.argument("recordings", nargs=-1, required=True, type=click.Path())
 @_plot_out
 @_plot_force
-@friendly
 def plot_curve_cmd(recordings: tuple[str, ...], output: str, force: bool) -> None:
     """Greedy success rate against trials, from training recordings' results."""
     _plot_output(output, force, recordings)
@@ -181,7 +163,6 @@ def plot_curve_cmd(recordings: tuple[str, ...], output: str, force: bool) -> Non
 @click.argument("table", type=click.Path())
 @_plot_out
 @_plot_force
-@friendly
 def plot_table2_cmd(table: str, output: str, force: bool) -> None:
     """Success rates of policies P_i on worlds E_j as a heat map (paper Table 2)."""
     tables = (table, str(Path(table) / "table2.json")) if Path(table).is_dir() else (table,)

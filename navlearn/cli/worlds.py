@@ -6,14 +6,13 @@ import json
 
 import click
 
-from navlearn.cli.app import friendly, printable_text
+from navlearn.cli.app import printable_text
 from navlearn.sim.world import BUILTIN_WORLDS, EARLIER_WORLDS, load_world
 
 
 @click.command()
 @click.argument("world", required=False)
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
-@friendly
 def worlds(world: str | None, as_json: bool) -> None:
     """List the built-in worlds, or describe WORLD (a built-in name or a world file)."""
     if world is None:
