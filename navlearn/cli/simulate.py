@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import click
@@ -25,7 +24,8 @@ from navlearn.cli.options import (
     values_option,
 )
 from navlearn.cli.progress import PhaseBars, ProgressBar
-from navlearn.experiments.demo import DEMO_FILES, run_demo
+from navlearn.experiments.demo import run_demo
+from navlearn.experiments.demo_output import check_demo_output
 from navlearn.jsonvalues import jsonable
 from navlearn.learn.learner import APPLY_TRIALS, TRAIN_TRIALS, LearnConfig
 from navlearn.learn.runs import graceful_stop, rate_text, record_application, record_training
@@ -197,12 +197,7 @@ def demo_cmd(
     noise: str | None,
 ) -> None:
     """The whole loop on the built-in worlds: learn, apply, relearn, view, plot."""
-    there = [f for f in DEMO_FILES if (Path(output) / f).exists()]
-    if there and not force:
-        raise UserError(
-            f"{Path(output) / there[0]} exists, from an earlier demo (use --force to overwrite"
-            + (f" it and {len(there) - 1} more)" if len(there) > 1 else " it)")
-        )
+    check_demo_output(output, force)
     bars = PhaseBars(quiet)
     try:
         with graceful_stop() as flag:

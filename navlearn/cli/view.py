@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import os
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -14,6 +12,7 @@ import click
 from navlearn.cli.app import UserError, emit
 from navlearn.cli.options import budget_option, file_option, json_option, output_option, shown
 from navlearn.validate import input_files, output_path
+from navlearn.view.display import can_open_browser
 from navlearn.view.plots import (
     curves_from_recordings,
     load_table,
@@ -86,7 +85,6 @@ def view_cmd(
     sel = _episode_slice(episodes)
     if save:
         output_path(save, force, input_files(*recordings))
-    display = any(os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
     s = view(
         list(recordings),
         episodes=sel,
@@ -96,7 +94,7 @@ def view_cmd(
         spawn=True,
         web_port=web_port,
         grpc_port=grpc_port,
-        open_browser=not no_browser and (display or not sys.platform.startswith("linux")),
+        open_browser=not no_browser and can_open_browser(),
     )
     stream = s.pop("stream")  # keeps a web viewer's server alive while we wait
     where = save or s["url"] or "the rerun viewer"
