@@ -14,6 +14,7 @@ from navlearn.cli.app import COUNT0, UserError, emit, interrupt_code
 from navlearn.cli.options import (
     Recorded,
     budget_option,
+    default_of,
     noise_option,
     noise_spec,
     output_option,
@@ -24,7 +25,7 @@ from navlearn.cli.options import (
     values_option,
 )
 from navlearn.cli.progress import PhaseBars, ProgressBar
-from navlearn.experiments.demo import run_demo
+from navlearn.experiments import demo  # demo.run_demo looked up at each run: tests stub it
 from navlearn.experiments.demo_output import check_demo_output
 from navlearn.jsonvalues import jsonable
 from navlearn.learn.learner import APPLY_TRIALS, TRAIN_TRIALS, LearnConfig
@@ -185,7 +186,7 @@ def run_cmd(world: str, policy: str, trials: int, run: Recorded) -> None:
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object at the end.")
 @click.option("--force", is_flag=True, help="Overwrite the files of an earlier demo.")
-@values_option(run_demo.__kwdefaults__["values"])
+@values_option(default_of(demo.run_demo, "values"))
 @noise_option("E1's own: default")
 def demo_cmd(
     output: str,
@@ -201,7 +202,7 @@ def demo_cmd(
     bars = PhaseBars(quiet)
     try:
         with graceful_stop() as flag:
-            r = run_demo(
+            r = demo.run_demo(
                 output,
                 seed=seed,
                 say=lambda msg: bars.echo(msg, err=as_json),
