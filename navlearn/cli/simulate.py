@@ -92,7 +92,7 @@ def _recorded_run(
 @shown(
     "--min-trials",
     COUNT0,
-    0,
+    default_of(record_training, "min_trials"),
     "With --until: do not stop before this many trials (a lucky early evaluation "
     "is not a converged policy).",
 )

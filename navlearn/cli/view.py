@@ -10,7 +10,14 @@ from typing import Any
 import click
 
 from navlearn.cli.app import UserError, emit
-from navlearn.cli.options import budget_option, file_option, json_option, output_option, shown
+from navlearn.cli.options import (
+    budget_option,
+    default_of,
+    file_option,
+    json_option,
+    output_option,
+    shown,
+)
 from navlearn.validate import input_files, output_path
 from navlearn.view.display import can_open_browser
 from navlearn.view.plots import (
@@ -20,7 +27,7 @@ from navlearn.view.plots import (
     plot_table2,
     plot_trajectories,
 )
-from navlearn.view.viewer import parse_episodes, view
+from navlearn.view.viewer import WEB_PORT, parse_episodes, view
 
 PORT = click.IntRange(1, 65535)  # a TCP port
 
@@ -47,7 +54,7 @@ def _episode_slice(value: str | None) -> Any:
 )
 @budget_option(
     "--stride",
-    1,
+    default_of(view, "stride"),
     "Log every N-th decision (by its index in the file), for very long runs.",
 )
 @file_option(
@@ -56,7 +63,7 @@ def _episode_slice(value: str | None) -> Any:
     "Write an .rrd file (open it later with `rerun FILE`) instead of a viewer.",
 )
 @click.option("--web", is_flag=True, help="Serve a web viewer instead of the native one.")
-@shown("--web-port", PORT, 9090, "With --web: the port of the viewer's page.")
+@shown("--web-port", PORT, WEB_PORT, "With --web: the port of the viewer's page.")
 @shown("--grpc-port", PORT, 9876, "With --web: the port the data is served on.")
 @click.option(
     "--no-browser",
