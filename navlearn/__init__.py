@@ -10,7 +10,7 @@ import sys as _sys
 
 def _quiet_stop(signum: int, _frame: object) -> None:
     """Ctrl-C or SIGTERM while the ``navlearn`` command is still importing: stop in one
-    line (``navlearn.cli.main.Main`` puts the usual handling back once it runs)."""
+    line (``navlearn.cli.app.Main`` puts the usual handling back once it runs)."""
     _sys.stderr.write("\nnavlearn: stopped\n")
     _os._exit(128 + signum)
 

@@ -29,7 +29,7 @@ from mcap.opcode import Opcode
 from mcap.writer import CompressionType, Writer
 from rerun.chunk import RrdReader
 
-from navlearn.cli.main import main
+from navlearn.cli.app import main
 from navlearn.errors import RecordingError, ViewerError
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import record_training
