@@ -218,7 +218,8 @@ class Main(click.Group):
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
         standalone = kwargs.pop("standalone_mode", True)
         try:
-            rv = super().main(*args, standalone_mode=False, **kwargs)
+            # click types main() by overloads on standalone_mode, which *args cannot match
+            rv = super().main(*args, standalone_mode=False, **kwargs)  # type: ignore[call-overload]
         except click.UsageError as exc:  # a bad or missing flag or value: one line too
             # the command as a user types it, whatever the program was invoked as
             where = " ".join(["navlearn", *(exc.ctx.command_path.split()[1:] if exc.ctx else [])])

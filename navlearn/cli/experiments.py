@@ -148,7 +148,7 @@ def _command_line() -> str:
     ctx = click.get_current_context()
     names, c = [], ctx
     while c.parent is not None:  # the subcommands' names, whatever the program is called
-        names.append(c.info_name)
+        names.append(c.info_name or "")
         c = c.parent
     parts = ["navlearn", *reversed(names)]
     for p in ctx.command.params:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import Any
 
 import click
 
@@ -27,7 +28,7 @@ class ProgressBar:
         self.label = label
         self.rate: float | None = None
         self.done = 0
-        self._bar = None
+        self._bar: Any = None  # click's ProgressBar, on a terminal
         self._start = time.monotonic()
         self._last_line = self._start
         self._next_tenth = 1
