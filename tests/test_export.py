@@ -290,8 +290,8 @@ def test_a_cut_at_a_decision_chunks_indexes_reads_as_cut(small_runs, tmp_path):
 
 def test_the_compact_layout_is_exported_through_the_episode_reader(small_runs, tmp_path):
     from navlearn.record.repack import repack
-    from navlearn.replay.columns import Unsupported
     from navlearn.replay.indexed import column_batches
+    from navlearn.replay.wire import Unsupported
 
     compact = tmp_path / "compact.mcap"
     repack(small_runs["app"], compact, message_indexes=False)

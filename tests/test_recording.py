@@ -839,3 +839,36 @@ def test_the_writer_choice(tmp_path, monkeypatch):
     for r in (one, two, durable):
         r.close()
     assert not (tmp_path / "bad.mcap").exists()
+
+
+def test_the_mcap_writer_state_navlearn_writes_through_is_there():
+    """EpisodeWriter writes packed chunks through mcap's Writer's private state: every
+    attribute it uses exists in the installed mcap (else pyproject.toml's pin is wrong),
+    and a Writer without one is refused before a file is written, naming it."""
+    import mcap
+    from mcap.writer import Writer
+
+    from navlearn.errors import RecordingError
+    from navlearn.record import mcap_writer
+
+    w = mcap_writer.EpisodeWriter(io.BytesIO())
+    missing = [n for n in mcap_writer.PRIVATE_STATE if not hasattr(w, f"_Writer__{n}")]
+    assert not missing, f"mcap {mcap.__version__} lacks Writer.__{missing}: fix the pin"
+    assert len(mcap_writer.PRIVATE_STATE) == 8
+    # the pin in pyproject.toml is the installed minor version
+    pyproject = (Path(__file__).parent.parent / "pyproject.toml").read_text()
+    major, minor = mcap.__version__.split(".")[:2]
+    assert f'"mcap>={major}.{minor},<{major}.{int(minor) + 1}"' in pyproject
+
+    class Older(Writer):  # a Writer whose private state is named otherwise
+        pass
+
+    saved = Writer.__init__
+
+    def init(self, *args, **kwargs):
+        saved(self, *args, **kwargs)
+        del self._Writer__chunk_indices
+
+    Older.__init__ = init
+    with pytest.raises(RecordingError, match="chunk_indices"):
+        type("Probe", (mcap_writer.EpisodeWriter, Older), {})(io.BytesIO())

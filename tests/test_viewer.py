@@ -520,7 +520,7 @@ def test_the_readers_record_layout_is_the_mcap_librarys() -> None:
     from mcap.opcode import Opcode
     from mcap.writer import CompressionType, Writer
 
-    from navlearn.replay import reader as replay
+    from navlearn.replay import layout as replay
 
     for name in ("HEADER", "FOOTER", "SCHEMA", "CHANNEL", "MESSAGE", "CHUNK", "MESSAGE_INDEX",
                  "ATTACHMENT", "METADATA", "DATA_END", "ATTACHMENT_INDEX", "METADATA_INDEX"):  # fmt: skip
@@ -539,8 +539,8 @@ def test_the_readers_record_layout_is_the_mcap_librarys() -> None:
     while data[at] != replay.OP_MESSAGE:
         at += 9 + struct.unpack_from("<Q", data, at + 1)[0]
     length = struct.unpack_from("<Q", data, at + 1)[0]
-    assert replay._MSG.unpack_from(data, at + 9) == (ch, 7, 123456789, 987654321)
-    assert data[at + 9 + replay._MSG.size : at + 9 + length] == b"xyz"
+    assert replay.MSG.unpack_from(data, at + 9) == (ch, 7, 123456789, 987654321)
+    assert data[at + 9 + replay.MSG.size : at + 9 + length] == b"xyz"
 
 
 def test_reruns_own_mcap_importer_decodes_a_recording(

@@ -93,7 +93,7 @@ def _chunk_floor(recording: str) -> dict[str, float]:
     import zlib
 
     from navlearn.record.repack import _read_records
-    from navlearn.replay.reader import OP_CHUNK, _decompress
+    from navlearn.replay.layout import OP_CHUNK, decompress
 
     chunks = []
     with open(recording, "rb") as f:
@@ -105,7 +105,7 @@ def _chunk_floor(recording: str) -> dict[str, float]:
                 comp = body[32 : 32 + clen].decode()
                 chunks.append((comp, body[40 + clen :], usize))
     c0 = time.process_time()
-    plain = [_decompress(c, b, u) for c, b, u in chunks]
+    plain = [decompress(c, b, u) for c, b, u in chunks]
     c1 = time.process_time()
     for b in plain:
         zlib.crc32(b)

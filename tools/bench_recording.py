@@ -362,11 +362,11 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
         DECISION_TOPICS,
         FLOAT_COLUMNS,
         INT_COLUMNS,
-        _zstd_compressor,
         decision_columns,
         decision_template,
         episode_rows,
     )
+    from navlearn.record.mcap_writer import zstd_compressor
     from navlearn.replay.reader import open_recording
     from navlearn.sim.env import Reading
 
@@ -395,7 +395,7 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
         decision_columns(a, b, 0, i) for (i, _, _), (a, b) in zip(episodes, rows, strict=True)
     ]
     raws = [template.encode(a, b) for a, b in columns]
-    zstd = _zstd_compressor()
+    zstd = zstd_compressor()
 
     def columns_pass() -> None:
         for i, r, d in episodes:

@@ -1,4 +1,4 @@
-"""The MCAP file of a recording: its record layout, the episode codec and the writer.
+"""The MCAP file of a recording: the episode codec and the file it writes.
 
 :class:`EpisodeFile` writes a recording one whole episode at a time (the attachments
 and the world at the start, then each episode as one chunk, then the final attachments
@@ -16,20 +16,20 @@ import math
 import os
 import signal
 import struct
-import zlib
 from collections.abc import Sequence
 from itertools import chain
 from pathlib import Path
 from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
-from mcap.records import ChunkIndex
-from mcap.writer import CompressionType, IndexType, Writer
+from mcap.writer import CompressionType, IndexType
 from mcap_protobuf.schema import register_schema
 
 from navlearn import __version__
 from navlearn.record import messages as m
+from navlearn.record.mcap_writer import EpisodeWriter, RawChunk
 from navlearn.record.pbcolumns import RowTemplate, tag, varint
+from navlearn.replay.layout import MESSAGE_RECORD_HEAD, MSG, OP_MESSAGE
 from navlearn.sim.world import World
 
 NS = 1_000_000_000  # nanoseconds per second
@@ -38,136 +38,6 @@ PROFILE = "navlearn"
 # Each episode is two chunks: its decisions (log times t0 < t1), then its /episode message
 # alone (start time == end time). A reader that only needs episodes reads the second kind.
 LAYOUT = "episode-chunks-v1"
-
-
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, times
-# Chunk: opcode, record length, start and end time, uncompressed size and crc, len(compression)
-_CHUNK_HEAD = struct.Struct("<BQQQQII")
-# MessageIndex: opcode, record length, channel id, byte length of its (log time, offset) pairs
-_INDEX_HEAD = struct.Struct("<BQHI")
-
-
-class RawChunk(NamedTuple):
-    """A chunk of message records packed by the caller, for :meth:`EpisodeWriter.add_raw_chunks`."""
-
-    raw: bytes  # message records, uncompressed
-    counts: dict[int, int]  # messages per channel id
-    t_min: int  # least and greatest log time, ns
-    t_max: int
-    # per channel id, its messages' (log time, offset in raw) as a (k, 2) uint64 array,
-    # in log-time order; None: no message index (the compact layout)
-    index: list[tuple[int, np.ndarray]] | None = None
-
-
-_ZSTD: list[Any] = []
-
-
-def _zstd_compressor() -> Any:
-    """One zstd compressor for every chunk (making one per call costs ~150 us).
-
-    Level 3 (the default) with match tables sized for an episode's chunk (tens of KB)
-    rather than for megabytes: as small as the default's output (+0.7 B a decision) and
-    a quarter faster in a training run, where the large tables fall out of the cache
-    between episodes (docs/recording.md).
-    """
-    if not _ZSTD:
-        import zstandard
-
-        params = zstandard.ZstdCompressionParameters(
-            compression_level=3, window_log=15, hash_log=12, chain_log=12
-        )
-        _ZSTD.append(zstandard.ZstdCompressor(compression_params=params))
-    return _ZSTD[0]
-
-
-class EpisodeWriter(Writer):
-    """The ``mcap`` library's Writer, plus one fast path for a whole episode of messages.
-
-    ``Writer.add_message`` costs about 3.7 us a message in Python (a record object, the
-    statistics, per-message index bookkeeping); at six messages a decision that alone was
-    half the cost of a training step. :meth:`add_raw_chunks` writes chunks of message
-    records the Recorder packed itself (``pbcolumns``, ``struct``), each followed by its
-    message indexes when it is given them, and keeps the library's chunk index and
-    statistics, so the file is the one ``add_message`` + ``flush`` would write
-    (``tests/test_recording.py`` reads every file with the plain ``mcap`` reader, and
-    ``tests/test_js_readers.py`` with ``@mcap/core``'s indexed reader). It uses the
-    Writer's private state, so ``pyproject.toml`` pins mcap below 2.
-    """
-
-    def add_raw_chunks(self, chunks: list[RawChunk]) -> None:
-        """Write several chunks of packed message records at once, in one stream write.
-
-        Each is a :class:`RawChunk`: message records already packed, the number of
-        messages of each channel id in them, their least and greatest log time, and the
-        chunk's message index (or None: a chunk without one, the compact layout).
-        """
-        # whatever add_message left pending goes first (without flushing the OS buffer)
-        self._Writer__finalize_chunk()  # type: ignore[attr-defined]
-        self._Writer__flush()  # type: ignore[attr-defined]
-        stats = self._Writer__statistics  # type: ignore[attr-defined]
-        compression = self._Writer__compression  # type: ignore[attr-defined]
-        stream = self._Writer__stream  # type: ignore[attr-defined]
-        start = stream.tell()
-        records = []
-        for raw, counts, t_min, t_max, index in chunks:
-            for channel, k in counts.items():
-                stats.channel_message_counts[channel] += k
-            if stats.message_count == 0:
-                stats.message_start_time = t_min
-            else:
-                stats.message_start_time = min(t_min, stats.message_start_time)
-            stats.message_end_time = max(t_max, stats.message_end_time)
-            stats.message_count += sum(counts.values())
-            stats.chunk_count += 1
-            if compression == CompressionType.NONE:
-                name, data = b"", raw
-            elif compression == CompressionType.ZSTD:
-                name, data = b"zstd", _zstd_compressor().compress(raw)
-            else:
-                import lz4.frame
-
-                name, data = b"lz4", lz4.frame.compress(raw)
-            # the Chunk record (mcap spec), packed here: the library's record builder
-            # costs more than the rest of a chunk together
-            head = _CHUNK_HEAD.pack(
-                0x06,
-                8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data),
-                t_min,
-                t_max,
-                len(raw),
-                zlib.crc32(raw),
-                len(name),
-            )
-            record = b"".join((head, name, struct.pack("<Q", len(data)), data))
-            records.append(record)
-            offsets: dict[int, int] = {}
-            at = start + len(record)  # the message index records follow the chunk
-            for channel, entries in index or ():
-                offsets[channel] = at
-                body = entries.astype("<u8", copy=False).tobytes()
-                records.append(_INDEX_HEAD.pack(0x07, 6 + len(body), channel, len(body)) + body)
-                at += _INDEX_HEAD.size + len(body)
-            self._Writer__chunk_indices.append(  # type: ignore[attr-defined]
-                ChunkIndex(
-                    message_start_time=t_min,
-                    message_end_time=t_max,
-                    chunk_start_offset=start,
-                    chunk_length=len(record),
-                    message_index_offsets=offsets,
-                    message_index_length=at - start - len(record),
-                    compression=name.decode(),
-                    compressed_size=len(data),
-                    uncompressed_size=len(raw),
-                )
-            )
-            start = at
-        out = b"".join(records)
-        if self._Writer__enable_data_crcs:  # type: ignore[attr-defined]
-            self._Writer__data_section_crc = zlib.crc32(  # type: ignore[attr-defined]
-                out,
-                self._Writer__data_section_crc,  # type: ignore[attr-defined]
-            )
-        stream.write(out)
 
 
 def npy_bytes(array: np.ndarray) -> bytes:
@@ -293,7 +163,7 @@ def decision_template(channels: dict[str, int]) -> RowTemplate:
     t = RowTemplate(INT_COLUMNS, FLOAT_COLUMNS)
     for topic in DECISION_TOPICS:
         time = "t1" if topic == m.TOPIC_REWARD else "t0"
-        t.const(b"\x05")  # opcode Message
+        t.const(bytes([OP_MESSAGE]))
         t.begin(size=8)  # record length: everything after it
         t.const(struct.pack("<HI", channels[topic], 0))  # channel id, sequence
         t.uint64(time)  # log time
@@ -552,7 +422,7 @@ class EpisodeFile:
         data = episode_message(head, states, *cols, d[:, 4].tolist(), tail)
         raw, lengths = self._template.encode_with_lengths(ints, floats)
         ch = self._ch[m.TOPIC_EPISODE]
-        episode = _MESSAGE_HEAD.pack(0x05, 22 + len(data), ch, 0, t1, t1) + data
+        episode = MESSAGE_RECORD_HEAD.pack(OP_MESSAGE, MSG.size + len(data), ch, 0, t1, t1) + data
         counts = dict.fromkeys(self._decision_channels, n)
         if self.message_indexes:
             decisions = RawChunk(raw, counts, t0, max(t0, t1), self._index(ints, lengths))

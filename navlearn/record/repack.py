@@ -49,12 +49,10 @@ from mcap.records import (
 from navlearn.errors import RecordingError
 from navlearn.record import messages as m
 from navlearn.record.recorder import sha256_file
-from navlearn.replay.reader import MAGIC, _decompress, open_recording
+from navlearn.replay.layout import INDEX_RECORD_HEAD, MAGIC, MSG, REC, decompress
+from navlearn.replay.reader import open_recording
 
 METADATA_REPACK = m.METADATA_NAME + ".repack"
-_REC = struct.Struct("<BQ")  # opcode, record length
-_MSG = struct.Struct("<HIQ")  # channel id, sequence, log time
-_INDEX_HEAD = struct.Struct("<BQHI")  # MessageIndex: opcode, length, channel, entries' bytes
 _COPIED = {Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.ATTACHMENT, Opcode.METADATA}
 
 
@@ -96,7 +94,7 @@ def _read_records(f: BinaryIO, size: int):
         head = f.read(9)
         if len(head) < 9:
             return
-        op, length = _REC.unpack(head)
+        op, length = REC.unpack(head)
         if at + 9 + length > size:
             return
         body = f.read(length)
@@ -112,17 +110,17 @@ def _parse_chunk(
     start, end, usize, crc = s.read8(), s.read8(), s.read8(), s.read4()
     compression = s.read_prefixed_string()
     data = s.read(s.read8())
-    plain = _decompress(compression, data, usize)
+    plain = decompress(compression, data, usize)
     if plain is None or len(plain) != usize or (crc and zlib.crc32(plain) != crc):
         return None
     index: dict[int, list[tuple[int, int]]] = {}
     episodes, pos = 0, 0
     while pos + 9 <= len(plain):
-        op, length = _REC.unpack_from(plain, pos)
+        op, length = REC.unpack_from(plain, pos)
         if pos + 9 + length > len(plain):
             return None
         if op == Opcode.MESSAGE:
-            cid, _seq, t = _MSG.unpack_from(plain, pos + 9)
+            cid, _seq, t, _pt = MSG.unpack_from(plain, pos + 9)
             index.setdefault(cid, []).append((t, pos))
             if cid in channels and channels[cid].topic == m.TOPIC_EPISODE:
                 episodes += 1
@@ -275,7 +273,9 @@ def _write(
                 for cid in sorted(x.index):
                     body = np.array(x.index[cid], dtype="<u8").tobytes()
                     offsets[cid] = pos
-                    emit(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body)))
+                    emit(
+                        INDEX_RECORD_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body))
+                    )
                     emit(body)
             chunk_indexes.append(
                 ChunkIndex(

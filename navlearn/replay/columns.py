@@ -17,7 +17,6 @@ decode, :class:`Unsupported` hands the rest to the message-by-message reader
 from __future__ import annotations
 
 import struct
-import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -25,42 +24,50 @@ from typing import Any
 import numpy as np
 
 from navlearn.record import messages as m
-from navlearn.replay.reader import (  # the record layout, as the message-by-message reader has it
-    _CHUNK_HEAD,
-    _REC,
-    _SENSOR_TOPICS,
-    _U32,
-    _U64,
-    LIBRARY_PREFIX,
+from navlearn.replay.episode import (
+    SENSOR_TOPICS,
     Episode,
-    Recording,
-    _chunk_messages,
-    _decompress,
-    _register_channel,
+    Source,
     check_columns,
     decode_episode,
     pad_sensors,
 )
-from navlearn.replay.reader import MAGIC as _MAGIC
-from navlearn.replay.reader import OP_CHANNEL as _OP_CHANNEL
-from navlearn.replay.reader import OP_CHUNK as _OP_CHUNK
-from navlearn.replay.reader import OP_FOOTER as _OP_FOOTER
-from navlearn.replay.reader import OP_MESSAGE as _OP_MESSAGE
+from navlearn.replay.layout import (
+    CHUNK_HEAD,
+    LIBRARY_PREFIX,
+    MAGIC,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_FOOTER,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    REC,
+    U64,
+    UnknownCompression,
+    chunk_data,
+    message_list,
+    register_channel,
+)
+from navlearn.replay.wire import (
+    CAMERA_G_H,
+    CAMERA_G_X,
+    CAMERA_SIDE,
+    CAMERA_VISIBLE,
+    FRAME_ROTATION,
+    FRAME_TRANSLATION,
+    LASERSCAN_RANGES,
+    PAD,
+    QUATERNION_W,
+    QUATERNION_Z,
+    VECTOR_X,
+    VECTOR_Y,
+    Unsupported,
+)
+from navlearn.replay.wire import varint as _varint  # the name tests/test_viewer.py reaches
 from navlearn.sim.sensors import N_SONAR
 
-_COMPRESSIONS = ("zstd", "lz4", "")  # what navlearn.replay.reader._decompress knows
-_PAD = 16  # zero bytes after a batch, so varint reads never run off its end
-# protobuf field numbers of the SPEC 5 schemas (a test holds them to the descriptors)
-LASERSCAN_RANGES = 6  # foxglove.LaserScan.ranges, packed doubles
-FRAME_TRANSLATION, FRAME_ROTATION = 4, 5  # foxglove.FrameTransform
-VECTOR_X, VECTOR_Y = 1, 2  # foxglove.Vector3
-QUATERNION_Z, QUATERNION_W = 3, 4  # foxglove.Quaternion
-CAMERA_VISIBLE, CAMERA_G_X, CAMERA_G_H, CAMERA_SIDE = 3, 4, 5, 6  # navlearn.Camera
+_MAGIC = MAGIC  # the name tests/test_viewer.py compares with the layout's
 _LOCKSTEP_MIN = 32  # chunks still to walk below which the plain loop is cheaper
-
-
-class Unsupported(Exception):
-    """Something the fast reader does not decode: the public reader takes over."""
 
 
 @dataclass
@@ -76,7 +83,7 @@ class _Sensors:
 def _walk_records(data: bytes | memoryview, base: int) -> list[int]:
     """The offsets (from ``base``) of the records of one chunk body, one after another."""
     pos, end = 0, len(data)
-    unpack = _U64.unpack_from
+    unpack = U64.unpack_from
     out = []
     append = out.append
     while pos + 9 <= end:
@@ -114,24 +121,6 @@ def _records(raw: bytes, u8: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     for a, z in zip(pos.tolist(), end.tolist(), strict=True):
         out.append(np.array(_walk_records(view[a:z], a), np.int64))
     return np.sort(np.concatenate(out)) if out else np.zeros(0, np.int64)
-
-
-def _varint(b: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Protobuf varints at ``pos``: (values as uint64, their byte counts)."""
-    first = b[pos]
-    val = (first & 0x7F).astype(np.uint64)
-    n = np.ones(len(pos), np.int64)
-    idx = np.flatnonzero(first >= 0x80)  # the varints that go on, fewer at each byte
-    for k in range(1, 10):
-        if not idx.size:
-            return val, n
-        byte = b[pos[idx] + k]
-        val[idx] |= (byte & 0x7F).astype(np.uint64) << np.uint64(7 * k)
-        n[idx] += 1
-        idx = idx[byte >= 0x80]
-    if idx.size:
-        raise Unsupported("a varint longer than 10 bytes")
-    return val, n
 
 
 def _fields(
@@ -185,43 +174,43 @@ def _fields(
     return res
 
 
-def _doubles(f8: np.ndarray, fld: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
-    """A double field's values (0.0 where absent)."""
+def _present(fld: tuple[np.ndarray, np.ndarray, np.ndarray], wire: int, what: str) -> np.ndarray:
+    """Where a field is present, checked to have wire type ``wire``."""
     at, _, wt = fld
     present = at >= 0
-    if np.any(wt[present] != 1):
-        raise Unsupported("a double field with another wire type")
-    out = np.zeros(len(at), np.float64)
-    out[present] = f8[at[present]]
+    if np.any(wt[present] != wire):
+        raise Unsupported(f"a {what} field with another wire type")
+    return present
+
+
+def _doubles(f8: np.ndarray, fld: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """A double field's values (0.0 where absent)."""
+    present = _present(fld, 1, "double")
+    out = np.zeros(len(present), np.float64)
+    out[present] = f8[fld[0][present]]
     return out
 
 
 def _ints(b: np.ndarray, fld: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
     """A varint field's values as int64 (0 where absent; int32 negatives sign-extended)."""
-    at, _, wt = fld
-    present = at >= 0
-    if np.any(wt[present] != 0):
-        raise Unsupported("a varint field with another wire type")
-    out = np.zeros(len(at), np.int64)
+    present = _present(fld, 0, "varint")
+    out = np.zeros(len(present), np.int64)
     if present.any():
-        out[present] = _varint(b, at[present])[0].view(np.int64)
+        out[present] = _varint(b, fld[0][present])[0].view(np.int64)
     return out
 
 
 def _submessage(fld: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """(start, stop) of an embedded message field (empty where absent)."""
-    at, ln, wt = fld
-    present = at >= 0
-    if np.any(wt[present] != 2):
-        raise Unsupported("an embedded message with another wire type")
-    start = np.where(present, at, 0)
-    return start, start + np.where(present, ln, 0)
+    present = _present(fld, 2, "embedded message")
+    start = np.where(present, fld[0], 0)
+    return start, start + np.where(present, fld[1], 0)
 
 
 def _decode_sensors(datas: list[bytes], channels: dict[int, str]) -> list[_Sensors]:
     """The sensor rows of each decision chunk of a batch, decoded with NumPy."""
     bounds = np.concatenate([[0], np.cumsum([len(d) for d in datas])]).astype(np.int64)
-    raw = b"".join([*datas, bytes(_PAD)])
+    raw = b"".join([*datas, bytes(PAD)])
     b = np.frombuffer(raw, np.uint8)
     # every byte offset as the start of an unaligned little-endian u16 / u64 / f64
     u2 = np.ndarray((len(raw) - 1,), dtype="<u2", buffer=raw, strides=(1,))
@@ -229,12 +218,12 @@ def _decode_sensors(datas: list[bytes], channels: dict[int, str]) -> list[_Senso
     f8 = np.ndarray((len(raw) - 7,), dtype="<f8", buffer=raw, strides=(1,))
     rec = _records(raw, u8, bounds)
     ops = b[rec]
-    for at in rec[ops == _OP_CHANNEL].tolist():
-        _register_channel(raw[at + 9 : at + 9 + int(u8[at + 1])], channels)
-    msg = rec[ops == _OP_MESSAGE]
+    for at in rec[ops == OP_CHANNEL].tolist():
+        register_channel(raw[at + 9 : at + 9 + int(u8[at + 1])], channels)
+    msg = rec[ops == OP_MESSAGE]
     cid = u2[msg + 9].astype(np.int64)
     cols = {}
-    for topic in _SENSOR_TOPICS:
+    for topic in SENSOR_TOPICS:
         o = msg[np.isin(cid, [c for c, name in channels.items() if name == topic])]
         start, stop = o + 31, o + 9 + u8[o + 1].astype(np.int64)  # after ids and times
         counts = np.bincount(np.searchsorted(bounds, o, side="right") - 1, minlength=len(datas))
@@ -277,11 +266,6 @@ def _decode_sensors(datas: list[bytes], channels: dict[int, str]) -> list[_Senso
     ]
 
 
-def _episode(data: bytes, t: int, n_states: int, where: Any) -> Episode:
-    """An /episode message as the public reader's Episode (no sensor columns yet)."""
-    return decode_episode(data, t, n_states, where)
-
-
 _LOST = _Sensors(np.zeros(0, np.int64), np.zeros((0, 12)), np.zeros((0, 3)), np.zeros((0, 4)))
 
 
@@ -308,13 +292,8 @@ def _attach_rows(ep: Episode, pending: list[_Sensors]) -> None:
     ep.camera = camera[len(camera) - min(n, len(camera)) :]
 
 
-def _small_chunk_messages(data: bytes, channels: dict[int, str]) -> list[tuple[str, int, bytes]]:
-    """The (topic, log time, data) messages of a small chunk; channels registered."""
-    return [message for _kind, message in _chunk_messages(data, channels)]
-
-
 def _fast_reader(
-    rec: Recording, start: int, stop: int | None, batch_bytes: int
+    rec: Source, start: int, stop: int | None, batch_bytes: int
 ) -> Iterator[tuple[int, list[Episode]]]:
     """Batches of episodes with sensors, each with the position of its first episode."""
     channels: dict[int, str] = {}
@@ -338,7 +317,7 @@ def _fast_reader(
             elif kind == 2:
                 pending.append(_LOST)
             else:
-                ep = _episode(item[1], item[0], n_states, (path, item[2]))
+                ep = decode_episode(item[1], item[0], n_states, (path, item[2]))
                 _attach(ep, pending)
                 out.append(ep)
                 pending = []
@@ -349,7 +328,7 @@ def _fast_reader(
         return out
 
     with open(path, "rb") as f:
-        if f.read(8) != _MAGIC:
+        if f.read(8) != MAGIC:
             raise Unsupported("no MCAP magic")
         cut = True
         while stop is None or pos < stop:
@@ -357,23 +336,23 @@ def _fast_reader(
                 head = f.read(9)
                 if len(head) < 9:
                     break
-                op, length = _REC.unpack(head)
+                op, length = REC.unpack(head)
                 at = f.tell()
                 if at + length > total:
                     break
-                if expect is not None and op not in (_OP_CHUNK, 0x07):  # 0x07: message index
+                if expect is not None and op not in (OP_CHUNK, OP_MESSAGE_INDEX):
                     raise Unsupported("a decision chunk not followed by its episode's chunk")
-                if op != _OP_CHUNK:
+                if op != OP_CHUNK:
                     body = f.read(length)
-                    if op == _OP_FOOTER:
-                        cut = f.read(8) != _MAGIC  # intact only with the closing magic
+                    if op == OP_FOOTER:
+                        cut = f.read(8) != MAGIC  # intact only with the closing magic
                         break
-                    if op == _OP_CHANNEL:
-                        _register_channel(body, channels)
-                    elif op == _OP_MESSAGE:
+                    if op == OP_CHANNEL:
+                        register_channel(body, channels)
+                    elif op == OP_MESSAGE:
                         raise Unsupported("a message outside any chunk")
                     continue
-                t0, t1, usize, crc = _CHUNK_HEAD.unpack(f.read(28))
+                t0, t1, usize, crc = CHUNK_HEAD.unpack(f.read(28))
                 if expect is not None and (t0 != t1 or t0 != expect):
                     raise Unsupported("a decision chunk not followed by its episode's chunk")
                 following, expect = expect, (t1 if t0 != t1 else None)
@@ -381,20 +360,13 @@ def _fast_reader(
                     f.seek(at + length)  # the decisions of an episode before the first wanted
                     continue
                 body = f.read(length - 28)
-                data = None
                 try:
-                    (clen,) = _U32.unpack_from(body, 0)
-                    (rlen,) = _U64.unpack_from(body, 4 + clen)
-                    compression = body[4 : 4 + clen].decode()
-                    if compression not in _COMPRESSIONS:
-                        raise Unsupported(f"compression {compression!r}")
-                    if 12 + clen + rlen <= len(body):
-                        data = _decompress(compression, body[12 + clen : 12 + clen + rlen], usize)
-                    if data is not None and crc and zlib.crc32(data) != crc:
-                        data = None
+                    data = chunk_data(body, usize, crc)
+                except UnknownCompression as exc:
+                    raise Unsupported(f"compression {exc.compression!r}") from None
                 except (struct.error, UnicodeDecodeError, ValueError, OverflowError):
                     data = None
-                if data is None:  # a damaged chunk (replay._walk's rule)
+                if data is None:  # a damaged chunk (the walker's rule)
                     if t0 == t1:
                         break  # it may hold episodes: the cut
                     items.append((2, None))  # its sensor rows are lost; the episode stands
@@ -406,7 +378,7 @@ def _fast_reader(
                     datas.append(data)
                     size += len(data)
                     continue
-                messages = _small_chunk_messages(data, channels)
+                messages = message_list(data, channels)
                 if following is not None and not any(
                     tp == m.TOPIC_EPISODE and t == t0 for tp, t, _d in messages
                 ):
@@ -426,7 +398,7 @@ def _fast_reader(
                         items, datas, size, first = [], [], 0, pos
                     if stop is not None and pos >= stop:
                         break
-                elif pos >= start and topic in _SENSOR_TOPICS:
+                elif pos >= start and topic in SENSOR_TOPICS:
                     raise Unsupported("a sensor message in a single-instant chunk")
         if stop is not None and pos >= stop:
             cut = False  # stopped at ``stop``: what follows is not read
@@ -437,7 +409,7 @@ def _fast_reader(
 
 
 def episodes_with_sensors(
-    rec: Recording,
+    rec: Source,
     start: int = 0,
     stop: int | None = None,
     batch_bytes: int = 8 << 20,

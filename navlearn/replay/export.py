@@ -31,9 +31,10 @@ from navlearn import __version__
 from navlearn.errors import RecordingError
 from navlearn.record import messages as m
 from navlearn.replay import indexed as indexed_columns
-from navlearn.replay.columns import Unsupported
+from navlearn.replay.episode import Episode
 from navlearn.replay.indexed import ColumnBatch
-from navlearn.replay.reader import Episode, Recording, open_recording
+from navlearn.replay.reader import Recording, open_recording
+from navlearn.replay.wire import Unsupported
 from navlearn.sim.sensors import N_SONAR
 
 ROWS_PER_GROUP = 1 << 16  # decisions per record batch / Parquet row group

@@ -18,7 +18,7 @@ and a handful of NumPy operations for a whole batch:
   and rewards from the ``/episode`` messages (their packed columns).
 
 Anything else (no message indexes, the compact layout; a chunk laid out otherwise; a
-sonar message that fails the check) raises :class:`replay_columns.Unsupported`, and the
+sonar message that fails the check) raises :class:`navlearn.replay.wire.Unsupported`, and the
 caller reads through ``Recording.episodes(sensors=True)`` instead. A cut or damaged
 record ends the file as in the other readers, and sets ``Recording.truncated``.
 """
@@ -27,48 +27,48 @@ from __future__ import annotations
 
 import math
 import mmap
-import struct
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 from navlearn.record import messages as m
-from navlearn.replay.columns import (
+from navlearn.replay.episode import Source
+from navlearn.replay.layout import (
+    CHUNK_HEAD,
+    INDEX_ENTRY,
+    INDEX_HEAD,
+    MAGIC,
+    MESSAGE_HEADER,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_FOOTER,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    REC,
+    UnknownCompression,
+    chunk_data,
+    message_list,
+    register_channel,
+)
+from navlearn.replay.wire import (
     CAMERA_G_H,
     CAMERA_G_X,
     CAMERA_SIDE,
     CAMERA_VISIBLE,
     FRAME_ROTATION,
     FRAME_TRANSLATION,
+    PAD,
     QUATERNION_W,
     QUATERNION_Z,
     VECTOR_X,
     VECTOR_Y,
     Unsupported,
-    _small_chunk_messages,
-    _varint,
-)
-from navlearn.replay.reader import (
-    MAGIC,
-    OP_CHANNEL,
-    OP_CHUNK,
-    OP_FOOTER,
-    OP_MESSAGE,
-    Recording,
-    _decompress,
-    _register_channel,
+    varint,
 )
 from navlearn.sim.sensors import N_SONAR
 
-OP_MESSAGE_INDEX = 0x07
-_REC = struct.Struct("<BQ")
-_CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
-_INDEX_HEAD = struct.Struct("<HI")  # channel id, byte length of the entries
-_HEADER = 31  # a Message record's bytes before its payload: opcode, length, ids, times
 _RANGES_KEY = bytes([6 << 3 | 2, 8 * N_SONAR])  # LaserScan.ranges: field 6, 96 bytes
-_PAD = 16
 
 
 @dataclass
@@ -156,7 +156,7 @@ class _Cursor:
         here = np.flatnonzero(self.has(number << 3))
         out = np.zeros(len(self.pos), np.uint64)
         if here.size:
-            val, size = _varint(self.b, self.pos[here] + 1)
+            val, size = varint(self.b, self.pos[here] + 1)
             out[here] = val
             self.pos[here] += 1 + size
         return out
@@ -260,7 +260,7 @@ def _decode(
     # the sensor messages: their offsets in the batch, from the message indexes
     lengths = [len(d) for d in batch.datas]
     bases = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-    raw = b"".join([*batch.datas, bytes(_PAD)])
+    raw = b"".join([*batch.datas, bytes(PAD)])
     b = np.frombuffer(raw, np.uint8)
     u8 = np.ndarray((len(raw) - 7,), dtype="<u8", buffer=raw, strides=(1,))
     f8 = np.ndarray((len(raw) - 7,), dtype="<f8", buffer=raw, strides=(1,))
@@ -276,7 +276,9 @@ def _decode(
         if np.any(count != chunk_steps):
             raise Unsupported(f"{topic}: a chunk's messages are not its episode's decisions")
         k = np.arange(n) - np.repeat(ends[steps > 0] - chunk_steps, chunk_steps)
-        entry = np.repeat(first, count) + 16 * k  # (log time, offset) pairs of 8 bytes each
+        entry = (
+            np.repeat(first, count) + INDEX_ENTRY * k
+        )  # (log time, offset) pairs of 8 bytes each
         at = file_u8[entry + 8].astype(np.int64) + np.repeat(bases[:-1], count)
         return file_u8[entry], at
 
@@ -286,14 +288,15 @@ def _decode(
     stop = at + 9 + u8[at + 1].astype(np.int64)
     ranges = stop - 8 * N_SONAR
     if n and (
-        np.any(ranges - len(prefix) < at + _HEADER) or not _equal(u8, ranges - len(prefix), prefix)
+        np.any(ranges - len(prefix) < at + MESSAGE_HEADER)
+        or not _equal(u8, ranges - len(prefix), prefix)
     ):
         raise Unsupported("a LaserScan laid out otherwise than navlearn writes it")
     sonar = f8[ranges[:, None] + 8 * np.arange(N_SONAR)]
     _, at = where(m.TOPIC_POSE)
-    pose = _pose(b, u8, f8, at + _HEADER, at + 9 + u8[at + 1].astype(np.int64))
+    pose = _pose(b, u8, f8, at + MESSAGE_HEADER, at + 9 + u8[at + 1].astype(np.int64))
     _, at = where(m.TOPIC_CAMERA)
-    camera = _camera(b, f8, at + _HEADER, at + 9 + u8[at + 1].astype(np.int64))
+    camera = _camera(b, f8, at + MESSAGE_HEADER, at + 9 + u8[at + 1].astype(np.int64))
     row = np.repeat(np.arange(k), steps)
     return ColumnBatch(
         t=t_ns.astype(np.float64) / 1e9,
@@ -334,7 +337,7 @@ def _release(mm: mmap.mmap, upto: int) -> None:
         mm.madvise(mmap.MADV_DONTNEED, 0, size)
 
 
-def column_batches(rec: Recording, batch_bytes: int = 8 << 20) -> Iterator[ColumnBatch]:
+def column_batches(rec: Source, batch_bytes: int = 8 << 20) -> Iterator[ColumnBatch]:
     """The decisions of ``rec`` in batches of whole episodes (about ``batch_bytes`` of
     decision chunks each); :class:`Unsupported` where the file is not laid out for it
     (raised before the first batch for a compact file)."""
@@ -357,19 +360,18 @@ def column_batches(rec: Recording, batch_bytes: int = 8 << 20) -> Iterator[Colum
             raise Unsupported("no MCAP magic")
         pos = len(MAGIC)
         while pos + 9 <= size:
-            op, length = _REC.unpack_from(mm, pos)
+            op, length = REC.unpack_from(mm, pos)
             body = pos + 9
             end = body + length
             if end > size:
                 break  # cut inside a record
             if op == OP_CHUNK:
-                t0, t1, usize, crc = _CHUNK_HEAD.unpack_from(mm, body)
-                (clen,) = struct.unpack_from("<I", mm, body + 28)
-                compression = bytes(view[body + 32 : body + 32 + clen]).decode()
-                (rlen,) = struct.unpack_from("<Q", mm, body + 32 + clen)
-                at = body + 40 + clen
-                data = _decompress(compression, view[at : at + rlen], usize)
-                if data is None or (crc and zlib.crc32(data) != crc):
+                t0, t1, usize, crc = CHUNK_HEAD.unpack_from(mm, body)
+                try:
+                    data = chunk_data(view[body + CHUNK_HEAD.size : end], usize, crc)
+                except UnknownCompression:
+                    data = None
+                if data is None:
                     break  # a damaged chunk: the cut
                 data = bytes(data)  # an uncompressed chunk is a view of the map
                 # the message indexes right after it
@@ -377,14 +379,14 @@ def column_batches(rec: Recording, batch_bytes: int = 8 << 20) -> Iterator[Colum
                 nxt = end
                 index_cut = False  # the file ends in the indexes
                 while nxt + 9 <= size and mm[nxt] == OP_MESSAGE_INDEX:
-                    _, ilen = _REC.unpack_from(mm, nxt)
+                    _, ilen = REC.unpack_from(mm, nxt)
                     if nxt + 9 + ilen > size:
                         index_cut = True
                         break
-                    cid, nbytes = _INDEX_HEAD.unpack_from(mm, nxt + 9)
-                    if 6 + nbytes != ilen or nbytes % 16:
+                    cid, nbytes = INDEX_HEAD.unpack_from(mm, nxt + 9)
+                    if 6 + nbytes != ilen or nbytes % INDEX_ENTRY:
                         raise Unsupported("a message index record of a wrong length")
-                    index[cid] = (nxt + 15, nbytes // 16)
+                    index[cid] = (nxt + 15, nbytes // INDEX_ENTRY)
                     nxt += 9 + ilen
                 if index_cut or (t0 != t1 and not index and nxt + 9 > size):
                     break  # cut in or right after the chunk's indexes: no /episode follows
@@ -395,7 +397,7 @@ def column_batches(rec: Recording, batch_bytes: int = 8 << 20) -> Iterator[Colum
                         raise Unsupported("two decision chunks for one episode")
                     pending = (data, index)
                 else:
-                    messages = _small_chunk_messages(data, channels)
+                    messages = message_list(data, channels)
                     topics = {name: c for c, name in channels.items()}
                     for topic, _t, msg in messages:
                         if topic == m.TOPIC_EPISODE:
@@ -417,7 +419,7 @@ def column_batches(rec: Recording, batch_bytes: int = 8 << 20) -> Iterator[Colum
                 cut = bytes(view[end : end + len(MAGIC)]) != MAGIC
                 break
             if op == OP_CHANNEL:
-                _register_channel(bytes(view[body:end]), channels)
+                register_channel(bytes(view[body:end]), channels)
                 topics = {name: c for c, name in channels.items()}
             elif op == OP_MESSAGE:
                 raise Unsupported("a message outside any chunk")

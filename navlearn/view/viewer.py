@@ -55,7 +55,8 @@ from typing import Any
 import numpy as np
 
 from navlearn.errors import RecordingError, ViewerError
-from navlearn.replay.reader import Episode, Recording, open_recording
+from navlearn.replay.episode import Episode
+from navlearn.replay.reader import Recording, open_recording
 from navlearn.sim.sensors import N_SONAR, SONAR_ANGLES, SensorGeometry, sonar_ranges
 from navlearn.sim.world import ROBOT_RADIUS
 
