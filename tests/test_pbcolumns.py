@@ -189,3 +189,47 @@ def test_episode_message_is_byte_identical_to_protobuf(n: int) -> None:
     )
     assert got == full.SerializeToString()
     assert m.Episode.FromString(got) == full
+
+
+@pytest.mark.parametrize("n", [1, 7, 300])
+def test_the_two_codecs_write_the_same_records_and_lengths(n: int) -> None:
+    """decision_codec's two implementations: the column-wise template and the reference
+    through SerializeToString give the same bytes and the same record lengths (the
+    message index is made from them), and both are the slow way's bytes above."""
+    from navlearn.record.decision_codec import CODECS, ProtobufCodec, decision_codec
+
+    assert CODECS == ("columns", "protobuf")
+    ints, floats = _random_rows(np.random.default_rng(100 + n), n)
+    fast = decision_codec("columns", CHANNELS)
+    ref = decision_codec("protobuf", CHANNELS)
+    assert isinstance(ref, ProtobufCodec)
+    raw, lengths = fast.encode_with_lengths(ints, floats)
+    ref_raw, ref_lengths = ref.encode_with_lengths(ints, floats)
+    assert ref_raw == raw == _reference(ints, floats)
+    assert ref_lengths.shape == (n, len(DECISION_TOPICS))
+    assert np.array_equal(np.asarray(lengths).reshape(n, -1), ref_lengths)
+    assert int(ref_lengths.sum()) + 9 * ref_lengths.size == len(raw)
+    with pytest.raises(ValueError, match="codec must be one of"):
+        decision_codec("json", CHANNELS)
+
+
+def test_a_recording_is_the_same_file_with_either_codec(tmp_path) -> None:
+    """Recorder(codec=...): the reference codec and the column-wise one write the same
+    file, byte for byte (same seed, same actions, inline writer)."""
+    from navlearn.record.recorder import Recorder
+    from navlearn.sim.env import NavigationEnv
+
+    files = {}
+    for codec in ("columns", "protobuf"):
+        path = tmp_path / f"{codec}.mcap"
+        env = Recorder(NavigationEnv("E1"), path, metadata={"phase": "learning"}, codec=codec)
+        for ep in range(2):
+            env.reset(seed=ep)
+            for k in range(300):
+                _, _, term, trunc, _ = env.step(k % 9)
+                if term or trunc:
+                    break
+        env.finish(attachments={}, result={})
+        files[codec] = path.read_bytes()
+    assert len(files["columns"]) > 10_000
+    assert files["columns"] == files["protobuf"]

@@ -112,8 +112,8 @@ def test_repack_salvages_a_cut_off_file(small_runs, tmp_path, cut):
     # every decision message belongs to a whole episode
     assert rec.scan()["channels"].get("/state", 0) == sum(e.steps for e in want)
     meta = {m.name: m.metadata for m in make_reader(open(out, "rb")).iter_metadata()}
-    assert meta["navlearn.record.repack"]["source_truncated"] == "true"
-    assert meta["navlearn.record.repack"]["source"] == "cut.mcap"
+    assert meta["navlearn.repack"]["source_truncated"] == "true"
+    assert meta["navlearn.repack"]["source"] == "cut.mcap"
     r = CliRunner().invoke(main, ["inspect", str(out)])
     assert "repacked     from cut.mcap (cut off: its complete episodes, salvaged)" in r.output
     assert "CUT OFF" not in r.output

@@ -9,6 +9,8 @@ same process, interleaved repeat by repeat:
   (i)   the plain ``mcap`` library reader (``make_reader(f).iter_messages()``) iterating
         every message, no decoding;
   (ii)  the same reader asked for ``/episode`` only (``topics=["/episode"]``);
+  (ii+) that, each message decoded into an Episode: the library doing rebuild's reading
+        (docs/design.md, "Libraries: measured and chosen");
   (iii) ``navlearn.replay.reader``: ``open_recording`` + ``Recording.episodes()`` (the columns
         of every episode as arrays), no replay;
   (iv)  the replay loop alone (the loop body of ``rebuild_faithful``) on episodes
@@ -23,8 +25,8 @@ The recording is built once and cached (``--input``; it takes minutes):
 
 Reproduce (from the repository root):
 
-    /tmp/venv/bin/python tools/bench_rebuild.py --repeats 3
-    /tmp/venv/bin/python tools/bench_rebuild.py --repeats 3 --json
+    python tools/bench_rebuild.py --repeats 3
+    python tools/bench_rebuild.py --repeats 3 --json
 """
 
 from __future__ import annotations
@@ -101,6 +103,23 @@ def mcap_episodes(path: Path) -> int:
         for _ in make_reader(f).iter_messages(topics=["/episode"]):
             n += 1
     return n
+
+
+def mcap_decoded_episodes(path: Path) -> list:
+    """(ii+) what rebuild would read through the mcap library: its indexed reader (the
+    summary's chunk indexes pick the chunks holding /episode, ``breakup_chunk`` splits
+    them), each message decoded as navlearn's reader decodes it."""
+    from mcap.reader import make_reader
+
+    from navlearn.replay.episode import decode_episode
+
+    n_states = open_recording(path).spec().n_states
+    with open(path, "rb") as f:
+        found = make_reader(f).iter_messages(topics=["/episode"], log_time_order=False)
+        return [
+            decode_episode(msg.data, msg.log_time, n_states, (path, i))
+            for i, (_schema, _channel, msg) in enumerate(found)
+        ]
 
 
 def replay_episodes(path: Path) -> list:
@@ -184,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         "rebuild_faithful (whole)": lambda: rebuild_faithful([path]),
         "(i) mcap reader, all messages": lambda: mcap_all(path),
         "(ii) mcap reader, /episode only": lambda: mcap_episodes(path),
+        "(ii+) mcap indexed reader, /episode decoded": lambda: mcap_decoded_episodes(path),
         "(iii) navlearn.replay.reader episodes (no replay)": lambda: replay_episodes(path),
         "open_recording + 3 attachments": lambda: open_and_attachments(path),
         "(iv) replay loop on in-memory columns": lambda: replay_loop(

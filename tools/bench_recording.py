@@ -99,6 +99,7 @@ def one_run(
     durable: bool | None = None,
     recorder_cls: type = Recorder,
     writer: str = "auto",
+    codec: str = "columns",
 ) -> dict[str, Any]:
     """One training run, recorded to ``out`` (or not, when ``out`` is None).
 
@@ -107,7 +108,8 @@ def one_run(
     process when there are two CPUs, pinned to :data:`WRITER_CPUS`); True/False builds
     the same Recorder with that ``durable``, inline.
     ``recorder_cls`` (another commit's Recorder, see :func:`recorder_at`) is built the
-    way ``recorder_factory`` builds this one.
+    way ``recorder_factory`` builds this one. ``codec`` (``Recorder(codec=...)``): another
+    than the default builds the Recorder ``recorder_factory`` builds, with that codec.
     """
     if recorder_cls is not Recorder and durable is None:
         durable = False  # another commit's Recorder, or this one with other options
@@ -123,6 +125,14 @@ def one_run(
         meta = run_metadata("learning", w, seed, config, spec, trials=trials)
         if durable is None:
             factory, holder = recorder_factory(out, meta, q0, v0, force=True, writer=writer)
+            if codec != "columns":
+
+                def factory(env: Any) -> Recorder:
+                    atts = {"q_initial.npy": q0, "visits_initial.npy": v0}
+                    rec = Recorder(env, out, metadata=meta, attachments=atts, force=True,
+                                   writer=writer, codec=codec)  # fmt: skip
+                    holder.append(rec)
+                    return rec
 
             def wrap(env: Any) -> Recorder:
                 rec = factory(env)
@@ -173,11 +183,17 @@ def one_run(
 
 
 def overhead(
-    world: str, seed: int, trials: int, repeats: int, work: Path, writer: str
+    world: str,
+    seed: int,
+    trials: int,
+    repeats: int,
+    work: Path,
+    writer: str,
+    codec: str = "columns",
 ) -> dict[str, Any]:
     """(a): plain and recorded runs of the same training, interleaved."""
     one_run(world, seed, min(trials, 200), None)  # warm-up: imports, caches
-    one_run(world, seed, min(trials, 200), work / "warmup.mcap", writer=writer)
+    one_run(world, seed, min(trials, 200), work / "warmup.mcap", writer=writer, codec=codec)
     plain: list[float] = []
     rec: list[float] = []
     plain_cpu: list[float] = []
@@ -188,7 +204,8 @@ def overhead(
         # alternate which goes first, so a drift in machine speed hits both
         order = ("plain", "rec") if r % 2 == 0 else ("rec", "plain")
         for kind in order:
-            x = one_run(world, seed, trials, None if kind == "plain" else path, writer=writer)
+            out = None if kind == "plain" else path
+            x = one_run(world, seed, trials, out, writer=writer, codec=codec)
             (plain if kind == "plain" else rec).append(x["decisions_per_s"])
             (plain_cpu if kind == "plain" else rec_cpu).append(x["decisions_per_cpu_s"])
             decisions.add(x["decisions"])
@@ -652,6 +669,12 @@ def main(argv: list[str] | None = None) -> int:
         help="(a)'s Recorder writer; auto: as navlearn train resolves it before pinning",
     )
     parser.add_argument(
+        "--codec",
+        choices=["columns", "protobuf"],
+        default="columns",
+        help="(a)'s Recorder codec: column-wise (the default) or SerializeToString (reference)",
+    )
+    parser.add_argument(
         "--writer-cpus",
         choices=["spare", "same"],
         default="spare",
@@ -684,9 +707,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     say(
         f"(a) overhead: {args.world}, seed {args.seed}, {args.trials} trials x {args.repeats} "
-        f"interleaved repeats, {pinned}, writer {writer}"
+        f"interleaved repeats, {pinned}, writer {writer}, codec {args.codec}"
     )
-    a = overhead(args.world, args.seed, args.trials, args.repeats, args.dir, writer)
+    a = overhead(args.world, args.seed, args.trials, args.repeats, args.dir, writer, args.codec)
     out["overhead"] = a
     say(f"  {'run':<10} {'median decisions/s':>19} {'min..max':>17}")
     for name, key in (("plain", "plain_decisions_per_s"), ("recorded", "recorded_decisions_per_s")):

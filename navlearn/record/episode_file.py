@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
 import os
 import signal
 import struct
@@ -27,8 +26,16 @@ from mcap_protobuf.schema import register_schema
 
 from navlearn import __version__
 from navlearn.record import messages as m
+from navlearn.record.decision_codec import (
+    DECISION_TOPICS,
+    FLOAT_COLUMNS,
+    INT_COLUMNS,
+    DecisionCodec,
+    decision_codec,
+    foxglove_classes,
+)
 from navlearn.record.mcap_writer import EpisodeWriter, RawChunk
-from navlearn.record.pbcolumns import RowTemplate, tag, varint
+from navlearn.record.pbcolumns import tag, varint
 from navlearn.replay.layout import MESSAGE_RECORD_HEAD, MSG, OP_MESSAGE
 from navlearn.sim.world import World
 
@@ -56,18 +63,9 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def _foxglove():
-    # imported lazily: these modules pull in every Foxglove schema
-    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-    from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-
-    return LaserScan, FrameTransform, SceneUpdate
-
-
 def scene_update(world: World) -> Any:
     """The world as a ``foxglove.SceneUpdate``: field outline, target and obstacles."""
-    _, _, SceneUpdate = _foxglove()
+    _, _, SceneUpdate = foxglove_classes()
     from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 
     msg = SceneUpdate()
@@ -101,106 +99,6 @@ def scene_update(world: World) -> Any:
             cyl.color.r, cyl.color.g, cyl.color.b = rgb
             cyl.color.a = 1.0
     return msg
-
-
-# a decision's messages, in the order they follow each other in a chunk
-DECISION_TOPICS = (
-    m.TOPIC_SONAR,
-    m.TOPIC_CAMERA,
-    m.TOPIC_POSE,
-    m.TOPIC_STATE,
-    m.TOPIC_ACTION,
-    m.TOPIC_REWARD,
-)
-
-
-# the columns of an episode's decisions (decision_columns), as pbcolumns encodes them
-INT_COLUMNS = [
-    "t0",  # log time of the decision's start, ns on the file's clock
-    "t1",  # log time of its end (the reward's)
-    "sec",  # t0 as a header stamp
-    "nanos",
-    "episode",
-    "step",
-    "visible",
-    "side",
-    "state",
-    "next_state",
-    "action",
-    "mode",
-    "learned",
-    "ticks",
-    "terminated",
-    "truncated",
-]
-SONAR_COLUMNS = [f"sonar{i}" for i in range(12)]
-# in the order the template takes them (camera, pose, reward doubles, then the ranges), so
-# the encoder uses the matrix as it is
-FLOAT_COLUMNS = ["g_x", "g_h", "x", "y", "qz", "qw", "reward", *SONAR_COLUMNS]
-
-
-def decision_template(channels: dict[str, int]) -> RowTemplate:
-    """One decision's six MCAP message records (SPEC 5), laid out for :mod:`pbcolumns`."""
-    LaserScan, FrameTransform, _ = _foxglove()
-
-    def number(cls: Any, name: str) -> int:
-        return cls.DESCRIPTOR.fields_by_name[name].number
-
-    def stamp(cls: Any) -> None:  # header stamp: a touched Timestamp, so always present
-        t.begin(number(cls, "timestamp"))
-        t.varint_field(1, "sec")
-        t.varint_field(2, "nanos")
-        t.end()
-
-    def fields(cls: Any, names: list[str], columns: list[str] | None = None) -> None:
-        for name, col in zip(names, columns or names, strict=True):
-            f = cls.DESCRIPTOR.fields_by_name[name]
-            if f.type == f.TYPE_DOUBLE:
-                t.double_field(f.number, col)
-            else:
-                t.varint_field(f.number, col)
-
-    t = RowTemplate(INT_COLUMNS, FLOAT_COLUMNS)
-    for topic in DECISION_TOPICS:
-        time = "t1" if topic == m.TOPIC_REWARD else "t0"
-        t.const(bytes([OP_MESSAGE]))
-        t.begin(size=8)  # record length: everything after it
-        t.const(struct.pack("<HI", channels[topic], 0))  # channel id, sequence
-        t.uint64(time)  # log time
-        t.uint64(time)  # publish time
-        if topic == m.TOPIC_SONAR:
-            stamp(LaserScan)
-            fixed = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)
-            fixed.pose.orientation.w = 1.0
-            t.const(fixed.SerializeToString())  # frame_id, pose, start/end angle
-            t.packed_doubles(number(LaserScan, "ranges"), SONAR_COLUMNS)
-        elif topic == m.TOPIC_POSE:
-            stamp(FrameTransform)
-            frames = FrameTransform(parent_frame_id="world", child_frame_id="robot")
-            t.const(frames.SerializeToString())
-            t.begin(number(FrameTransform, "translation"))
-            t.double_field(1, "x")
-            t.double_field(2, "y")
-            t.end()
-            t.begin(number(FrameTransform, "rotation"))
-            t.double_field(3, "qz")
-            t.double_field(4, "qw")
-            t.end()
-        elif topic == m.TOPIC_CAMERA:
-            fields(m.Camera, ["episode", "step", "visible", "g_x", "g_h", "side"])
-        elif topic == m.TOPIC_STATE:
-            fields(m.State, ["episode", "step", "index"], ["episode", "step", "state"])
-        elif topic == m.TOPIC_ACTION:
-            fields(
-                m.Action,
-                ["episode", "step", "index", "mode"],
-                ["episode", "step", "action", "mode"],
-            )
-        else:
-            names = ["episode", "step", "reward", "next_state", "terminated", "truncated"]
-            fields(m.Reward, [*names, "learned", "ticks"])
-        t.end()
-    return t
 
 
 _I = {c: i for i, c in enumerate(INT_COLUMNS)}
@@ -344,6 +242,7 @@ class EpisodeFile:
         compression: str = "zstd",
         durable: bool = False,
         message_indexes: bool = True,
+        codec: str = "columns",
     ) -> None:
         self._file = file
         self.durable = durable
@@ -364,7 +263,7 @@ class EpisodeFile:
             file, compression=comp[compression], chunk_size=1 << 22, index_types=index_types
         )
         w.start(profile=PROFILE, library=f"navlearn {__version__}")
-        LaserScan, FrameTransform, SceneUpdate = _foxglove()
+        LaserScan, FrameTransform, SceneUpdate = foxglove_classes()
         ch = {}
         for topic, cls in (
             (m.TOPIC_WORLD, SceneUpdate),
@@ -383,7 +282,8 @@ class EpisodeFile:
         w.add_metadata(m.METADATA_NAME, metadata)
         for name, data in attachments.items():
             w.add_attachment(0, 0, name, "application/x-npy", data)
-        self._template = decision_template(ch)
+        # how the decisions' records are encoded (decision_codec: the same bytes either way)
+        self._codec: DecisionCodec = decision_codec(codec, ch)
         self._world_name = world
         w.add_message(ch[m.TOPIC_WORLD], 0, scene, 0)
         self.flush()
@@ -420,7 +320,7 @@ class EpisodeFile:
         cols = d[:, :3].astype(np.int64).T.tolist()  # actions, modes, learned
         states = ints[:, _I["state"]].tolist()
         data = episode_message(head, states, *cols, d[:, 4].tolist(), tail)
-        raw, lengths = self._template.encode_with_lengths(ints, floats)
+        raw, lengths = self._codec.encode_with_lengths(ints, floats)
         ch = self._ch[m.TOPIC_EPISODE]
         episode = MESSAGE_RECORD_HEAD.pack(OP_MESSAGE, MSG.size + len(data), ch, 0, t1, t1) + data
         counts = dict.fromkeys(self._decision_channels, n)

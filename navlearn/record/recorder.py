@@ -29,19 +29,21 @@ import numpy as np
 from navlearn import __version__
 from navlearn.errors import RecordingError
 from navlearn.record import messages as m
-from navlearn.record.episode_file import (  # the file side; its public names are re-exported here
-    _STOP_SIGNALS,
-    DECISION_FIELDS,
+from navlearn.record.decision_codec import (  # re-exported here
     DECISION_TOPICS,
     FLOAT_COLUMNS,
     INT_COLUMNS,
+    decision_template,
+)
+from navlearn.record.episode_file import (  # the file side; its public names are re-exported here
+    _STOP_SIGNALS,
+    DECISION_FIELDS,
     LAYOUT,
     NS,
     READING_FIELDS,
     EpisodeEnd,
     EpisodeFile,
     decision_columns,
-    decision_template,
     episode_message,
     episode_rows,
     npy_bytes,
@@ -96,6 +98,11 @@ class Recorder(gym.Wrapper):
     library's) refuse it; navlearn, the ``mcap`` Python library and rerun's importer read
     it (docs/recording.md). ``navlearn repack`` converts between the two.
 
+    ``codec`` names how the decisions' records are encoded
+    (:func:`navlearn.record.decision_codec.decision_codec`): ``"columns"``, column-wise for a
+    whole episode, or ``"protobuf"``, the protobuf runtime's ``SerializeToString``, the
+    reference; both write the same bytes (docs/design.md has what each costs).
+
     The file holds an exclusive ``flock`` for as long as it is being written (in either
     writer), so ``fcntl.flock(f, LOCK_SH)`` waits for a recording to be settled.
     """
@@ -112,6 +119,7 @@ class Recorder(gym.Wrapper):
         compression: str = "zstd",
         writer: str = "inline",
         message_indexes: bool = True,
+        codec: str = "columns",
     ) -> None:
         super().__init__(env)
         if writer not in WRITERS:
@@ -141,6 +149,7 @@ class Recorder(gym.Wrapper):
             "compression": compression,
             "durable": durable,
             "message_indexes": message_indexes,
+            "codec": codec,
         }
         # opened without truncating, locked, then emptied: a second run aimed at a file
         # being written is refused before it can cut the first one's episodes away

@@ -15,7 +15,7 @@ episodes that ended before the cut. Reading stops at the first record that is cu
 damaged (a chunk that does not decompress or fails its CRC, as in
 :mod:`navlearn.replay.reader`), and the decision chunks after the last ``/episode`` message
 are dropped, so the new file holds whole episodes only. A metadata record
-``navlearn.record.repack`` says where the file came from (name, SHA-256, whether it was cut
+``navlearn.repack`` says where the file came from (name, SHA-256, whether it was cut
 off, what was dropped). The final attachments of a cut-off file (``q_final.npy`` ...)
 were never written and are not made up here: ``navlearn`` rebuilds Q from the episodes
 where it needs it, as it does for the cut-off file itself.

@@ -33,39 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from navlearn.record import messages as m
+from navlearn.replay import layout, wire
 from navlearn.replay.episode import Source
-from navlearn.replay.layout import (
-    CHUNK_HEAD,
-    INDEX_ENTRY,
-    INDEX_HEAD,
-    MAGIC,
-    MESSAGE_HEADER,
-    OP_CHANNEL,
-    OP_CHUNK,
-    OP_FOOTER,
-    OP_MESSAGE,
-    OP_MESSAGE_INDEX,
-    REC,
-    UnknownCompression,
-    chunk_data,
-    message_list,
-    register_channel,
-)
-from navlearn.replay.wire import (
-    CAMERA_G_H,
-    CAMERA_G_X,
-    CAMERA_SIDE,
-    CAMERA_VISIBLE,
-    FRAME_ROTATION,
-    FRAME_TRANSLATION,
-    PAD,
-    QUATERNION_W,
-    QUATERNION_Z,
-    VECTOR_X,
-    VECTOR_Y,
-    Unsupported,
-    varint,
-)
+from navlearn.replay.wire import PAD, Unsupported, varint
 from navlearn.sim.sensors import N_SONAR
 
 _RANGES_KEY = bytes([6 << 3 | 2, 8 * N_SONAR])  # LaserScan.ranges: field 6, 96 bytes
@@ -192,14 +162,14 @@ def _pose(
     c.pos += len(_FRAMES)
     out = np.zeros((len(start), 4))
     for field, (a, z) in (
-        (FRAME_TRANSLATION, (VECTOR_X, VECTOR_Y)),
-        (FRAME_ROTATION, (QUATERNION_Z, QUATERNION_W)),
+        (wire.FRAME_TRANSLATION, (wire.VECTOR_X, wire.VECTOR_Y)),
+        (wire.FRAME_ROTATION, (wire.QUATERNION_Z, wire.QUATERNION_W)),
     ):
         here = c.has(field << 3 | 2)
         inner_stop = np.where(here, c.pos + 2 + b[c.pos + 1].astype(np.int64), c.pos)
         c.pos[here] += 2
         inner = _Cursor(b, c.pos, inner_stop)
-        if field == FRAME_TRANSLATION:
+        if field == wire.FRAME_TRANSLATION:
             out[:, 0], out[:, 1] = inner.double(a, f8), inner.double(z, f8)
         else:
             out[:, 2], out[:, 3] = inner.double(a, f8), inner.double(z, f8)
@@ -215,10 +185,10 @@ def _camera(b: np.ndarray, f8: np.ndarray, start: np.ndarray, stop: np.ndarray) 
     c = _Cursor(b, start, stop)
     c.varint(1)  # episode
     c.varint(2)  # step
-    visible = c.varint(CAMERA_VISIBLE) != 0
-    g_x = c.double(CAMERA_G_X, f8)
-    g_h = c.double(CAMERA_G_H, f8)
-    side = c.varint(CAMERA_SIDE).view(np.int64).astype(np.int32)  # int32: sign-extended
+    visible = c.varint(wire.CAMERA_VISIBLE) != 0
+    g_x = c.double(wire.CAMERA_G_X, f8)
+    g_h = c.double(wire.CAMERA_G_H, f8)
+    side = c.varint(wire.CAMERA_SIDE).view(np.int64).astype(np.int32)  # int32: sign-extended
     c.done("a Camera message")
     return np.stack([visible.astype(np.float64), g_x, g_h, side.astype(np.float64)], axis=1)
 
@@ -277,26 +247,26 @@ def _decode(
             raise Unsupported(f"{topic}: a chunk's messages are not its episode's decisions")
         k = np.arange(n) - np.repeat(ends[steps > 0] - chunk_steps, chunk_steps)
         entry = (
-            np.repeat(first, count) + INDEX_ENTRY * k
+            np.repeat(first, count) + layout.INDEX_ENTRY * k
         )  # (log time, offset) pairs of 8 bytes each
         at = file_u8[entry + 8].astype(np.int64) + np.repeat(bases[:-1], count)
         return file_u8[entry], at
 
     t_ns, at = where(m.TOPIC_SONAR)
-    if n and (np.any(b[at] != OP_MESSAGE)):
+    if n and (np.any(b[at] != layout.OP_MESSAGE)):
         raise Unsupported("a message index entry that is not a message")
     stop = at + 9 + u8[at + 1].astype(np.int64)
     ranges = stop - 8 * N_SONAR
     if n and (
-        np.any(ranges - len(prefix) < at + MESSAGE_HEADER)
+        np.any(ranges - len(prefix) < at + layout.MESSAGE_HEADER)
         or not _equal(u8, ranges - len(prefix), prefix)
     ):
         raise Unsupported("a LaserScan laid out otherwise than navlearn writes it")
     sonar = f8[ranges[:, None] + 8 * np.arange(N_SONAR)]
     _, at = where(m.TOPIC_POSE)
-    pose = _pose(b, u8, f8, at + MESSAGE_HEADER, at + 9 + u8[at + 1].astype(np.int64))
+    pose = _pose(b, u8, f8, at + layout.MESSAGE_HEADER, at + 9 + u8[at + 1].astype(np.int64))
     _, at = where(m.TOPIC_CAMERA)
-    camera = _camera(b, f8, at + MESSAGE_HEADER, at + 9 + u8[at + 1].astype(np.int64))
+    camera = _camera(b, f8, at + layout.MESSAGE_HEADER, at + 9 + u8[at + 1].astype(np.int64))
     row = np.repeat(np.arange(k), steps)
     return ColumnBatch(
         t=t_ns.astype(np.float64) / 1e9,
@@ -349,27 +319,27 @@ def column_batches(rec: Source, batch_bytes: int = 8 << 20) -> Iterator[ColumnBa
     cut = True
     with open(rec.path, "rb") as f:
         size = f.seek(0, 2)
-        if size < len(MAGIC):
+        if size < len(layout.MAGIC):
             raise Unsupported("shorter than the MCAP magic")
         mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
     view = memoryview(mm)
     # the file as unaligned little-endian u64 at every byte (message index entries)
     file_u8 = np.ndarray((max(size - 7, 0),), dtype="<u8", buffer=mm, strides=(1,))
     try:
-        if view[: len(MAGIC)] != MAGIC:
+        if view[: len(layout.MAGIC)] != layout.MAGIC:
             raise Unsupported("no MCAP magic")
-        pos = len(MAGIC)
+        pos = len(layout.MAGIC)
         while pos + 9 <= size:
-            op, length = REC.unpack_from(mm, pos)
+            op, length = layout.REC.unpack_from(mm, pos)
             body = pos + 9
             end = body + length
             if end > size:
                 break  # cut inside a record
-            if op == OP_CHUNK:
-                t0, t1, usize, crc = CHUNK_HEAD.unpack_from(mm, body)
+            if op == layout.OP_CHUNK:
+                t0, t1, usize, crc = layout.CHUNK_HEAD.unpack_from(mm, body)
                 try:
-                    data = chunk_data(view[body + CHUNK_HEAD.size : end], usize, crc)
-                except UnknownCompression:
+                    data = layout.chunk_data(view[body + layout.CHUNK_HEAD.size : end], usize, crc)
+                except layout.UnknownCompression:
                     data = None
                 if data is None:
                     break  # a damaged chunk: the cut
@@ -378,15 +348,15 @@ def column_batches(rec: Source, batch_bytes: int = 8 << 20) -> Iterator[ColumnBa
                 index: dict[int, tuple[int, int]] = {}
                 nxt = end
                 index_cut = False  # the file ends in the indexes
-                while nxt + 9 <= size and mm[nxt] == OP_MESSAGE_INDEX:
-                    _, ilen = REC.unpack_from(mm, nxt)
+                while nxt + 9 <= size and mm[nxt] == layout.OP_MESSAGE_INDEX:
+                    _, ilen = layout.REC.unpack_from(mm, nxt)
                     if nxt + 9 + ilen > size:
                         index_cut = True
                         break
-                    cid, nbytes = INDEX_HEAD.unpack_from(mm, nxt + 9)
-                    if 6 + nbytes != ilen or nbytes % INDEX_ENTRY:
+                    cid, nbytes = layout.INDEX_HEAD.unpack_from(mm, nxt + 9)
+                    if 6 + nbytes != ilen or nbytes % layout.INDEX_ENTRY:
                         raise Unsupported("a message index record of a wrong length")
-                    index[cid] = (nxt + 15, nbytes // INDEX_ENTRY)
+                    index[cid] = (nxt + 15, nbytes // layout.INDEX_ENTRY)
                     nxt += 9 + ilen
                 if index_cut or (t0 != t1 and not index and nxt + 9 > size):
                     break  # cut in or right after the chunk's indexes: no /episode follows
@@ -397,7 +367,7 @@ def column_batches(rec: Source, batch_bytes: int = 8 << 20) -> Iterator[ColumnBa
                         raise Unsupported("two decision chunks for one episode")
                     pending = (data, index)
                 else:
-                    messages = message_list(data, channels)
+                    messages = layout.message_list(data, channels)
                     topics = {name: c for c, name in channels.items()}
                     for topic, _t, msg in messages:
                         if topic == m.TOPIC_EPISODE:
@@ -415,13 +385,13 @@ def column_batches(rec: Source, batch_bytes: int = 8 << 20) -> Iterator[ColumnBa
                         _release(mm, nxt)
                 pos = nxt
                 continue
-            if op == OP_FOOTER:
-                cut = bytes(view[end : end + len(MAGIC)]) != MAGIC
+            if op == layout.OP_FOOTER:
+                cut = bytes(view[end : end + len(layout.MAGIC)]) != layout.MAGIC
                 break
-            if op == OP_CHANNEL:
-                register_channel(bytes(view[body:end]), channels)
+            if op == layout.OP_CHANNEL:
+                layout.register_channel(bytes(view[body:end]), channels)
                 topics = {name: c for c, name in channels.items()}
-            elif op == OP_MESSAGE:
+            elif op == layout.OP_MESSAGE:
                 raise Unsupported("a message outside any chunk")
             pos = end
         if len(batch):

@@ -62,7 +62,7 @@ class Recording:
     # decision chunks that failed their check (their sensor rows are lost, their
     # episodes stand: an episode's columns travel in its /episode message)
     damaged: int = 0
-    # the navlearn.record.repack metadata of a file written by `navlearn repack` (its source,
+    # the navlearn.repack metadata of a file written by `navlearn repack` (its source,
     # whether that was cut off), else empty
     repack: dict[str, Any] = field(default_factory=dict)
     _spec: Any = field(default=None, repr=False, compare=False)
