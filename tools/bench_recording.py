@@ -23,7 +23,8 @@
     the columns from the readings, the columnar encoding of the six decision topics
     (``navlearn.record.pbcolumns``), zstd, the ``/episode`` message; and, for comparison, the
     six protobuf objects a decision that the Recorder serialised before; set against the
-    measured cost 1/rec - 1/plain of (a).
+    measured cost 1/rec - 1/plain of (a); and the writer process's work a decision with
+    each codec (``--codec``: ``Recorder(codec=...)``), set against a plain decision.
 (e) layout ablation, for the reasons in ``navlearn/record/recorder.py``: the largest recording
     rewritten message for message with the mcap library's Writer in other layouts (with
     per-message indexes; one 4 MiB chunk for many episodes instead of two chunks per
@@ -375,14 +376,13 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
     from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
 
     from navlearn.record import messages as m
-    from navlearn.record.episode_file import (
+    from navlearn.record.decision_codec import (
         DECISION_TOPICS,
         FLOAT_COLUMNS,
         INT_COLUMNS,
-        decision_columns,
         decision_template,
-        episode_rows,
     )
+    from navlearn.record.episode_file import decision_columns, episode_rows
     from navlearn.record.mcap_writer import zstd_compressor
     from navlearn.replay.reader import open_recording
     from navlearn.sim.env import Reading
@@ -477,6 +477,37 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
             fn()
             ts.append(time.perf_counter() - t0)
         out[name + "_us_per_decision"] = statistics.median(ts) / decisions_total * 1e6
+    out.update(writer_work(rows, episodes, repeats))
+    return out
+
+
+def writer_work(rows: list, episodes: list, repeats: int) -> dict[str, float]:
+    """What the writer process does per decision with each codec: ``EpisodeFile.episode``
+    (columns, the codec, the message index, zstd, the /episode message) on the episodes
+    of (f), to /dev/null, CPU time (us a decision). With a writer process the training
+    process does not wait only while this stays under its own time a decision."""
+    import numpy as np
+
+    from navlearn.record.decision_codec import CODECS
+    from navlearn.record.episode_file import EpisodeEnd, EpisodeFile
+
+    ends = [
+        EpisodeEnd(i, 0, 1, False, True, 0, int(np.sum(d[:, 3]))) for (i, _, _), (_, d) in
+        zip(episodes, rows, strict=True)
+    ]  # fmt: skip
+    n = sum(len(d) for _, d in rows)
+    out = {}
+    for codec in CODECS:
+        ts = []
+        for _ in range(repeats):
+            with open(os.devnull, "wb") as sink:
+                ef = EpisodeFile(sink, metadata={}, attachments={}, scene=b"", world="E1",
+                                 codec=codec)  # fmt: skip
+                c0 = time.process_time()
+                for (r, d), end in zip(rows, ends, strict=True):
+                    ef.episode(r, d, end)
+                ts.append(time.process_time() - c0)
+        out[f"writer_{codec}_us_per_decision"] = statistics.median(ts) / n * 1e6
     return out
 
 
@@ -742,6 +773,8 @@ def main(argv: list[str] | None = None) -> int:
             "zstd_us_per_decision",
             "episode_message_us_per_decision",
             "before_per_message_protobuf_us_per_decision",
+            "writer_columns_us_per_decision",
+            "writer_protobuf_us_per_decision",
         ):
             say(f"  {k.replace('_us_per_decision', ''):<34} {f[k]:>7.1f}")
 

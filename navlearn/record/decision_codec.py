@@ -143,49 +143,55 @@ class DecisionCodec(Protocol):
 
 
 class ProtobufCodec:
-    """The reference codec: a protobuf object per message, ``SerializeToString``, and a
-    ``struct``-packed record head."""
+    """The reference codec: a protobuf message per record, ``SerializeToString``, and a
+    ``struct``-packed record head. The two Foxglove messages are reused from decision to
+    decision (every field set each time), as the Recorder did before ``pbcolumns``."""
 
     def __init__(self, channels: dict[str, int]) -> None:
         self.channels = [channels[t] for t in DECISION_TOPICS]
-        self._times = ["t1" if t == m.TOPIC_REWARD else "t0" for t in DECISION_TOPICS]
-
-    def messages(self, i: dict[str, int], f: dict[str, float]) -> list[Any]:
-        """One decision's six protobuf messages, from its row of each matrix by name."""
         LaserScan, FrameTransform, _ = foxglove_classes()
-        scan = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)
-        scan.pose.orientation.w = 1.0
-        scan.timestamp.seconds, scan.timestamp.nanos = i["sec"], i["nanos"]
-        scan.ranges[:] = [f[c] for c in SONAR_COLUMNS]
-        tf = FrameTransform(parent_frame_id="world", child_frame_id="robot")
-        tf.timestamp.seconds, tf.timestamp.nanos = i["sec"], i["nanos"]
-        tf.translation.x, tf.translation.y = f["x"], f["y"]
-        tf.rotation.z, tf.rotation.w = f["qz"], f["qw"]
-        ep, st = i["episode"], i["step"]
-        camera = m.Camera(episode=ep, step=st, visible=bool(i["visible"]), g_x=f["g_x"],
-                          g_h=f["g_h"], side=i["side"])  # fmt: skip
-        reward = m.Reward(episode=ep, step=st, reward=f["reward"], next_state=i["next_state"],
-                          terminated=bool(i["terminated"]), truncated=bool(i["truncated"]),
-                          learned=bool(i["learned"]), ticks=i["ticks"])  # fmt: skip
-        state = m.State(episode=ep, step=st, index=i["state"])
-        action = m.Action(episode=ep, step=st, index=i["action"], mode=i["mode"])
+        self._scan = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)
+        self._scan.pose.orientation.w = 1.0
+        self._tf = FrameTransform(parent_frame_id="world", child_frame_id="robot")
+
+    def messages(self, iv: list[int], fv: list[float]) -> list[Any]:
+        """One decision's six protobuf messages, in DECISION_TOPICS order, from its row of
+        each matrix (``ints[k].tolist()``, ``floats[k].tolist()``)."""
+        i, f = _I, _F
+        scan, tf = self._scan, self._tf
+        sec, nanos, ep, st = iv[i["sec"]], iv[i["nanos"]], iv[i["episode"]], iv[i["step"]]
+        scan.timestamp.seconds, scan.timestamp.nanos = sec, nanos
+        scan.ranges[:] = fv[f["sonar0"] :]
+        tf.timestamp.seconds, tf.timestamp.nanos = sec, nanos
+        tf.translation.x, tf.translation.y = fv[f["x"]], fv[f["y"]]
+        tf.rotation.z, tf.rotation.w = fv[f["qz"]], fv[f["qw"]]
+        camera = m.Camera(episode=ep, step=st, visible=bool(iv[i["visible"]]), g_x=fv[f["g_x"]],
+                          g_h=fv[f["g_h"]], side=iv[i["side"]])  # fmt: skip
+        state = m.State(episode=ep, step=st, index=iv[i["state"]])
+        action = m.Action(episode=ep, step=st, index=iv[i["action"]], mode=iv[i["mode"]])
+        reward = m.Reward(episode=ep, step=st, reward=fv[f["reward"]],
+                          next_state=iv[i["next_state"]], terminated=bool(iv[i["terminated"]]),
+                          truncated=bool(iv[i["truncated"]]), learned=bool(iv[i["learned"]]),
+                          ticks=iv[i["ticks"]])  # fmt: skip
         return [scan, camera, tf, state, action, reward]
 
     def encode_with_lengths(self, ints: np.ndarray, floats: np.ndarray) -> tuple[bytes, np.ndarray]:
         out = []
         lengths = np.zeros((len(ints), len(DECISION_TOPICS)), np.int64)
+        pack, channels = MESSAGE_RECORD_HEAD.pack, self.channels
+        t0, t1, reward = _I["t0"], _I["t1"], DECISION_TOPICS.index(m.TOPIC_REWARD)
         for row, (iv, fv) in enumerate(zip(ints.tolist(), floats.tolist(), strict=True)):
-            i = dict(zip(INT_COLUMNS, iv, strict=True))
-            f = dict(zip(FLOAT_COLUMNS, fv, strict=True))
-            for k, msg in enumerate(self.messages(i, f)):
+            for k, msg in enumerate(self.messages(iv, fv)):
                 data = msg.SerializeToString()
-                t = i[self._times[k]]
-                lengths[row, k] = MSG.size + len(data)
-                out.append(
-                    MESSAGE_RECORD_HEAD.pack(OP_MESSAGE, lengths[row, k], self.channels[k], 0, t, t)
-                )
-                out.append(data)
+                t = iv[t1 if k == reward else t0]
+                size = MSG.size + len(data)
+                lengths[row, k] = size
+                out += (pack(OP_MESSAGE, size, channels[k], 0, t, t), data)
         return b"".join(out), lengths
+
+
+_I = {c: i for i, c in enumerate(INT_COLUMNS)}
+_F = {c: i for i, c in enumerate(FLOAT_COLUMNS)}
 
 
 CODECS = ("columns", "protobuf")  # decision_codec's names

@@ -56,7 +56,7 @@ class Recording:
     # every attachment's bytes by name (the last of each name), read in one walk of the
     # file at the first look-up: a few tables of a few hundred KB
     _attachments: dict[str, bytes | None] | None = field(default=None, repr=False, compare=False)
-    # False once the batch sensor decoder (replay_columns) handed a read over to the
+    # False once the batch sensor decoder (navlearn.replay.columns) handed a read over to the
     # message-by-message one
     fast_sensors: bool = True
     # decision chunks that failed their check (their sensor rows are lost, their
