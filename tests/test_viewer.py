@@ -35,7 +35,7 @@ from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import record_training
 from navlearn.record import messages as m
 from navlearn.replay import columns as replay_columns
-from navlearn.replay import reader as replay
+from navlearn.replay import layout as replay
 from navlearn.replay.reader import open_recording
 from navlearn.sim.noise import OFF
 from navlearn.sim.sensors import SensorGeometry, sonar_ranges
@@ -536,8 +536,8 @@ def test_the_readers_record_layout_is_the_mcap_librarys() -> None:
     while data[at] != replay.OP_MESSAGE:
         at += 9 + struct.unpack_from("<Q", data, at + 1)[0]
     length = struct.unpack_from("<Q", data, at + 1)[0]
-    assert replay._MSG.unpack_from(data, at + 9) == (ch, 7, 123456789, 987654321)
-    assert data[at + 9 + replay._MSG.size : at + 9 + length] == b"xyz"
+    assert replay.MSG.unpack_from(data, at + 9) == (ch, 7, 123456789, 987654321)
+    assert data[at + 9 + replay.MSG.size : at + 9 + length] == b"xyz"
 
 
 def test_reruns_own_mcap_importer_decodes_a_recording(

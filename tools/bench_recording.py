@@ -4,7 +4,7 @@
     ``LearnConfig(eval_every=10**9, eval_trials=1)`` so that greedy evaluation does not
     dominate: the one evaluation ``train`` runs at its last trial has a single trial) with
     and without the :class:`navlearn.record.recorder.Recorder`, attached exactly as
-    ``navlearn.learn.runs.record_training`` does it (``runs.recorder_factory``), interleaved
+    ``navlearn.learn.runs.record_training`` does it (``Recorder(make_env(...))``), interleaved
     repeat by repeat. Times are end to end: the recorded run includes opening the file,
     the initial attachments and ``Recorder.finish`` (final attachments, summary, fsync).
     Reported: decisions/s of each and the cost ratio 1 - rec/plain (target <= 25 %).
@@ -23,7 +23,8 @@
     the columns from the readings, the columnar encoding of the six decision topics
     (``navlearn.record.pbcolumns``), zstd, the ``/episode`` message; and, for comparison, the
     six protobuf objects a decision that the Recorder serialised before; set against the
-    measured cost 1/rec - 1/plain of (a).
+    measured cost 1/rec - 1/plain of (a); and the writer process's work a decision with
+    each codec (``--codec``: ``Recorder(codec=...)``), set against a plain decision.
 (e) layout ablation, for the reasons in ``navlearn/record/recorder.py``: the largest recording
     rewritten message for message with the mcap library's Writer in other layouts (with
     per-message indexes; one 4 MiB chunk for many episodes instead of two chunks per
@@ -35,10 +36,10 @@
 
 Reproduce (from the repository root; about 12 minutes on a shared 2-core machine):
 
-    /tmp/venv/bin/python tools/bench_recording.py --trials 1500 --repeats 5 \
+    python tools/bench_recording.py --trials 1500 --repeats 5 \
         --until-seeds 0 1 2 --durable-trials 1000 --durable-repeats 3 --ablation --breakdown
-    /tmp/venv/bin/python tools/bench_recording.py --json ...   # machine-readable
-    /tmp/venv/bin/python tools/bench_recording.py --repeats 9 --until-seeds \
+    python tools/bench_recording.py --json ...   # machine-readable
+    python tools/bench_recording.py --repeats 9 --until-seeds \
         --durable-repeats 0 --against 5b909ff                   # (a) and (g) only
 """
 
@@ -61,9 +62,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from navlearn.learn.learner import LearnConfig, train
+from navlearn.learn.learner import LearnConfig, make_env, train
 from navlearn.learn.qlearning import new_q, new_visits
-from navlearn.learn.runs import recorder_factory, run_metadata
+from navlearn.learn.runs import initial_attachments, run_metadata
 from navlearn.record.recorder import Recorder
 from navlearn.sim.world import load_world
 from navlearn.state.quantizer import default_spec
@@ -99,15 +100,15 @@ def one_run(
     durable: bool | None = None,
     recorder_cls: type = Recorder,
     writer: str = "auto",
+    codec: str = "columns",
 ) -> dict[str, Any]:
     """One training run, recorded to ``out`` (or not, when ``out`` is None).
 
-    ``durable=None`` attaches the recorder with ``runs.recorder_factory`` (what
-    ``navlearn train`` does, with ``writer``, by default ``auto`` as there: a writer
-    process when there are two CPUs, pinned to :data:`WRITER_CPUS`); True/False builds
-    the same Recorder with that ``durable``, inline.
-    ``recorder_cls`` (another commit's Recorder, see :func:`recorder_at`) is built the
-    way ``recorder_factory`` builds this one.
+    ``durable=None`` builds the Recorder as ``record_training`` does (what ``navlearn
+    train`` does, with ``writer``, by default ``auto`` as there: a writer process when
+    there are two CPUs, pinned to :data:`WRITER_CPUS`), with ``codec``
+    (``Recorder(codec=...)``); True/False builds it with that ``durable``, inline, and
+    so is ``recorder_cls`` (another commit's Recorder, see :func:`recorder_at`).
     """
     if recorder_cls is not Recorder and durable is None:
         durable = False  # another commit's Recorder, or this one with other options
@@ -115,36 +116,20 @@ def one_run(
     spec = default_spec()
     config = LearnConfig(eval_every=10**9, eval_trials=1)
     q0, v0 = new_q(spec.n_states), new_visits(spec.n_states)
-    wrap = None
-    holder: list[Recorder] = []
+    rec: Any = None
     t0 = time.perf_counter()
     c0 = time.process_time()
     if out is not None:
         meta = run_metadata("learning", w, seed, config, spec, trials=trials)
-        if durable is None:
-            factory, holder = recorder_factory(out, meta, q0, v0, force=True, writer=writer)
-
-            def wrap(env: Any) -> Recorder:
-                rec = factory(env)
-                if rec.writer_pid is not None and WRITER_CPUS is not None:
-                    os.sched_setaffinity(rec.writer_pid, WRITER_CPUS)
-                return rec
+        env, atts = make_env(w, spec, config), initial_attachments(q0, v0)
+        if durable is None:  # as record_training builds it, with this writer and codec
+            rec = Recorder(env, out, metadata=meta, attachments=atts, force=True,
+                           writer=writer, codec=codec)  # fmt: skip
         else:
-
-            def wrap(env: Any) -> Recorder:
-                rec = recorder_cls(
-                    env,
-                    out,
-                    metadata=meta,
-                    attachments={"q_initial.npy": q0, "visits_initial.npy": v0},
-                    force=True,
-                    durable=durable,
-                )
-                if getattr(rec, "writer_pid", None) is not None and WRITER_CPUS is not None:
-                    os.sched_setaffinity(rec.writer_pid, WRITER_CPUS)
-                holder.append(rec)
-                return rec
-
+            rec = recorder_cls(env, out, metadata=meta, attachments=atts, force=True,
+                               durable=durable)  # fmt: skip
+        if getattr(rec, "writer_pid", None) is not None and WRITER_CPUS is not None:
+            os.sched_setaffinity(rec.writer_pid, WRITER_CPUS)
     res = train(
         w,
         spec=spec,
@@ -153,10 +138,10 @@ def one_run(
         trials=trials,
         q_init=q0,
         visits_init=v0,
-        env_wrap=wrap,
+        env=rec,
     )
-    if holder:
-        holder[0].finish(
+    if rec is not None:
+        rec.finish(
             attachments={"q_final.npy": res.q, "visits_final.npy": res.visits},
             result={"trials": res.trials, "decisions": res.decisions},
         )
@@ -173,11 +158,17 @@ def one_run(
 
 
 def overhead(
-    world: str, seed: int, trials: int, repeats: int, work: Path, writer: str
+    world: str,
+    seed: int,
+    trials: int,
+    repeats: int,
+    work: Path,
+    writer: str,
+    codec: str = "columns",
 ) -> dict[str, Any]:
     """(a): plain and recorded runs of the same training, interleaved."""
     one_run(world, seed, min(trials, 200), None)  # warm-up: imports, caches
-    one_run(world, seed, min(trials, 200), work / "warmup.mcap", writer=writer)
+    one_run(world, seed, min(trials, 200), work / "warmup.mcap", writer=writer, codec=codec)
     plain: list[float] = []
     rec: list[float] = []
     plain_cpu: list[float] = []
@@ -188,7 +179,8 @@ def overhead(
         # alternate which goes first, so a drift in machine speed hits both
         order = ("plain", "rec") if r % 2 == 0 else ("rec", "plain")
         for kind in order:
-            x = one_run(world, seed, trials, None if kind == "plain" else path, writer=writer)
+            out = None if kind == "plain" else path
+            x = one_run(world, seed, trials, out, writer=writer, codec=codec)
             (plain if kind == "plain" else rec).append(x["decisions_per_s"])
             (plain_cpu if kind == "plain" else rec_cpu).append(x["decisions_per_cpu_s"])
             decisions.add(x["decisions"])
@@ -358,15 +350,14 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
     from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
 
     from navlearn.record import messages as m
-    from navlearn.record.episode_file import (
+    from navlearn.record.decision_codec import (
         DECISION_TOPICS,
         FLOAT_COLUMNS,
         INT_COLUMNS,
-        _zstd_compressor,
-        decision_columns,
         decision_template,
-        episode_rows,
     )
+    from navlearn.record.episode_file import decision_columns, episode_rows
+    from navlearn.record.mcap_writer import zstd_compressor
     from navlearn.replay.reader import open_recording
     from navlearn.sim.env import Reading
 
@@ -395,7 +386,7 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
         decision_columns(a, b, 0, i) for (i, _, _), (a, b) in zip(episodes, rows, strict=True)
     ]
     raws = [template.encode(a, b) for a, b in columns]
-    zstd = _zstd_compressor()
+    zstd = zstd_compressor()
 
     def columns_pass() -> None:
         for i, r, d in episodes:
@@ -460,6 +451,37 @@ def breakdown(path: Path, repeats: int = 3) -> dict[str, float]:
             fn()
             ts.append(time.perf_counter() - t0)
         out[name + "_us_per_decision"] = statistics.median(ts) / decisions_total * 1e6
+    out.update(writer_work(rows, episodes, repeats))
+    return out
+
+
+def writer_work(rows: list, episodes: list, repeats: int) -> dict[str, float]:
+    """What the writer process does per decision with each codec: ``EpisodeFile.episode``
+    (columns, the codec, the message index, zstd, the /episode message) on the episodes
+    of (f), to /dev/null, CPU time (us a decision). With a writer process the training
+    process does not wait only while this stays under its own time a decision."""
+    import numpy as np
+
+    from navlearn.record.decision_codec import CODECS
+    from navlearn.record.episode_file import EpisodeEnd, EpisodeFile
+
+    ends = [
+        EpisodeEnd(i, 0, 1, False, True, 0, int(np.sum(d[:, 3]))) for (i, _, _), (_, d) in
+        zip(episodes, rows, strict=True)
+    ]  # fmt: skip
+    n = sum(len(d) for _, d in rows)
+    out = {}
+    for codec in CODECS:
+        ts = []
+        for _ in range(repeats):
+            with open(os.devnull, "wb") as sink:
+                ef = EpisodeFile(sink, metadata={}, attachments={}, scene=b"", world="E1",
+                                 codec=codec)  # fmt: skip
+                c0 = time.process_time()
+                for (r, d), end in zip(rows, ends, strict=True):
+                    ef.episode(r, d, end)
+                ts.append(time.process_time() - c0)
+        out[f"writer_{codec}_us_per_decision"] = statistics.median(ts) / n * 1e6
     return out
 
 
@@ -652,6 +674,12 @@ def main(argv: list[str] | None = None) -> int:
         help="(a)'s Recorder writer; auto: as navlearn train resolves it before pinning",
     )
     parser.add_argument(
+        "--codec",
+        choices=["columns", "protobuf"],
+        default="columns",
+        help="(a)'s Recorder codec: column-wise (the default) or SerializeToString (reference)",
+    )
+    parser.add_argument(
         "--writer-cpus",
         choices=["spare", "same"],
         default="spare",
@@ -684,9 +712,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     say(
         f"(a) overhead: {args.world}, seed {args.seed}, {args.trials} trials x {args.repeats} "
-        f"interleaved repeats, {pinned}, writer {writer}"
+        f"interleaved repeats, {pinned}, writer {writer}, codec {args.codec}"
     )
-    a = overhead(args.world, args.seed, args.trials, args.repeats, args.dir, writer)
+    a = overhead(args.world, args.seed, args.trials, args.repeats, args.dir, writer, args.codec)
     out["overhead"] = a
     say(f"  {'run':<10} {'median decisions/s':>19} {'min..max':>17}")
     for name, key in (("plain", "plain_decisions_per_s"), ("recorded", "recorded_decisions_per_s")):
@@ -719,6 +747,8 @@ def main(argv: list[str] | None = None) -> int:
             "zstd_us_per_decision",
             "episode_message_us_per_decision",
             "before_per_message_protobuf_us_per_decision",
+            "writer_columns_us_per_decision",
+            "writer_protobuf_us_per_decision",
         ):
             say(f"  {k.replace('_us_per_decision', ''):<34} {f[k]:>7.1f}")
 

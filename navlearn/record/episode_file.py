@@ -1,4 +1,4 @@
-"""The MCAP file of a recording: its record layout, the episode codec and the writer.
+"""The MCAP file of a recording: the episode codec and the file it writes.
 
 :class:`EpisodeFile` writes a recording one whole episode at a time (the attachments
 and the world at the start, then each episode as one chunk, then the final attachments
@@ -12,24 +12,31 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
 import os
 import signal
 import struct
-import zlib
 from collections.abc import Sequence
 from itertools import chain
 from pathlib import Path
 from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
-from mcap.records import ChunkIndex
-from mcap.writer import CompressionType, IndexType, Writer
+from mcap.writer import CompressionType, IndexType
 from mcap_protobuf.schema import register_schema
 
 from navlearn import __version__
 from navlearn.record import messages as m
-from navlearn.record.pbcolumns import RowTemplate, tag, varint
+from navlearn.record.decision_codec import (
+    DECISION_TOPICS,
+    FLOAT_COLUMNS,
+    INT_COLUMNS,
+    DecisionCodec,
+    decision_codec,
+    foxglove_classes,
+)
+from navlearn.record.mcap_writer import EpisodeWriter, RawChunk
+from navlearn.record.pbcolumns import tag, varint
+from navlearn.replay.layout import MESSAGE_RECORD_HEAD, MSG, OP_MESSAGE
 from navlearn.sim.world import World
 
 NS = 1_000_000_000  # nanoseconds per second
@@ -38,136 +45,6 @@ PROFILE = "navlearn"
 # Each episode is two chunks: its decisions (log times t0 < t1), then its /episode message
 # alone (start time == end time). A reader that only needs episodes reads the second kind.
 LAYOUT = "episode-chunks-v1"
-
-
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, times
-# Chunk: opcode, record length, start and end time, uncompressed size and crc, len(compression)
-_CHUNK_HEAD = struct.Struct("<BQQQQII")
-# MessageIndex: opcode, record length, channel id, byte length of its (log time, offset) pairs
-_INDEX_HEAD = struct.Struct("<BQHI")
-
-
-class RawChunk(NamedTuple):
-    """A chunk of message records packed by the caller, for :meth:`EpisodeWriter.add_raw_chunks`."""
-
-    raw: bytes  # message records, uncompressed
-    counts: dict[int, int]  # messages per channel id
-    t_min: int  # least and greatest log time, ns
-    t_max: int
-    # per channel id, its messages' (log time, offset in raw) as a (k, 2) uint64 array,
-    # in log-time order; None: no message index (the compact layout)
-    index: list[tuple[int, np.ndarray]] | None = None
-
-
-_ZSTD: list[Any] = []
-
-
-def _zstd_compressor() -> Any:
-    """One zstd compressor for every chunk (making one per call costs ~150 us).
-
-    Level 3 (the default) with match tables sized for an episode's chunk (tens of KB)
-    rather than for megabytes: as small as the default's output (+0.7 B a decision) and
-    a quarter faster in a training run, where the large tables fall out of the cache
-    between episodes (docs/recording.md).
-    """
-    if not _ZSTD:
-        import zstandard
-
-        params = zstandard.ZstdCompressionParameters(
-            compression_level=3, window_log=15, hash_log=12, chain_log=12
-        )
-        _ZSTD.append(zstandard.ZstdCompressor(compression_params=params))
-    return _ZSTD[0]
-
-
-class EpisodeWriter(Writer):
-    """The ``mcap`` library's Writer, plus one fast path for a whole episode of messages.
-
-    ``Writer.add_message`` costs about 3.7 us a message in Python (a record object, the
-    statistics, per-message index bookkeeping); at six messages a decision that alone was
-    half the cost of a training step. :meth:`add_raw_chunks` writes chunks of message
-    records the Recorder packed itself (``pbcolumns``, ``struct``), each followed by its
-    message indexes when it is given them, and keeps the library's chunk index and
-    statistics, so the file is the one ``add_message`` + ``flush`` would write
-    (``tests/test_recording.py`` reads every file with the plain ``mcap`` reader, and
-    ``tests/test_js_readers.py`` with ``@mcap/core``'s indexed reader). It uses the
-    Writer's private state, so ``pyproject.toml`` pins mcap below 2.
-    """
-
-    def add_raw_chunks(self, chunks: list[RawChunk]) -> None:
-        """Write several chunks of packed message records at once, in one stream write.
-
-        Each is a :class:`RawChunk`: message records already packed, the number of
-        messages of each channel id in them, their least and greatest log time, and the
-        chunk's message index (or None: a chunk without one, the compact layout).
-        """
-        # whatever add_message left pending goes first (without flushing the OS buffer)
-        self._Writer__finalize_chunk()  # type: ignore[attr-defined]
-        self._Writer__flush()  # type: ignore[attr-defined]
-        stats = self._Writer__statistics  # type: ignore[attr-defined]
-        compression = self._Writer__compression  # type: ignore[attr-defined]
-        stream = self._Writer__stream  # type: ignore[attr-defined]
-        start = stream.tell()
-        records = []
-        for raw, counts, t_min, t_max, index in chunks:
-            for channel, k in counts.items():
-                stats.channel_message_counts[channel] += k
-            if stats.message_count == 0:
-                stats.message_start_time = t_min
-            else:
-                stats.message_start_time = min(t_min, stats.message_start_time)
-            stats.message_end_time = max(t_max, stats.message_end_time)
-            stats.message_count += sum(counts.values())
-            stats.chunk_count += 1
-            if compression == CompressionType.NONE:
-                name, data = b"", raw
-            elif compression == CompressionType.ZSTD:
-                name, data = b"zstd", _zstd_compressor().compress(raw)
-            else:
-                import lz4.frame
-
-                name, data = b"lz4", lz4.frame.compress(raw)
-            # the Chunk record (mcap spec), packed here: the library's record builder
-            # costs more than the rest of a chunk together
-            head = _CHUNK_HEAD.pack(
-                0x06,
-                8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data),
-                t_min,
-                t_max,
-                len(raw),
-                zlib.crc32(raw),
-                len(name),
-            )
-            record = b"".join((head, name, struct.pack("<Q", len(data)), data))
-            records.append(record)
-            offsets: dict[int, int] = {}
-            at = start + len(record)  # the message index records follow the chunk
-            for channel, entries in index or ():
-                offsets[channel] = at
-                body = entries.astype("<u8", copy=False).tobytes()
-                records.append(_INDEX_HEAD.pack(0x07, 6 + len(body), channel, len(body)) + body)
-                at += _INDEX_HEAD.size + len(body)
-            self._Writer__chunk_indices.append(  # type: ignore[attr-defined]
-                ChunkIndex(
-                    message_start_time=t_min,
-                    message_end_time=t_max,
-                    chunk_start_offset=start,
-                    chunk_length=len(record),
-                    message_index_offsets=offsets,
-                    message_index_length=at - start - len(record),
-                    compression=name.decode(),
-                    compressed_size=len(data),
-                    uncompressed_size=len(raw),
-                )
-            )
-            start = at
-        out = b"".join(records)
-        if self._Writer__enable_data_crcs:  # type: ignore[attr-defined]
-            self._Writer__data_section_crc = zlib.crc32(  # type: ignore[attr-defined]
-                out,
-                self._Writer__data_section_crc,  # type: ignore[attr-defined]
-            )
-        stream.write(out)
 
 
 def npy_bytes(array: np.ndarray) -> bytes:
@@ -186,18 +63,9 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def _foxglove():
-    # imported lazily: these modules pull in every Foxglove schema
-    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-    from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-
-    return LaserScan, FrameTransform, SceneUpdate
-
-
 def scene_update(world: World) -> Any:
     """The world as a ``foxglove.SceneUpdate``: field outline, target and obstacles."""
-    _, _, SceneUpdate = _foxglove()
+    _, _, SceneUpdate = foxglove_classes()
     from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 
     msg = SceneUpdate()
@@ -231,106 +99,6 @@ def scene_update(world: World) -> Any:
             cyl.color.r, cyl.color.g, cyl.color.b = rgb
             cyl.color.a = 1.0
     return msg
-
-
-# a decision's messages, in the order they follow each other in a chunk
-DECISION_TOPICS = (
-    m.TOPIC_SONAR,
-    m.TOPIC_CAMERA,
-    m.TOPIC_POSE,
-    m.TOPIC_STATE,
-    m.TOPIC_ACTION,
-    m.TOPIC_REWARD,
-)
-
-
-# the columns of an episode's decisions (decision_columns), as pbcolumns encodes them
-INT_COLUMNS = [
-    "t0",  # log time of the decision's start, ns on the file's clock
-    "t1",  # log time of its end (the reward's)
-    "sec",  # t0 as a header stamp
-    "nanos",
-    "episode",
-    "step",
-    "visible",
-    "side",
-    "state",
-    "next_state",
-    "action",
-    "mode",
-    "learned",
-    "ticks",
-    "terminated",
-    "truncated",
-]
-SONAR_COLUMNS = [f"sonar{i}" for i in range(12)]
-# in the order the template takes them (camera, pose, reward doubles, then the ranges), so
-# the encoder uses the matrix as it is
-FLOAT_COLUMNS = ["g_x", "g_h", "x", "y", "qz", "qw", "reward", *SONAR_COLUMNS]
-
-
-def decision_template(channels: dict[str, int]) -> RowTemplate:
-    """One decision's six MCAP message records (SPEC 5), laid out for :mod:`pbcolumns`."""
-    LaserScan, FrameTransform, _ = _foxglove()
-
-    def number(cls: Any, name: str) -> int:
-        return cls.DESCRIPTOR.fields_by_name[name].number
-
-    def stamp(cls: Any) -> None:  # header stamp: a touched Timestamp, so always present
-        t.begin(number(cls, "timestamp"))
-        t.varint_field(1, "sec")
-        t.varint_field(2, "nanos")
-        t.end()
-
-    def fields(cls: Any, names: list[str], columns: list[str] | None = None) -> None:
-        for name, col in zip(names, columns or names, strict=True):
-            f = cls.DESCRIPTOR.fields_by_name[name]
-            if f.type == f.TYPE_DOUBLE:
-                t.double_field(f.number, col)
-            else:
-                t.varint_field(f.number, col)
-
-    t = RowTemplate(INT_COLUMNS, FLOAT_COLUMNS)
-    for topic in DECISION_TOPICS:
-        time = "t1" if topic == m.TOPIC_REWARD else "t0"
-        t.const(b"\x05")  # opcode Message
-        t.begin(size=8)  # record length: everything after it
-        t.const(struct.pack("<HI", channels[topic], 0))  # channel id, sequence
-        t.uint64(time)  # log time
-        t.uint64(time)  # publish time
-        if topic == m.TOPIC_SONAR:
-            stamp(LaserScan)
-            fixed = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)
-            fixed.pose.orientation.w = 1.0
-            t.const(fixed.SerializeToString())  # frame_id, pose, start/end angle
-            t.packed_doubles(number(LaserScan, "ranges"), SONAR_COLUMNS)
-        elif topic == m.TOPIC_POSE:
-            stamp(FrameTransform)
-            frames = FrameTransform(parent_frame_id="world", child_frame_id="robot")
-            t.const(frames.SerializeToString())
-            t.begin(number(FrameTransform, "translation"))
-            t.double_field(1, "x")
-            t.double_field(2, "y")
-            t.end()
-            t.begin(number(FrameTransform, "rotation"))
-            t.double_field(3, "qz")
-            t.double_field(4, "qw")
-            t.end()
-        elif topic == m.TOPIC_CAMERA:
-            fields(m.Camera, ["episode", "step", "visible", "g_x", "g_h", "side"])
-        elif topic == m.TOPIC_STATE:
-            fields(m.State, ["episode", "step", "index"], ["episode", "step", "state"])
-        elif topic == m.TOPIC_ACTION:
-            fields(
-                m.Action,
-                ["episode", "step", "index", "mode"],
-                ["episode", "step", "action", "mode"],
-            )
-        else:
-            names = ["episode", "step", "reward", "next_state", "terminated", "truncated"]
-            fields(m.Reward, [*names, "learned", "ticks"])
-        t.end()
-    return t
 
 
 _I = {c: i for i, c in enumerate(INT_COLUMNS)}
@@ -474,6 +242,7 @@ class EpisodeFile:
         compression: str = "zstd",
         durable: bool = False,
         message_indexes: bool = True,
+        codec: str = "columns",
     ) -> None:
         self._file = file
         self.durable = durable
@@ -494,7 +263,7 @@ class EpisodeFile:
             file, compression=comp[compression], chunk_size=1 << 22, index_types=index_types
         )
         w.start(profile=PROFILE, library=f"navlearn {__version__}")
-        LaserScan, FrameTransform, SceneUpdate = _foxglove()
+        LaserScan, FrameTransform, SceneUpdate = foxglove_classes()
         ch = {}
         for topic, cls in (
             (m.TOPIC_WORLD, SceneUpdate),
@@ -513,7 +282,8 @@ class EpisodeFile:
         w.add_metadata(m.METADATA_NAME, metadata)
         for name, data in attachments.items():
             w.add_attachment(0, 0, name, "application/x-npy", data)
-        self._template = decision_template(ch)
+        # how the decisions' records are encoded (decision_codec: the same bytes either way)
+        self._codec: DecisionCodec = decision_codec(codec, ch)
         self._world_name = world
         w.add_message(ch[m.TOPIC_WORLD], 0, scene, 0)
         self.flush()
@@ -550,9 +320,9 @@ class EpisodeFile:
         cols = d[:, :3].astype(np.int64).T.tolist()  # actions, modes, learned
         states = ints[:, _I["state"]].tolist()
         data = episode_message(head, states, *cols, d[:, 4].tolist(), tail)
-        raw, lengths = self._template.encode_with_lengths(ints, floats)
+        raw, lengths = self._codec.encode_with_lengths(ints, floats)
         ch = self._ch[m.TOPIC_EPISODE]
-        episode = _MESSAGE_HEAD.pack(0x05, 22 + len(data), ch, 0, t1, t1) + data
+        episode = MESSAGE_RECORD_HEAD.pack(OP_MESSAGE, MSG.size + len(data), ch, 0, t1, t1) + data
         counts = dict.fromkeys(self._decision_channels, n)
         if self.message_indexes:
             decisions = RawChunk(raw, counts, t0, max(t0, t1), self._index(ints, lengths))
