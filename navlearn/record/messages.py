@@ -9,6 +9,8 @@ text, for people and for ``protoc`` users (a test holds it to the embedded descr
 
 from __future__ import annotations
 
+from typing import Any
+
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 PACKAGE = "navlearn"
@@ -40,7 +42,9 @@ OUTCOMES = ("OUTCOME_UNSPECIFIED", "REACHED", "COLLIDED", "TIMEOUT", "OUT_OF_FIE
 MODE_POLICY, MODE_GREEDY, MODE_EXPLORE = 1, 2, 3
 
 # (message, [(field, number, type, enum type or "", repeated)], [(enum, values)])
-_MESSAGES = [
+_MESSAGES: list[
+    tuple[str, list[tuple[str, int, int, str, bool]], list[tuple[str, tuple[str, ...]]]]
+] = [
     (
         "Camera",
         [
@@ -135,11 +139,12 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
 
 _pool = descriptor_pool.DescriptorPool()
 _classes = message_factory.GetMessages([_file_descriptor()], pool=_pool)  # adds it to _pool
-Camera = _classes["navlearn.Camera"]
-State = _classes["navlearn.State"]
-Action = _classes["navlearn.Action"]
-Reward = _classes["navlearn.Reward"]
-Episode = _classes["navlearn.Episode"]
+# built at run time from the descriptor, so the type checker knows none of their fields
+Camera: Any = _classes["navlearn.Camera"]
+State: Any = _classes["navlearn.State"]
+Action: Any = _classes["navlearn.Action"]
+Reward: Any = _classes["navlearn.Reward"]
+Episode: Any = _classes["navlearn.Episode"]
 
 
 def proto_source() -> str:
