@@ -176,7 +176,7 @@ class ProtobufCodec:
         return [scan, camera, tf, state, action, reward]
 
     def encode_with_lengths(self, ints: np.ndarray, floats: np.ndarray) -> tuple[bytes, np.ndarray]:
-        out = []
+        out: list[bytes] = []
         lengths = np.zeros((len(ints), len(DECISION_TOPICS)), np.int64)
         pack, channels = MESSAGE_RECORD_HEAD.pack, self.channels
         t0, t1, reward = _I["t0"], _I["t1"], DECISION_TOPICS.index(m.TOPIC_REWARD)

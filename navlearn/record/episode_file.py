@@ -212,7 +212,7 @@ def episode_message(
 class EpisodeEnd(NamedTuple):
     """What an episode's records need beyond :func:`episode_rows`' matrices."""
 
-    index: int
+    index: int  # type: ignore[assignment]  # a field named as tuple.index, on purpose
     seed: int
     outcome: int
     terminated: bool
@@ -317,9 +317,9 @@ class EpisodeFile:
         tail = m.Episode(
             final_state=int(r[-1, 3]), terminated=end.terminated, truncated=end.truncated
         )
-        cols = d[:, :3].astype(np.int64).T.tolist()  # actions, modes, learned
+        actions, modes, learned = d[:, :3].astype(np.int64).T.tolist()
         states = ints[:, _I["state"]].tolist()
-        data = episode_message(head, states, *cols, d[:, 4].tolist(), tail)
+        data = episode_message(head, states, actions, modes, learned, d[:, 4].tolist(), tail)
         raw, lengths = self._codec.encode_with_lengths(ints, floats)
         ch = self._ch[m.TOPIC_EPISODE]
         episode = MESSAGE_RECORD_HEAD.pack(OP_MESSAGE, MSG.size + len(data), ch, 0, t1, t1) + data

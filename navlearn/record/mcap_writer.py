@@ -49,7 +49,7 @@ class RawChunk(NamedTuple):
     t_max: int
     # per channel id, its messages' (log time, offset in raw) as a (k, 2) uint64 array,
     # in log-time order; None: no message index (the compact layout)
-    index: list[tuple[int, np.ndarray]] | None = None
+    index: list[tuple[int, np.ndarray]] | None = None  # type: ignore[assignment]  # shadows tuple.index
 
 
 _ZSTD: list[Any] = []
@@ -168,8 +168,6 @@ class EpisodeWriter(Writer):
             start = at
         out = b"".join(records)
         if self._Writer__enable_data_crcs:  # type: ignore[attr-defined]
-            self._Writer__data_section_crc = zlib.crc32(  # type: ignore[attr-defined]
-                out,
-                self._Writer__data_section_crc,  # type: ignore[attr-defined]
-            )
+            crc: int = self._Writer__data_section_crc  # type: ignore[has-type]
+            self._Writer__data_section_crc = zlib.crc32(out, crc)
         stream.write(out)

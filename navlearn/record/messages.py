@@ -149,7 +149,7 @@ Episode: Any = _classes["navlearn.Episode"]
 
 def proto_source() -> str:
     """The schema as ``.proto`` text (documentation; the descriptor above is the truth)."""
-    names = {
+    names: dict[int, str] = {
         _INT32: "int32",
         _UINT64: "uint64",
         _DOUBLE: "double",

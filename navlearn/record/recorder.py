@@ -21,7 +21,7 @@ import json
 import os
 import signal
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -140,7 +140,7 @@ class Recorder(gym.Wrapper):
         meta = _strings(metadata)
         meta.setdefault("version", __version__)
         meta["layout"] = LAYOUT
-        world = self.env.unwrapped.world
+        world = cast(Any, self.env.unwrapped).world  # a NavigationEnv at the bottom
         init = {
             "metadata": meta,
             "attachments": {k: npy_bytes(v) for k, v in (attachments or {}).items()},
@@ -171,7 +171,7 @@ class Recorder(gym.Wrapper):
             self._sink: Any = WriterProcess(file, init)
         else:
             self._sink = EpisodeFile(file, **init)
-        self._dt = self.env.unwrapped.dt
+        self._dt = cast(Any, self.env.unwrapped).dt
         self._world_time = 0  # ns, start of the current episode on the file's clock
         self._clock_ns = 0  # ns, last log time written
         self._episode_index = -1
@@ -220,7 +220,7 @@ class Recorder(gym.Wrapper):
         self._decisions.append((action, self._mode, self._learned, info.get("ticks", 1), out[1]))
         if out[2] or out[3]:
             # what the learner needs of the last decision should the writing be interrupted
-            self.last_step = (out[1], info["state"], bool(out[2]))
+            self.last_step = (float(out[1]), info["state"], bool(out[2]))
             self._end_episode(info["outcome"], out[2], out[3])
         return out
 

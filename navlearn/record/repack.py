@@ -329,16 +329,16 @@ def _write(
     res.messages = sum(counts.values())
 
     summary_start = pos
-    s = RecordBuilder()
+    sb = RecordBuilder()
     offsets_: list[SummaryOffset] = []
 
     def group(opcode: Opcode, records: list) -> None:
         if not records:
             return
-        at = s.count
+        at = sb.count
         for r in records:
-            r.write(s)
-        offsets_.append(SummaryOffset(opcode, summary_start + at, s.count - at))
+            r.write(sb)
+        offsets_.append(SummaryOffset(opcode, summary_start + at, sb.count - at))
 
     group(Opcode.SCHEMA, list(schemas.values()))
     group(Opcode.CHANNEL, list(channels.values()))
@@ -361,10 +361,10 @@ def _write(
     group(Opcode.CHUNK_INDEX, chunk_indexes)
     group(Opcode.ATTACHMENT_INDEX, attachment_indexes)
     group(Opcode.METADATA_INDEX, metadata_indexes)
-    summary_offset_start = summary_start + s.count
+    summary_offset_start = summary_start + sb.count
     for o in offsets_:
-        o.write(s)
-    summary = s.end()
+        o.write(sb)
+    summary = sb.end()
     footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start)
     summary_crc = zlib.crc32(footer_head, zlib.crc32(summary))
     g.write(summary)

@@ -84,7 +84,7 @@ def _walk_records(data: bytes | memoryview, base: int) -> list[int]:
     """The offsets (from ``base``) of the records of one chunk body, one after another."""
     pos, end = 0, len(data)
     unpack = U64.unpack_from
-    out = []
+    out: list[int] = []
     append = out.append
     while pos + 9 <= end:
         append(base + pos)

@@ -176,6 +176,7 @@ def pad_sensors(ep: Episode, lost: bool) -> None:
     """Give every sensor column ``steps`` rows: rows lost with a damaged chunk (or missing
     from a filtered file) become NaN at the front, their times the episode's end."""
     n = ep.steps
+    assert ep.t is not None, "padding an episode read without sensors"
     cols = {"pose": 3, "sonar": 12, "camera": 4}
     short = lost or len(ep.t) != n or any(len(getattr(ep, c)) != n for c in cols)
     if not short:

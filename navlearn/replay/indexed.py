@@ -315,7 +315,7 @@ def column_batches(rec: Source, batch_bytes: int = 8 << 20) -> Iterator[ColumnBa
     channels: dict[int, str] = {}
     topics: dict[str, int] = {}
     batch = _Batch()
-    pending: tuple[bytes, dict[int, np.ndarray]] | None = None  # a decision chunk
+    pending: tuple[bytes, dict[int, tuple[int, int]]] | None = None  # a decision chunk
     cut = True
     with open(rec.path, "rb") as f:
         size = f.seek(0, 2)

@@ -276,7 +276,7 @@ def _iter_episodes(
         want = lambda c: True  # noqa: E731 - every chunk
     else:
         want = lambda c: c[0] == c[1]  # noqa: E731 - single-instant chunks: episodes, world
-    pending: dict[str, list] = _new_pending() if sensors else {}
+    pending: dict[str, Any] = _new_pending() if sensors else {}
     pos = 0
     n_states = rec.spec().n_states
     channels: dict[int, str] = {}

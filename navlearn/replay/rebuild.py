@@ -161,6 +161,7 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
                 if n_path < len(paths):
                     q_rows = snapshot  # what the next recording of the lineage started from
         out.files.append(info)
+    assert q_rows is not None  # set by the first recording of the lineage
     out.q = to_array(q_rows)
     out.visits = np.array(visits, dtype=np.int64)
     return out
@@ -208,11 +209,10 @@ def _transitions(paths: Sequence[str | Path], spec: Any = None) -> tuple[list[tu
         for ep in rec.episodes(sensors=True):
             if ep.steps == 0:
                 continue
-            cam = ep.camera
+            cam, sonar = ep.camera, ep.sonar
+            assert cam is not None and sonar is not None  # read with its sensors
             states = [
-                qz.index(
-                    ep.sonar[i].tolist(), bool(cam[i, 0]), cam[i, 1], cam[i, 2], int(cam[i, 3])
-                )
+                qz.index(sonar[i].tolist(), bool(cam[i, 0]), cam[i, 1], cam[i, 2], int(cam[i, 3]))
                 for i in range(ep.steps)
             ]
             # the final reading is not on the sensor topics: it is a function of the final

@@ -257,8 +257,8 @@ def summary_items(path: Path, size: int, attachments: bool = False) -> list[tupl
             hop, hlen = REC.unpack_from(head, 0)
             if hop == OP_HEADER:
                 body = f.read(hlen)
-                profile, end = string(body, 0)
-                out.append(("header", (profile, string(body, end)[0])))
+                profile, library_at = string(body, 0)
+                out.append(("header", (profile, string(body, library_at)[0])))
             for off, ln, kind in sorted(found):
                 f.seek(off)
                 rec = f.read(ln)
