@@ -141,9 +141,9 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     app = d / "p1_e2.mcap"
     for seed in range(20):  # a P1 that collides in E2, so that S_r is not empty
         a = record_application("E2", train, app, trials=12, seed=seed, force=True)
-        if a["outcomes"]["COLLIDED"]:
+        if a.outcomes["COLLIDED"]:
             break
-    assert a["outcomes"]["COLLIDED"], "no seed gave a collision of P1 in E2"
+    assert a.outcomes["COLLIDED"], "no seed gave a collision of P1 in E2"
     from navlearn.record.messages import MODE_POLICY
     from navlearn.replay.reader import open_recording
 

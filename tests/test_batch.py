@@ -353,10 +353,10 @@ def test_recordings_are_the_scalar_paths_byte_for_byte(tmp_path, monkeypatch, ki
             min_trials=10,
         )
         files[mode] = out.read_bytes()
-    assert summaries["on"]["episodes"] > 0
+    assert summaries["on"].episodes > 0
     if kind == "monitored":
-        assert summaries["on"]["change_detected"] and summaries["on"]["trials"] < 60
-    assert summaries["on"] == {**summaries["off"], "output": summaries["on"]["output"]}
+        assert summaries["on"].change_detected and summaries["on"].trials < 60
+    assert summaries["on"] == replace(summaries["off"], output=summaries["on"].output)
     assert files["on"] == files["off"]
 
 

@@ -25,6 +25,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import LearnConfig, evaluate
+from navlearn.learn.summaries import TrainingSummary
 from navlearn.replay.reader import open_recording
 from navlearn.replay.rebuild import rebuild_faithful
 from navlearn.sim.world import load_world
@@ -252,7 +253,7 @@ def test_train_in_another_state_space(trained, tmp_path):
     assert not bad.exists()
 
 
-def _train_interrupted_at(monkeypatch, tmp_path, method: str, when) -> tuple[Path, dict]:
+def _train_interrupted_at(monkeypatch, tmp_path, method: str, when) -> tuple[Path, TrainingSummary]:
     """A short learning run in this process in which ``Recorder.<method>`` raises
     KeyboardInterrupt, as a second Ctrl-C does (``graceful_stop``), once ``when(rec)``."""
     from navlearn.learn.runs import record_training
@@ -270,7 +271,7 @@ def _train_interrupted_at(monkeypatch, tmp_path, method: str, when) -> tuple[Pat
     cfg = LearnConfig(eval_every=20, eval_trials=20)
     s = record_training("E1", out, seed=0, trials=40, config=cfg)
     monkeypatch.undo()
-    assert s["interrupted"] is True
+    assert s.interrupted is True
     return out, s
 
 
@@ -282,9 +283,9 @@ def test_a_second_ctrl_c_mid_episode_leaves_no_trace(monkeypatch, tmp_path):
         "step",
         lambda r: r.episodes_written >= 30 and r.episode_decisions == 5,
     )
-    assert 30 <= s["episodes"] == s["trials"] < 40
+    assert 30 <= s.episodes == s.trials < 40
     rec = open_recording(out)
-    assert len(list(rec.episodes())) == s["episodes"] and not rec.truncated
+    assert len(list(rec.episodes())) == s.episodes and not rec.truncated
     rb = rebuild_faithful([out])
     assert rb.matches is True  # the interrupted episode's updates were undone
     assert np.array_equal(rb.visits, rec.attachment("visits_final.npy"))
@@ -295,7 +296,7 @@ def test_a_second_ctrl_c_while_an_episode_is_written(monkeypatch, tmp_path):
         monkeypatch, tmp_path, "_flush", lambda r: r.episodes_written == 2
     )
     rec = open_recording(out)
-    assert len(list(rec.episodes())) == s["episodes"]
+    assert len(list(rec.episodes())) == s.episodes
     assert rebuild_faithful([out]).matches is True
 
 

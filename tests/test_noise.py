@@ -245,7 +245,7 @@ def test_evaluation_meets_the_same_noise_whatever_the_order() -> None:
 
 def test_run_defaults_to_the_policys_noise_and_shows_a_mismatch(noisy_run, tmp_path) -> None:
     same = record_application("E2", noisy_run, tmp_path / "a.mcap", trials=3)
-    assert NoiseSpec.from_dict(same["noise"]) == DEFAULT and same["noise_note"] is None
+    assert NoiseSpec.from_dict(same.noise) == DEFAULT and same.noise_note is None
     r = CliRunner().invoke(
         main, ["run", "-w", "E2", "-p", str(noisy_run), "--trials", "3", "--noise", "off",
                "-o", str(tmp_path / "b.mcap"), "--json", "-q"],

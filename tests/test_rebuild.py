@@ -127,9 +127,9 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     record_training("E1", train, seed=0, trials=40, config=CFG)
     for seed in range(1, 20):
         a = record_application("E2", train, app, seed=seed, trials=30, force=True)
-        if a["outcomes"]["COLLIDED"]:
+        if a.outcomes["COLLIDED"]:
             break
-    assert a["outcomes"]["COLLIDED"], "no collision of P1 in E2"
+    assert a.outcomes["COLLIDED"], "no collision of P1 in E2"
     relearn(
         app,
         rel,

@@ -106,9 +106,9 @@ def lineage(tmp_path_factory) -> dict:
     ts = record_training("E1", train, seed=0, trials=40, config=CFG)
     for seed in range(1, 20):  # a P that collides in E2, so that S_r is not empty
         a = record_application("E2", train, app, seed=seed, trials=30, force=True)
-        if a["outcomes"]["COLLIDED"] >= 2:
+        if a.outcomes["COLLIDED"] >= 2:
             break
-    assert a["outcomes"]["COLLIDED"] >= 2, "no seed gave collisions of P1 in E2"
+    assert a.outcomes["COLLIDED"] >= 2, "no seed gave collisions of P1 in E2"
     # the paper's rule, S_u included (the default leaves S_u out: see the test below)
     rs = relearn(
         app, rel, RelearnConfig(max_trials=40, batch=20, use_s_u=True), learn=REL_CFG, seed=2
@@ -168,7 +168,7 @@ def test_the_relearning_recording_has_what_spec_5_lists(lineage):
     assert meta["world"] == "E2"
     for k in ("rs_p", "rs_c", "rs_d", "beta", "alpha", "gamma", "quantizer", "version"):
         assert k in meta, k
-    assert len(lineage["episodes"]) == lineage["summary"]["episodes"] == 40
+    assert len(lineage["episodes"]) == lineage["summary"].episodes == 40
     assert np.issubdtype(att["relearn_states.npy"].dtype, np.integer)
     assert np.issubdtype(att["unexperienced_states.npy"].dtype, np.integer)
 
@@ -232,18 +232,18 @@ def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(
     assert np.max(np.abs(ref - q1)) <= 1e-12
     rb = rebuild_faithful([out])
     assert rb.matches is True
-    handed = att[rs["policy"]]
-    assert rs["policy"] == "q_policy.npy"  # the relearned Q (its last evaluation) goes on
-    if rs["policy"] != "q_initial.npy":
+    handed = att[rs.policy]
+    assert rs.policy == "q_policy.npy"  # the relearned Q (its last evaluation) goes on
+    if rs.policy != "q_initial.npy":
         assert rb.files[0]["policy_matches"] is True
         # the lineage goes on from the Q handed on: P2 applied, rebuilt after the relearning
         app2 = tmp_path / "p2_applied.mcap"
         record_application("E2", out, app2, seed=3, trials=5)
         assert np.array_equal(plain_attachments(app2)["q_initial.npy"], handed)
         assert rebuild_faithful([out, app2]).matches is True
-    assert rs["policy"] in ("q_policy.npy", "q_best.npy", "q_initial.npy")
+    assert rs.policy in ("q_policy.npy", "q_best.npy", "q_initial.npy")
     assert np.array_equal(handed[mask], q0[mask])
-    if rs["policy"] != "q_initial.npy":
+    if rs.policy != "q_initial.npy":
         assert np.array_equal(att["q_policy.npy"][~mask], q1[~mask])
     assert plain_metadata(out)["navlearn"]["values"] == "all"
     with pytest.raises(ValueError, match="values"):
@@ -268,8 +268,8 @@ def test_a_confirmed_rs_d_stops_after_that_many_evaluations_in_a_row(lineage, tm
         seed=2,
         rs_prev=0.0,
     )
-    assert rs["rs_d"] == 0.0 and rs["reached_rs_d"]
-    assert rs["trials"] == 10 * confirm and len(rs["curve"]) == confirm
+    assert rs.rs_d == 0.0 and rs.reached_rs_d
+    assert rs.trials == 10 * confirm and len(rs.curve) == confirm
     assert plain_metadata(out)["navlearn"]["confirm"] == confirm
     with pytest.raises(ValueError, match="confirm"):
         relearn(lineage["app"], tmp_path / "x.mcap", RelearnConfig(confirm=0))
@@ -285,7 +285,7 @@ def test_s_r_falls_back_to_time_outs_where_p_never_collides(lineage, tmp_path):
     short = world_from_dict(d, "E2-short")
     app = tmp_path / "short.mcap"
     a = record_application(short, lineage["train"], app, seed=1, trials=10)
-    assert a["outcomes"]["TIMEOUT"] == 10
+    assert a.outcomes["TIMEOUT"] == 10
     with pytest.raises(NothingToRelearn):
         relearn(app, tmp_path / "none.mcap", RelearnConfig(max_trials=20, batch=10), learn=REL_CFG)
     out = tmp_path / "fallback.mcap"
@@ -294,7 +294,7 @@ def test_s_r_falls_back_to_time_outs_where_p_never_collides(lineage, tmp_path):
     )
     eps = list(open_recording(app).episodes())
     want = set(collision_states(eps, k=3, outcomes=("TIMEOUT",)))
-    assert want and rs["s_r_initial"] == len(want)
+    assert want and rs.s_r_initial == len(want)
     assert want <= set(plain_attachments(out)["relearn_states.npy"].tolist())
     assert plain_metadata(out)["navlearn"]["s_r_from"] == ["TIMEOUT"]
 
@@ -308,8 +308,8 @@ def test_s_r_and_s_u_come_from_the_source_recording(lineage):
     s_r0 = set(collision_states(eps, k=3))
     assert s_r0, "no collision in the source: the test is vacuous"
     assert s_r0 <= set(att["relearn_states.npy"].tolist())
-    assert lineage["summary"]["s_r_initial"] == len(s_r0)
-    assert lineage["summary"]["s_r"] == len(att["relearn_states.npy"])
+    assert lineage["summary"].s_r_initial == len(s_r0)
+    assert lineage["summary"].s_r == len(att["relearn_states.npy"])
     # the states of S_r at the start and of S_u always learn, from the first trial on
     for d in lineage["decisions"]:
         if d["state"] in s_r0 or d["state"] in set(s_u.tolist()):
@@ -321,16 +321,14 @@ def test_rates_in_the_metadata(lineage):
     _dec, src_eps = plain_decisions(app)
     rs_c = sum(e["outcome"] == "REACHED" for e in src_eps) / len(src_eps)
     assert meta["rs_c"] == pytest.approx(rs_c, abs=1e-12)
-    assert meta["rs_p"] == pytest.approx(lineage["train_summary"]["greedy_success_rate"])
+    assert meta["rs_p"] == pytest.approx(lineage["train_summary"].greedy_success_rate)
     assert meta["rs_p"] == pytest.approx(plain_metadata(app)["navlearn"]["rs_p"])
     assert meta["beta"] == 0.5
     assert meta["rs_d"] == pytest.approx(
         meta["rs_c"] + meta["beta"] * (meta["rs_p"] - meta["rs_c"]), abs=1e-12
     )
     s = lineage["summary"]
-    assert (s["rs_p"], s["rs_c"], s["rs_d"]) == pytest.approx(
-        (meta["rs_p"], meta["rs_c"], meta["rs_d"])
-    )
+    assert (s.rs_p, s.rs_c, s.rs_d) == pytest.approx((meta["rs_p"], meta["rs_c"], meta["rs_d"]))
 
 
 def test_relearning_starts_from_p_and_replays_to_its_q_final(lineage):
@@ -372,7 +370,7 @@ def test_a_recording_without_collisions_has_nothing_to_relearn(lineage, tmp_path
     w = replace(load_world("E1"), name="E0", obstacles=(), source="")
     src = tmp_path / "empty_field.mcap"
     s = record_application(w, lineage["train"], src, seed=0, trials=3)
-    assert s["outcomes"]["COLLIDED"] == 0
+    assert s.outcomes["COLLIDED"] == 0
     with pytest.raises(NothingToRelearn):
         relearn(src, tmp_path / "never.mcap", RelearnConfig(max_trials=5), learn=REL_CFG)
     out = tmp_path / "p2.mcap"
@@ -388,8 +386,8 @@ def test_a_recording_without_collisions_has_nothing_to_relearn(lineage, tmp_path
     assert r.exit_code == 0 and "no collision" in r.output
     assert not out.exists()
     # its other failures make an S_r when asked for (--relearn-on, the paper's wording)
-    failed = s["outcomes"]["TIMEOUT"] + s["outcomes"]["OUT_OF_FIELD"]
-    assert failed > 0, s["outcomes"]
+    failed = s.outcomes["TIMEOUT"] + s.outcomes["OUT_OF_FIELD"]
+    assert failed > 0, s.outcomes
     args = ["--relearn-on", "timeout,out_of_field", "--max-trials", 5, "--json", "--quiet"]
     r = cli("relearn", src, "-o", out, *args)
     no_traceback(r)
@@ -508,10 +506,10 @@ def test_an_earlier_better_evaluation_is_the_policy_handed_on(lineage, tmp_path,
     # P itself, then after 20, 40, 60, 80 trials: the second batch is the best; RS_d not met
     out = tmp_path / "best.mcap"
     rs = _relearn_scripted(lineage, out, monkeypatch, [0.1, 0.05, 0.2, 0.04, 0.03], 80)
-    assert rs["rs_d"] > 0.2
-    assert (rs["policy"], rs["policy_trials"], rs["policy_episodes"]) == ("q_best.npy", 40, 40)
-    assert rs["policy_success_rate"] == 0.2 and rs["final_success_rate"] == 0.03
-    assert rs["initial_success_rate"] == 0.1 and rs["reached_rs_d"] is False
+    assert rs.rs_d > 0.2
+    assert (rs.policy, rs.policy_trials, rs.policy_episodes) == ("q_best.npy", 40, 40)
+    assert rs.policy_success_rate == 0.2 and rs.final_success_rate == 0.03
+    assert rs.initial_success_rate == 0.1 and rs.reached_rs_d is False
     att = plain_attachments(out)
     # q_best is the Q after the first 40 episodes: replaying them gives it
     dec, _ = plain_decisions(out)
@@ -541,8 +539,8 @@ def test_p_itself_is_handed_on_when_no_evaluation_beats_it(lineage, tmp_path, mo
 
     out = tmp_path / "p_kept.mcap"
     rs = _relearn_scripted(lineage, out, monkeypatch, [0.3, 0.1, 0.2], 40)  # P, then lower
-    assert (rs["policy"], rs["policy_trials"], rs["policy_episodes"]) == ("q_initial.npy", 0, 0)
-    assert rs["policy_success_rate"] == 0.3 and rs["trials"] == 40
+    assert (rs.policy, rs.policy_trials, rs.policy_episodes) == ("q_initial.npy", 0, 0)
+    assert rs.policy_success_rate == 0.3 and rs.trials == 40
     att = plain_attachments(out)
     assert "q_best.npy" not in att
     assert not np.array_equal(att["q_final.npy"], att["q_initial.npy"])  # it did relearn
@@ -555,14 +553,14 @@ def test_p_itself_is_handed_on_when_no_evaluation_beats_it(lineage, tmp_path, mo
 
 def test_the_policy_handed_on_is_the_best_evaluation(lineage):
     rs = lineage["summary"]
-    best = max([rs["initial_success_rate"]] + [c["success_rate"] for c in rs["curve"]])
-    if rs["curve"][-1]["success_rate"] >= best:
-        assert rs["policy"] == "q_final.npy" and "q_best.npy" not in lineage["att"]
-    elif rs["initial_success_rate"] == best:
-        assert rs["policy"] == "q_initial.npy" and "q_best.npy" not in lineage["att"]
+    best = max([rs.initial_success_rate] + [c["success_rate"] for c in rs.curve])
+    if rs.curve[-1]["success_rate"] >= best:
+        assert rs.policy == "q_final.npy" and "q_best.npy" not in lineage["att"]
+    elif rs.initial_success_rate == best:
+        assert rs.policy == "q_initial.npy" and "q_best.npy" not in lineage["att"]
     else:
-        assert rs["policy"] == "q_best.npy" and "q_best.npy" in lineage["att"]
-    assert rs["policy_success_rate"] == best
+        assert rs.policy == "q_best.npy" and "q_best.npy" in lineage["att"]
+    assert rs.policy_success_rate == best
 
 
 def test_by_default_relearning_stays_inside_s_r(lineage, tmp_path):
@@ -570,7 +568,7 @@ def test_by_default_relearning_stays_inside_s_r(lineage, tmp_path):
     rs = relearn(lineage["app"], out, RelearnConfig(max_trials=40, batch=20), learn=REL_CFG, seed=2)
     att = plain_attachments(out)
     meta = plain_metadata(out)["navlearn"]
-    assert rs["s_u"] == 0 and att["unexperienced_states.npy"].size == 0
+    assert rs.s_u == 0 and att["unexperienced_states.npy"].size == 0
 
     def value(x):
         return json.loads(x) if isinstance(x, str) else x
@@ -600,7 +598,7 @@ def test_protected_states_are_never_relearned(lineage, tmp_path):
     )
     att = plain_attachments(out)
     s_r = set(att["relearn_states.npy"].tolist())
-    assert rs["s_r_initial"] == len(s_r0) - len(protect)
+    assert rs.s_r_initial == len(s_r0) - len(protect)
     assert not s_r & protect and not set(att["unexperienced_states.npy"].tolist()) & protect
     dec, _ = plain_decisions(out)
     p = policy_of(att["q_initial.npy"])
@@ -673,7 +671,7 @@ def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, m
 
     stuck = run(tmp_path / "stuck.mcap", 2)
     plain = run(tmp_path / "plain.mcap", 0)
-    assert stuck["stuck_at"] == 40 and plain["stuck_at"] is None
+    assert stuck.stuck_at == 40 and plain.stuck_at is None
     assert plain_metadata(tmp_path / "stuck.mcap")["navlearn"]["widen_stuck"] == 2
     eps = list(open_recording(tmp_path / "stuck.mcap").episodes())
     # the widening after the evaluation at 60 took the time-outs of episodes 40..59
@@ -683,7 +681,7 @@ def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, m
     assert set(timeouts) <= s_r
     # before it was stuck, time-outs did not widen: the same first 40 episodes, same S_r
     # growth as the relearning that never widens by them
-    assert stuck["curve"][:2] == plain["curve"][:2]
+    assert stuck.curve[:2] == plain.curve[:2]
 
 
 def _scripted(monkeypatch, scripts: dict[str, list[float]]) -> None:
@@ -724,16 +722,16 @@ def test_judges_stop_a_relearning_only_where_the_earlier_world_keeps_its_floor(
         seed=2,
         rs_prev=0.9,
     )
-    assert 0.4 < judged["rs_d"] < 0.95
-    assert plain["trials"] == 20 and plain["reached_rs_d"] and "judges" not in plain
-    assert judged["trials"] == 60 and judged["reached_rs_d"]
-    assert judged["policy_success_rate"] == 0.95 and judged["policy_trials"] == 60
-    assert judged["judges"] == [{"world": "E1", "floor": 0.8, "success_rate": 0.82}]
-    assert [c["judges"] for c in judged["curve"]] == [[0.5], [0.85], [0.82]]
+    assert 0.4 < judged.rs_d < 0.95
+    assert plain.trials == 20 and plain.reached_rs_d and "judges" not in plain.to_dict()
+    assert judged.trials == 60 and judged.reached_rs_d
+    assert judged.policy_success_rate == 0.95 and judged.policy_trials == 60
+    assert judged.judges == [{"world": "E1", "floor": 0.8, "success_rate": 0.82}]
+    assert [c["judges"] for c in judged.curve] == [[0.5], [0.85], [0.82]]
     assert plain_metadata(tmp_path / "judged.mcap")["navlearn"]["judges"] == [["E1", 0.8]]
     # a relearning without judges records what it recorded before the option existed
     assert "judges" not in plain_metadata(tmp_path / "plain.mcap")["navlearn"]
-    assert all("judges" not in c for c in plain["curve"])
+    assert all("judges" not in c for c in plain.curve)
 
 
 def test_judges_hand_on_the_best_policy_that_keeps_the_floors(lineage, tmp_path, monkeypatch):
@@ -750,10 +748,10 @@ def test_judges_hand_on_the_best_policy_that_keeps_the_floors(lineage, tmp_path,
         rs_prev=0.9,
         judges=[("E1", 0.8)],
     )
-    assert r["final_success_rate"] == 0.95
-    assert r["policy"] == "q_best.npy" and r["policy_trials"] == 20
-    assert r["policy_success_rate"] == 0.4 and not r["reached_rs_d"]
-    assert r["judges"][0]["success_rate"] == 0.85
+    assert r.final_success_rate == 0.95
+    assert r.policy == "q_best.npy" and r.policy_trials == 20
+    assert r.policy_success_rate == 0.4 and not r.reached_rs_d
+    assert r.judges[0]["success_rate"] == 0.85
     best = plain_attachments(out)["q_best.npy"]
     assert np.array_equal(load_policy(out).q, best)
 
@@ -890,11 +888,11 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
         judges=[("E1", 0.8)],
     )
     monkeypatch.undo()
-    assert seen == [("E2", [("E1", 0.8)], r["rs_d"])]
-    assert r["trials"] == 20 and r["reached_rs_d"] and r["policy"] == "q_best.npy"
-    assert r["policy_success_rate"] == 0.9 and r["policy_reverted"] == 2
-    assert r["judges"] == [{"world": "E1", "floor": 0.8, "success_rate": 0.85}]
-    assert r["consolidations"] == [{"trials": 20, "from": 0.95, "from_judges": [0.5],
+    assert seen == [("E2", [("E1", 0.8)], r.rs_d)]
+    assert r.trials == 20 and r.reached_rs_d and r.policy == "q_best.npy"
+    assert r.policy_success_rate == 0.9 and r.policy_reverted == 2
+    assert r.judges == [{"world": "E1", "floor": 0.8, "success_rate": 0.85}]
+    assert r.consolidations == [{"trials": 20, "from": 0.95, "from_judges": [0.5],
                                     "reverted": 2, "blocks": 2, "evaluations": 8,
                                     "success_rate": 0.9,
                                     "judges": [0.85]}]  # fmt: skip

@@ -212,7 +212,7 @@ def zero_rate_p1(tmp_path) -> Path:
         s = record_training(
             "E1", d / "01_learn_E1.mcap", seed=seed, trials=40, config=lcfg, force=True
         )
-        if s["greedy_success_rate"] == 0.0:
+        if s.greedy_success_rate == 0.0:
             return d
     pytest.fail("no seed gave a P1 with a greedy success rate of 0")
 

@@ -97,10 +97,10 @@ def one(args: tuple[Path, bool, int, bool, float]) -> dict[str, Any]:
                 q_end = open_recording(Path(tmp) / "relearn.mcap").attachment("q_final.npy")
                 end = evaluate(q_end.argmax(axis=1), load_world("E2"), p2.spec).outcomes
                 row["relearn"] = {
-                    "s_r_initial": r["s_r_initial"], "s_r": r["s_r"], "rs_d": r["rs_d"],
-                    "e2": r["policy_success_rate"], "reached_rs_d": r["reached_rs_d"],
-                    "trials": r["trials"], "e1": evaluate(p2.actions, load_world("E1"), p2.spec).success_rate,
-                    "e2_lowest": min(c["success_rate"] for c in r["curve"]),
+                    "s_r_initial": r.s_r_initial, "s_r": r.s_r, "rs_d": r.rs_d,
+                    "e2": r.policy_success_rate, "reached_rs_d": r.reached_rs_d,
+                    "trials": r.trials, "e1": evaluate(p2.actions, load_world("E1"), p2.spec).success_rate,
+                    "e2_lowest": min(c["success_rate"] for c in r.curve),
                     "final_q_in_e2": end,
                 }  # fmt: skip
     return row

@@ -177,6 +177,7 @@ def real_run(task: tuple[int, str, int, int, list[float]]) -> dict[str, Any]:
     seed, out_dir, learn_trials, learn_min, thresholds = task
     from navlearn.learn.learner import LearnConfig
     from navlearn.learn.runs import record_application, record_training
+    from navlearn.learn.summaries import TrainingSummary
     from navlearn.replay.reader import open_recording
 
     d = Path(out_dir)
@@ -187,7 +188,7 @@ def real_run(task: tuple[int, str, int, int, list[float]]) -> dict[str, Any]:
         try:
             rec = open_recording(p1)
             if rec.result and not rec.truncated and not rec.result.get("interrupted"):
-                res = rec.result
+                res = TrainingSummary.from_result(rec.result, str(p1))
         except Exception:  # noqa: BLE001 - any unreadable cache is rebuilt
             res = None
     if res is None:
@@ -201,11 +202,11 @@ def real_run(task: tuple[int, str, int, int, list[float]]) -> dict[str, Any]:
             config=LearnConfig(),
             force=True,
         )
-    rs_p = float(res["greedy_success_rate"])
+    rs_p = float(res.greedy_success_rate)
     out: dict[str, Any] = {
         "seed": seed,
         "p1": str(p1),
-        "learn_trials": res["trials"],
+        "learn_trials": res.trials,
         "rs_p": rs_p,
         "learn_seconds": time.perf_counter() - t0,
     }
@@ -224,16 +225,16 @@ def real_run(task: tuple[int, str, int, int, list[float]]) -> dict[str, Any]:
             min_trials=trials,
         )
         outcomes = [e.reached for e in open_recording(path).episodes()]
-        assert len(outcomes) == s["trials"], (len(outcomes), s["trials"])
+        assert len(outcomes) == s.trials, (len(outcomes), s.trials)
         per_h = {}
         for h in thresholds:
             at, peak = alarm_on(outcomes, rs_p, h)
             per_h[str(h)] = {"alarm_at": at, "max_statistic": peak}
-        assert per_h[str(live_h)]["alarm_at"] == s["detected_at"], (per_h, s["detected_at"])
+        assert per_h[str(live_h)]["alarm_at"] == s.detected_at, (per_h, s.detected_at)
         out[world] = {
-            "trials": s["trials"],
-            "success_rate": s["success_rate"],
-            "outcomes": s["outcomes"],
+            "trials": s.trials,
+            "success_rate": s.success_rate,
+            "outcomes": s.outcomes,
             "alarms": per_h,
             "file": str(path),
         }

@@ -35,14 +35,14 @@ def one(policy: str, world: str, out: str, max_trials: int) -> dict:
     )
     return {
         "policy": policy,
-        "rs_c": app["success_rate"],
-        "apply_outcomes": app["outcomes"],
-        "rs_d": rel["rs_d"],
-        "curve": [round(c["success_rate"], 3) for c in rel["curve"]],
-        "relearn_outcomes": rel["outcomes"],
-        "s_r": rel["s_r"],
-        "reached_rs_d": rel["reached_rs_d"],
-        "trials": rel["trials"],
+        "rs_c": app.success_rate,
+        "apply_outcomes": app.outcomes,
+        "rs_d": rel.rs_d,
+        "curve": [round(c["success_rate"], 3) for c in rel.curve],
+        "relearn_outcomes": rel.outcomes,
+        "s_r": rel.s_r,
+        "reached_rs_d": rel.reached_rs_d,
+        "trials": rel.trials,
     }
 
 

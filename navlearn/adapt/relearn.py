@@ -33,6 +33,7 @@ from navlearn.adapt.monitor import (
     state_neighbours,
     unexperienced_states,
 )
+from navlearn.adapt.relearn_summary import RelearningSummary
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import (
     Agent,
@@ -236,7 +237,7 @@ def relearn(
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
     writer: str = "inline",
-) -> dict[str, Any]:
+) -> RelearningSummary:
     """Relearn P around its collisions until RS_d or the trial budget; recorded to ``out``
     (``writer``: where the recording is encoded and written, ``recording.Recorder``).
 
@@ -477,57 +478,50 @@ def relearn(
     policy_rate = best["rate"] if keep_best else rate
     policy_judges = best["judges"] if keep_best else judge_rates
     last = "q_final.npy" if values == "s_r" else "q_policy.npy"
-    summary = {
-        "output": str(out),
-        "phase": "relearning",
-        "world": w.name,
-        "noise": meta["noise"],
-        "noise_note": noise_note(meta["noise"], pol),
-        "source": str(rec.path),
-        "rs_p": inp.rs_p,
-        "rs_c": inp.rs_c,
-        "rs_d": inp.rs_d,
-        "beta": beta,
-        "k": k,
-        "s_r_initial": meta["s_r_initial"],
-        "s_r": len(s_r),
-        "s_u": len(s_u),
-        "trials": trials,
-        "episodes": recorder.episodes_written,
-        "success_rate": outcomes["REACHED"] / trials if trials else 0.0,
-        "final_success_rate": None if rate != rate else rate,
-        "reached_rs_d": bool(policy_rate is not None and policy_rate >= inp.rs_d),
+    summary = RelearningSummary(
+        output=str(out),
+        world=w.name,
+        noise=meta["noise"],
+        noise_note=noise_note(meta["noise"], pol),
+        source=str(rec.path),
+        rs_p=inp.rs_p,
+        rs_c=inp.rs_c,
+        rs_d=inp.rs_d,
+        beta=beta,
+        k=k,
+        s_r_initial=meta["s_r_initial"],
+        s_r=len(s_r),
+        s_u=len(s_u),
+        trials=trials,
+        episodes=recorder.episodes_written,
+        success_rate=outcomes["REACHED"] / trials if trials else 0.0,
+        final_success_rate=None if rate != rate else rate,
+        reached_rs_d=bool(policy_rate is not None and policy_rate >= inp.rs_d),
         # the policy this relearning hands on (runs.load_policy): the Q at the end, or the
         # Q after the first policy_episodes episodes when an earlier evaluation was better
-        "initial_success_rate": initial_rate,
-        "policy": best["name"] if keep_best else last,
-        "values": values,
-        "policy_success_rate": policy_rate,
-        "policy_trials": best["trials"] if keep_best else trials,
-        "policy_episodes": best["episodes"] if keep_best else recorder.episodes_written,
-        "widenings": widenings,
-        "stuck_at": stuck_at,
-        **(
-            {"consolidations": consolidations, "policy_reverted": len(reverted) if keep_best else 0}
-            if consolidate
-            else {}
-        ),
-        **(
-            {
-                "judges": [
-                    {"world": jw.name, "floor": floor, "success_rate": r}
-                    for (jw, floor), r in zip(judged, policy_judges, strict=True)
-                ]
-            }
-            if judged
-            else {}
-        ),
-        "curve": curve,
-        "outcomes": outcomes,
-        "wall_time": time.perf_counter() - t0,
-        "interrupted": interrupted,
-        "source_truncated": inp.truncated,
-    }
+        initial_success_rate=initial_rate,
+        policy=best["name"] if keep_best else last,
+        values=values,
+        policy_success_rate=policy_rate,
+        policy_trials=best["trials"] if keep_best else trials,
+        policy_episodes=best["episodes"] if keep_best else recorder.episodes_written,
+        widenings=widenings,
+        stuck_at=stuck_at,
+        # only when set, so that a relearning without them records what it did before
+        consolidations=consolidations if consolidate else None,
+        policy_reverted=(len(reverted) if keep_best else 0) if consolidate else None,
+        judges=[
+            {"world": jw.name, "floor": floor, "success_rate": r}
+            for (jw, floor), r in zip(judged, policy_judges, strict=True)
+        ]
+        if judged
+        else None,
+        curve=curve,
+        outcomes=outcomes,
+        wall_time=time.perf_counter() - t0,
+        interrupted=interrupted,
+        source_truncated=inp.truncated,
+    )
     attachments = {
         "q_final.npy": q_final,
         "visits_final.npy": np.array(visits, dtype=np.int64),
@@ -542,8 +536,5 @@ def relearn(
         attachments["policy_states.npy"] = np.array(handed, dtype=np.int64)
     if keep_best and best["q"] is not None:
         attachments["q_best.npy"] = best["q"]
-    recorder.finish(
-        attachments=attachments,
-        result={k_: v for k_, v in summary.items() if k_ != "output"},
-    )
+    recorder.finish(attachments=attachments, result=summary.result())
     return summary

@@ -14,17 +14,20 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from navlearn.adapt.monitor import ChangeMonitor
 from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn, relearn_config
+from navlearn.adapt.relearn_summary import RelearningSummary
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import TRAIN_TRIALS, LearnConfig, Progress, evaluate
 from navlearn.learn.runs import load_policy, record_application, record_training
+from navlearn.learn.summaries import ApplicationSummary, PhaseSummary, TrainingSummary
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
 
 _R = RelearnConfig  # the relearning's defaults, written once there
+S = TypeVar("S", bound=PhaseSummary)  # the summary of the phase a run folder's file holds
 
 
 @dataclass(frozen=True)
@@ -112,8 +115,9 @@ class AdaptConfig:
         )
 
 
-def _complete(path: Path) -> dict[str, Any] | None:
-    """The result of a finished recording at ``path``, or None if it must be (re)made."""
+def _complete(path: Path, kind: type[S]) -> S | None:
+    """The summary (a ``kind``) of a finished recording at ``path``, or None if it must
+    be (re)made."""
     if not path.exists():
         return None
     try:
@@ -122,7 +126,7 @@ def _complete(path: Path) -> dict[str, Any] | None:
         return None
     if rec.truncated or not rec.result or rec.result.get("interrupted"):
         return None
-    return rec.result
+    return kind.from_result(rec.result, str(path))
 
 
 Log = Callable[[str], None]
@@ -181,7 +185,7 @@ def adapt(
 
     # 1-2: learn in the first world until RS or the budget
     first = out / f"01_learn_{world_slug(worlds[0])}.mcap"
-    res = _complete(first)
+    res = _complete(first, TrainingSummary)
     if res is None:
         say(f"learning in {worlds[0]} until {cfg.rs:.0%} ...")
         res = record_training(
@@ -199,17 +203,15 @@ def adapt(
             should_stop=should_stop,
             progress=bar(f"learn {worlds[0]}", cfg.learn_trials),
         )
-    say(
-        f"P1 from {worlds[0]}: greedy {res['greedy_success_rate']:.1%} after {res['trials']} trials"
-    )
-    policies = [
+    say(f"P1 from {worlds[0]}: greedy {res.greedy_success_rate:.1%} after {res.trials} trials")
+    policies: list[dict[str, Any]] = [
         {
             "label": "P1",
             "file": first.name,
             "world": worlds[0],
             "s_r": None,
-            "trials": res["trials"],
-            "rate": res["greedy_success_rate"],
+            "trials": res.trials,
+            "rate": res.greedy_success_rate,
         }
     ]
     current = first
@@ -218,7 +220,7 @@ def adapt(
         if stopped():
             break
         step: dict[str, Any] = {"world": w, "relearn": None, "s_r": 0}
-        relearned: list[dict[str, Any]] = []
+        relearned: list[tuple[Path, RelearningSummary]] = []  # (its file, its summary)
         judges: list[tuple[str, float]] | None = None  # made at the first relearning
         before = current  # the policy the world starts with, whose rates are the floors
         for cycle in range(cfg.cycles):
@@ -227,18 +229,18 @@ def adapt(
             # 3: apply P under the monitor
             app = out / f"{n:02d}_apply_{label}_{world_slug(w)}{again}.mcap"
             n += 1
-            res = _complete(app)
-            if res is None:
+            app_res = _complete(app, ApplicationSummary)
+            if app_res is None:
                 pol = load_policy(current)
                 if cfg.reference == "rs":
                     ref = cfg.rs
                 elif cycle == 0:
                     ref = cfg.rs if pol.success_rate is None else pol.success_rate
                 else:
-                    ref = relearned[0]["rs_p"]  # the same world: the same previous rate
+                    ref = relearned[0][1].rs_p  # the same world: the same previous rate
                 mon = ChangeMonitor(ref, drop=cfg.drop)
                 say(f"applying {label} in {w} under the change monitor ...")
-                res = record_application(
+                app_res = record_application(
                     w,
                     pol,
                     app,
@@ -257,13 +259,13 @@ def adapt(
             if cycle == 0:
                 step.update(
                     apply=app.name,
-                    rs_c=res["success_rate"],
-                    change_detected=res.get("change_detected"),
-                    detected_at=res.get("detected_at"),
+                    rs_c=app_res.success_rate,
+                    change_detected=app_res.change_detected,
+                    detected_at=app_res.detected_at,
                 )
             if stopped():
                 break
-            if not res.get("change_detected"):
+            if not app_res.change_detected:
                 if cycle == 0:
                     say(f"no change detected in {w}: P{i - 1} carries over as P{i}")
                 else:
@@ -272,9 +274,9 @@ def adapt(
             # 4-6: relearn around the collisions
             rel = out / f"{n:02d}_relearn_{world_slug(w)}{again}.mcap"
             n += 1
-            rres = _complete(rel)
+            rres = _complete(rel, RelearningSummary)
             if rres is None:
-                say(f"change detected in {w} after {res['detected_at']} trials; relearning ...")
+                say(f"change detected in {w} after {app_res.detected_at} trials; relearning ...")
                 if judges is None:
                     # from the world's first policy, also when a resumed run finds its
                     # first relearnings already done
@@ -300,25 +302,25 @@ def adapt(
             if rres is None:
                 break
             current = rel
-            relearned.append({**rres, "file": rel})
+            relearned.append((rel, rres))
             say(
-                f"P{i}: RS_p {rres['rs_p']:.1%} RS_c {rres['rs_c']:.1%} RS_d {rres['rs_d']:.1%}"
-                f" -> {rres['policy_success_rate']:.1%} in {rres['trials']} trials,"
-                f" |S_r| {rres['s_r']}"
+                f"P{i}: RS_p {rres.rs_p:.1%} RS_c {rres.rs_c:.1%} RS_d {rres.rs_d:.1%}"
+                f" -> {rres.policy_success_rate:.1%} in {rres.trials} trials,"
+                f" |S_r| {rres.s_r}"
             )
-            if rres.get("interrupted"):
+            if rres.interrupted:
                 break
         if relearned:
-            first_r = relearned[0]
+            first_r = relearned[0][1]
             step.update(
                 relearn=current.name,
-                s_r=_s_r_union([r["file"] for r in relearned]),
-                s_r_initial=first_r["s_r_initial"],
-                rs_p=first_r["rs_p"],
-                rs_d=first_r["rs_d"],
-                trials=sum(r["trials"] for r in relearned),
-                final=relearned[-1]["policy_success_rate"],
-                reached_rs_d=first_r["reached_rs_d"],
+                s_r=_s_r_union([f for f, _ in relearned]),
+                s_r_initial=first_r.s_r_initial,
+                rs_p=first_r.rs_p,
+                rs_d=first_r.rs_d,
+                trials=sum(r.trials for _, r in relearned),
+                final=relearned[-1][1].policy_success_rate,
+                reached_rs_d=first_r.reached_rs_d,
                 cycles=len(relearned),
             )
         steps.append(step)
@@ -338,7 +340,7 @@ def adapt(
             if stopped():
                 break
             ev = out / f"eval_{p['label']}_{world_slug(w)}.mcap"
-            if _complete(ev) is None:
+            if _complete(ev, ApplicationSummary) is None:
                 record_evaluation(
                     w, out / p["file"], ev, p["label"], cfg.eval_trials, lcfg, writer=writer
                 )
@@ -383,7 +385,7 @@ def record_evaluation(
     trials: int,
     config: LearnConfig,
     writer: str = "inline",
-) -> dict[str, Any]:
+) -> ApplicationSummary:
     """P_i (``policy``, named ``label``) applied on the evaluation starts, recorded as an
     evaluation that :func:`table_from_recordings` finds."""
     return record_application(

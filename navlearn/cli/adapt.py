@@ -11,6 +11,7 @@ from typing import Any
 import click
 
 from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn, relearn_config
+from navlearn.adapt.relearn_summary import RelearningSummary
 from navlearn.adapt.sequence import adapt, table_from_recordings, table_markdown
 from navlearn.cli.app import emit, interrupt_code
 from navlearn.cli.options import (
@@ -40,24 +41,24 @@ from navlearn.learn.runs import graceful_stop, rate_text
 from navlearn.sim.world import load_world
 
 
-def _relearn_lines(s: dict[str, Any], beta: float) -> list[str]:
+def _relearn_lines(s: RelearningSummary, beta: float) -> list[str]:
     """What a relearning did: its rates, S_r and S_u, trials and the policy handed on."""
     return [
-        f"relearned in {s['world']} from {s['source']}",
-        f"  noise {noise_label(s['noise'], s.get('noise_note'))}",
-        f"  RS_p {s['rs_p']:.1%}  RS_c {s['rs_c']:.1%}  RS_d {s['rs_d']:.1%} (beta {beta})",
-        f"  |S_r| {s['s_r_initial']} -> {s['s_r']}   |S_u| {s['s_u']}",
-        f"  trials {s['trials']}, final greedy success rate {rate_text(s['final_success_rate'])}"
-        + ("" if s["reached_rs_d"] else "  (RS_d not reached within the budget)"),
+        f"relearned in {s.world} from {s.source}",
+        f"  noise {noise_label(s.noise, s.noise_note)}",
+        f"  RS_p {s.rs_p:.1%}  RS_c {s.rs_c:.1%}  RS_d {s.rs_d:.1%} (beta {beta})",
+        f"  |S_r| {s.s_r_initial} -> {s.s_r}   |S_u| {s.s_u}",
+        f"  trials {s.trials}, final greedy success rate {rate_text(s.final_success_rate)}"
+        + ("" if s.reached_rs_d else "  (RS_d not reached within the budget)"),
         *(
             [
-                f"  policy handed on: the Q after {s['policy_trials']} trials "
-                f"({rate_text(s['policy_success_rate'])}, its best evaluation)"
+                f"  policy handed on: the Q after {s.policy_trials} trials "
+                f"({rate_text(s.policy_success_rate)}, its best evaluation)"
             ]
-            if s["policy"] != "q_final.npy"
+            if s.policy != "q_final.npy"
             else []
         ),
-        f"  wrote {s['output']}",
+        f"  wrote {s.output}",
     ]
 
 
@@ -137,8 +138,8 @@ def relearn_cmd(
     finally:
         bar.close()
     stopped_note(s)
-    emit(s, as_json, _relearn_lines(s, beta))
-    if s["interrupted"]:
+    emit(s.to_dict(), as_json, _relearn_lines(s, beta))
+    if s.interrupted:
         sys.exit(interrupt_code(flag))
 
 

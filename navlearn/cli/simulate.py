@@ -6,10 +6,11 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import click
 
+from navlearn.adapt.relearn_summary import RelearningSummary
 from navlearn.cli.app import COUNT0, UserError, emit, interrupt_code
 from navlearn.cli.options import (
     Recorded,
@@ -30,8 +31,11 @@ from navlearn.experiments.demo_output import check_demo_output
 from navlearn.jsonvalues import jsonable
 from navlearn.learn.learner import APPLY_TRIALS, TRAIN_TRIALS, LearnConfig
 from navlearn.learn.runs import graceful_stop, rate_text, record_application, record_training
+from navlearn.learn.summaries import ApplicationSummary, TrainingSummary
 from navlearn.sim.noise import NoiseSpec
 from navlearn.state.quantizer import SpecError, auto_spec
+
+S = TypeVar("S", TrainingSummary, ApplicationSummary)  # what _recorded_run's phase gives
 
 
 def noise_label(noise: dict[str, float], note: str | None = None) -> str:
@@ -40,11 +44,11 @@ def noise_label(noise: dict[str, float], note: str | None = None) -> str:
     return f"{label} ({note})" if note else label
 
 
-def stopped_note(summary: dict[str, Any]) -> None:
+def stopped_note(summary: TrainingSummary | ApplicationSummary | RelearningSummary) -> None:
     """A run stopped early: the line saying what its recording holds."""
-    if summary.get("interrupted"):
+    if summary.interrupted:
         click.echo(
-            f"navlearn: stopped early; {summary['output']} holds the {summary['episodes']} "
+            f"navlearn: stopped early; {summary.output} holds the {summary.episodes} "
             "complete episodes and the Q-table reached so far",
             err=True,
         )
@@ -63,8 +67,8 @@ def _features_spec(features: str | None, init: str | None) -> Any:
 
 
 def _recorded_run(
-    label: str, trials: int, run: Recorded, record: Callable, *args: Any, **kw: Any
-) -> tuple[dict[str, Any], Any]:
+    label: str, trials: int, run: Recorded, record: Callable[..., S], *args: Any, **kw: Any
+) -> tuple[S, Any]:
     """``record(*args, output, ...)`` (record_training, record_application) under a
     progress bar and the stop handling: (its summary, the stop flag)."""
     bar = ProgressBar(trials, label, run.quiet)
@@ -132,19 +136,19 @@ def train_cmd(
         until=until, min_trials=min_trials, config=config, spec=spec, init=init,
     )  # fmt: skip
     emit(
-        s,
+        s.to_dict(),
         run.as_json,
         [
-            f"trained in {s['world']}: {s['trials']} trials, {s['decisions']} decisions, "
-            f"{s['wall_time']:.1f} s",
-            f"  noise                 {noise_label(s['noise'])}",
-            f"  greedy success rate   {rate_text(s['greedy_success_rate'])} "
+            f"trained in {s.world}: {s.trials} trials, {s.decisions} decisions, "
+            f"{s.wall_time:.1f} s",
+            f"  noise                 {noise_label(s.noise)}",
+            f"  greedy success rate   {rate_text(s.greedy_success_rate)} "
             f"({config.eval_trials} evaluation trials)",
-            f"  training episodes     {rate_text(s['success_rate'])} reached",
-            f"  wrote                 {s['output']}",
+            f"  training episodes     {rate_text(s.success_rate)} reached",
+            f"  wrote                 {s.output}",
         ],
     )
-    if s["interrupted"]:
+    if s.interrupted:
         sys.exit(interrupt_code(flag))
 
 
@@ -166,17 +170,17 @@ def run_cmd(world: str, policy: str, trials: int, run: Recorded) -> None:
         config=run.learn_config(),
     )  # fmt: skip
     emit(
-        s,
+        s.to_dict(),
         run.as_json,
         [
-            f"applied {s['policy']} in {s['world']}: {s['trials']} trials, "
-            f"success rate {rate_text(s['success_rate'])}",
-            f"  noise     {noise_label(s['noise'], s.get('noise_note'))}",
-            "  outcomes  " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()),
-            f"  wrote     {s['output']}",
+            f"applied {s.policy} in {s.world}: {s.trials} trials, "
+            f"success rate {rate_text(s.success_rate)}",
+            f"  noise     {noise_label(s.noise, s.noise_note)}",
+            "  outcomes  " + ", ".join(f"{k} {v}" for k, v in s.outcomes.items()),
+            f"  wrote     {s.output}",
         ],
     )
-    if s["interrupted"]:
+    if s.interrupted:
         sys.exit(interrupt_code(flag))
 
 

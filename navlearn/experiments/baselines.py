@@ -57,14 +57,14 @@ def baselines_job(
 
     def learn(i: int, label: str, file: str, **kw: Any) -> dict[str, Any]:
         res = record_training(loaded[i], out_dir / file, force=True, should_stop=should_stop, **kw)
-        if stop() or res["interrupted"]:
+        if stop() or res.interrupted:
             raise JobInterrupted(file)
         return {
             "label": label,
             "world": names[i],
             "file": file,
-            "trials": res["trials"],
-            "rate": res["greedy_success_rate"],
+            "trials": res.trials,
+            "rate": res.greedy_success_rate,
         }
 
     # learning from scratch exactly as adapt learns P1 (the same floor under RS's stop)
@@ -121,7 +121,7 @@ def baselines_job(
                     config.eval_trials,
                     learn_config,
                 )
-                rates[(p["file"], j)] = r["success_rate"]
+                rates[(p["file"], j)] = r.success_rate
             else:
                 pol = load_policy(out_dir / p["file"])
                 ev = evaluate(pol.actions, loaded[j], pol.spec, learn_config, config.eval_trials)

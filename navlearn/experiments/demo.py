@@ -14,8 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from navlearn.adapt.relearn import RelearnConfig, relearn
+from navlearn.adapt.relearn_summary import RelearningSummary
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import rate_text, record_application, record_training
+from navlearn.learn.summaries import ApplicationSummary, TrainingSummary
 from navlearn.sim.noise import NoiseSpec
 from navlearn.view import plots
 from navlearn.view.viewer import view  # rerun itself is imported when a view is written
@@ -67,16 +69,16 @@ def run_demo(
     }
     done: list[str] = []  # the steps whose recordings are complete
 
-    def ended(step: str, result: dict[str, Any]) -> bool:
+    def ended(step: str, result: TrainingSummary | ApplicationSummary | RelearningSummary) -> bool:
         """Step ``step`` has written its recording; True when the demo stops after it."""
         done.append(step)
-        return bool(result["interrupted"]) or stop()
+        return result.interrupted or stop()
 
     def bar(label: str, total: int) -> Any:
         """A step's progress display, when the caller gives one."""
         return progress(label, total) if progress else None
 
-    def apply_in_e2(policy: str, step: str) -> dict[str, Any]:
+    def apply_in_e2(policy: str, step: str) -> ApplicationSummary:
         """Apply the policy of the recording ``files[policy]`` in E2, into ``files[step]``."""
         return record_application(
             "E2", files[policy], files[step], seed=seed, trials=apply_trials, force=True,
@@ -89,13 +91,13 @@ def run_demo(
         config=LearnConfig(noise=noise), progress=bar("train E1", learn_trials),
         should_stop=should_stop,
     )  # fmt: skip
-    say(f"    P1: {rate_text(learn['greedy_success_rate'])} after {learn['trials']} trials "
-        f"({learn['wall_time']:.0f} s; noise {NoiseSpec.from_dict(learn['noise']).label})")  # fmt: skip
+    say(f"    P1: {rate_text(learn.greedy_success_rate)} after {learn.trials} trials "
+        f"({learn.wall_time:.0f} s; noise {NoiseSpec.from_dict(learn.noise).label})")  # fmt: skip
     if ended("learn", learn):
         return _stopped(files, done, t0)
     say(f"2/5 applying P1 in E2 for {apply_trials} trials ...")
     app = apply_in_e2("learn", "apply")
-    say(f"    P1 in E2: {app['success_rate']:.1%} (RS_c)")
+    say(f"    P1 in E2: {app.success_rate:.1%} (RS_c)")
     if ended("apply", app):
         return _stopped(files, done, t0)
     say(f"3/5 navlearn relearn --values {values}: relearning around the collisions of P1 in E2 ...")
@@ -108,14 +110,14 @@ def run_demo(
         progress=bar("relearn E2", relearn_trials),
         should_stop=should_stop,
     )
-    say(f"    RS_p {rel['rs_p']:.1%}, RS_c {rel['rs_c']:.1%}, RS_d {rel['rs_d']:.1%}; "
-        f"|S_r| {rel['s_r']}, |S_u| {rel['s_u']}; {rel['trials']} trials")  # fmt: skip
+    say(f"    RS_p {rel.rs_p:.1%}, RS_c {rel.rs_c:.1%}, RS_d {rel.rs_d:.1%}; "
+        f"|S_r| {rel.s_r}, |S_u| {rel.s_u}; {rel.trials} trials")  # fmt: skip
     say(f"    P2: {_handed_on(rel)}")
     if ended("relearn", rel):
         return _stopped(files, done, t0)
     say("4/5 applying P2 in E2 ...")
     chk = apply_in_e2("relearn", "check")
-    say(f"    P2 in E2: {chk['success_rate']:.1%}")
+    say(f"    P2 in E2: {chk.success_rate:.1%}")
     if ended("check", chk):
         return _stopped(files, done, t0)
     say("5/5 writing rerun files and figures ...")
@@ -127,28 +129,35 @@ def run_demo(
     plots.plot_trajectories([files["apply"], files["check"]], traj)
     curve = out / DEMO_FILES[7]
     plots.plot_learning_curves(
-        {"learning in E1 (P1)": learn["curve"], "relearning in E2 (P2)": rel["curve"]}, curve
+        {"learning in E1 (P1)": learn.curve, "relearning in E2 (P2)": rel.curve}, curve
     )
     wrote = [*files.values(), rrd_runs, rrd_learn, traj, curve]
     return {
         "files": [str(p) for p in wrote],
-        "p1_e1": learn["greedy_success_rate"],
-        "p1_e2": app["success_rate"],
-        "p2_e2": chk["success_rate"],
-        "relearn": {k: rel[k] for k in ("rs_p", "rs_c", "rs_d", "s_r", "s_u", "trials")},
+        "p1_e1": learn.greedy_success_rate,
+        "p1_e2": app.success_rate,
+        "p2_e2": chk.success_rate,
+        "relearn": {
+            "rs_p": rel.rs_p,
+            "rs_c": rel.rs_c,
+            "rs_d": rel.rs_d,
+            "s_r": rel.s_r,
+            "s_u": rel.s_u,
+            "trials": rel.trials,
+        },  # fmt: skip
         "wall_time": time.perf_counter() - t0,
         "interrupted": False,
     }
 
 
-def _handed_on(rel: dict[str, Any]) -> str:
+def _handed_on(rel: RelearningSummary) -> str:
     """Which policy the relearning hands on, in words (it keeps the best it evaluated)."""
-    rate = rate_text(rel["policy_success_rate"])
-    if rel["reached_rs_d"]:
-        return f"{rate}, RS_d reached after {rel['policy_trials']} trials"
-    if rel["policy"] == "q_initial.npy":
+    rate = rate_text(rel.policy_success_rate)
+    if rel.reached_rs_d:
+        return f"{rate}, RS_d reached after {rel.policy_trials} trials"
+    if rel.policy == "q_initial.npy":
         return f"P1 itself ({rate}): no evaluation beat it, RS_d not reached"
-    return f"{rate}, the best evaluation (after {rel['policy_trials']} trials); RS_d not reached"
+    return f"{rate}, the best evaluation (after {rel.policy_trials} trials); RS_d not reached"
 
 
 def _stopped(files: dict[str, Path], done: list[str], t0: float) -> dict[str, Any]:

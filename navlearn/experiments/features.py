@@ -85,7 +85,7 @@ def features_job(
     if record:
         path = out_dir / f"learn_{w.name}.mcap"
         res = record_training(w, path, force=True, should_stop=should_stop, **run)
-        curve, done, final = res["curve"], res["trials"], res["greedy_success_rate"]
+        curve, done, final = res.curve, res.trials, res.greedy_success_rate
     else:
         tr = train(w, should_stop=should_stop, **run)
         curve, done = tr.curve, tr.trials

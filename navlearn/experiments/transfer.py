@@ -107,15 +107,15 @@ def transfer_job(
         force=True,
         should_stop=should_stop,
     )
-    if stop() or scratch["interrupted"]:
+    if stop() or scratch.interrupted:
         return {}
-    rate = scratch["greedy_success_rate"]
+    rate = scratch.greedy_success_rate
     case1 = {
-        "trials": scratch["trials"] if rate is not None and rate >= target else None,
-        "trials_run": scratch["trials"],
+        "trials": scratch.trials if rate is not None and rate >= target else None,
+        "trials_run": scratch.trials,
         "reached": bool(rate is not None and rate >= target),
         "budget": scratch_trials,
-        "curve": scratch["curve"],
+        "curve": scratch.curve,
     }
     ratio, ratio_app = transfer_ratios(case1, case2)
     return {

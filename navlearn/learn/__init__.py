@@ -1,3 +1,3 @@
 """Learning and applying a policy: tabular Q-learning, the trial loop, and the recorded
-learning and application phases.
+learning and application phases with their typed summaries.
 """

@@ -29,6 +29,7 @@ from navlearn.learn.learner import (
     train,
 )
 from navlearn.learn.qlearning import greedy_policy, new_q, new_visits
+from navlearn.learn.summaries import ApplicationSummary, TrainingSummary
 from navlearn.record.recorder import Recorder, sha256_file
 from navlearn.sim.noise import OFF, NoiseSpec
 from navlearn.sim.world import World, load_world
@@ -243,7 +244,7 @@ def record_training(
     progress: Progress | None = None,
     should_stop: Callable[[], bool] | None = None,
     writer: str = "inline",
-) -> dict[str, Any]:
+) -> TrainingSummary:
     """Learn in a world, recording every episode to ``out``; the run's summary.
 
     ``writer``: where the recording is encoded and written (``Recorder``).
@@ -277,27 +278,24 @@ def record_training(
         should_stop=should_stop,
     )
     reached = res.outcomes["REACHED"]
-    summary = {
-        "output": str(out),
-        "phase": "learning",
-        "world": w.name,
-        "noise": meta["noise"],
-        "seed": seed,
-        "trials": res.trials,
-        "episodes": rec.episodes_written,
-        "decisions": rec.decisions_written,
-        "success_rate": reached / res.trials if res.trials else 0.0,
-        "greedy_success_rate": None
-        if np.isnan(res.greedy_success_rate)
-        else res.greedy_success_rate,
-        "curve": res.curve,
-        "outcomes": res.outcomes,
-        "wall_time": res.wall_time,
-        "interrupted": res.interrupted,
-    }
+    summary = TrainingSummary(
+        output=str(out),
+        world=w.name,
+        noise=meta["noise"],
+        seed=seed,
+        trials=res.trials,
+        episodes=rec.episodes_written,
+        decisions=rec.decisions_written,
+        success_rate=reached / res.trials if res.trials else 0.0,
+        greedy_success_rate=None if np.isnan(res.greedy_success_rate) else res.greedy_success_rate,
+        curve=res.curve,
+        outcomes=res.outcomes,
+        wall_time=res.wall_time,
+        interrupted=res.interrupted,
+    )
     rec.finish(
         attachments={"q_final.npy": res.q, "visits_final.npy": res.visits},
-        result={k: v for k, v in summary.items() if k != "output"},
+        result=summary.result(),
     )
     return summary
 
@@ -319,7 +317,7 @@ def record_application(
     extra_meta: dict[str, Any] | None = None,
     writer: str = "inline",
     rs_p: float | None = None,
-) -> dict[str, Any]:
+) -> ApplicationSummary:
     """Apply a fixed policy P (greedy, no learning) in a world, recorded as POLICY actions.
 
     With a ``monitor`` (:class:`navlearn.adapt.monitor.ChangeMonitor`) the run stops once it
@@ -374,27 +372,26 @@ def record_application(
         should_stop=should_stop,
         eval_starts=eval_starts,
     )
-    summary = {
-        "output": str(out),
-        "phase": "application",
-        "world": w.name,
-        "noise": meta["noise"],
-        "seed": seed,
-        "policy": str(pol.source),
-        "trials": res.trials,
-        "episodes": rec.episodes_written,
-        "decisions": rec.decisions_written,
-        "success_rate": res.success_rate,
-        "outcomes": res.outcomes,
-        "wall_time": res.wall_time,
-        "interrupted": res.interrupted,
-    }
-    summary["noise_note"] = noise_note(meta["noise"], pol)
-    if monitor is not None:
-        summary["change_detected"] = monitor.changed
-        summary["detected_at"] = monitor.alarm_at
+    summary = ApplicationSummary(
+        output=str(out),
+        world=w.name,
+        noise=meta["noise"],
+        seed=seed,
+        policy=str(pol.source),
+        trials=res.trials,
+        episodes=rec.episodes_written,
+        decisions=rec.decisions_written,
+        success_rate=res.success_rate,
+        outcomes=res.outcomes,
+        wall_time=res.wall_time,
+        interrupted=res.interrupted,
+        noise_note=noise_note(meta["noise"], pol),
+        # absent from the summary without a monitor
+        change_detected=None if monitor is None else monitor.changed,
+        detected_at=None if monitor is None else monitor.alarm_at,
+    )
     rec.finish(
         attachments={"q_final.npy": pol.q, "visits_final.npy": res.visits},
-        result={k: v for k, v in summary.items() if k != "output"},
+        result=summary.result(),
     )
     return summary
