@@ -426,7 +426,7 @@ def test_judge_drop_judges_a_relearning_on_the_earlier_worlds(changed, tmp_path,
                          config=replace(ACFG, judge_drop=0.1))  # fmt: skip
     p1 = load_policy(out / "01_learn_E1.mcap")
     rate = evaluate(p1.actions, load_world("E1"), p1.spec, relearn_config(LCFG, 20))
-    assert seen == [[("E1", pytest.approx(max(0.0, rate["success_rate"] - 0.1)))]]
+    assert seen == [[("E1", pytest.approx(max(0.0, rate.success_rate - 0.1)))]]
     meta = open_recording(out / "03_relearn_E2.mcap").metadata
     assert meta["judges"][0][0] == "E1"
     res = open_recording(out / "03_relearn_E2.mcap").result
