@@ -278,21 +278,14 @@ def record_training(
         should_stop=should_stop,
     )
     reached = res.outcomes["REACHED"]
+    greedy = None if np.isnan(res.greedy_success_rate) else res.greedy_success_rate
     summary = TrainingSummary(
-        output=str(out),
-        world=w.name,
-        noise=meta["noise"],
-        seed=seed,
-        trials=res.trials,
-        episodes=rec.episodes_written,
-        decisions=rec.decisions_written,
-        success_rate=reached / res.trials if res.trials else 0.0,
-        greedy_success_rate=None if np.isnan(res.greedy_success_rate) else res.greedy_success_rate,
-        curve=res.curve,
-        outcomes=res.outcomes,
-        wall_time=res.wall_time,
+        output=str(out), world=w.name, noise=meta["noise"], seed=seed,
+        trials=res.trials, episodes=rec.episodes_written, decisions=rec.decisions_written,
+        success_rate=reached / res.trials if res.trials else 0.0, greedy_success_rate=greedy,
+        curve=res.curve, outcomes=res.outcomes, wall_time=res.wall_time,
         interrupted=res.interrupted,
-    )
+    )  # fmt: skip
     rec.finish(
         attachments={"q_final.npy": res.q, "visits_final.npy": res.visits},
         result=summary.result(),
@@ -373,23 +366,14 @@ def record_application(
         eval_starts=eval_starts,
     )
     summary = ApplicationSummary(
-        output=str(out),
-        world=w.name,
-        noise=meta["noise"],
-        seed=seed,
-        policy=str(pol.source),
-        trials=res.trials,
-        episodes=rec.episodes_written,
-        decisions=rec.decisions_written,
-        success_rate=res.success_rate,
-        outcomes=res.outcomes,
-        wall_time=res.wall_time,
-        interrupted=res.interrupted,
-        noise_note=noise_note(meta["noise"], pol),
+        output=str(out), world=w.name, noise=meta["noise"], seed=seed, policy=str(pol.source),
+        trials=res.trials, episodes=rec.episodes_written, decisions=rec.decisions_written,
+        success_rate=res.success_rate, outcomes=res.outcomes, wall_time=res.wall_time,
+        interrupted=res.interrupted, noise_note=noise_note(meta["noise"], pol),
         # absent from the summary without a monitor
         change_detected=None if monitor is None else monitor.changed,
         detected_at=None if monitor is None else monitor.alarm_at,
-    )
+    )  # fmt: skip
     rec.finish(
         attachments={"q_final.npy": pol.q, "visits_final.npy": res.visits},
         result=summary.result(),
