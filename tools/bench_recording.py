@@ -517,7 +517,10 @@ def recorder_at(rev: str, work: Path) -> type:
         tmp.rmdir()
     if str(dest) not in sys.path:
         sys.path.insert(0, str(dest))
-    return importlib.import_module(f"{name}.recording").Recorder
+    try:  # the layout since issue 15's subpackages, then the flat one before it
+        return importlib.import_module(f"{name}.record.recorder").Recorder
+    except ModuleNotFoundError:
+        return importlib.import_module(f"{name}.recording").Recorder
 
 
 def against(
