@@ -22,9 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from navlearn.codes import N_ACTIONS
 from navlearn.errors import OutputError, RecordingError
-
-N_ACTIONS = 9
 
 # -- .npy bytes ----------------------------------------------------------------------
 
@@ -129,7 +128,9 @@ def q_table(
     not finite (a NaN Q-value has no greedy action)."""
     if not isinstance(q, np.ndarray) or q.dtype.kind != "f" or q.shape != (n_states, N_ACTIONS):
         got = f"{q.dtype} {q.shape}" if isinstance(q, np.ndarray) else type(q).__name__
-        raise error(f"{where}: a Q-table must be a float array of shape ({n_states}, 9), got {got}")
+        raise error(
+            f"{where}: a Q-table must be a float array of shape ({n_states}, {N_ACTIONS}), got {got}"
+        )
     if not np.isfinite(q).all():
         bad = np.argwhere(~np.isfinite(q))[0].tolist()
         raise error(f"{where}: Q-values must be finite, Q{tuple(bad)} is {q[tuple(bad)]}")
@@ -140,7 +141,9 @@ def visit_table(v: Any, n_states: int, where: str) -> np.ndarray:
     """``v`` as int64 (n_states, 9) counts, or :class:`RecordingError`."""
     if not isinstance(v, np.ndarray) or v.shape != (n_states, N_ACTIONS):
         got = v.shape if isinstance(v, np.ndarray) else type(v).__name__
-        raise RecordingError(f"{where}: visit counts must have shape ({n_states}, 9), got {got}")
+        raise RecordingError(
+            f"{where}: visit counts must have shape ({n_states}, {N_ACTIONS}), got {got}"
+        )
     if v.dtype.kind not in "biu":
         raise RecordingError(f"{where}: visit counts must be integers, got {v.dtype}")
     if v.size and v.min() < 0:

@@ -144,7 +144,7 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         if a["outcomes"]["COLLIDED"]:
             break
     assert a["outcomes"]["COLLIDED"], "no seed gave a collision of P1 in E2"
-    from navlearn.record.messages import MODE_POLICY
+    from navlearn.codes import Mode
     from navlearn.replay.reader import open_recording
 
     rel = d / "p2_e2.mcap"
@@ -152,9 +152,9 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     for seed in range(2, 12):  # a relearning that meets S_r, so it has both kinds of mode
         relearn(app, rel, RelearnConfig(max_trials=20, batch=10), learn=cfg, seed=seed, force=True)
         modes = {int(k) for e in open_recording(rel).episodes() for k in e.modes}
-        if modes - {MODE_POLICY}:
+        if modes - {Mode.POLICY}:
             break
-    assert modes - {MODE_POLICY}, "no seed's relearning met a state of S_r"
+    assert modes - {Mode.POLICY}, "no seed's relearning met a state of S_r"
     return {"train": train, "app": app, "relearn": rel}
 
 

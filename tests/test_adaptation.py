@@ -19,8 +19,8 @@ from navlearn.adapt.monitor import (
     simulate_monitor,
     unexperienced_states,
 )
+from navlearn.codes import Outcome
 from navlearn.learn.learner import EpisodeResult
-from navlearn.sim.robot import Outcome
 
 # -- RS_d = RS_c + beta (RS_p - RS_c) (paper eq. 2) ----------------------------------------
 

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from navlearn.adapt.monitor import ChangeMonitor
+from navlearn.codes import Outcome
 from navlearn.learn import learner
 from navlearn.learn.learner import (
     EVAL_SEED,
@@ -41,7 +42,6 @@ from navlearn.sim import batch, batch_noise, batch_sensors
 from navlearn.sim.batch_sensors import py_hypot
 from navlearn.sim.env import NavigationEnv
 from navlearn.sim.noise import BLOCK, DEFAULT, OFF, NoiseSpec, draw_block, episode_generator
-from navlearn.sim.robot import Outcome
 from navlearn.sim.sensors import SensorGeometry, sense
 from navlearn.sim.world import BUILTIN_WORLDS, load_world
 from navlearn.state.quantizer import Quantizer, auto_spec, default_spec

@@ -14,8 +14,9 @@ from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 
 import navlearn
+from navlearn.codes import Outcome
 from navlearn.sim.env import NavigationEnv
-from navlearn.sim.robot import ACTIONS, TREAD, WHEEL_SPEED, Outcome
+from navlearn.sim.robot import ACTIONS, TREAD, WHEEL_SPEED
 from navlearn.sim.sensors import SensorGeometry, camera, sonar
 from navlearn.sim.world import OBJECT_RADIUS, ROBOT_RADIUS, load_world
 from navlearn.state.quantizer import auto_spec

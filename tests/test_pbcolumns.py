@@ -10,6 +10,7 @@ import pytest
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
 
+from navlearn.codes import N_ACTIONS, Mode
 from navlearn.record import messages as m
 from navlearn.record.pbcolumns import RowTemplate, varint
 from navlearn.record.recorder import (
@@ -116,7 +117,7 @@ def test_columns_of_a_real_episode_encode_like_the_readings_say() -> None:
     for k in range(25):
         _, reward, term, trunc, info = env.step(k % 9)
         readings.append(info["reading"])
-        decisions.append((k % 9, m.MODE_EXPLORE, k % 2 == 0, 1 + k % 3, reward))
+        decisions.append((k % N_ACTIONS, Mode.EXPLORE, k % 2 == 0, 1 + k % 3, reward))
         if term or trunc:
             break
     r, d = episode_rows(readings, decisions)

@@ -579,7 +579,7 @@ def test_same_seed_same_recording(runs):
 
 @pytest.mark.parametrize("writer", ["inline", "process"])
 def test_recorder_wraps_a_plain_random_agent(tmp_path, writer):
-    from navlearn.record.messages import MODE_EXPLORE, MODE_GREEDY, MODE_POLICY
+    from navlearn.codes import Mode
     from navlearn.record.recorder import Recorder
     from navlearn.replay.reader import open_recording
     from navlearn.sim.env import NavigationEnv
@@ -594,14 +594,14 @@ def test_recorder_wraps_a_plain_random_agent(tmp_path, writer):
     )
     rng = np.random.default_rng(5)
     expected = []  # per complete episode: its decisions as the agent saw them
-    names = {MODE_POLICY: "POLICY", MODE_GREEDY: "GREEDY", MODE_EXPLORE: "EXPLORE"}
+    names = {Mode.POLICY: "POLICY", Mode.GREEDY: "GREEDY", Mode.EXPLORE: "EXPLORE"}
     for episode in range(5):
         obs, info = env.reset(seed=100 + episode)
         rows = []
         reading = info["reading"]
         while True:
             a = int(rng.integers(9))
-            mode = int(rng.choice([MODE_POLICY, MODE_GREEDY, MODE_EXPLORE]))
+            mode = int(rng.choice([Mode.POLICY, Mode.GREEDY, Mode.EXPLORE]))
             learned = bool(rng.integers(2))
             env.note(mode, learned)
             obs2, r, terminated, truncated, info = env.step(a)

@@ -30,6 +30,7 @@ from mcap.writer import CompressionType, Writer
 from rerun.chunk import RrdReader
 
 from navlearn.cli.app import main
+from navlearn.codes import Mode
 from navlearn.errors import RecordingError, ViewerError
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import record_training
@@ -431,7 +432,7 @@ def test_relearning_run_shows_s_r(runs: dict[str, Path], tmp_path: Path) -> None
     in_sr = np.array(rrd.column("/relearn/in_s_r", "Scalars:scalars"))[:, 0]
     assert np.array_equal(in_sr, np.isin(states, s_r).astype(float))
     modes = np.array(rrd.column("/action", "Scalars:scalars"))[:, 1]
-    assert set(modes) <= {m.MODE_POLICY, m.MODE_GREEDY, m.MODE_EXPLORE}
+    assert set(modes) <= {Mode.POLICY, Mode.GREEDY, Mode.EXPLORE}
     assert rrd.static["/q/relearn_states"]
     info = rrd.static["/info"][0].column("TextDocument:text").to_pylist()[0][0]
     assert f"S_r: {len(s_r)} states" in info and f"- {int(s_r[0])}: " in info

@@ -37,13 +37,13 @@ from typing import Any
 
 from navlearn.adapt.monitor import collision_states
 from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn
+from navlearn.codes import FAILURES, Mode
 from navlearn.learn.learner import evaluate
 from navlearn.learn.runs import load_policy
-from navlearn.record.messages import MODE_EXPLORE
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
 
-EVERY_FAILURE = ("COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
+EVERY_FAILURE = FAILURES
 
 
 def greedy_success_share(path: Path) -> dict[int, float]:
@@ -52,7 +52,7 @@ def greedy_success_share(path: Path) -> dict[int, float]:
     counts: Counter[int] = Counter()
     n = 0
     for ep in open_recording(path).episodes():
-        if ep.reached and not (ep.modes == MODE_EXPLORE).any():
+        if ep.reached and not (ep.modes == Mode.EXPLORE).any():
             n += 1
             counts.update({int(s) for s in ep.states})
     return {s: c / n for s, c in counts.items()}

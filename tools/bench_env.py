@@ -35,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 import navlearn
+from navlearn.codes import N_ACTIONS
 from navlearn.sim.env import NavigationEnv
 
 TARGET_STEPS_PER_S = 20_000
@@ -106,7 +107,7 @@ def steering_policy(seed: int = 5, mix: float = 0.1, spec: Any = None) -> np.nda
         else:
             pol[s] = (3, 0, 1)[g_x]
     rng = np.random.default_rng(seed)
-    return np.where(rng.random(q.n_states) < mix, rng.integers(0, 9, q.n_states), pol)
+    return np.where(rng.random(q.n_states) < mix, rng.integers(0, N_ACTIONS, q.n_states), pol)
 
 
 def _evaluations(world: str) -> tuple[dict[str, tuple[int, Callable[[], Any]]], dict[int, int]]:

@@ -36,7 +36,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from navlearn.sim.robot import Outcome
+from navlearn.codes import N_ACTIONS, Mode, Outcome
 from navlearn.view.viewer import view
 
 TARGET_DECISIONS_PER_S = 100_000
@@ -48,7 +48,7 @@ class ReplayEnv(gym.Env):
     def __init__(self, world: Any, episodes: list[tuple[list[Any], list[int], Any]], dt: float):
         self.world = world
         self.dt = dt  # seconds per sensing period
-        self.action_space = spaces.Discrete(9)
+        self.action_space = spaces.Discrete(N_ACTIONS)
         self.observation_space = spaces.Discrete(3060)
         self._episodes = episodes
         self._k = -1
@@ -115,7 +115,6 @@ def write_synthetic(path: Path, decisions: int, world: str = "E1", seed: int = 0
     from navlearn.learn.learner import LearnConfig
     from navlearn.learn.qlearning import new_q, new_visits
     from navlearn.learn.runs import run_metadata
-    from navlearn.record import messages as m
     from navlearn.record.recorder import Recorder
     from navlearn.sim.world import load_world
     from navlearn.state.quantizer import default_spec
@@ -139,7 +138,7 @@ def write_synthetic(path: Path, decisions: int, world: str = "E1", seed: int = 0
         rec.reset(seed=rec.episodes_written)
         _readings, actions, _ = source[rec.episodes_written % len(source)]
         for a in actions:
-            rec.note(m.MODE_POLICY, False)
+            rec.note(Mode.POLICY, False)
             _, r, _, _, _ = rec.step(a)
         reached += int(r > 0)
     n_ep = rec.episodes_written

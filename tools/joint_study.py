@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from navlearn.codes import N_ACTIONS
 from navlearn.learn.learner import (
     Agent,
     LearnConfig,
@@ -49,8 +50,8 @@ def one(job: tuple[int, list[str], int, int, str, str]) -> list[dict[str, Any]]:
     )
     seq = np.random.SeedSequence(seed)
     start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
-    q = [[0.0] * 9 for _ in range(spec.n_states)]
-    visits = [[0] * 9 for _ in range(spec.n_states)]
+    q = [[0.0] * N_ACTIONS for _ in range(spec.n_states)]
+    visits = [[0] * N_ACTIONS for _ in range(spec.n_states)]
     agent = Agent(q, visits, config, explore_rng)
     envs = [make_env(w, spec, config) for w in worlds]
     rows = []

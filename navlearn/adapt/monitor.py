@@ -34,7 +34,7 @@ def collision_states(
     """S_r with counts: the states of the last ``k`` decisions of every episode that
     ended in one of ``outcomes`` (a collision, by default).
 
-    Each episode needs ``outcome`` (a name or a ``robot.Outcome``) and ``states`` (the
+    Each episode needs ``outcome`` (a name or a ``codes.Outcome``) and ``states`` (the
     state of each decision), as :class:`navlearn.replay.reader.Episode` and
     :class:`navlearn.learn.learner.EpisodeResult` have.
     """

@@ -18,11 +18,11 @@ import click
 from navlearn.adapt.relearn import RelearnConfig
 from navlearn.adapt.sequence import AdaptConfig
 from navlearn.cli.app import COUNT, SEED, Finite, UserError
+from navlearn.codes import FAILURES
 from navlearn.learn.learner import LearnConfig
 from navlearn.sim.noise import NoiseError, NoiseSpec, resolve_noise
 from navlearn.sim.world import BUILTIN_WORLDS
 
-FAILURES = ("COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
 WORLDS = ",".join(BUILTIN_WORLDS)  # the default sequence of worlds
 
 

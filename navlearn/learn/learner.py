@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from navlearn.codes import Mode, Outcome
 from navlearn.learn.loop import Pose, TrialCounts, free_start, run_trials
 from navlearn.learn.qlearning import (
     epsilon_greedy,
@@ -35,10 +36,8 @@ from navlearn.learn.qlearning import (
     to_array,
     to_rows,
 )
-from navlearn.record import messages as msg
 from navlearn.sim.env import DEFAULT_DT, NavigationEnv
 from navlearn.sim.noise import NoiseSpec
-from navlearn.sim.robot import Outcome
 from navlearn.sim.world import World, load_world
 from navlearn.sim.wrappers import HoldAction
 from navlearn.state.quantizer import QuantizerSpec, default_spec
@@ -46,6 +45,9 @@ from navlearn.state.quantizer import QuantizerSpec, default_spec
 EVAL_SEED = 20240601  # the fixed seed of the evaluation starts (SPEC 3)
 TRAIN_TRIALS = 20_000  # the trial budget of learning in a world (SPEC 3)
 APPLY_TRIALS = 500  # trials a fixed policy is applied for (an evaluation's worth, SPEC 3)
+# the modes as plain ints for the per-decision path: on Python 3.11 reading an enum member
+# costs 150 ns against 12 for a module name, and np.array of members is 5x slower
+_POLICY, _GREEDY, _EXPLORE = int(Mode.POLICY), int(Mode.GREEDY), int(Mode.EXPLORE)
 
 
 @dataclass(frozen=True)
@@ -133,9 +135,9 @@ class Agent:
     def act(self, s: int) -> tuple[int, int, bool]:
         """(action, mode, learned) in state ``s``."""
         if self.policy is not None and s not in self.learnable:
-            return self.policy[s], msg.MODE_POLICY, self.update_outside
+            return self.policy[s], _POLICY, self.update_outside
         a, explored = epsilon_greedy(self.q[s], self.epsilon, self.rng)
-        return a, (msg.MODE_EXPLORE if explored else msg.MODE_GREEDY), True
+        return a, (_EXPLORE if explored else _GREEDY), True
 
 
 @dataclass

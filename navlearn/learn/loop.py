@@ -17,7 +17,7 @@ from typing import Protocol, TypeVar
 
 import numpy as np
 
-from navlearn.sim.robot import Outcome
+from navlearn.codes import Outcome
 from navlearn.sim.world import World
 
 Pose = tuple[float, float, float]

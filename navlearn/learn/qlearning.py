@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from navlearn.sim.robot import N_ACTIONS
+from navlearn.codes import N_ACTIONS
 
 Rows = list[list[float]]
 

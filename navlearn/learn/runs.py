@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from navlearn import __version__
+from navlearn.codes import N_ACTIONS, Outcome
 from navlearn.errors import PolicyError, RecordingError
 from navlearn.learn.learner import (
     APPLY_TRIALS,
@@ -97,7 +98,7 @@ def load_policy(path: str | Path) -> Policy:
         from navlearn.validate import load_npy_file, q_table
 
         q = load_npy_file(p, str(p), PolicyError)
-        if q.ndim == 2 and q.shape[1] == 9 and q.shape[0] != default_spec().n_states:
+        if q.ndim == 2 and q.shape[1] == N_ACTIONS and q.shape[0] != default_spec().n_states:
             raise PolicyError(
                 f"{p}: {q.shape[0]} states, but the default state space has "
                 f"{default_spec().n_states}"
@@ -124,8 +125,10 @@ def load_policy(path: str | Path) -> Policy:
         q = q_rec
     if visits is None:
         visits = new_visits(spec.n_states)
-    if q.shape != (spec.n_states, 9):
-        raise PolicyError(f"{p}: q_final.npy has shape {q.shape}, expected ({spec.n_states}, 9)")
+    if q.shape != (spec.n_states, N_ACTIONS):
+        raise PolicyError(
+            f"{p}: q_final.npy has shape {q.shape}, expected ({spec.n_states}, {N_ACTIONS})"
+        )
     return Policy(q, visits, spec, p, sha256_file(p), rec.metadata, rec.result)
 
 
@@ -330,7 +333,6 @@ def record_application(
     """
     on_episode = None
     if monitor is not None:
-        from navlearn.sim.robot import Outcome
 
         def on_episode(res: Any) -> bool:
             return monitor.update(res.outcome == Outcome.REACHED) and monitor.trials >= min_trials

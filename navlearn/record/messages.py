@@ -13,6 +13,8 @@ from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
+from navlearn.codes import MODE_VALUE_NAMES, OUTCOME_VALUE_NAMES
+
 PACKAGE = "navlearn"
 
 # topics (SPEC 5)
@@ -37,9 +39,9 @@ _INT32, _UINT64, _DOUBLE, _BOOL, _STRING, _ENUM = (
 )
 _REP = F.LABEL_REPEATED
 
-MODES = ("MODE_UNSPECIFIED", "POLICY", "GREEDY", "EXPLORE")
-OUTCOMES = ("OUTCOME_UNSPECIFIED", "REACHED", "COLLIDED", "TIMEOUT", "OUT_OF_FIELD")
-MODE_POLICY, MODE_GREEDY, MODE_EXPLORE = 1, 2, 3
+# the enums' value names by code, from navlearn.codes' Mode and Outcome
+MODES = MODE_VALUE_NAMES  # MODE_UNSPECIFIED, POLICY, GREEDY, EXPLORE
+OUTCOMES = OUTCOME_VALUE_NAMES  # OUTCOME_UNSPECIFIED, REACHED, COLLIDED, TIMEOUT, OUT_OF_FIELD
 
 # (message, [(field, number, type, enum type or "", repeated)], [(enum, values)])
 _MESSAGES: list[

@@ -27,8 +27,8 @@ import gymnasium as gym
 import numpy as np
 
 from navlearn import __version__
+from navlearn.codes import Mode, Outcome
 from navlearn.errors import RecordingError
-from navlearn.record import messages as m
 from navlearn.record.decision_codec import (  # re-exported here
     DECISION_TOPICS,
     FLOAT_COLUMNS,
@@ -51,7 +51,6 @@ from navlearn.record.episode_file import (  # the file side; its public names ar
     sha256_file,
 )
 from navlearn.record.writer_process import WriterProcess
-from navlearn.sim.robot import Outcome
 
 __all__ = [
     "DECISION_FIELDS", "DECISION_TOPICS", "FLOAT_COLUMNS", "INT_COLUMNS", "LAYOUT", "NS",
@@ -178,7 +177,7 @@ class Recorder(gym.Wrapper):
         self._episode_seed = 0
         self._readings: list = []  # the episode's readings, one more than decisions
         self._decisions: list[tuple] = []  # (action, mode, learned, ticks, reward)
-        self._mode = m.MODE_GREEDY
+        self._mode = int(Mode.GREEDY)  # a plain int, as the learner notes it
         self._learned = False
         self.episodes_written = 0
         self.decisions_written = 0
@@ -192,7 +191,7 @@ class Recorder(gym.Wrapper):
 
     # -- the learner's side channel ------------------------------------------------------
     def note(self, mode: int, learned: bool) -> None:
-        """Set the action mode (``messages.MODE_*``) and the learned flag of the next step."""
+        """Set the action mode (a ``codes.Mode``) and the learned flag of the next step."""
         self._mode = mode
         self._learned = learned
 

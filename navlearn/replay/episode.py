@@ -15,6 +15,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from navlearn.codes import N_ACTIONS, Outcome
 from navlearn.errors import RecordingError
 from navlearn.record import messages as m
 
@@ -28,7 +29,10 @@ class Episode:
     index: int
     world: str
     seed: int
-    outcome: str  # REACHED, COLLIDED, TIMEOUT or OUT_OF_FIELD
+    # the recorded code's name, Outcome(code).name: REACHED, COLLIDED, TIMEOUT or OUT_OF_FIELD
+    # (a name, as JSON, Parquet and the viewer show it; unchecked, messages.OUTCOMES'
+    # OUTCOME_UNSPECIFIED for code 0 and "?" for a code navlearn does not know)
+    outcome: str
     steps: int  # decisions
     ticks: int  # sensing periods
     duration: float  # seconds
@@ -36,7 +40,7 @@ class Episode:
     end_pose: tuple[float, float, float]
     states: np.ndarray  # (steps,) int64, the state each decision was taken in
     actions: np.ndarray  # (steps,) int64
-    modes: np.ndarray  # (steps,) int64, messages.MODE_*
+    modes: np.ndarray  # (steps,) int64, codes.Mode values
     learned: np.ndarray  # (steps,) bool
     rewards: np.ndarray  # (steps,) float64
     next_states: np.ndarray  # (steps,) int64
@@ -53,7 +57,7 @@ class Episode:
 
     @property
     def reached(self) -> bool:
-        return self.outcome == "REACHED"
+        return self.outcome == Outcome.REACHED.name
 
     @property
     def terminals(self) -> np.ndarray:
@@ -97,13 +101,13 @@ def check_columns(eps: list[Episode], n_states: int, where: Any) -> None:
     r = np.concatenate([e.rewards for e in eps])
     if s.size and (
         np.maximum.reduce(s) >= n_states
-        or np.maximum.reduce(a) >= 9
+        or np.maximum.reduce(a) >= N_ACTIONS
         or not math.isfinite(np.add.reduce(r))
     ):
         for i, e in enumerate(eps):
             if e.steps and (
                 e.states.view(U64_VIEW).max() >= n_states
-                or e.actions.view(U64_VIEW).max() >= 9
+                or e.actions.view(U64_VIEW).max() >= N_ACTIONS
                 or not np.isfinite(e.rewards).all()
             ):
                 raise RecordingError(f"{where(i)}: a state, action or reward out of range")

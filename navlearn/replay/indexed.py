@@ -51,7 +51,7 @@ class ColumnBatch:
     step: np.ndarray  # int32
     state: np.ndarray  # int64
     action: np.ndarray  # int64
-    mode: np.ndarray  # int64, messages.MODE_*
+    mode: np.ndarray  # int64, codes.Mode values
     learned: np.ndarray  # bool
     reward: np.ndarray  # float64
     next_state: np.ndarray  # int64

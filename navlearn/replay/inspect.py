@@ -6,10 +6,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from navlearn.codes import ENDINGS
 from navlearn.learn.runs import recorded_noise
 from navlearn.replay.reader import open_recording
-
-OUTCOMES = ("REACHED", "COLLIDED", "TIMEOUT", "OUT_OF_FIELD")  # in the order they are listed
 
 
 def recording_summary(path: str | Path) -> dict[str, Any]:
@@ -18,7 +17,7 @@ def recording_summary(path: str | Path) -> dict[str, Any]:
     noise = recorded_noise(rec.metadata)
     scan = rec.scan()
     n = scan["episodes"]
-    outcomes = {k: scan["outcomes"].get(k, 0) for k in OUTCOMES}
+    outcomes = {k: scan["outcomes"].get(k, 0) for k in ENDINGS}
     summary = {
         "file": str(rec.path),
         "phase": rec.phase,

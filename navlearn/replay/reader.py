@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from navlearn import validate
+from navlearn.codes import N_ACTIONS
 from navlearn.errors import RecordingError
 from navlearn.record import messages as m
 from navlearn.replay.columns import episodes_with_sensors
@@ -130,7 +131,7 @@ class Recording:
         if v is not None:
             return v
         v = self.attachment("visits_initial.npy")
-        v = np.zeros((self.spec().n_states, 9), np.int64) if v is None else v.copy()
+        v = np.zeros((self.spec().n_states, N_ACTIONS), np.int64) if v is None else v.copy()
         for e in episodes:
             np.add.at(v, (e.states, e.actions), 1)
         return v

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from navlearn.codes import N_ACTIONS
 from navlearn.errors import RecordingError
 from navlearn.learn.qlearning import td_update, to_array, to_rows
 from navlearn.replay.reader import open_recording
@@ -95,7 +96,10 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
         if q_rows is None:
             q_rows = to_rows(q0)
             visits = np.asarray(v0 if v0 is not None else np.zeros(q0.shape, np.int64)).tolist()
-        elif q0.shape != (len(q_rows), 9) or np.max(np.abs(q0 - to_array(q_rows))) > tolerance:
+        elif (
+            q0.shape != (len(q_rows), N_ACTIONS)
+            or np.max(np.abs(q0 - to_array(q_rows))) > tolerance
+        ):
             raise RecordingError(
                 f"{rec.path}: its q_initial.npy is not the Q-table the previous recording ended with "
                 "(recordings must be one lineage, in order)"
@@ -254,24 +258,24 @@ def rebuild_offline(
     arr = np.array(trans, dtype=np.float64)
     s_, a_i = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64)
     r_, s2_, term = arr[:, 2], arr[:, 3].astype(np.int64), arr[:, 4].astype(bool)
-    sa = s_ * 9 + a_i
-    counts = np.bincount(sa, minlength=n * 9)
+    sa = s_ * N_ACTIONS + a_i
+    counts = np.bincount(sa, minlength=n * N_ACTIONS)
     seen = counts > 0
-    q = np.zeros(n * 9)
+    q = np.zeros(n * N_ACTIONS)
     sweeps = 0
     change = float("inf")
     # A synchronous sweep applies the update rule with the mean target of each (s, a)
     # over its recorded transitions: batch Q-learning on the empirical model, which
     # contracts by (1 - alpha (1 - gamma)) a sweep and so converges to any tolerance.
     while sweeps < max_sweeps and change > tol:
-        v = q.reshape(n, 9).max(axis=1)
+        v = q.reshape(n, N_ACTIONS).max(axis=1)
         target = r_ + np.where(term, 0.0, g_ * v[s2_])
-        mean = np.bincount(sa, weights=target, minlength=n * 9)[seen] / counts[seen]
+        mean = np.bincount(sa, weights=target, minlength=n * N_ACTIONS)[seen] / counts[seen]
         new = (1.0 - a_) * q[seen] + a_ * mean
         change = float(np.max(np.abs(new - q[seen])))
         q[seen] = new
         sweeps += 1
-    q = q.reshape(n, 9)
+    q = q.reshape(n, N_ACTIONS)
     out: dict[str, Any] = {
         "q": q,
         "mode": "offline",
@@ -297,7 +301,7 @@ def rebuild_offline(
             "trials": off.trials,
         }
         online = open_recording(paths[-1]).attachment("q_final.npy")
-        if online is not None and online.shape == (n, 9) and spec is None:
+        if online is not None and online.shape == (n, N_ACTIONS) and spec is None:
             comp["online"] = evaluate(greedy_policy(online), w, use_spec).success_rate
         out["comparison"] = comp
     return out

@@ -37,12 +37,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from navlearn.record import messages as msg
+from navlearn.codes import Mode, Outcome
 from navlearn.sim.batch_noise import noise_stream
 from navlearn.sim.batch_sensors import Senses, sense_stacked
 from navlearn.sim.env import DEFAULT_DT
 from navlearn.sim.noise import BLOCK, NoiseSpec, resolve_noise
-from navlearn.sim.robot import ACTIONS, TREAD, WHEEL_SPEED, Outcome
+from navlearn.sim.robot import ACTIONS, TREAD, WHEEL_SPEED
 from navlearn.sim.sensors import N_SONAR, SensorGeometry
 from navlearn.sim.world import ROBOT_RADIUS, World
 from navlearn.state.quantizer import LOST_STATES, Quantizer, QuantizerSpec, default_spec
@@ -179,7 +179,7 @@ class BatchResult:
         assert self.actions is not None, "collected without decisions"
         return self.actions[self.offsets[i] : self.offsets[i + 1]]
 
-    def episode_rows(self, i: int, mode: int = msg.MODE_POLICY) -> tuple[np.ndarray, np.ndarray]:
+    def episode_rows(self, i: int, mode: int = Mode.POLICY) -> tuple[np.ndarray, np.ndarray]:
         """Episode ``i`` as :func:`navlearn.record.recorder.episode_rows`' (r, d) matrices, its
         actions of ``mode``, none learned."""
         a, b = self.offsets[i], self.offsets[i + 1]

@@ -41,7 +41,7 @@ Terminated on touching the target (REACHED), an obstacle (COLLIDED) or leaving t
 is one sensing period (``dt``, 0.2 s by default).
 
 ## Info
-``state`` (discrete state), ``outcome`` (a ``navlearn.sim.robot.Outcome``), ``t`` (seconds
+``state`` (discrete state), ``outcome`` (a ``navlearn.codes.Outcome``), ``t`` (seconds
 since reset) and ``reading`` (the full :class:`Reading` of the step).
 
 ## Reset options
@@ -60,8 +60,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from navlearn.codes import N_ACTIONS, Outcome
 from navlearn.sim.noise import BLOCK, NoiseBlock, NoiseSpec, draw_block, resolve_noise
-from navlearn.sim.robot import N_ACTIONS, Outcome, Robot
+from navlearn.sim.robot import Robot
 from navlearn.sim.sensors import N_SONAR, SONAR_MAX_RANGE, SensorGeometry, sense
 from navlearn.sim.world import World, load_world
 from navlearn.state.quantizer import Quantizer, QuantizerSpec, default_spec

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from enum import IntEnum
 from typing import Any
 
 import pymunk
 
+from navlearn.codes import N_ACTIONS, Outcome
 from navlearn.sim.world import ROBOT_RADIUS, World
 
 try:  # the hot path calls Chipmunk directly: pymunk's properties cost ~10 % of a step
@@ -28,20 +28,12 @@ WHEEL_SPEED = 0.3  # metres per second at "forward" (SPEC 1)
 LEVELS = (1, 0, -1)  # forward, stop, backward
 # action index = 3 * left + right, over LEVELS: 0 = both forward, 4 = stop, 8 = both back
 ACTIONS: tuple[tuple[int, int], ...] = tuple((lw, rw) for lw in LEVELS for rw in LEVELS)
-N_ACTIONS = len(ACTIONS)
 ACTION_NAMES = tuple(f"L{'+0-'[LEVELS.index(lw)]}R{'+0-'[LEVELS.index(rw)]}" for lw, rw in ACTIONS)
 
+if len(ACTIONS) != N_ACTIONS:  # navlearn.codes' count is the one the rest of navlearn reads
+    raise ImportError(f"{len(ACTIONS)} actions, but navlearn.codes.N_ACTIONS is {N_ACTIONS}")
+
 _ROBOT, _TARGET, _OBSTACLE = 1, 2, 3  # pymunk collision types
-
-
-class Outcome(IntEnum):
-    """How a trial ended (NONE while it runs)."""
-
-    NONE = 0
-    REACHED = 1
-    COLLIDED = 2
-    TIMEOUT = 3
-    OUT_OF_FIELD = 4
 
 
 class Robot:

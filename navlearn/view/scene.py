@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from navlearn.codes import Outcome
 from navlearn.replay.reader import Recording
 from navlearn.sim.robot import ACTION_NAMES
 from navlearn.sim.world import ROBOT_RADIUS, World
@@ -54,7 +55,7 @@ from navlearn.view.drawing import (
 
 TIMELINES = ("sim_time", "step", "episode")
 
-OUTCOME_CODES = {"REACHED": 1, "COLLIDED": 2, "TIMEOUT": 3, "OUT_OF_FIELD": 4}
+OUTCOME_CODES = {o.name: int(o) for o in Outcome if o != Outcome.NONE}  # an ending's code, by name
 OUTCOME_COLORS = {
     "REACHED": (40, 170, 60, 255),  # green
     "COLLIDED": (220, 40, 40, 255),  # red
@@ -67,7 +68,7 @@ OUTCOME_LEVELS = {
     "TIMEOUT": "DEBUG",
     "OUT_OF_FIELD": "WARN",
 }
-# robot colour by action mode, indexed by messages.MODE_*
+# robot colour by action mode, indexed by codes.Mode
 MODE_COLORS = np.array(
     [(200, 200, 200, 255), (70, 130, 230, 255), (40, 200, 200, 255), (250, 200, 40, 255)],
     dtype=np.uint8,
