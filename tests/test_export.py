@@ -14,7 +14,7 @@ import pytest
 from conftest import cli
 
 from navlearn.record import messages as m
-from navlearn.replay import export
+from navlearn.replay import export, tables
 from navlearn.replay.reader import open_recording
 
 pd = pytest.importorskip("pandas")
@@ -37,7 +37,7 @@ def exported(small_runs, tmp_path_factory) -> dict[str, Path]:
 @pytest.mark.parametrize("name", ["train", "app", "relearn"])
 def test_columns_are_the_recordings_decisions(small_runs, exported, name):
     table = pq.read_table(exported[name])
-    assert table.schema.remove_metadata() == export.DECISION_SCHEMA
+    assert table.schema.remove_metadata() == tables.DECISION_SCHEMA
     eps = list(open_recording(small_runs[name]).episodes(sensors=True))
     n = sum(e.steps for e in eps)
     assert table.num_rows == n
@@ -79,7 +79,7 @@ def test_columns_are_the_recordings_decisions(small_runs, exported, name):
 
 def test_episodes_table(small_runs, exported):
     table = pq.read_table(exported["relearn_episodes"])
-    assert table.schema.remove_metadata() == export.EPISODE_SCHEMA
+    assert table.schema.remove_metadata() == tables.EPISODE_SCHEMA
     rec = open_recording(small_runs["relearn"])
     eps = list(rec.episodes())
     rows = table.to_pylist()
@@ -105,7 +105,7 @@ def test_metadata_carries_the_recordings_metadata_and_lineage(small_runs, export
         assert entry["file"] == small_runs[name].name and entry["truncated"] is False
         assert entry["result"] == rec.result and entry["phase"] == rec.phase
     assert entry["metadata"]["lineage"], "a relearning run has a lineage"
-    assert meta["schema_version"] == export.SCHEMA_VERSION
+    assert meta["schema_version"] == tables.SCHEMA_VERSION
 
 
 # the README's and docs/recording.md's one-liners, verbatim
@@ -246,7 +246,7 @@ def test_the_indexed_reader_gives_what_the_episode_reader_gives(small_runs, name
     rec = open_recording(small_runs[name])
     fast = list(column_batches(rec, batch_bytes=20_000))  # several batches
     assert len(fast) > 1
-    slow = list(export.column_batches(open_recording(small_runs[name]), fast=False))
+    slow = list(tables.column_batches(open_recording(small_runs[name]), fast=False))
     _same_batches(fast, slow)
     # a file cut half way: the same complete episodes, and cut off
     from mcap.reader import make_reader
@@ -259,7 +259,7 @@ def test_the_indexed_reader_gives_what_the_episode_reader_gives(small_runs, name
     rec = open_recording(cut)
     fast = list(column_batches(rec))
     assert rec.truncated and 0 < sum(len(c.index) for c in fast) < len(chunks) // 2
-    _same_batches(fast, list(export.column_batches(open_recording(cut), fast=False)))
+    _same_batches(fast, list(tables.column_batches(open_recording(cut), fast=False)))
 
 
 def test_a_cut_at_a_decision_chunks_indexes_reads_as_cut(small_runs, tmp_path):
@@ -283,7 +283,7 @@ def test_a_cut_at_a_decision_chunks_indexes_reads_as_cut(small_runs, tmp_path):
         rec = open_recording(cut)
         fast = list(column_batches(rec))
         assert rec.truncated
-        slow = list(export.column_batches(open_recording(cut), fast=False))
+        slow = list(tables.column_batches(open_recording(cut), fast=False))
         _same_batches(fast, slow)
         assert sum(len(b.index) for b in fast) > 0
 
@@ -297,6 +297,6 @@ def test_the_compact_layout_is_exported_through_the_episode_reader(small_runs, t
     repack(small_runs["app"], compact, message_indexes=False)
     with pytest.raises(Unsupported, match="compact"):
         next(column_batches(open_recording(compact)))
-    a = export.to_arrow(open_recording(compact))
-    b = export.to_arrow(open_recording(small_runs["app"]))
+    a = tables.to_arrow(open_recording(compact))
+    b = tables.to_arrow(open_recording(small_runs["app"]))
     assert a.drop(["recording"]).equals(b.drop(["recording"]))

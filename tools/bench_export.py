@@ -61,16 +61,16 @@ def _split(recording: str, out: str) -> None:
     columns (navlearn.replay.indexed), then the columns into Parquet row groups."""
     import pyarrow.parquet as pq
 
-    from navlearn.replay import export
+    from navlearn.replay import tables
     from navlearn.replay.reader import open_recording
 
     rec = open_recording(recording)
     c0 = time.process_time()
-    batches = list(export.column_batches(rec))
+    batches = list(tables.column_batches(rec))
     c1 = time.process_time()
-    with pq.ParquetWriter(out, export.DECISION_SCHEMA, compression="zstd") as w:
+    with pq.ParquetWriter(out, tables.DECISION_SCHEMA, compression="zstd") as w:
         for c in batches:
-            w.write_batch(export._decisions_batch(rec.path.name, c))
+            w.write_batch(tables._decisions_batch(rec.path.name, c))
     c2 = time.process_time()
     n = sum(c.decisions for c in batches)
     row = {"decisions": n, "decode_cpu_s": c1 - c0, "write_cpu_s": c2 - c1}
@@ -79,9 +79,9 @@ def _split(recording: str, out: str) -> None:
     row.update(_chunk_floor(recording))
     for codec in ("snappy", "lz4"):
         c0 = time.process_time()
-        with pq.ParquetWriter(out, export.DECISION_SCHEMA, compression=codec) as w:
+        with pq.ParquetWriter(out, tables.DECISION_SCHEMA, compression=codec) as w:
             for c in batches:
-                w.write_batch(export._decisions_batch(rec.path.name, c))
+                w.write_batch(tables._decisions_batch(rec.path.name, c))
         row[f"write_{codec}_cpu_s"] = time.process_time() - c0
     print(json.dumps(row))
 

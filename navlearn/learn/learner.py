@@ -36,6 +36,7 @@ from navlearn.learn.qlearning import (
     to_array,
     to_rows,
 )
+from navlearn.sim.batch import simulate
 from navlearn.sim.env import DEFAULT_DT, NavigationEnv
 from navlearn.sim.noise import NoiseSpec
 from navlearn.sim.world import World, load_world
@@ -228,8 +229,6 @@ def simulate_batch(
 ) -> Any:
     """The episodes of a fixed policy from ``starts`` on :func:`make_env`'s stack, all at
     once (:func:`navlearn.sim.batch.simulate`)."""
-    from navlearn.sim.batch import simulate
-
     return simulate(
         world,
         policy,

@@ -32,9 +32,12 @@ from navlearn.learn.learner import (
 from navlearn.learn.qlearning import greedy_policy, new_q, new_visits
 from navlearn.learn.summaries import ApplicationSummary, TrainingSummary
 from navlearn.record.recorder import Recorder, sha256_file
+from navlearn.replay.reader import open_recording
+from navlearn.replay.rebuild import rebuild_faithful
 from navlearn.sim.noise import OFF, NoiseSpec
 from navlearn.sim.world import World, load_world
 from navlearn.state.quantizer import QuantizerSpec, default_spec
+from navlearn.validate import input_files, load_npy_file, output_path, q_table
 
 
 @dataclass
@@ -96,8 +99,6 @@ def load_policy(path: str | Path) -> Policy:
     if p.is_dir():
         raise PolicyError(f"{p}: a folder, not a policy file")
     if p.suffix == ".npy":
-        from navlearn.validate import load_npy_file, q_table
-
         q = load_npy_file(p, str(p), PolicyError)
         if q.ndim == 2 and q.shape[1] == N_ACTIONS and q.shape[0] != default_spec().n_states:
             raise PolicyError(
@@ -107,8 +108,6 @@ def load_policy(path: str | Path) -> Policy:
         spec = default_spec()
         q = q_table(q, spec.n_states, str(p), PolicyError)
         return Policy(q.astype(np.float64), new_visits(q.shape[0]), spec, p, sha256_file(p), {}, {})
-    from navlearn.replay.reader import open_recording
-
     try:
         rec = open_recording(p)
     except RecordingError as exc:
@@ -118,8 +117,6 @@ def load_policy(path: str | Path) -> Policy:
     q_rec: np.ndarray | None = rec.attachment(rec.policy_name)
     visits: np.ndarray | None = rec.attachment("visits_final.npy")
     if q_rec is None:  # cut off before it was closed: rebuild from what it holds
-        from navlearn.replay.rebuild import rebuild_faithful
-
         rb = rebuild_faithful([p])
         q, visits = rb.q, rb.visits
     else:
@@ -227,8 +224,6 @@ def initial_attachments(q0: np.ndarray, v0: np.ndarray, **extra: np.ndarray) -> 
 def check_output(out: str | Path, force: bool, inputs: tuple[Any, ...] = ()) -> Path:
     """The output path, refusing to overwrite an existing recording without ``force``
     and, even with it, any of ``inputs`` (policies, world files: same path or inode)."""
-    from navlearn.validate import input_files, output_path
-
     return output_path(out, force, input_files(*(i for i in inputs if isinstance(i, str | Path))))
 
 

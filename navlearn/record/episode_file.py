@@ -66,6 +66,7 @@ def sha256_file(path: str | Path) -> str:
 def scene_update(world: World) -> Any:
     """The world as a ``foxglove.SceneUpdate``: field outline, target and obstacles."""
     _, _, SceneUpdate = foxglove_classes()
+    # lazily, as foxglove_classes: each Foxglove module builds every schema
     from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 
     msg = SceneUpdate()

@@ -155,6 +155,7 @@ class Recorder(gym.Wrapper):
         fd = os.open(self.path, os.O_WRONLY | os.O_CREAT, 0o666)
         file = os.fdopen(fd, "wb")  # noqa: SIM115 - closed by the EpisodeFile
         if hasattr(os, "fork"):  # POSIX: held while the file is being written
+            # lazily: fcntl is POSIX-only
             import fcntl
 
             try:

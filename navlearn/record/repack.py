@@ -40,6 +40,7 @@ from mcap.records import (
     ChunkIndex,
     DataEnd,
     Footer,
+    Metadata,
     MetadataIndex,
     Schema,
     Statistics,
@@ -242,8 +243,6 @@ def _write(
     res: RepackResult,
 ) -> None:
     """The data section (``items`` and a ``navlearn.record.repack`` metadata record) and a summary."""
-    from mcap.records import Metadata
-
     crc = zlib.crc32(MAGIC)
     g.write(MAGIC)
     pos = len(MAGIC)

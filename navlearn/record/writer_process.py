@@ -95,7 +95,7 @@ class WriterProcess:
         self._pipe = self._proc.stdin
         self._fd = self._pipe.fileno()
         os.set_blocking(self._fd, False)  # a full pipe is waited on with a time limit
-        try:
+        try:  # lazily: fcntl is POSIX-only, and so is F_SETPIPE_SZ (Linux)
             import fcntl
 
             fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, _PIPE_BYTES)

@@ -1,6 +1,6 @@
 """A recording's decisions as NumPy columns, found through its MCAP message indexes.
 
-What :mod:`navlearn.replay.export` reads: every decision's fields as columns, a batch of whole
+What :mod:`navlearn.replay.tables` reads: every decision's fields as columns, a batch of whole
 episodes at a time, without an :class:`navlearn.replay.reader.Episode` object per episode.
 Where :mod:`navlearn.replay.columns` walks each decision chunk record by record to find
 its messages, this reader takes their offsets from the message indexes that follow
@@ -78,6 +78,7 @@ class ColumnBatch:
 
 def _sonar_prefix() -> bytes:
     """The constant LaserScan fields our recorder writes before the ranges."""
+    # lazily: each Foxglove module builds every schema, and few readers come here
     from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan
 
     fixed = LaserScan(frame_id="robot", start_angle=0.0, end_angle=2 * math.pi * 11 / 12)

@@ -150,14 +150,14 @@ class Recording:
             yield from _iter_episodes(self, sensors, start, stop)
 
     def to_arrow(self):
-        """Every decision as a ``pyarrow.Table``, one row each (:mod:`navlearn.replay.export`)."""
-        from navlearn.replay.export import to_arrow  # lazily: pyarrow is heavy
+        """Every decision as a ``pyarrow.Table``, one row each (:mod:`navlearn.replay.tables`)."""
+        from navlearn.replay.tables import to_arrow  # lazily: pyarrow is heavy
 
         return to_arrow(self)
 
     def episodes_table(self):
-        """Every complete episode as a ``pyarrow.Table``, one row each (:mod:`navlearn.replay.export`)."""
-        from navlearn.replay.export import episodes_table  # lazily: pyarrow is heavy
+        """Every complete episode as a ``pyarrow.Table``, one row each (:mod:`navlearn.replay.tables`)."""
+        from navlearn.replay.tables import episodes_table  # lazily: pyarrow is heavy
 
         return episodes_table(self)
 
@@ -341,7 +341,8 @@ _FOX: dict[str, Any] = {}
 
 
 def _foxglove_classes() -> dict[str, Any]:
-    """LaserScan and FrameTransform, imported once (they pull in every Foxglove schema)."""
+    """LaserScan and FrameTransform, imported lazily and once (they pull in every Foxglove
+    schema)."""
     if not _FOX:
         from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
         from foxglove_schemas_protobuf.LaserScan_pb2 import LaserScan

@@ -16,8 +16,13 @@ import numpy as np
 
 from navlearn.codes import N_ACTIONS
 from navlearn.errors import RecordingError
-from navlearn.learn.qlearning import td_update, to_array, to_rows
+from navlearn.learn.learner import evaluate
+from navlearn.learn.qlearning import greedy_policy, td_update, to_array, to_rows
 from navlearn.replay.reader import open_recording
+from navlearn.sim.noise import episode_noise
+from navlearn.sim.sensors import SensorGeometry, sense
+from navlearn.sim.world import load_world, world_from_dict
+from navlearn.state.quantizer import Quantizer
 
 
 @dataclass
@@ -182,11 +187,6 @@ def _states(a: np.ndarray, n: int, where: Any) -> np.ndarray:
 
 def _transitions(paths: Sequence[str | Path], spec: Any = None) -> tuple[list[tuple], Any, dict]:
     """All recorded decisions as (s, a, r, s', terminal), states re-quantised under ``spec``."""
-    from navlearn.sim.noise import episode_noise
-    from navlearn.sim.sensors import SensorGeometry, sense
-    from navlearn.sim.world import world_from_dict
-    from navlearn.state.quantizer import Quantizer
-
     out: list[tuple] = []
     first_meta: dict = {}
     base_spec = None
@@ -289,10 +289,6 @@ def rebuild_offline(
         "states": n,
     }
     if evaluate_world:
-        from navlearn.learn.learner import evaluate
-        from navlearn.learn.qlearning import greedy_policy
-        from navlearn.sim.world import load_world
-
         w = load_world(evaluate_world)
         off = evaluate(greedy_policy(out["q"]), w, use_spec)
         comp: dict[str, Any] = {

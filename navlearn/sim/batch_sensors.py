@@ -6,7 +6,13 @@ performs, in the same order, so that the readings are equal, not merely close:
 
 - ``math.hypot`` is not libm's ``hypot`` (NumPy's ``np.hypot`` differs in the last bit
   about once in 400 calls), so :func:`py_hypot` redoes CPython's algorithm on arrays;
-- the clips are written as Python evaluates ``min`` and ``max`` (:func:`_clip`).
+- the clips are written as Python evaluates ``min`` and ``max`` (:func:`_clip`);
+- NumPy sends ``arctan2``, ``arcsin`` and ``tan`` to Intel's SVML on CPUs with AVX-512,
+  whose last bit differs from libm's (which ``math`` calls) in a few calls in a hundred, so
+  those three go through ``math`` element by element (:func:`_libm`), and only where a
+  reading needs them: the target's bearing, the pairs within the sonar's reach, the
+  frames that see the target. (``sin``, ``cos`` and ``sqrt`` agree with libm on every CPU
+  NumPy dispatches for; ``tests/test_batch.py`` holds the whole to the scalar path.)
 
 :mod:`navlearn.sim.batch` steps the robots and calls :func:`sense_stacked` every period.
 """
@@ -14,6 +20,7 @@ performs, in the same order, so that the readings are equal, not merely close:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,6 +95,12 @@ def _hypot(xy: np.ndarray) -> np.ndarray:
     return h / scale
 
 
+def _libm(f: Callable[..., float], *args: np.ndarray) -> np.ndarray:
+    """``f`` (a function of :mod:`math`) elementwise over equal-shaped arrays, as floats."""
+    flat = [a.ravel().tolist() for a in args]
+    return np.array(list(map(f, *flat)), dtype=np.float64).reshape(args[0].shape)
+
+
 def _clip(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
     """``min(hi, max(lo, v))`` as Python evaluates it (the first argument wins ties)."""
     v = np.where(v > lo, v, lo)
@@ -109,15 +122,17 @@ class Senses:
 def sonar_batch(
     geom: SensorGeometry,
     d: np.ndarray,
-    bearing: np.ndarray,
+    dxy: np.ndarray,
+    heading: np.ndarray,
     noise: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`navlearn.sim.sensors.sonar_ranges` for N robots: (N, 12) ranges in metres.
 
-    ``d`` and ``bearing`` are (N, M) over the M circles (target first): the centre
-    distances (``math.hypot`` of the offsets dx, dy) and ``atan2(dy, dx) - heading``. Only the
-    (robot, circle) pairs within reach are visited, and of those only the cones that the
-    scalar loop visits (``ceil((bearing - reach) / sp)`` .. ``floor(...)``).
+    ``d`` is (N, M) over the M circles (target first): the centre distances
+    (``math.hypot`` of the offsets ``dxy``, (2, N, M)); ``heading`` is (N,). Only the
+    (robot, circle) pairs within reach are visited, each at its bearing
+    ``atan2(dy, dx) - heading``, and of those only the cones that the scalar loop visits
+    (``ceil((bearing - reach) / sp)`` .. ``floor(...)``).
     """
     n = d.shape[0]
     radii = geom.radii[None, :]
@@ -125,8 +140,9 @@ def sonar_batch(
     near = np.full(n * N_SONAR, _REACH_MAX)
     rob, obj = np.nonzero((d - radii < _REACH_MAX) & (d > radii))
     if len(rob):
-        dp, rp, bp = d[rob, obj], geom.radii[obj], bearing[rob, obj]
-        reach = np.arcsin(rp / dp) + SONAR_HALF_CONE
+        dp, rp = d[rob, obj], geom.radii[obj]
+        bp = _libm(math.atan2, dxy[1][rob, obj], dxy[0][rob, obj]) - heading[rob]
+        reach = _libm(math.asin, rp / dp) + SONAR_HALF_CONE
         sp = SONAR_SPACING
         jlo = np.ceil((bp - reach) / sp)
         jhi = np.floor((bp + reach) / sp)
@@ -194,7 +210,8 @@ def camera_batch(
     depth = d * np.cos(rel)
     depth = np.where(visible, depth, 1.0)  # > 0 wherever the target is in view
     # image x grows to the right: -tan / T, which is tan / -T exactly
-    g_x = np.tan(rel) / -_TAN_HALF_FOV
+    g_x = np.zeros_like(rel)
+    g_x[visible] = _libm(math.tan, rel[visible]) / -_TAN_HALF_FOV
     # min(1, g_h): g_h is positive, so the two agree whichever NumPy returns on a tie
     g_h = np.minimum(CAMERA_FOCAL * TARGET_HEIGHT / (2.0 * CAMERA_HALF_HEIGHT * depth), 1.0)
     if noise is not None:
@@ -227,7 +244,7 @@ def sonar_ranges_batch(
 ) -> np.ndarray:
     """:func:`navlearn.sim.sensors.sonar_ranges` without noise for N robots: (N, 12) metres."""
     dxy = geom.centres - np.stack((x, y))[:, :, None]
-    return sonar_batch(geom, _hypot(dxy), np.arctan2(dxy[1], dxy[0]) - heading[:, None])
+    return sonar_batch(geom, _hypot(dxy), dxy, heading)
 
 
 def sense_stacked(
@@ -241,8 +258,7 @@ def sense_stacked(
     of the circles from them, x then y; ``noise``: the sonar and camera rows."""
     sonar_noise, camera_noise = noise
     d = _hypot(dxy)
-    dx, dy = dxy
-    bearing = np.arctan2(dy, dx) - heading[:, None]
-    ranges = sonar_batch(geom, d, bearing, sonar_noise)
-    vis, g_x, g_h, side = camera_batch(geom, pos, dxy, d[:, 0], bearing[:, 0], camera_noise)
+    ranges = sonar_batch(geom, d, dxy, heading, sonar_noise)
+    bearing = _libm(math.atan2, dxy[1, :, 0], dxy[0, :, 0]) - heading  # the target's
+    vis, g_x, g_h, side = camera_batch(geom, pos, dxy, d[:, 0], bearing, camera_noise)
     return Senses(ranges, vis, g_x, g_h, side)

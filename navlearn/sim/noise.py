@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from gymnasium.utils.seeding import np_random  # what gymnasium's reset seeds with
 
 from navlearn.errors import NoiseError
 from navlearn.tomlfile import read_toml
@@ -147,8 +148,6 @@ def resolve_noise(value: str | Path | NoiseSpec | dict[str, Any] | None) -> Nois
 
 def episode_generator(seed: int) -> np.random.Generator:
     """The noise generator of an episode the env was reset with ``reset(seed=seed)``."""
-    from gymnasium.utils.seeding import np_random  # what gymnasium's reset seeds with
-
     return np.random.default_rng(int(np_random(seed)[0].integers(2**63)))
 
 
