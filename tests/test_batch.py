@@ -93,6 +93,26 @@ def test_py_hypot_is_math_hypot_bit_for_bit() -> None:
     ]
 
 
+@pytest.mark.parametrize("path", ["numpy reversed", "math each"])
+def test_libm_functions_are_maths_bit_for_bit(monkeypatch, path) -> None:
+    """atan2, asin and tan of the batched sensors are math's, on both of _libm's paths
+    (NumPy's SVML loops, used on AVX-512 CPUs, differ in the last bit)."""
+    if path == "math each":
+        monkeypatch.setattr(batch_sensors, "_reversed_is_libm", lambda: False)
+    else:
+        assert batch_sensors._reversed_is_libm()  # else NumPy changed: the fallback runs
+    rng = np.random.default_rng(5)
+    a, b = rng.uniform(-5.0, 5.0, (2, 3, 40_000))  # 2-d, as the sonar's (N, M) pairs
+    u = rng.uniform(-1.0, 1.0, 60_000)
+    for f, args in ((math.atan2, (a, b)), (math.asin, (u,)), (math.tan, (a,))):
+        want = np.array(list(map(f, *(x.ravel().tolist() for x in args)))).reshape(args[0].shape)
+        got = batch_sensors._libm(f, *args)
+        assert got.shape == want.shape and np.array_equal(got, want), f.__name__
+    edges = np.array([0.0, -0.0, 1.0, -1.0])  # signed zeros and the domain's ends
+    assert np.array_equal(batch_sensors._libm(math.asin, edges), [math.asin(v) for v in edges])
+    assert np.signbit(batch_sensors._libm(math.atan2, np.array([-0.0]), np.array([1.0])))[0]
+
+
 @pytest.mark.parametrize("noisy", [False, True])
 def test_senses_equal_the_scalar_sensors(crowded_world, builtin_worlds, noisy) -> None:
     rng = np.random.default_rng(3)

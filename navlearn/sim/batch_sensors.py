@@ -9,7 +9,7 @@ performs, in the same order, so that the readings are equal, not merely close:
 - the clips are written as Python evaluates ``min`` and ``max`` (:func:`_clip`);
 - NumPy sends ``arctan2``, ``arcsin`` and ``tan`` to Intel's SVML on CPUs with AVX-512,
   whose last bit differs from libm's (which ``math`` calls) in a few calls in a hundred, so
-  those three go through ``math`` element by element (:func:`_libm`), and only where a
+  those three are computed as libm computes them (:func:`_libm`), and only where a
   reading needs them: the target's bearing, the pairs within the sonar's reach, the
   frames that see the target. (``sin``, ``cos`` and ``sqrt`` agree with libm on every CPU
   NumPy dispatches for; ``tests/test_batch.py`` holds the whole to the scalar path.)
@@ -19,6 +19,7 @@ performs, in the same order, so that the readings are equal, not merely close:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -95,10 +96,41 @@ def _hypot(xy: np.ndarray) -> np.ndarray:
     return h / scale
 
 
-def _libm(f: Callable[..., float], *args: np.ndarray) -> np.ndarray:
-    """``f`` (a function of :mod:`math`) elementwise over equal-shaped arrays, as floats."""
-    flat = [a.ravel().tolist() for a in args]
+_NUMPY_OF = {math.atan2: np.arctan2, math.asin: np.arcsin, math.tan: np.tan}
+
+
+@functools.cache
+def _reversed_is_libm() -> bool:
+    """Whether NumPy computes :data:`_NUMPY_OF`'s functions with libm on reversed arrays.
+
+    Its SIMD loops (SVML among them) take only positive strides, so on an array read
+    backwards it runs its scalar loop, which calls libm: 5-9x cheaper than calling
+    ``math`` element by element. That is NumPy's inner working, not its promise, so it is
+    checked once here, on 4,096 arguments of each (on an AVX-512 CPU about 5 % of them
+    differ on SVML's path), and :func:`_libm` calls ``math`` when the check fails.
+    """
+    rng = np.random.default_rng(12)
+    a, b = rng.uniform(-4.0, 4.0, (2, 4096))
+    u = rng.uniform(-1.0, 1.0, 4096)
+    return all(
+        np.array_equal(_numpy_reversed(f, *args), _math_each(f, *args))
+        for f, args in ((math.atan2, (a, b)), (math.asin, (u,)), (math.tan, (a,)))
+    )
+
+
+def _numpy_reversed(f: Callable[..., float], *args: np.ndarray) -> np.ndarray:
+    return _NUMPY_OF[f](*(x.ravel()[::-1] for x in args))[::-1].reshape(args[0].shape)
+
+
+def _math_each(f: Callable[..., float], *args: np.ndarray) -> np.ndarray:
+    flat = [x.ravel().tolist() for x in args]
     return np.array(list(map(f, *flat)), dtype=np.float64).reshape(args[0].shape)
+
+
+def _libm(f: Callable[..., float], *args: np.ndarray) -> np.ndarray:
+    """``f`` (``math.atan2``, ``asin`` or ``tan``) elementwise over equal-shaped arrays,
+    bit for bit as ``math`` gives it."""
+    return (_numpy_reversed if _reversed_is_libm() else _math_each)(f, *args)
 
 
 def _clip(v: np.ndarray, lo: float, hi: float) -> np.ndarray:

@@ -1,0 +1,100 @@
+"""Does rehearsing the earlier worlds during a relearning end the conflicts that
+``--consolidate`` cannot resolve? (issue 14's next change; docs/REPRODUCTION.md)
+
+A study, not a feature: it runs ``navlearn experiment table2`` in this process with two
+patches. Every relearning's trials are the method's, in the new world and recorded; with
+``--rehearse R``, each of them is preceded by R episodes in the relearning's judge worlds
+(the earlier worlds of the sequence, round-robin), learned by the same agent (the same
+restricted update: only S_r's greedy actions change) and not recorded. So the relearning
+learns actions for S_r that serve every world it has met, instead of choosing them in the
+new world and giving some back afterwards (``--consolidate``).
+
+What it keeps of the paper: S_r (collision-adjacent states), the monitor, RS_d, the
+restricted Q-learning. What it changes: the relearning has experience of the earlier
+worlds, as a simulated robot (or one with recorded episodes to replay) can have and the
+paper's robot did not. Because the rehearsal episodes are not recorded, ``navlearn
+rebuild`` does not reproduce these relearnings' Q: a study's outputs, not recordings to
+keep.
+
+    python tools/rehearsal_study.py --rehearse 1 -o runs/rehearse1 -- --seeds 1 \\
+        --values all --confirm 2 --cycles 3 --reference rs --fallback-on timeout \\
+        --widen-on collided,timeout --judge-drop 0.05
+
+Everything after ``--`` goes to ``navlearn experiment table2`` (``--workers 1`` is added:
+the patches live in this process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from navlearn.adapt import relearn as relearn_module
+from navlearn.adapt import sequence as sequence_module
+from navlearn.learn.learner import make_env
+from navlearn.learn.loop import free_start
+
+_real_relearn = relearn_module.relearn
+_real_run_episode = relearn_module.run_episode
+_state: dict[str, Any] = {"rehearse": 0, "envs": [], "turn": 0, "rng": None, "episodes": 0}
+
+
+def _relearn(source: Any, out: Any, config: Any = None, **kw: Any) -> Any:
+    """relearn() with its judge worlds' envs made ready for the rehearsal episodes."""
+    judges = kw.get("judges") or ()
+    learn = kw.get("learn") or relearn_module.relearn_config()
+    spec = relearn_module.load_policy(source).spec
+    envs = [(w, make_env(w, spec, learn)) for w, _ in judges]
+    _state.update(
+        envs=envs, turn=0, episodes=0, rng=np.random.default_rng(int(kw.get("seed") or 0) + 7)
+    )
+    try:
+        res = _real_relearn(source, out, config, **kw)
+    finally:
+        for _, env in envs:
+            env.close()
+        _state["envs"] = []
+    print(f"  [rehearsal: {_state['episodes']} episodes in {len(envs)} judge worlds]", flush=True)
+    return res
+
+
+def _run_episode(env: Any, agent: Any, pose: Any, seed: int = 0, recorder: Any = None) -> Any:
+    """The relearning's episode, after ``--rehearse`` episodes in the judge worlds."""
+    envs = _state["envs"]
+    if envs and _state["rehearse"]:
+        rng = _state["rng"]
+        for _ in range(_state["rehearse"]):
+            w, jenv = envs[_state["turn"] % len(envs)]
+            _state["turn"] += 1
+            _real_run_episode(jenv, agent, free_start(w, rng), int(rng.integers(2**63)), None)
+            _state["episodes"] += 1
+    return _real_run_episode(env, agent, pose, seed, recorder)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    own, rest = (
+        (argv[: argv.index("--")], argv[argv.index("--") + 1 :]) if "--" in argv else (argv, [])
+    )
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rehearse", type=int, default=1, help="judge-world episodes per trial")
+    ap.add_argument("-o", "--out", type=Path, required=True)
+    args = ap.parse_args(own)
+    if args.rehearse < 0:
+        ap.error("--rehearse must not be negative")
+    _state["rehearse"] = args.rehearse
+    relearn_module.run_episode = _run_episode
+    sequence_module.relearn = _relearn
+    from navlearn.cli.app import main as cli
+
+    sys.argv = ["navlearn", "experiment", "table2", *rest, "--workers", "1", "-o", str(args.out)]
+    cli()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
