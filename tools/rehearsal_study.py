@@ -16,12 +16,15 @@ paper's robot did not. Because the rehearsal episodes are not recorded, ``navlea
 rebuild`` does not reproduce these relearnings' Q: a study's outputs, not recordings to
 keep.
 
-    python tools/rehearsal_study.py --rehearse 1 -o runs/rehearse1 -- --seeds 1 \\
+    python tools/rehearsal_study.py --rehearse 1 -- experiment table2 --seeds 1 \\
         --values all --confirm 2 --cycles 3 --reference rs --fallback-on timeout \\
-        --widen-on collided,timeout --judge-drop 0.05
+        --widen-on collided,timeout --judge-drop 0.05 -o runs/rehearse1
+    python tools/rehearsal_study.py --rehearse 1 -- adapt --seed 4 --noise default \\
+        --values all --confirm 2 --cycles 3 --reference rs --fallback-on timeout \\
+        --widen-on collided,timeout --judge-drop 0.05 -o runs/rehearse1-seed4
 
-Everything after ``--`` goes to ``navlearn experiment table2`` (``--workers 1`` is added:
-the patches live in this process).
+Everything after ``--`` is a ``navlearn`` command line, run in this process (an
+``experiment`` gets ``--workers 1``: the patches live in this process).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from navlearn.adapt import relearn as relearn_module
 from navlearn.adapt import sequence as sequence_module
 from navlearn.learn.learner import make_env
 from navlearn.learn.loop import free_start
+from navlearn.sim.world import load_world
 
 _real_relearn = relearn_module.relearn
 _real_run_episode = relearn_module.run_episode
@@ -48,7 +52,8 @@ def _relearn(source: Any, out: Any, config: Any = None, **kw: Any) -> Any:
     judges = kw.get("judges") or ()
     learn = kw.get("learn") or relearn_module.relearn_config()
     spec = relearn_module.load_policy(source).spec
-    envs = [(w, make_env(w, spec, learn)) for w, _ in judges]
+    worlds = [load_world(w) if isinstance(w, str | Path) else w for w, _ in judges]
+    envs = [(w, make_env(w, spec, learn)) for w in worlds]
     _state.update(
         envs=envs, turn=0, episodes=0, rng=np.random.default_rng(int(kw.get("seed") or 0) + 7)
     )
@@ -82,7 +87,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rehearse", type=int, default=1, help="judge-world episodes per trial")
-    ap.add_argument("-o", "--out", type=Path, required=True)
     args = ap.parse_args(own)
     if args.rehearse < 0:
         ap.error("--rehearse must not be negative")
@@ -91,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     sequence_module.relearn = _relearn
     from navlearn.cli.app import main as cli
 
-    sys.argv = ["navlearn", "experiment", "table2", *rest, "--workers", "1", "-o", str(args.out)]
+    if not rest:
+        ap.error("give the navlearn command line after --")
+    sys.argv = ["navlearn", *rest, *(["--workers", "1"] if rest[0] == "experiment" else [])]
     cli()
     return 0
 
