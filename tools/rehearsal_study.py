@@ -25,6 +25,8 @@ keep.
 
 Everything after ``--`` is a ``navlearn`` command line, run in this process (an
 ``experiment`` gets ``--workers 1``: the patches live in this process).
+``--summarise DIR ...`` prints, over ``adapt`` folders, P5 on every world (mean and sd),
+the first relearnings that reached RS_d, every relearning's, and |S_r| per world.
 """
 
 from __future__ import annotations
@@ -80,6 +82,56 @@ def _run_episode(env: Any, agent: Any, pose: Any, seed: int = 0, recorder: Any =
     return _real_run_episode(env, agent, pose, seed, recorder)
 
 
+def summarise(dirs: list[Path]) -> str:
+    """The figures docs/REPRODUCTION.md quotes, over ``adapt`` output folders."""
+    import json
+    import statistics
+
+    from navlearn.replay.reader import open_recording
+
+    finals, first, every, s_r = [], [0, 0], [0, 0], {}
+    lines = []
+    for d in dirs:
+        t = json.loads((d / "table2.json").read_text())
+        p5 = t["success"][-1]
+        finals.append(p5)
+        seen: set[str] = set()
+        for rel in sorted(d.glob("*_relearn_*.mcap")):
+            r = open_recording(rel).result or {}
+            w = r.get("world")
+            reached = bool(r.get("reached_rs_d"))
+            every[0] += reached
+            every[1] += 1
+            if w not in seen:
+                seen.add(w)
+                first[0] += reached
+                first[1] += 1
+        for step in t["steps"]:
+            if step.get("s_r") is not None:
+                s_r.setdefault(step["world"], []).append(step["s_r"])
+        lines.append(f"seed {t['seed']}: P5 " + " / ".join(f"{100 * v:.1f}" for v in p5))
+    cols = list(zip(*finals, strict=True))
+    lines.append(
+        "mean ± sd: "
+        + " / ".join(
+            f"{100 * statistics.mean(c):.1f} ± {100 * statistics.stdev(c) if len(c) > 1 else 0:.1f}"
+            for c in cols
+        )
+        + f"; mean {100 * statistics.mean(v for c in cols for v in c):.1f}"
+    )
+    lines.append(
+        f"first relearnings reaching RS_d: {first[0]} of {first[1]}; all: {every[0]} of {every[1]}"
+    )
+    lines.append(
+        "|S_r| per world: "
+        + ", ".join(
+            f"{w} {statistics.mean(v):.0f} ± {statistics.stdev(v) if len(v) > 1 else 0:.0f} ({len(v)})"
+            for w, v in sorted(s_r.items())
+        )
+    )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     own, rest = (
@@ -87,7 +139,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rehearse", type=int, default=1, help="judge-world episodes per trial")
+    ap.add_argument("--summarise", type=Path, nargs="+", metavar="DIR", help="adapt folders")
     args = ap.parse_args(own)
+    if args.summarise:
+        print(summarise(args.summarise))
+        return 0
     if args.rehearse < 0:
         ap.error("--rehearse must not be negative")
     _state["rehearse"] = args.rehearse
