@@ -5,7 +5,9 @@ A study, not a feature: it runs ``navlearn experiment table2`` in this process w
 patches. Every relearning's trials are the method's, in the new world and recorded; with
 ``--rehearse R``, each of them is preceded by R episodes in the relearning's judge worlds
 (the earlier worlds of the sequence, round-robin), learned by the same agent (the same
-restricted update: only S_r's greedy actions change) and not recorded. So the relearning
+restricted update: only S_r's greedy actions change) and not recorded; ``--by shortfall``
+picks the judge world in proportion to how far it fell below its floor at the last
+evaluation. So the relearning
 learns actions for S_r that serve every world it has met, instead of choosing them in the
 new world and giving some back afterwards (``--consolidate``).
 
@@ -46,7 +48,18 @@ from navlearn.sim.world import load_world
 
 _real_relearn = relearn_module.relearn
 _real_run_episode = relearn_module.run_episode
-_state: dict[str, Any] = {"rehearse": 0, "envs": [], "turn": 0, "rng": None, "episodes": 0}
+_real_evaluate = relearn_module.evaluate
+_state: dict[str, Any] = {
+    "rehearse": 0, "by": "turns", "envs": [], "turn": 0, "rng": None, "episodes": 0,
+    "floors": {}, "rates": {},
+}  # fmt: skip
+
+
+def _evaluate(policy: Any, world: Any, *a: Any, **kw: Any) -> Any:
+    """relearn's evaluate(), remembering each world's last rate (for ``--by shortfall``)."""
+    res = _real_evaluate(policy, world, *a, **kw)
+    _state["rates"][world.name] = res.success_rate
+    return res
 
 
 def _relearn(source: Any, out: Any, config: Any = None, **kw: Any) -> Any:
@@ -57,8 +70,9 @@ def _relearn(source: Any, out: Any, config: Any = None, **kw: Any) -> Any:
     worlds = [load_world(w) if isinstance(w, str | Path) else w for w, _ in judges]
     envs = [(w, make_env(w, spec, learn)) for w in worlds]
     _state.update(
-        envs=envs, turn=0, episodes=0, rng=np.random.default_rng(int(kw.get("seed") or 0) + 7)
-    )
+        envs=envs, turn=0, episodes=0, rng=np.random.default_rng(int(kw.get("seed") or 0) + 7),
+        floors={w.name: float(f) for w, (_, f) in zip(worlds, judges, strict=True)}, rates={},
+    )  # fmt: skip
     try:
         res = _real_relearn(source, out, config, **kw)
     finally:
@@ -69,14 +83,25 @@ def _relearn(source: Any, out: Any, config: Any = None, **kw: Any) -> Any:
     return res
 
 
+def _next_world(envs: list[tuple[Any, Any]]) -> int:
+    """Round-robin (``--by turns``), or in proportion to each judge world's shortfall
+    below its floor at the last evaluation (``--by shortfall``; round-robin when none
+    falls short)."""
+    floors, rates = _state["floors"], _state["rates"]
+    short = [max(floors[w.name] - rates.get(w.name, floors[w.name]), 0.0) for w, _ in envs]
+    if _state["by"] == "shortfall" and sum(short) > 0:
+        return int(_state["rng"].choice(len(envs), p=np.array(short) / sum(short)))
+    _state["turn"] += 1
+    return (_state["turn"] - 1) % len(envs)
+
+
 def _run_episode(env: Any, agent: Any, pose: Any, seed: int = 0, recorder: Any = None) -> Any:
     """The relearning's episode, after ``--rehearse`` episodes in the judge worlds."""
     envs = _state["envs"]
     if envs and _state["rehearse"]:
         rng = _state["rng"]
         for _ in range(_state["rehearse"]):
-            w, jenv = envs[_state["turn"] % len(envs)]
-            _state["turn"] += 1
+            w, jenv = envs[_next_world(envs)]
             _real_run_episode(jenv, agent, free_start(w, rng), int(rng.integers(2**63)), None)
             _state["episodes"] += 1
     return _real_run_episode(env, agent, pose, seed, recorder)
@@ -107,7 +132,7 @@ def summarise(dirs: list[Path]) -> str:
                 first[0] += reached
                 first[1] += 1
         for step in t["steps"]:
-            if step.get("s_r") is not None:
+            if step.get("relearn"):  # a world that was relearned
                 s_r.setdefault(step["world"], []).append(step["s_r"])
         lines.append(f"seed {t['seed']}: P5 " + " / ".join(f"{100 * v:.1f}" for v in p5))
     cols = list(zip(*finals, strict=True))
@@ -139,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rehearse", type=int, default=1, help="judge-world episodes per trial")
+    ap.add_argument(
+        "--by", choices=("turns", "shortfall"), default="turns", help="which judge world next"
+    )
     ap.add_argument("--summarise", type=Path, nargs="+", metavar="DIR", help="adapt folders")
     args = ap.parse_args(own)
     if args.summarise:
@@ -146,8 +174,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.rehearse < 0:
         ap.error("--rehearse must not be negative")
-    _state["rehearse"] = args.rehearse
+    _state["rehearse"], _state["by"] = args.rehearse, args.by
     relearn_module.run_episode = _run_episode
+    relearn_module.evaluate = _evaluate
     sequence_module.relearn = _relearn
     from navlearn.cli.app import main as cli
 
