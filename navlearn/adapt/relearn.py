@@ -33,6 +33,7 @@ from navlearn.adapt.monitor import (
     state_neighbours,
     unexperienced_states,
 )
+from navlearn.adapt.rehearse import BY, SCHEDULE, Rehearsal, rehearsal_paths
 from navlearn.adapt.relearn_summary import RelearningSummary
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import (
@@ -136,6 +137,14 @@ class RelearnConfig:
     (``policy_states.npy`` without the states given back), and one that reaches RS_d and
     keeps the floors ends the relearning. Not the paper's method either
     (docs/REPRODUCTION.md)"""
+    rehearse: int = 0
+    """(with judges) episodes in the judges' worlds before each trial, learned by the same
+    agent and recorded beside the relearning (:mod:`navlearn.adapt.rehearse`; 0: none).
+    Not the paper's method: its robot meets only the world it is in"""
+    rehearse_by: str = "shortfall"
+    """which judge world a rehearsal episode runs in: ``shortfall``, drawn in proportion
+    to how far each fell below its floor at the last evaluation (in turn when none
+    did), or ``turns``"""
 
     def __post_init__(self) -> None:
         if self.values not in ("s_r", "all"):
@@ -146,6 +155,12 @@ class RelearnConfig:
             raise ValueError(f"widen_stuck must be 0 or more, got {self.widen_stuck}")
         if self.consolidate and self.values != "all":
             raise ValueError("consolidate needs values='all'")
+        if self.rehearse < 0:
+            raise ValueError(f"rehearse must be 0 or more, got {self.rehearse}")
+        if self.rehearse_by not in BY:
+            raise ValueError(
+                f"rehearse_by must be one of {', '.join(BY)}, not {self.rehearse_by!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -272,6 +287,8 @@ def relearn(
     widen_on = s_r_from if cfg.widen_on is None else cfg.widen_on
     if consolidate and not judges:
         raise ValueError("consolidate needs judges")
+    if cfg.rehearse and not judges:
+        raise ValueError("rehearse needs judges: the worlds to rehearse")
     out = check_output(out, force, (source, world))
     protected = {int(s) for s in protect}
     inp = relearn_inputs(source, k, rs_prev, beta, s_r_from, fallback_on)
@@ -314,6 +331,9 @@ def relearn(
         # only when set, so that a relearning without judges records what it did before
         **({"judges": [[jw.name, floor] for jw, floor in judged]} if judged else {}),
         **({"consolidate": True} if consolidate else {}),
+        **({"rehearse": cfg.rehearse, "rehearse_by": cfg.rehearse_by, "rehearsal_files":
+            [p.name for p in rehearsal_paths(out, [jw for jw, _ in judged])]}
+           if cfg.rehearse else {}),
     )  # fmt: skip
     q0 = pol.q
     v0 = inp.visits
@@ -322,6 +342,11 @@ def relearn(
     recorder = Recorder(
         make_env(w, spec, learning), out, metadata=meta,
         attachments=initial_attachments(q0, v0, **s_u_file), force=force, writer=writer,
+    )  # fmt: skip
+    rehearsal = (
+        Rehearsal.start(out, judged, cfg.rehearse, cfg.rehearse_by, seed=seed, learning=learning,
+                        spec=spec, parent=pol, force=force, inputs=(source, world))
+        if cfg.rehearse else None
     )  # fmt: skip
     seq = np.random.SeedSequence(seed)
     start_rng, explore_rng, seed_rng = (np.random.default_rng(s) for s in seq.spawn(3))
@@ -409,6 +434,8 @@ def relearn(
     def episodes() -> Iterator[EpisodeResult]:
         for trial in count():
             agent.epsilon = learning.epsilon(trial)
+            if rehearsal is not None:
+                rehearsal.run(agent, trial, judge_rates)
             pose = free_start(w, start_rng)
             yield run_episode(recorder, agent, pose, int(seed_rng.integers(2**63)), recorder)
 
@@ -454,9 +481,14 @@ def relearn(
             widenings += 1
         return False
 
-    ran = run_trials(
-        episodes(), max_trials, should_stop=should_stop, every=batch, on_batch=evaluated
-    )
+    try:
+        ran = run_trials(
+            episodes(), max_trials, should_stop=should_stop, every=batch, on_batch=evaluated
+        )
+    except BaseException:
+        if rehearsal is not None:
+            rehearsal.close()
+        raise
     outcomes, interrupted = ran.outcomes, ran.interrupted
     try:
         # the budget ran out: the relearning has converged where it has, so its last
@@ -521,6 +553,7 @@ def relearn(
         wall_time=time.perf_counter() - t0,
         interrupted=interrupted,
         source_truncated=inp.truncated,
+        rehearsal=None if rehearsal is None else rehearsal.finish(interrupted),
     )
     attachments = {
         "q_final.npy": q_final,
@@ -536,5 +569,7 @@ def relearn(
         attachments["policy_states.npy"] = np.array(handed, dtype=np.int64)
     if keep_best and best["q"] is not None:
         attachments["q_best.npy"] = best["q"]
+    if rehearsal is not None:
+        attachments[SCHEDULE] = rehearsal.schedule_array()
     recorder.finish(attachments=attachments, result=summary.result())
     return summary

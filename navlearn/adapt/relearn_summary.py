@@ -70,6 +70,9 @@ class RelearningSummary(PhaseSummary):
     judges: list[dict[str, Any]] | None = optional()
     """the policy handed on in each judge's world: ``{"world", "floor", "success_rate"}``;
     absent (None) without judges"""
+    rehearsal: dict[str, Any] | None = optional()
+    """with ``rehearse``: episodes per trial, how the world was chosen, the recordings
+    and their episode counts (:mod:`navlearn.adapt.rehearse`); absent without"""
     curve: list[dict[str, Any]]
     """the evaluations: ``{"trials", "success_rate", "s_r"}`` (and ``"judges"``) each"""
     outcomes: dict[str, int]

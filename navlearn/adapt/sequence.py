@@ -92,10 +92,17 @@ class AdaptConfig:
     """with ``judge_drop`` and ``values="all"``: give a candidate that reaches RS_d but
     misses a floor P's actions back in the relearned states the earlier worlds fail
     through (``relearning.relearn``'s ``consolidate``)"""
+    rehearse: int = _R.rehearse
+    """with ``judge_drop``: episodes in the earlier worlds before each relearning trial,
+    recorded beside the relearning (``RelearnConfig.rehearse``; 0: none)"""
+    rehearse_by: str = _R.rehearse_by
+    """which earlier world a rehearsal episode runs in (``RelearnConfig.rehearse_by``)"""
 
     def __post_init__(self) -> None:
         if self.consolidate and self.judge_drop is None:
             raise ValueError("consolidate needs judge_drop")
+        if self.rehearse and self.judge_drop is None:
+            raise ValueError("rehearse needs judge_drop: the earlier worlds are its judges")
         self.relearning()  # RelearnConfig checks the relearning's settings
 
     def relearning(self) -> RelearnConfig:
@@ -112,6 +119,8 @@ class AdaptConfig:
             fallback_on=tuple(self.fallback_on),
             widen_stuck=self.widen_stuck,
             consolidate=self.consolidate,
+            rehearse=self.rehearse,
+            rehearse_by=self.rehearse_by,
         )
 
 

@@ -94,6 +94,8 @@ def adapt_config(**kw: Any) -> AdaptConfig:
     --consolidate's check said in the options' names."""
     if kw.get("consolidate") and (kw.get("judge_drop") is None or kw.get("values") != "all"):
         raise UserError("--consolidate needs --judge-drop and --values all")
+    if kw.get("rehearse") and kw.get("judge_drop") is None:
+        raise UserError("--rehearse needs --judge-drop (the earlier worlds it rehearses)")
     return AdaptConfig(**{k: v for k, v in kw.items() if v is not None})
 
 
@@ -316,5 +318,20 @@ cycle_options = bundle(
         "but misses a floor, give P's action back, a few states at a time, to the "
         "relearned states the earlier worlds fail through, while RS_d holds (not the "
         "paper's method; docs/REPRODUCTION.md).",
+    ),
+    shown(
+        "--rehearse",
+        click.IntRange(0, 100),
+        AdaptConfig.rehearse,
+        "With --judge-drop: episodes in the earlier worlds before each relearning "
+        "trial, learned by the same agent and recorded beside the relearning, one "
+        "recording per world (not the paper's method; docs/REPRODUCTION.md).",
+    ),
+    shown(
+        "--rehearse-by",
+        click.Choice(["shortfall", "turns"]),
+        AdaptConfig.rehearse_by,
+        "Which earlier world a rehearsal episode runs in: drawn by how far each fell "
+        "below its floor at the last evaluation (in turn when none did), or in turn.",
     ),
 )

@@ -136,6 +136,8 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("config", "reference"): "previous",
     ("config", "judge_drop"): None,
     ("config", "consolidate"): False,
+    ("config", "rehearse"): 0,
+    ("config", "rehearse_by"): "shortfall",
     # sweeps from before noise (issue 7) ran the deterministic simulator
     ("learn_config", "noise"): OFF_NOISE.to_dict(),
 }

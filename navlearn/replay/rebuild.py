@@ -7,7 +7,7 @@ the result equals ``q_final.npy``. Several recordings of one lineage replay in o
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,11 +18,55 @@ from navlearn.codes import N_ACTIONS
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import evaluate
 from navlearn.learn.qlearning import greedy_policy, td_update, to_array, to_rows
-from navlearn.replay.reader import open_recording
+from navlearn.replay.reader import Recording, open_recording
 from navlearn.sim.noise import episode_noise
 from navlearn.sim.sensors import SensorGeometry, sense
 from navlearn.sim.world import load_world, world_from_dict
 from navlearn.state.quantizer import Quantizer
+
+REHEARSAL_SCHEDULE = "rehearsal_schedule.npy"  # (judge, trial) per rehearsal episode
+
+
+def rehearsal_streams(rec: Recording) -> tuple[list[tuple[int, int]], list[Iterator[Any]]]:
+    """A rehearsed relearning's schedule and its rehearsal recordings' episodes
+    (``navlearn.adapt.rehearse``); ([], []) for any other recording. Checked: the
+    recordings are files beside ``rec`` named in its metadata, and the schedule is
+    (judge, trial) pairs in trial order whose counts are the recordings' episodes."""
+    names = rec.metadata.get("rehearsal_files")
+    if not names:
+        return [], []
+    if not isinstance(names, list) or not all(
+        isinstance(n, str) and n and Path(n).name == n and not n.startswith(".") for n in names
+    ):
+        raise RecordingError(f"{rec.path}: rehearsal_files must be file names beside it")
+    sched = rec.attachment(REHEARSAL_SCHEDULE)
+    if sched is None:
+        raise RecordingError(
+            f"{rec.path}: a rehearsed relearning without {REHEARSAL_SCHEDULE} (cut off?): "
+            "its rehearsal episodes cannot be replayed in order"
+        )
+    if sched.ndim != 2 or sched.shape[1] != 2 or not np.issubdtype(sched.dtype, np.integer):
+        raise RecordingError(f"{rec.path}: {REHEARSAL_SCHEDULE} is not (n, 2) integers")
+    pairs = [(int(j), int(t)) for j, t in sched.tolist()]
+    if any(not 0 <= j < len(names) or t < 0 for j, t in pairs) or any(
+        b[1] < a[1] for a, b in zip(pairs, pairs[1:], strict=False)
+    ):
+        raise RecordingError(f"{rec.path}: {REHEARSAL_SCHEDULE} names no judge or is out of order")
+    recs = [open_recording(rec.path.parent / n) for n in names]
+    return pairs, [iter(r.episodes()) for r in recs]
+
+
+def _scheduled(
+    rec: Recording, schedule: list[tuple[int, int]], streams: list[Iterator[Any]], at: int
+) -> Any:
+    """The rehearsal episode ``schedule[at]`` names, from its recording's stream."""
+    ep = next(streams[schedule[at][0]], None)
+    if ep is None:
+        raise RecordingError(
+            f"{rec.path}: its schedule names more rehearsal episodes than "
+            f"{rec.metadata['rehearsal_files'][schedule[at][0]]} holds"
+        )
+    return ep
 
 
 @dataclass
@@ -119,12 +163,21 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
         policy_at = int(rec.result.get("policy_episodes", -1)) if handed_on else -1
         # policy_episodes 0: P itself was handed on (q_initial.npy)
         snapshot = [row[:] for row in q_rows] if policy_at == 0 else None
+        schedule, rehearsed = rehearsal_streams(rec)
+        at = 0  # the next rehearsal episode of the schedule
         for n_ep, ep in enumerate(rec.episodes(), start=1):
+            while at < len(schedule) and schedule[at][1] == n_ep - 1:  # before this trial
+                r_ep = _scheduled(rec, schedule, rehearsed, at)
+                upd += replay_episode(r_ep, q_rows, visits, alpha, gamma)
+                out.decisions += r_ep.steps
+                at += 1
             upd += replay_episode(ep, q_rows, visits, alpha, gamma, touched, last_touch)
             out.decisions += ep.steps
             out.episodes += 1
             if n_ep == policy_at:
                 snapshot = [row[:] for row in q_rows]
+        if at < len(schedule) or any(next(it, None) is not None for it in rehearsed):
+            raise RecordingError(f"{rec.path}: its rehearsal recordings and schedule disagree")
         out.updates += upd
         out.truncated |= rec.truncated
         qf = rec.attachment("q_final.npy")
