@@ -1,8 +1,10 @@
 """Does rehearsing the earlier worlds during a relearning end the conflicts that
 ``--consolidate`` cannot resolve? (issue 14's next change; docs/REPRODUCTION.md)
 
-A study, not a feature: it runs ``navlearn experiment table2`` in this process with two
-patches. Every relearning's trials are the method's, in the new world and recorded; with
+The study that measured rehearsal before it became ``--rehearse N --rehearse-by`` of
+``adapt`` and ``experiment table2`` (which record the rehearsal episodes, so that
+``rebuild`` replays them; the option draws from the same generators and gives the same
+figures). It runs a navlearn command in this process with two patches. Every relearning's trials are the method's, in the new world and recorded; with
 ``--rehearse R``, each of them is preceded by R episodes in the relearning's judge worlds
 (the earlier worlds of the sequence, round-robin), learned by the same agent (the same
 restricted update: only S_r's greedy actions change) and not recorded; ``--by shortfall``
