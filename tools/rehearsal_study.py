@@ -4,14 +4,14 @@
 The study that measured rehearsal before it became ``--rehearse N --rehearse-by`` of
 ``adapt`` and ``experiment table2`` (which record the rehearsal episodes, so that
 ``rebuild`` replays them; the option draws from the same generators and gives the same
-figures). It runs a navlearn command in this process with two patches. Every relearning's trials are the method's, in the new world and recorded; with
-``--rehearse R``, each of them is preceded by R episodes in the relearning's judge worlds
-(the earlier worlds of the sequence, round-robin), learned by the same agent (the same
-restricted update: only S_r's greedy actions change) and not recorded; ``--by shortfall``
-picks the judge world in proportion to how far it fell below its floor at the last
-evaluation. So the relearning
-learns actions for S_r that serve every world it has met, instead of choosing them in the
-new world and giving some back afterwards (``--consolidate``).
+figures). It runs a navlearn command in this process with two patches. Every
+relearning's trials are the method's, in the new world and recorded; with ``--rehearse
+R``, each of them is preceded by R episodes in the relearning's judge worlds (the earlier
+worlds of the sequence, round-robin), learned by the same agent (the same restricted
+update: only S_r's greedy actions change) and not recorded; ``--by shortfall`` picks the
+judge world in proportion to how far it fell below its floor at the last evaluation.
+So the relearning learns actions for S_r that serve every world it has met, instead of
+choosing them in the new world and giving some back afterwards (``--consolidate``).
 
 What it keeps of the paper: S_r (collision-adjacent states), the monitor, RS_d, the
 restricted Q-learning. What it changes: the relearning has experience of the earlier
