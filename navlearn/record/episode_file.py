@@ -56,11 +56,8 @@ def npy_bytes(array: np.ndarray) -> bytes:
 
 def sha256_file(path: str | Path) -> str:
     """Hex SHA-256 of a file, for lineage."""
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def scene_update(world: World) -> Any:
