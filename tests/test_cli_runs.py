@@ -664,6 +664,8 @@ def test_option_defaults_are_the_library_s():
         ("relearn", "confirm"): RelearnConfig.confirm,
         ("relearn", "values"): RelearnConfig.values,
         ("relearn", "widen_stuck"): RelearnConfig.widen_stuck,
+        ("relearn", "explore_again"): RelearnConfig.explore_again,
+        ("adapt", "explore_again"): AdaptConfig.explore_again,
         ("relearn", "use_s_u"): RelearnConfig.use_s_u,
         ("adapt", "learn_trials"): AdaptConfig.learn_trials,
         ("adapt", "relearn_trials"): AdaptConfig.relearn_trials,

@@ -684,6 +684,44 @@ def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, m
     assert stuck.curve[:2] == plain.curve[:2]
 
 
+def test_a_stalled_relearning_explores_again(lineage, tmp_path, monkeypatch):
+    """explore_again=2 with epsilon decaying over 20 trials: no evaluation beats P's 0.5,
+    so two evaluations after the decay ended (at 40) the schedule starts again, and again
+    at 80; the episodes after a restart explore, those of the same relearning without it
+    do not, and until the restart both relearnings are the same."""
+    from navlearn.codes import Mode
+
+    learn = replace(REL_CFG, epsilon_decay_trials=20)
+
+    def run(out: Path, explore_again: int):
+        _scripted(monkeypatch, {"E2": [0.5] + [0.1] * 5})
+        try:
+            return relearn(
+                lineage["app"], out,
+                RelearnConfig(max_trials=100, batch=20, explore_again=explore_again),
+                learn=learn, seed=4, rs_prev=0.9,
+            )  # fmt: skip
+        finally:
+            monkeypatch.undo()
+
+    again = run(tmp_path / "again.mcap", 2)
+    plain = run(tmp_path / "plain.mcap", 0)
+    assert again.explore_restarts == [40, 80] and plain.explore_restarts is None
+    assert plain_metadata(tmp_path / "again.mcap")["navlearn"]["explore_again"] == 2
+    assert "explore_again" not in plain_metadata(tmp_path / "plain.mcap")["navlearn"]
+
+    def explored(path: Path) -> list[int]:  # exploratory decisions per episode
+        eps = open_recording(path).episodes()
+        return [int(np.sum(e.modes == Mode.EXPLORE)) for e in eps]
+
+    e_again, e_plain = explored(tmp_path / "again.mcap"), explored(tmp_path / "plain.mcap")
+    assert sum(e_plain[:20]) > 0 and sum(e_plain[20:]) == 0  # epsilon is 0 from trial 20
+    assert e_again[:40] == e_plain[:40]
+    assert sum(e_again[40:60]) > 0 and sum(e_again[60:80]) == 0 and sum(e_again[80:]) > 0
+    # the recording still rebuilds to the Q the relearning ended with
+    assert rebuild_faithful([tmp_path / "again.mcap"]).matches is True
+
+
 def _scripted(monkeypatch, scripts: dict[str, list[float]]) -> None:
     """evaluate() answers from a script per world, in call order."""
     import navlearn.adapt.relearn as relearning_module

@@ -128,6 +128,12 @@ class RelearnConfig:
     relearning (0: never). A relearning that is making progress keeps the S_r of
     ``widen_on``; one that is stuck in loops gets the states they pass through
     (docs/REPRODUCTION.md)"""
+    explore_again: int = 0
+    """once epsilon has fallen to its end, this many evaluations in a row without a new
+    best start the exploration schedule again (epsilon back to its start, decaying as
+    before), and again after as many more (0: never). A relearning whose greedy policy has
+    stopped changing short of RS_d explores once more instead of spending the rest of its
+    budget on the same policy (docs/REPRODUCTION.md)"""
     consolidate: bool = False
     """(with judges and ``values="all"``) at an evaluation that reaches RS_d, higher than
     every earlier one consolidated, but misses a floor (at most ``CONSOLIDATE_ATTEMPTS``
@@ -153,6 +159,8 @@ class RelearnConfig:
             raise ValueError(f"confirm must be at least 1, got {self.confirm}")
         if self.widen_stuck < 0:
             raise ValueError(f"widen_stuck must be 0 or more, got {self.widen_stuck}")
+        if self.explore_again < 0:
+            raise ValueError(f"explore_again must be 0 or more, got {self.explore_again}")
         if self.consolidate and self.values != "all":
             raise ValueError("consolidate needs values='all'")
         if self.rehearse < 0:
@@ -331,6 +339,7 @@ def relearn(
         # only when set, so that a relearning without judges records what it did before
         **({"judges": [[jw.name, floor] for jw, floor in judged]} if judged else {}),
         **({"consolidate": True} if consolidate else {}),
+        **({"explore_again": cfg.explore_again} if cfg.explore_again else {}),
         **({"rehearse": cfg.rehearse, "rehearse_by": cfg.rehearse_by, "rehearsal_files":
             [p.name for p in rehearsal_paths(out, [jw for jw, _ in judged])]}
            if cfg.rehearse else {}),
@@ -368,6 +377,9 @@ def relearn(
     in_a_row = 0  # evaluations in a row at or above RS_d
     since_best = 0  # evaluations in a row that did not beat the best so far
     stuck_at: int | None = None  # trials when time-outs joined the widening
+    schedule_from = 0  # the trial the exploration schedule (last) started at
+    stalled = 0  # evaluations in a row without a new best since epsilon reached its end
+    restarts: list[int] = []  # the trials the schedule started again at
 
     # the best evaluated Q so far, P itself to begin with: the policy handed on (the
     # greedy rate swings by tens of points between batches and often stays below P's;
@@ -433,7 +445,7 @@ def relearn(
 
     def episodes() -> Iterator[EpisodeResult]:
         for trial in count():
-            agent.epsilon = learning.epsilon(trial)
+            agent.epsilon = learning.epsilon(trial - schedule_from)
             if rehearsal is not None:
                 rehearsal.run(agent, trial, judge_rates)
             pose = free_start(w, start_rng)
@@ -442,7 +454,7 @@ def relearn(
     def evaluated(ran: TrialCounts, batch_eps: list[EpisodeResult]) -> bool:
         """Evaluate the candidate, keep the best, consolidate; whether to stop; else widen."""
         nonlocal trials, rate, judge_rates, since_best, stuck_at, widen_on, reverted
-        nonlocal in_a_row, widenings
+        nonlocal in_a_row, widenings, schedule_from, stalled
         trials = ran.trials
         rate, judge_rates = evaluation()
         point = {"trials": trials, "success_rate": rate, "s_r": len(s_r)}
@@ -454,6 +466,11 @@ def relearn(
             stuck_at = trials
             if "TIMEOUT" not in widen_on:
                 widen_on = (*widen_on, "TIMEOUT")
+        if cfg.explore_again and trials - schedule_from >= learning.epsilon_decay_trials:
+            stalled = 0 if improved else stalled + 1
+            if stalled >= cfg.explore_again:  # the next trial explores as the first did
+                schedule_from, stalled = trials, 0
+                restarts.append(trials)
         if improved:
             rows = sorted(learnable)
             best.update(
@@ -541,6 +558,7 @@ def relearn(
         stuck_at=stuck_at,
         # only when set, so that a relearning without them records what it did before
         consolidations=consolidations if consolidate else None,
+        explore_restarts=restarts if cfg.explore_again else None,
         policy_reverted=(len(reverted) if keep_best else 0) if consolidate else None,
         judges=[
             {"world": jw.name, "floor": floor, "success_rate": r}

@@ -67,6 +67,9 @@ class RelearningSummary(PhaseSummary):
     policy_reverted: int | None = optional(with_field="consolidations")
     """states of the policy handed on given back to P by consolidation; absent with
     ``consolidations``"""
+    explore_restarts: list[int] | None = optional()
+    """with ``explore_again``: the trials at which the exploration schedule started
+    again; absent without"""
     judges: list[dict[str, Any]] | None = optional()
     """the policy handed on in each judge's world: ``{"world", "floor", "success_rate"}``;
     absent (None) without judges"""

@@ -72,6 +72,9 @@ class AdaptConfig:
     widen_stuck: int = _R.widen_stuck
     """evaluations without a new best after which a relearning widens S_r by its
     time-outs too (``relearning.relearn``'s ``widen_stuck``; 0: never)"""
+    explore_again: int = _R.explore_again
+    """evaluations without a new best, once epsilon has decayed, after which a relearning
+    explores again (``relearning.relearn``'s ``explore_again``; 0: never)"""
     cycles: int = 1
     """apply-and-relearn cycles per world at most (1: one relearning per world). The
     paper's step 6 goes back to step 3 with the new P, in the world it is in; from the
@@ -118,6 +121,7 @@ class AdaptConfig:
             confirm=self.confirm,
             fallback_on=tuple(self.fallback_on),
             widen_stuck=self.widen_stuck,
+            explore_again=self.explore_again,
             consolidate=self.consolidate,
             rehearse=self.rehearse,
             rehearse_by=self.rehearse_by,

@@ -274,6 +274,13 @@ s_r_options = bundle(
         "After this many evaluations in a row without a new best, widen S_r by the "
         "relearning's time-outs too (0: never).",
     ),
+    shown(
+        "--explore-again",
+        click.IntRange(0, 10_000),
+        RelearnConfig.explore_again,
+        "Once epsilon has decayed, after this many evaluations in a row without a new "
+        "best, start the relearning's exploration schedule again (0: never).",
+    ),
 )
 
 # --cycles, --drop and --reference: how often a world is relearned, the fall that is a

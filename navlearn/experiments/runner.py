@@ -131,6 +131,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("config", "confirm"): 1,
     ("config", "fallback_on"): [],
     ("config", "widen_stuck"): 0,
+    ("config", "explore_again"): 0,
     ("config", "cycles"): 1,
     ("config", "drop"): 0.2,
     ("config", "reference"): "previous",
