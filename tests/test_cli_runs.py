@@ -686,3 +686,58 @@ def test_option_defaults_are_the_library_s():
     (on,) = [p for p in main.get_command(ctx, "adapt").params if p.name == "relearn_on"]
     assert on.default == ",".join(RelearnConfig.s_r_from).lower() == "collided"
     assert TRAIN_TRIALS == 20_000 and APPLY_TRIALS == 500 and K == 3  # the help's figures
+
+
+def test_a_preset_sets_the_options_left_at_their_defaults(monkeypatch, tmp_path):
+    """--preset rehearsed gives the config its options spelt out give; an option given
+    beside it wins; table2 takes it too; an unknown name is a one-line error."""
+    from dataclasses import replace
+
+    import navlearn.cli.adapt as adapt_cli
+    import navlearn.cli.experiments as experiments_cli
+    from navlearn.adapt.presets import PRESETS
+    from navlearn.adapt.sequence import AdaptConfig
+
+    got: list[AdaptConfig] = []
+
+    class Captured(BaseException):
+        pass
+
+    def capture(*_a, config, **_k):
+        got.append(config)
+        raise Captured
+
+    monkeypatch.setattr(adapt_cli, "adapt", capture)
+    out = tmp_path / "run"
+    spelt = (
+        "--values all --confirm 2 --cycles 3 --reference rs --fallback-on timeout "
+        "--widen-on collided,timeout --judge-drop 0.02 --consolidate --rehearse 1 "
+        "--rehearse-by shortfall --explore-again 10"
+    ).split()
+
+    def config_of(*args: object) -> AdaptConfig:
+        with pytest.raises(Captured):  # a BaseException: the command's handler lets it by
+            cli("adapt", "-o", out, "-q", *args)
+        return got[-1]
+
+    for args in (["--preset", "rehearsed"], spelt, ["--preset", "paper"], []):
+        config_of(*args)
+    preset, flags, paper, plain = got
+    assert preset == flags and paper == plain == AdaptConfig()
+    assert preset != plain and preset.explore_again == 10 and preset.judge_drop == 0.02
+    assert {k: getattr(preset, k) for k in PRESETS["rehearsed"]} == PRESETS["rehearsed"]
+    given = config_of("--preset", "rehearsed", "--judge-drop", "0.05", "--cycles", 1)
+    assert given == AdaptConfig(**{**PRESETS["rehearsed"], "judge_drop": 0.05, "cycles": 1})
+
+    def sweep_capture(_sweep, _name, _fn, config, **_k):
+        got.append(config)
+
+    monkeypatch.setattr(experiments_cli.Sweep, "run", sweep_capture)
+    r = cli("experiment", "table2", "-o", out, "--preset", "rehearsed")
+    assert r.exit_code == 0, r.output
+    assert got[-1] == replace(
+        preset, min_apply=got[-1].min_apply, apply_trials=got[-1].apply_trials
+    )
+    assert got[-1].explore_again == 10
+    line = one_line_error(cli("adapt", "-o", out, "--preset", "best"))
+    assert "'best' is not one of 'paper', 'rehearsed'" in line

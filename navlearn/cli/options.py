@@ -14,7 +14,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import click
+from click.core import ParameterSource
 
+from navlearn.adapt.presets import PRESETS
 from navlearn.adapt.relearn import RelearnConfig
 from navlearn.adapt.sequence import AdaptConfig
 from navlearn.cli.app import COUNT, SEED, Finite, UserError
@@ -91,7 +93,16 @@ def world_list(worlds: str) -> list[str]:
 
 def adapt_config(**kw: Any) -> AdaptConfig:
     """An AdaptConfig of the given options (None: the config's default), with
-    --consolidate's check said in the options' names."""
+    --consolidate's check said in the options' names. ``preset`` (a name of
+    ``adapt.presets.PRESETS``) sets the options the command line left at their
+    defaults."""
+    preset = kw.pop("preset", None)
+    if preset is not None:
+        ctx = click.get_current_context(silent=True)
+        for name, value in PRESETS[preset].items():
+            source = ctx.get_parameter_source(name) if ctx is not None else None
+            if source in (None, ParameterSource.DEFAULT, ParameterSource.DEFAULT_MAP):
+                kw[name] = value
     if kw.get("consolidate") and (kw.get("judge_drop") is None or kw.get("values") != "all"):
         raise UserError("--consolidate needs --judge-drop and --values all")
     if kw.get("rehearse") and kw.get("judge_drop") is None:
@@ -283,12 +294,21 @@ s_r_options = bundle(
     ),
 )
 
-# --cycles, --drop and --reference: how often a world is relearned, the fall that is a
-# change, and the rate it is a fall from; --judge-drop: what it must keep elsewhere, and
-# --consolidate: how; as ``cycle``, a dict of AdaptConfig's names
+# --preset: named settings; --cycles, --drop and --reference: how often a world is
+# relearned, the fall that is a change, and the rate it is a fall from; --judge-drop: what
+# it must keep elsewhere, and --consolidate and --rehearse: how; as ``cycle``, a dict of
+# AdaptConfig's names (and ``preset``, for adapt_config)
 cycle_options = bundle(
     "cycle",
     dict,
+    click.option(
+        "--preset",
+        type=click.Choice(list(PRESETS)),
+        default=None,
+        help="Named settings (navlearn/adapt/presets.py): paper (SPEC 4, the defaults) "
+        "or rehearsed (what meets Table 2's targets under noise; not the paper's method, "
+        "docs/REPRODUCTION.md). An option given beside it wins.",
+    ),
     shown(
         "--cycles",
         click.IntRange(1, 100),
