@@ -722,6 +722,36 @@ def test_a_stalled_relearning_explores_again(lineage, tmp_path, monkeypatch):
     assert rebuild_faithful([tmp_path / "again.mcap"]).matches is True
 
 
+def test_each_round_of_exploration_has_its_own_consolidations(lineage, tmp_path, monkeypatch):
+    """Every evaluation reaches RS_d in E2 (0.95) and drops E1 under its floor, and every
+    consolidation fails: without restarts the first is tried, and the last candidate
+    once more at the budget's end; with them (every 40 trials), the first candidate of
+    every round is too."""
+    import navlearn.adapt.relearn as relearning_module
+
+    learn = replace(REL_CFG, epsilon_decay_trials=20)
+
+    def run(out: Path, explore_again: int):
+        _scripted(monkeypatch, {"E2": [0.5] + [0.95] * 10, "E1": [0.95] + [0.1] * 10})
+        monkeypatch.setattr(relearning_module, "consolidate_policy", lambda *_a, **_k: None)
+        try:
+            return relearn(
+                lineage["app"], out,
+                RelearnConfig(max_trials=200, batch=20, values="all", consolidate=True,
+                              explore_again=explore_again),
+                learn=learn, seed=4, rs_prev=0.9, judges=[("E1", 0.9)],
+            )  # fmt: skip
+        finally:
+            monkeypatch.undo()
+
+    plain = run(tmp_path / "plain.mcap", 0)
+    again = run(tmp_path / "again.mcap", 2)
+    assert plain.rs_d < 0.95 and not plain.reached_rs_d and not again.reached_rs_d
+    assert [c["trials"] for c in plain.consolidations] == [20, 200]
+    assert again.explore_restarts == [40, 80, 120, 160, 200]
+    assert [c["trials"] for c in again.consolidations] == [20, 60, 100, 140, 180, 200]
+
+
 def _scripted(monkeypatch, scripts: dict[str, list[float]]) -> None:
     """evaluate() answers from a script per world, in call order."""
     import navlearn.adapt.relearn as relearning_module

@@ -133,7 +133,8 @@ class RelearnConfig:
     best start the exploration schedule again (epsilon back to its start, decaying as
     before), and again after as many more (0: never). A relearning whose greedy policy has
     stopped changing short of RS_d explores once more instead of spending the rest of its
-    budget on the same policy (docs/REPRODUCTION.md)"""
+    budget on the same policy. With ``consolidate``, each such round has its own
+    ``CONSOLIDATE_ATTEMPTS`` (docs/REPRODUCTION.md)"""
     consolidate: bool = False
     """(with judges and ``values="all"``) at an evaluation that reaches RS_d, higher than
     every earlier one consolidated, but misses a floor (at most ``CONSOLIDATE_ATTEMPTS``
@@ -380,6 +381,7 @@ def relearn(
     schedule_from = 0  # the trial the exploration schedule (last) started at
     stalled = 0  # evaluations in a row without a new best since epsilon reached its end
     restarts: list[int] = []  # the trials the schedule started again at
+    round_from = 0  # the consolidations before the last restart (each round has its own)
 
     # the best evaluated Q so far, P itself to begin with: the policy handed on (the
     # greedy rate swings by tens of points between batches and often stays below P's;
@@ -409,8 +411,11 @@ def relearn(
             out[rows] = to_array(q)[rows]
         return out
 
-    def consolidations_from() -> float:  # the highest rate a consolidation started from
-        return max((a["from"] for a in consolidations), default=-1.0)
+    def this_round() -> list[dict[str, Any]]:  # the consolidations since the last restart
+        return consolidations[round_from:]
+
+    def consolidations_from() -> float:  # the highest rate one of them started from
+        return max((a["from"] for a in this_round()), default=-1.0)
 
     def wants_consolidation(rate: float, judge_rates: list[float]) -> bool:
         """The candidate reaches RS_d but misses a floor (and consolidation is on)."""
@@ -454,7 +459,7 @@ def relearn(
     def evaluated(ran: TrialCounts, batch_eps: list[EpisodeResult]) -> bool:
         """Evaluate the candidate, keep the best, consolidate; whether to stop; else widen."""
         nonlocal trials, rate, judge_rates, since_best, stuck_at, widen_on, reverted
-        nonlocal in_a_row, widenings, schedule_from, stalled
+        nonlocal in_a_row, widenings, schedule_from, stalled, round_from
         trials = ran.trials
         rate, judge_rates = evaluation()
         point = {"trials": trials, "success_rate": rate, "s_r": len(s_r)}
@@ -466,11 +471,6 @@ def relearn(
             stuck_at = trials
             if "TIMEOUT" not in widen_on:
                 widen_on = (*widen_on, "TIMEOUT")
-        if cfg.explore_again and trials - schedule_from >= learning.epsilon_decay_trials:
-            stalled = 0 if improved else stalled + 1
-            if stalled >= cfg.explore_again:  # the next trial explores as the first did
-                schedule_from, stalled = trials, 0
-                restarts.append(trials)
         if improved:
             rows = sorted(learnable)
             best.update(
@@ -481,10 +481,16 @@ def relearn(
             reverted = ()
         done = (
             wants_consolidation(rate, judge_rates)
-            and len(consolidations) < CONSOLIDATE_ATTEMPTS
+            and len(this_round()) < CONSOLIDATE_ATTEMPTS
             and rate > consolidations_from()
             and try_consolidation(rate, judge_rates)
         )
+        if cfg.explore_again and trials - schedule_from >= learning.epsilon_decay_trials:
+            stalled = 0 if improved else stalled + 1
+            if stalled >= cfg.explore_again:  # the next trial explores as the first did,
+                schedule_from, stalled = trials, 0  # and its candidates may be consolidated
+                restarts.append(trials)  # as the first round's were
+                round_from = len(consolidations)
         if progress:
             progress(trials, rate)
         in_a_row = in_a_row + 1 if rate >= inp.rs_d and kept(judge_rates) else 0
