@@ -711,7 +711,7 @@ def test_a_preset_sets_the_options_left_at_their_defaults(monkeypatch, tmp_path)
     out = tmp_path / "run"
     spelt = (
         "--values all --confirm 2 --cycles 3 --reference rs --fallback-on timeout "
-        "--widen-on collided,timeout --judge-drop 0.02 --consolidate --rehearse 1 "
+        "--widen-on collided,timeout --judge-drop 0.05 --consolidate --rehearse 1 "
         "--rehearse-by shortfall --explore-again 10"
     ).split()
 
@@ -724,10 +724,10 @@ def test_a_preset_sets_the_options_left_at_their_defaults(monkeypatch, tmp_path)
         config_of(*args)
     preset, flags, paper, plain = got
     assert preset == flags and paper == plain == AdaptConfig()
-    assert preset != plain and preset.explore_again == 10 and preset.judge_drop == 0.02
+    assert preset != plain and preset.explore_again == 10 and preset.judge_drop == 0.05
     assert {k: getattr(preset, k) for k in PRESETS["rehearsed"]} == PRESETS["rehearsed"]
-    given = config_of("--preset", "rehearsed", "--judge-drop", "0.05", "--cycles", 1)
-    assert given == AdaptConfig(**{**PRESETS["rehearsed"], "judge_drop": 0.05, "cycles": 1})
+    given = config_of("--preset", "rehearsed", "--judge-drop", "0.02", "--cycles", 1)
+    assert given == AdaptConfig(**{**PRESETS["rehearsed"], "judge_drop": 0.02, "cycles": 1})
 
     def sweep_capture(_sweep, _name, _fn, config, **_k):
         got.append(config)

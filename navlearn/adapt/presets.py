@@ -4,10 +4,11 @@ line beside a preset wins over it.
 
 - ``paper``: none, SPEC 4's reading of the paper (every option at its default).
 - ``rehearsed``: the reading that meets Table 2's targets under the default noise
-  (docs/REPRODUCTION.md, "A relearning that stalls, and `--explore-again`"): relearning
-  updates Q everywhere it goes, is judged on the earlier worlds (floors 2 points under
-  P's rates there), rehearses them by shortfall, consolidates, explores again when it
-  stalls, and a world is applied and relearned up to three times against RS. Not the
+  (docs/REPRODUCTION.md, "A relearning that stalls, and `--explore-again`": over 10
+  seeds every relearning reaches its RS_d): relearning updates Q everywhere it goes, is
+  judged on the earlier worlds (floors 5 points under P's rates there), rehearses them
+  by shortfall, consolidates, explores again when it stalls, and a world is applied and
+  relearned up to three times against RS. Not the
   paper's method: what each part keeps and changes is in docs/REPRODUCTION.md.
 """
 
@@ -24,7 +25,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "reference": "rs",
         "fallback_on": ("TIMEOUT",),
         "widen_on": ("COLLIDED", "TIMEOUT"),
-        "judge_drop": 0.02,
+        "judge_drop": 0.05,
         "consolidate": True,
         "rehearse": 1,
         "rehearse_by": "shortfall",
