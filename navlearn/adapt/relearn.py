@@ -26,6 +26,7 @@ from navlearn.adapt.consolidate import (
     floors_kept,
     judged_rank,
 )
+from navlearn.adapt.explore import ExplorationRounds
 from navlearn.adapt.monitor import (
     K,
     collision_states,
@@ -378,10 +379,7 @@ def relearn(
     in_a_row = 0  # evaluations in a row at or above RS_d
     since_best = 0  # evaluations in a row that did not beat the best so far
     stuck_at: int | None = None  # trials when time-outs joined the widening
-    schedule_from = 0  # the trial the exploration schedule (last) started at
-    stalled = 0  # evaluations in a row without a new best since epsilon reached its end
-    restarts: list[int] = []  # the trials the schedule started again at
-    round_from = 0  # the consolidations before the last restart (each round has its own)
+    rounds = ExplorationRounds(learning, cfg.explore_again)
 
     # the best evaluated Q so far, P itself to begin with: the policy handed on (the
     # greedy rate swings by tens of points between batches and often stays below P's;
@@ -412,7 +410,7 @@ def relearn(
         return out
 
     def this_round() -> list[dict[str, Any]]:  # the consolidations since the last restart
-        return consolidations[round_from:]
+        return consolidations[rounds.round_from :]
 
     def consolidations_from() -> float:  # the highest rate one of them started from
         return max((a["from"] for a in this_round()), default=-1.0)
@@ -450,7 +448,7 @@ def relearn(
 
     def episodes() -> Iterator[EpisodeResult]:
         for trial in count():
-            agent.epsilon = learning.epsilon(trial - schedule_from)
+            agent.epsilon = rounds.epsilon(trial)
             if rehearsal is not None:
                 rehearsal.run(agent, trial, judge_rates)
             pose = free_start(w, start_rng)
@@ -459,7 +457,7 @@ def relearn(
     def evaluated(ran: TrialCounts, batch_eps: list[EpisodeResult]) -> bool:
         """Evaluate the candidate, keep the best, consolidate; whether to stop; else widen."""
         nonlocal trials, rate, judge_rates, since_best, stuck_at, widen_on, reverted
-        nonlocal in_a_row, widenings, schedule_from, stalled, round_from
+        nonlocal in_a_row, widenings
         trials = ran.trials
         rate, judge_rates = evaluation()
         point = {"trials": trials, "success_rate": rate, "s_r": len(s_r)}
@@ -485,12 +483,7 @@ def relearn(
             and rate > consolidations_from()
             and try_consolidation(rate, judge_rates)
         )
-        if cfg.explore_again and trials - schedule_from >= learning.epsilon_decay_trials:
-            stalled = 0 if improved else stalled + 1
-            if stalled >= cfg.explore_again:  # the next trial explores as the first did,
-                schedule_from, stalled = trials, 0  # and its candidates may be consolidated
-                restarts.append(trials)  # as the first round's were
-                round_from = len(consolidations)
+        rounds.evaluated(trials, improved, len(consolidations))
         if progress:
             progress(trials, rate)
         in_a_row = in_a_row + 1 if rate >= inp.rs_d and kept(judge_rates) else 0
@@ -564,7 +557,7 @@ def relearn(
         stuck_at=stuck_at,
         # only when set, so that a relearning without them records what it did before
         consolidations=consolidations if consolidate else None,
-        explore_restarts=restarts if cfg.explore_again else None,
+        explore_restarts=rounds.restarts if cfg.explore_again else None,
         policy_reverted=(len(reverted) if keep_best else 0) if consolidate else None,
         judges=[
             {"world": jw.name, "floor": floor, "success_rate": r}
