@@ -192,6 +192,9 @@ RESULT_TYPES: dict[str, tuple[type, ...]] = {
     "final_success_rate": (*_NUMBER, type(None)),
     "greedy_success_rate": (*_NUMBER, type(None)),
     "curve": (list,),
+    "reached_rs_d": (bool,),
+    "policy_trials": (int,),
+    "explore_restarts": (list,),
 }
 POLICY_NAMES = ("q_final.npy", "q_best.npy", "q_initial.npy", "q_policy.npy")
 

@@ -720,6 +720,10 @@ def test_a_stalled_relearning_explores_again(lineage, tmp_path, monkeypatch):
     assert sum(e_again[40:60]) > 0 and sum(e_again[60:80]) == 0 and sum(e_again[80:]) > 0
     # the recording still rebuilds to the Q the relearning ended with
     assert rebuild_faithful([tmp_path / "again.mcap"]).matches is True
+    said = cli("inspect", tmp_path / "again.mcap").output
+    assert "restarts     exploration again at trials 40, 80" in said
+    assert "relearned    RS_d not reached; hands on q_initial.npy (50.0% after 0 trials)" in said
+    assert "restarts" not in cli("inspect", tmp_path / "plain.mcap").output
 
 
 def test_each_round_of_exploration_has_its_own_consolidations(lineage, tmp_path, monkeypatch):

@@ -69,7 +69,29 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
     for k in ("rs_p", "rs_c", "rs_d"):
         if k in summary and summary[k] is not None:
             lines.append(f"  {k.upper():<12} {float(summary[k]):.1%}")
+    lines += _relearning_lines(summary["result"])
     emit(summary, as_json, lines)
+
+
+def _relearning_lines(result: dict) -> list[str]:
+    """What a finished relearning did: RS_d reached or not, the policy it hands on, and
+    when its exploration started again (none for other phases or a cut-off file)."""
+    if "reached_rs_d" not in result:
+        return []
+    rate = result.get("policy_success_rate")
+    lines = [
+        f"  relearned    RS_d {'reached' if result['reached_rs_d'] else 'not reached'}; hands "
+        f"on {result.get('policy', 'q_final.npy')}"
+        + (
+            ""
+            if rate is None
+            else f" ({float(rate):.1%} after {result.get('policy_trials')} trials)"
+        )
+    ]
+    if result.get("explore_restarts"):
+        at = ", ".join(str(t) for t in result["explore_restarts"])
+        lines.append(f"  restarts     exploration again at trials {at}")
+    return lines
 
 
 def _faithful_lines(summary: dict, n_recordings: int) -> list[str]:
