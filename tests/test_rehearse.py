@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 from conftest import cli, one_line_error
 
-from navlearn.adapt.rehearse import SCHEDULE, rehearsal_paths
+from navlearn.adapt.rehearse import rehearsal_paths
 from navlearn.adapt.relearn import RELEARN_CONFIG, RelearnConfig, relearn
 from navlearn.adapt.sequence import AdaptConfig
 from navlearn.errors import RecordingError
 from navlearn.learn.qlearning import to_array, to_rows
 from navlearn.replay.reader import open_recording
-from navlearn.replay.rebuild import rebuild_faithful, replay_episode
+from navlearn.replay.rebuild import REHEARSAL_SCHEDULE, rebuild_faithful, replay_episode
 from navlearn.sim.world import load_world
 
 LEARN = replace(RELEARN_CONFIG, eval_trials=10)
@@ -43,7 +43,7 @@ def test_a_rehearsed_relearning_is_recorded_and_rebuilds_exactly(small_runs, tmp
     if by == "turns":
         assert counts == [res.trials // 2, res.trials - res.trials // 2]
     main = open_recording(out)
-    schedule = main.attachment(SCHEDULE)
+    schedule = main.attachment(REHEARSAL_SCHEDULE)
     assert schedule.shape == (res.trials, 2)
     assert schedule[:, 1].tolist() == list(range(res.trials))  # before every trial, in order
     assert np.bincount(schedule[:, 0], minlength=2).tolist() == counts
@@ -69,8 +69,8 @@ def test_a_rehearsed_relearning_is_recorded_and_rebuilds_exactly(small_runs, tmp
 def test_the_same_seed_rehearses_the_same(small_runs, tmp_path) -> None:
     a = _relearn(small_runs, tmp_path / "a.mcap", "shortfall", 1.0)
     b = _relearn(small_runs, tmp_path / "b.mcap", "shortfall", 1.0)
-    sa = open_recording(tmp_path / "a.mcap").attachment(SCHEDULE)
-    sb = open_recording(tmp_path / "b.mcap").attachment(SCHEDULE)
+    sa = open_recording(tmp_path / "a.mcap").attachment(REHEARSAL_SCHEDULE)
+    sb = open_recording(tmp_path / "b.mcap").attachment(REHEARSAL_SCHEDULE)
     assert np.array_equal(sa, sb) and a.curve == b.curve
     qa = open_recording(tmp_path / "a.mcap").attachment("q_final.npy")
     assert np.array_equal(qa, open_recording(tmp_path / "b.mcap").attachment("q_final.npy"))

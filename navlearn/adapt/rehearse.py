@@ -26,12 +26,10 @@ from navlearn.learn.learner import Agent, LearnConfig, make_env, run_episode
 from navlearn.learn.loop import free_start
 from navlearn.learn.runs import Policy, check_output, run_metadata
 from navlearn.record.recorder import Recorder
-from navlearn.replay.rebuild import REHEARSAL_SCHEDULE
 from navlearn.sim.world import World
 from navlearn.state.quantizer import QuantizerSpec
 
 BY = ("shortfall", "turns")
-SCHEDULE = REHEARSAL_SCHEDULE
 
 
 def rehearsal_paths(out: Path, worlds: list[World]) -> list[Path]:

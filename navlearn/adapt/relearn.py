@@ -34,7 +34,7 @@ from navlearn.adapt.monitor import (
     state_neighbours,
     unexperienced_states,
 )
-from navlearn.adapt.rehearse import BY, SCHEDULE, Rehearsal, rehearsal_paths
+from navlearn.adapt.rehearse import BY, Rehearsal, rehearsal_paths
 from navlearn.adapt.relearn_summary import RelearningSummary
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import (
@@ -57,6 +57,7 @@ from navlearn.learn.runs import (
 )
 from navlearn.record.recorder import Recorder
 from navlearn.replay.reader import Recording, open_recording
+from navlearn.replay.rebuild import REHEARSAL_SCHEDULE
 from navlearn.sim.noise import NoiseSpec
 from navlearn.sim.world import World, load_world, world_from_dict
 
@@ -587,6 +588,6 @@ def relearn(
     if keep_best and best["q"] is not None:
         attachments["q_best.npy"] = best["q"]
     if rehearsal is not None:
-        attachments[SCHEDULE] = rehearsal.schedule_array()
+        attachments[REHEARSAL_SCHEDULE] = rehearsal.schedule_array()
     recorder.finish(attachments=attachments, result=summary.result())
     return summary

@@ -17,6 +17,7 @@ import click
 from click.core import ParameterSource
 
 from navlearn.adapt.presets import PRESETS
+from navlearn.adapt.rehearse import BY
 from navlearn.adapt.relearn import RelearnConfig
 from navlearn.adapt.sequence import AdaptConfig
 from navlearn.cli.app import COUNT, SEED, Finite, UserError
@@ -356,7 +357,7 @@ cycle_options = bundle(
     ),
     shown(
         "--rehearse-by",
-        click.Choice(["shortfall", "turns"]),
+        click.Choice(list(BY)),
         AdaptConfig.rehearse_by,
         "Which earlier world a rehearsal episode runs in: drawn by how far each fell "
         "below its floor at the last evaluation (in turn when none did), or in turn.",
