@@ -21,7 +21,6 @@ import argparse
 import json
 import statistics
 import sys
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -50,9 +49,7 @@ def held_out(run: Path, eval_seeds: list[int], trials: int = 500) -> dict[str, A
             for j, w in enumerate(worlds):
                 world = load_world(w)
                 rates = [
-                    evaluate(
-                        pol.actions, world, pol.spec, replace(config, eval_seed=s)
-                    ).success_rate
+                    evaluate(pol.actions, world, pol.spec, config, seed=s).success_rate
                     for s in eval_seeds
                 ]
                 row.append((float(fixed[i][j]), statistics.mean(rates)))
@@ -99,15 +96,18 @@ def main(argv: list[str] | None = None) -> int:
         seeds = [int(s) for s in a.eval_seeds.split(",")]
     except ValueError:
         ap.error(f"--eval-seeds: comma-separated integers, not {a.eval_seeds!r}")
-    if a.trials < 1 or any(s < 0 for s in seeds):
-        ap.error("--trials must be at least 1 and --eval-seeds not negative")
+    if not 1 <= a.trials <= 100_000 or any(s < 0 for s in seeds):
+        ap.error("--trials must be 1..100000 and --eval-seeds not negative")
     if LearnConfig.eval_seed in seeds:
         ap.error(f"--eval-seeds: {LearnConfig.eval_seed} is the sweep's own, not held out")
     if not (a.run / "table2.json").is_file():
         ap.error(f"{a.run}: no table2.json (not a table2 sweep folder)")
     try:
         r = held_out(a.run, seeds, a.trials)
-    except (RecordingError, OSError, KeyError, ValueError) as e:
+    except KeyError as e:
+        print(f"error: {a.run}: no {e} where its results should have it", file=sys.stderr)
+        return 1
+    except (RecordingError, OSError, TypeError, ValueError) as e:
         print(f"error: {a.run}: {e}", file=sys.stderr)
         return 1
     print(json.dumps(r) if a.json else report(r))

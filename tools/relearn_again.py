@@ -20,34 +20,22 @@ those evaluation seeds' starts (is a rate at the end the evaluation's luck?).
 from __future__ import annotations
 
 import argparse
-import io
 import json
+import math
 import statistics
 import sys
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from mcap.reader import make_reader
-
 from navlearn.adapt.relearn import RelearnConfig, relearn, relearn_config
 from navlearn.adapt.sequence import AdaptConfig
 from navlearn.errors import RecordingError
 from navlearn.learn.learner import LearnConfig, evaluate
 from navlearn.learn.qlearning import greedy_policy
-from navlearn.learn.runs import load_policy
+from navlearn.replay.reader import open_recording
 from navlearn.sim.noise import NoiseSpec
 from navlearn.sim.world import load_world
-
-
-def _first_metadata(path: Path) -> dict[str, Any]:
-    """The recording's first ``navlearn`` metadata record (its inputs), decoded."""
-    with open(path, "rb") as f:
-        for m in make_reader(f).iter_metadata():
-            if m.name == "navlearn":
-                return {k: json.loads(v) if v[:1] in "[{" else v for k, v in m.metadata.items()}
-    raise RecordingError(f"{path}: no navlearn metadata")
 
 
 def _configs(job: Path) -> tuple[AdaptConfig, LearnConfig]:
@@ -74,12 +62,21 @@ def _setting(text: str) -> tuple[str, Any]:
         v = json.loads(value)
     except json.JSONDecodeError:
         v = value
-    return name, tuple(v) if isinstance(v, list) else v
+    v = tuple(v) if isinstance(v, list) else v
+    default = getattr(RelearnConfig, name)
+    want = (int, float) if isinstance(default, float) else type(default)
+    if default is not None and (
+        not isinstance(v, want)
+        or isinstance(v, bool) != isinstance(default, bool)
+        or (isinstance(v, float) and not math.isfinite(v))
+    ):
+        raise argparse.ArgumentTypeError(f"{text!r}: {name} must be like {default!r}")
+    return name, v
 
 
 def again(original: Path, out: Path, changes: dict[str, Any], held_out: list[int]) -> dict:
     """Relearn as ``original`` did, with ``changes``; a summary of the result."""
-    meta = _first_metadata(original)
+    meta = open_recording(original).metadata  # its inputs, checked as every reader does
     job = original.parent
     cfg, lcfg = _configs(job)
     learn = relearn_config(lcfg, cfg.eval_trials)
@@ -95,16 +92,15 @@ def again(original: Path, out: Path, changes: dict[str, Any], held_out: list[int
         "last": [(p["trials"], p["success_rate"]) for p in res.curve[-5:]],
     }  # fmt: skip
     if held_out:
-        with open(out, "rb") as f:
-            q = {a.name: a.data for a in make_reader(f).iter_attachments()}.get("q_policy.npy")
+        rec = open_recording(out)
+        q = rec.attachment("q_policy.npy")
         if q is None:
             raise RecordingError(f"{out}: no q_policy.npy (relearning with values='s_r')")
-        actions = greedy_policy(np.load(io.BytesIO(q), allow_pickle=False))
-        spec = load_policy(out).spec
+        actions = greedy_policy(q)
         worlds = [res.world] + [j["world"] for j in res.judges or []]
         summary["held_out"] = {
             w: statistics.mean(
-                evaluate(actions, load_world(w), spec, replace(learn, eval_seed=s)).success_rate
+                evaluate(actions, load_world(w), rec.spec(), learn, seed=s).success_rate
                 for s in held_out
             )
             for w in worlds
@@ -134,7 +130,10 @@ def main(argv: list[str] | None = None) -> int:
     a.output.parent.mkdir(parents=True, exist_ok=True)
     try:
         print(json.dumps(again(a.relearning, a.output, dict(a.set), seeds)))
-    except (RecordingError, OSError, KeyError, ValueError) as e:
+    except KeyError as e:
+        print(f"error: {a.relearning}: no {e} where its results should have it", file=sys.stderr)
+        return 1
+    except (RecordingError, OSError, TypeError, ValueError) as e:
         print(f"error: {a.relearning}: {e}", file=sys.stderr)
         return 1
     return 0
