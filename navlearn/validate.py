@@ -201,6 +201,7 @@ POLICY_NAMES = ("q_final.npy", "q_best.npy", "q_initial.npy", "q_policy.npy")
 
 def _kind(t: tuple[type, ...]) -> str:
     names = {dict: "a JSON object", list: "a JSON array", str: "a string", int: "an integer"}
+    names[bool] = "true or false"
     names.update({float: "a number", type(None): "null"})
     return " or ".join(dict.fromkeys(names[x] for x in t if not (x is int and float in t)))
 
@@ -218,6 +219,10 @@ def metadata(values: dict[str, Any], types: dict[str, tuple[type, ...]], where: 
             text = repr(v)
             text = text if len(text) <= 40 else text[:37] + "..."
             raise RecordingError(f"{where}: {key} must be {_kind(want)}, got {text}")
+    if types is RESULT_TYPES:
+        for i, t in enumerate(values.get("explore_restarts", [])):
+            if not isinstance(t, int) or isinstance(t, bool):
+                raise RecordingError(f"{where}: explore_restarts[{i}] must be an integer")
     if types is METADATA_TYPES:
         for i, item in enumerate(values.get("lineage", [])):
             if not isinstance(item, dict):

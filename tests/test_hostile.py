@@ -70,11 +70,12 @@ def rewrite(
     topics: set[str] | None = None,
     attachments: dict[str, bytes] | None = None,
     metadata: dict[str, str] | None = None,
+    result: dict[str, str] | None = None,
     library: str = "rewriter 1.0",
 ) -> Path:
     """``src`` rewritten by the mcap library's Writer, as another MCAP tool would: its own
     chunking, compression and Header; optionally topics dropped, attachments or
-    ``navlearn`` metadata values replaced."""
+    ``navlearn`` metadata (or result) values replaced."""
     with open(src, "rb") as f:
         reader = make_reader(f)
         header = reader.get_header()
@@ -109,6 +110,8 @@ def rewrite(
             values = dict(md.metadata)
             if md.name == "navlearn" and metadata:
                 values.update(metadata)
+            if md.name == "navlearn.result" and result:
+                values.update(result)
             w.add_metadata(md.name, values)
         w.finish()
     return dst
@@ -199,6 +202,21 @@ def test_metadata_that_is_not_the_json_it_should_be_is_one_line(recs, tmp_path, 
     bad = rewrite(recs["app"], tmp_path / "m.mcap", metadata={key: value})
     for args in (("inspect", bad), ("states", bad), ("rebuild", bad, "-o", tmp_path / "q")):
         assert why in one_line_error(cli(*args))
+
+
+@pytest.mark.parametrize(
+    "key, value, why",
+    [
+        ("reached_rs_d", '"yes"', "reached_rs_d must be true or false"),
+        ("policy_trials", "1.5", "policy_trials must be an integer"),
+        ("explore_restarts", "7", "explore_restarts must be a JSON array"),
+        ("explore_restarts", '[100, "x"]', "explore_restarts[1] must be an integer"),
+    ],
+)
+def test_a_forged_relearning_result_is_one_line(recs, tmp_path, key, value, why):
+    """The result values ``inspect`` prints of a relearning are checked where read."""
+    bad = rewrite(recs["app"], tmp_path / "r.mcap", result={key: value})
+    assert why in one_line_error(cli("inspect", bad))
 
 
 def test_world_data_in_a_recording_is_held_to_the_world_caps(recs, tmp_path):

@@ -160,6 +160,10 @@ class RelearnConfig:
             raise ValueError(f"values must be 's_r' or 'all', not {self.values!r}")
         if self.confirm < 1:
             raise ValueError(f"confirm must be at least 1, got {self.confirm}")
+        if self.max_trials < 1 or self.batch < 1:
+            raise ValueError(
+                f"max_trials and batch must be at least 1, got {self.max_trials}, {self.batch}"
+            )
         if self.widen_stuck < 0:
             raise ValueError(f"widen_stuck must be 0 or more, got {self.widen_stuck}")
         if self.explore_again < 0:
