@@ -15,19 +15,17 @@ the patches are gone and the runs are the option's.
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
 import sys
 from pathlib import Path
 
 from navlearn.errors import RecordingError
+from navlearn.replay.reader import open_recording
 
 
 def summarise(dirs: list[Path]) -> str:
     """The figures docs/REPRODUCTION.md quotes, over ``adapt`` output folders."""
-    import json
-    import statistics
-
-    from navlearn.replay.reader import open_recording
-
     finals, first, every, s_r = [], [0, 0], [0, 0], {}
     lines = []
     for d in dirs:
