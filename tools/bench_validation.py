@@ -8,12 +8,15 @@ one CPU, and times both readers listing every episode of one recording, interlea
 repeat by repeat; then the faithful rebuild with this reader, so the reader's change
 can be put against the rebuild's whole time.
 
-    git archive REV navlearn/replay/reader.py | tar -x -C /tmp/base
-    python tools/bench_validation.py RECORDING.mcap /tmp/base/navlearn/replay/reader.py
+    mkdir -p base && git archive REV navlearn/replay/reader.py | tar -x -C base
+    python tools/bench_validation.py RECORDING.mcap base/navlearn/replay/reader.py
+
+It prints one JSON object: the two listings' times, their change, and the rebuild's.
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 import os
@@ -39,9 +42,21 @@ def list_episodes(mod, path: str) -> tuple[float, int]:
     return time.perf_counter() - t, n
 
 
-def main() -> int:
-    rec, old_path = sys.argv[1], sys.argv[2]
-    repeats = int(sys.argv[3]) if len(sys.argv) > 3 else 7
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
+    ap.add_argument("recording", help="the recording whose episodes both readers list")
+    ap.add_argument("old_reader", help="the earlier commit's reader.py (or replay.py)")
+    ap.add_argument(
+        "repeats", nargs="?", type=int, default=7, help="interleaved repeats (default 7)"
+    )
+    args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error("repeats must be at least 1")
+    rec, old_path, repeats = args.recording, args.old_reader, args.repeats
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     old = load(old_path)
