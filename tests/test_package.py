@@ -24,9 +24,11 @@ LAZY_ALLOWED = {
     "zstandard",  # optional chunk compression
     "lz4",  # optional chunk compression
     "foxglove_schemas_protobuf",  # each of its modules builds every Foxglove schema
+    "gymnasium",  # navlearn/__init__.py registers the env once Gymnasium is imported
 }
 # modules of navlearn that are heavy because of what they import
-LAZY_NAVLEARN = {"navlearn.replay.tables"}  # pyarrow
+# (pyarrow; and the command line, which the console script imports after its signal handlers)
+LAZY_NAVLEARN = {"navlearn.replay.tables", "navlearn.cli.app"}
 
 
 def _module_name(path: Path) -> str:

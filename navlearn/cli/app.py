@@ -28,7 +28,7 @@ from typing import Any
 import click
 from click.exceptions import NoSuchCommand
 
-import navlearn
+from navlearn.cli import quiet_stop
 from navlearn.errors import EXPECTED
 from navlearn.jsonvalues import jsonable
 from navlearn.validate import printable
@@ -210,10 +210,9 @@ class Main(click.Group):
             ) from None
 
     def main(self, *args: Any, **kwargs: Any) -> Any:
-        # the package's import may have made Ctrl-C quiet (navlearn/__init__.py): from
-        # here on KeyboardInterrupt is handled above
-        quiet = getattr(navlearn, "_quiet_stop", None)
-        if quiet is not None and signal.getsignal(signal.SIGINT) is quiet:
+        # the command's start made Ctrl-C quiet while it imported (navlearn.cli.__main__):
+        # from here on KeyboardInterrupt is handled above
+        if signal.getsignal(signal.SIGINT) is quiet_stop:
             signal.signal(signal.SIGINT, signal.default_int_handler)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
         standalone = kwargs.pop("standalone_mode", True)
