@@ -1,5 +1,5 @@
 """The package's shape (issue 15): no import cycle, lazy imports only where they are meant,
-no module over 600 lines, every subpackage saying what it owns.
+no module over 600 lines nor function over 120, every subpackage saying what it owns.
 
 The imports are read from the source with :mod:`ast`, so that the test sees the import an
 ``if`` or a function hides as well as the one at the top.
@@ -14,6 +14,7 @@ import navlearn
 
 ROOT = Path(navlearn.__file__).parent
 MAX_LINES = 600
+MAX_FUNCTION_LINES = 120  # from its ``def`` (or first decorator) to its last line
 # heavy or optional third-party modules that a function may import when it needs them
 LAZY_ALLOWED = {
     "rerun",  # the viewer's SDK: a second of import time
@@ -195,6 +196,20 @@ def test_no_module_over_600_lines() -> None:
         if (n := len(p.read_text().splitlines())) > MAX_LINES
     }
     assert not long, long
+
+
+def test_no_function_over_120_lines() -> None:
+    """Every function and method, nested ones too: a longer one is split into helpers
+    that say what each part does."""
+    long = []
+    for path, tree in TREES.values():
+        for node in ast.walk(tree):
+            if isinstance(node, Function):
+                first = min([node.lineno, *(d.lineno for d in node.decorator_list)])
+                n = (node.end_lineno or node.lineno) - first + 1
+                if n > MAX_FUNCTION_LINES:
+                    long.append(f"{path.relative_to(ROOT.parent)}:{node.lineno} {node.name} ({n})")
+    assert not long, "functions over 120 lines:\n" + "\n".join(long)
 
 
 def test_every_subpackage_says_what_it_owns() -> None:

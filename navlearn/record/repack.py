@@ -243,91 +243,118 @@ def _write(
     res: RepackResult,
 ) -> None:
     """The data section (``items`` and a ``navlearn.record.repack`` metadata record) and a summary."""
-    crc = zlib.crc32(MAGIC)
-    g.write(MAGIC)
-    pos = len(MAGIC)
-    chunk_indexes: list[ChunkIndex] = []
-    attachment_indexes: list[AttachmentIndex] = []
-    metadata_indexes: list[MetadataIndex] = []
-    counts = _counts(items)
-    t_min: int | None = None
-    t_max = 0
-
-    def emit(data: bytes) -> None:
-        nonlocal crc, pos
-        g.write(data)
-        crc = zlib.crc32(data, crc)
-        pos += len(data)
-
+    data = _DataSection(g)
+    data.emit(MAGIC)
     b = RecordBuilder()
     Metadata(name=METADATA_REPACK, metadata=meta).write(b)
     repack_record = b.end()
     header_done = False
     for x in items:
         if isinstance(x, _Chunk):
-            start = pos
-            emit(x.record)
-            offsets: dict[int, int] = {}
-            if res.message_indexes:
-                for cid in sorted(x.index):
-                    body = np.array(x.index[cid], dtype="<u8").tobytes()
-                    offsets[cid] = pos
-                    emit(
-                        INDEX_RECORD_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body))
-                    )
-                    emit(body)
-            chunk_indexes.append(
-                ChunkIndex(
-                    message_start_time=x.start,
-                    message_end_time=x.end,
-                    chunk_start_offset=start,
-                    chunk_length=len(x.record),
-                    message_index_offsets=offsets,
-                    message_index_length=pos - start - len(x.record),
-                    compression=x.compression,
-                    compressed_size=x.compressed_size,
-                    uncompressed_size=x.uncompressed_size,
-                )
-            )
-            if x.index:
-                t_min = x.start if t_min is None else min(t_min, x.start)
-                t_max = max(t_max, x.end)
+            data.chunk(x, res.message_indexes)
             res.chunks += 1
             res.episodes += x.episodes
             continue
         op = x[0]
-        start = pos
-        emit(x)
-        if op == Opcode.HEADER and not header_done:
+        start = data.pos
+        data.emit(x)
+        if op == Opcode.HEADER and not header_done:  # the repack record right after it
             header_done = True
-            metadata_indexes.append(MetadataIndex(pos, len(repack_record), METADATA_REPACK))
-            emit(repack_record)
-        elif op == Opcode.ATTACHMENT:
-            s = ReadDataStream(io.BytesIO(x[9:]))
-            log_time, create_time = s.read8(), s.read8()
-            name, media = s.read_prefixed_string(), s.read_prefixed_string()
-            attachment_indexes.append(
-                AttachmentIndex(
-                    offset=start,
-                    length=len(x),
-                    log_time=log_time,
-                    create_time=create_time,
-                    data_size=s.read8(),
-                    name=name,
-                    media_type=media,
-                )
+            data.metadata_indexes.append(
+                MetadataIndex(data.pos, len(repack_record), METADATA_REPACK)
             )
+            data.emit(repack_record)
+        elif op == Opcode.ATTACHMENT:
+            data.attachment_indexes.append(_attachment_index(x, start))
         elif op == Opcode.METADATA:
             name = ReadDataStream(io.BytesIO(x[9:])).read_prefixed_string()
-            metadata_indexes.append(MetadataIndex(start, len(x), name))
+            data.metadata_indexes.append(MetadataIndex(start, len(x), name))
     if not header_done:
         raise RecordingError(f"{res.source}: no MCAP header record")
     b = RecordBuilder()
-    DataEnd(crc).write(b)
-    emit(b.end())
+    DataEnd(data.crc).write(b)
+    data.emit(b.end())
+    counts = _counts(items)
     res.messages = sum(counts.values())
+    _write_summary(g, data, schemas, channels, counts)
 
-    summary_start = pos
+
+@dataclass
+class _DataSection:
+    """The data section as it is written to ``g``: its CRC and length so far, and the
+    index entries of the records it holds (for the summary)."""
+
+    g: BinaryIO
+    crc: int = 0
+    pos: int = 0
+    chunk_indexes: list[ChunkIndex] = field(default_factory=list)
+    attachment_indexes: list[AttachmentIndex] = field(default_factory=list)
+    metadata_indexes: list[MetadataIndex] = field(default_factory=list)
+    t_min: int | None = None  # the log times of the messages (none yet: t_min None)
+    t_max: int = 0
+
+    def emit(self, data: bytes) -> None:
+        self.g.write(data)
+        self.crc = zlib.crc32(data, self.crc)
+        self.pos += len(data)
+
+    def chunk(self, x: _Chunk, message_indexes: bool) -> None:
+        """A chunk, copied, then (with ``message_indexes``) its message indexes made anew."""
+        start = self.pos
+        self.emit(x.record)
+        offsets: dict[int, int] = {}
+        if message_indexes:
+            for cid in sorted(x.index):
+                body = np.array(x.index[cid], dtype="<u8").tobytes()
+                offsets[cid] = self.pos
+                self.emit(
+                    INDEX_RECORD_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body))
+                )
+                self.emit(body)
+        self.chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=x.start,
+                message_end_time=x.end,
+                chunk_start_offset=start,
+                chunk_length=len(x.record),
+                message_index_offsets=offsets,
+                message_index_length=self.pos - start - len(x.record),
+                compression=x.compression,
+                compressed_size=x.compressed_size,
+                uncompressed_size=x.uncompressed_size,
+            )
+        )
+        if x.index:
+            self.t_min = x.start if self.t_min is None else min(self.t_min, x.start)
+            self.t_max = max(self.t_max, x.end)
+
+
+def _attachment_index(x: bytes, offset: int) -> AttachmentIndex:
+    """The index entry of the attachment record ``x``, written at ``offset``."""
+    s = ReadDataStream(io.BytesIO(x[9:]))
+    log_time, create_time = s.read8(), s.read8()
+    name, media = s.read_prefixed_string(), s.read_prefixed_string()
+    return AttachmentIndex(
+        offset=offset,
+        length=len(x),
+        log_time=log_time,
+        create_time=create_time,
+        data_size=s.read8(),
+        name=name,
+        media_type=media,
+    )
+
+
+def _write_summary(
+    g: BinaryIO,
+    data: _DataSection,
+    schemas: dict[int, Schema],
+    channels: dict[int, Channel],
+    counts: dict[int, int],
+) -> None:
+    """The summary section after ``data`` (schemas, channels, statistics and the indexes,
+    each group with its summary offset), the footer and the closing magic."""
+    summary_start = data.pos
     sb = RecordBuilder()
     offsets_: list[SummaryOffset] = []
 
@@ -345,21 +372,21 @@ def _write(
         Opcode.STATISTICS,
         [
             Statistics(
-                attachment_count=len(attachment_indexes),
+                attachment_count=len(data.attachment_indexes),
                 channel_count=len(channels),
                 channel_message_counts=counts,
-                chunk_count=len(chunk_indexes),
-                message_count=res.messages,
-                message_end_time=t_max,
-                message_start_time=t_min or 0,
-                metadata_count=len(metadata_indexes),
+                chunk_count=len(data.chunk_indexes),
+                message_count=sum(counts.values()),
+                message_end_time=data.t_max,
+                message_start_time=data.t_min or 0,
+                metadata_count=len(data.metadata_indexes),
                 schema_count=len(schemas),
             )
         ],
     )
-    group(Opcode.CHUNK_INDEX, chunk_indexes)
-    group(Opcode.ATTACHMENT_INDEX, attachment_indexes)
-    group(Opcode.METADATA_INDEX, metadata_indexes)
+    group(Opcode.CHUNK_INDEX, data.chunk_indexes)
+    group(Opcode.ATTACHMENT_INDEX, data.attachment_indexes)
+    group(Opcode.METADATA_INDEX, data.metadata_indexes)
     summary_offset_start = summary_start + sb.count
     for o in offsets_:
         o.write(sb)

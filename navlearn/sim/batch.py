@@ -221,11 +221,7 @@ def simulate(
         raise ValueError(f"{len(starts)} starts but {len(seeds)} seeds")
     world = world.with_noise(resolve_noise(noise))
     quantizer = Quantizer(spec or default_spec())
-    pol = np.asarray(policy, np.int64)
-    if pol.shape != (quantizer.n_states,):
-        raise ValueError(f"policy has shape {pol.shape}, expected ({quantizer.n_states},)")
-    if len(pol) and (pol.min() < 0 or pol.max() >= len(ACTIONS)):
-        raise ValueError(f"policy actions must be 0..{len(ACTIONS) - 1}")
+    pol = _checked_policy(policy, quantizer.n_states)
     geom = SensorGeometry.of(world)
     max_steps = int(round(world.time_limit / dt))
     max_ticks = max(1, int(round(max_hold / dt))) if hold else 1
@@ -233,19 +229,8 @@ def simulate(
     keep_readings = collect == "readings"
     n = len(starts)
 
-    pos, h = np.empty((2, n)), np.empty(n)  # x then y, metres; heading, radians
-    for i, pose in enumerate(starts):  # as NavigationEnv.reset places the robot
-        px, py, ph = (float(v) for v in pose)
-        if not world.pose_is_free(px, py):
-            raise ValueError(
-                f"start pose ({px:.3f}, {py:.3f}) touches an object or leaves the field"
-            )
-        pos[0, i], pos[1, i], h[i] = px, py, math.remainder(ph, 2 * math.pi)
-    noisy = world.noise.enabled
-    noise_blocks = noise_stream(world.noise, seeds, max_steps) if noisy else None
-    private: dict[int, np.random.Generator] = {}  # the generators past the kept blocks
-    wheel_b = sonar_b = camera_b = np.empty((BLOCK, n, 0))  # the block of period t
-
+    pos, h = _start_poses(world, starts)
+    noise_of = _PeriodNoise(world, seeds, max_steps, n)
     ids = np.arange(n)  # the episodes still running, as indexes into the start order
     outcomes = np.zeros(n, np.int64)
     decisions = np.zeros(n, np.int64)
@@ -253,79 +238,25 @@ def simulate(
     readings_log: list[np.ndarray] = []
     t = 0
 
-    def noise_rows(ids: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The sonar and camera noise of period t of the episodes ``ids``."""
-        if noise_blocks is None:
-            return None, None
-        nonlocal wheel_b, sonar_b, camera_b
-        row = t % BLOCK
-        if row == 0:  # the first period of a block: draw it (NavigationEnv._noise_row)
-            wheel_b, sonar_b, camera_b = noise_blocks.block(t // BLOCK, ids, private)
-        return sonar_b[row].take(ids, axis=0), camera_b[row].take(ids, axis=0)
-
-    def reading_rows(s: Senses, state: np.ndarray, pos, h) -> np.ndarray:
-        r = np.empty((len(state), READING_FIELDS))
-        r[:, 0] = t * dt
-        r[:, 1] = s.visible
-        r[:, 2] = s.side
-        r[:, 3] = state
-        r[:, 4] = s.g_x
-        r[:, 5] = s.g_h
-        r[:, 6:8] = pos.T
-        r[:, 8] = h
-        r[:, 9:] = s.ranges
-        return r
-
     centres = geom.centres
-    senses = sense_stacked(geom, pos, h, centres - pos[:, :, None], noise_rows(ids))
+    senses = sense_stacked(geom, pos, h, centres - pos[:, :, None], noise_of.senses(t, ids))
     plan = _plan(quantizer.spec)
     s0 = quantize_batch(quantizer, senses, plan)
-    first_readings = reading_rows(senses, s0, pos, h) if keep_readings else None
+    first_readings = _reading_rows(senses, s0, pos, h, t * dt) if keep_readings else None
     act = pol[s0]
     ticks = np.zeros(n, np.int64)
     made = np.zeros(n, np.int64)  # decisions made so far by each running episode
     reward = np.zeros(n)
     touch2 = (ROBOT_RADIUS + geom.radii) * (ROBOT_RADIUS + geom.radii)  # pymunk's mindist**2
     field = np.array([[world.width], [world.height]])
-    # the outcomes as plain ints: an IntEnum written into an array costs a lookup a period
-    o_timeout, o_out = int(Outcome.TIMEOUT), int(Outcome.OUT_OF_FIELD)
-    o_collided, o_reached = int(Outcome.COLLIDED), int(Outcome.REACHED)
-    turn = np.array([[-1.0], [1.0]])  # x gets c * fx - s * fy, y gets s * fx + c * fy
-    cs = np.empty((2, n))
+    cs = np.empty((2, n))  # cos and sin of the headings, reused period after period
     while len(ids):
-        # motion over period t: robot.Robot.step, then pymunk's position update
-        wheels = _V_WHEELS.take(act, axis=0)  # (N, 2): left, right, m/s
-        if noise_blocks is not None:
-            wheels = wheels * wheel_b[t % BLOCK].take(ids, axis=0)
-        v_l, v_r = wheels.T
-        v = 0.5 * (v_l + v_r)  # m/s forward
-        w = (v_r - v_l) / TREAD  # rad/s counter-clockwise
-        turning = np.abs(w) > 1e-12
-        q = v / np.where(turning, w, 1.0)
-        wdt = w * dt
-        fx = np.where(turning, q * np.sin(wdt) / dt, v)
-        fy = np.where(turning, q * (1.0 - np.cos(wdt)) / dt, 0.0)
-        k = len(ids)
-        np.cos(h, out=cs[0, :k])
-        np.sin(h, out=cs[1, :k])
-        # (c * fx - s * fy, s * fx + c * fy) + 0.0 (pymunk adds the zero bias velocity);
-        # a - b is a + (-b) exactly, and (-1) * b is -b
-        step = cs[:, :k] * fx + cs[::-1, :k] * fy * turn + 0.0
-        pos = pos + step * dt
-        h = h + (w + 0.0) * dt
+        pos, h = _move(act, noise_of.wheels(t, ids), pos, h, cs, dt)
         t += 1
-        # contacts at the end of the step (pymunk's CircleToCircle), then the field
         dxy = centres - pos[:, :, None]
-        sq = dxy * dxy
-        hit = sq[0] + sq[1] < touch2
-        reached = hit[:, 0]
-        inside = ((0.0 <= pos) & (pos <= field)).all(axis=0)
-        # the later assignment wins: the target, then an obstacle, then the field
-        out = np.where(inside, o_timeout if t >= max_steps else 0, o_out)
-        out[hit[:, 1:].any(axis=1)] = o_collided
-        out[reached] = o_reached
+        out, reached = _contacts(pos, dxy, touch2, field, t >= max_steps)
         # the senses at period t
-        senses = sense_stacked(geom, pos, h, dxy, noise_rows(ids))
+        senses = sense_stacked(geom, pos, h, dxy, noise_of.senses(t, ids))
         state = quantize_batch(quantizer, senses, plan)
         if keep_decisions:  # an evaluation needs no rewards: reaching ends the episode
             reward = reward + np.where(reached, 1.0, 0.0)
@@ -339,7 +270,7 @@ def simulate(
                 log.append((ids[e], s0[e], act[e], ticks[e], reward[e]))
                 reward[ended] = 0.0
                 if keep_readings:
-                    readings_log.append(reading_rows(senses, state, pos, h)[e])
+                    readings_log.append(_reading_rows(senses, state, pos, h, t * dt)[e])
             # a new decision where one ended (those that are done leave below)
             s0 = np.where(ended, state, s0)
             act = np.where(ended, pol.take(state), act)
@@ -351,22 +282,159 @@ def simulate(
             ids, pos, h = ids[live], pos[:, live], h[live]
             s0, act, ticks, reward = s0[live], act[live], ticks[live], reward[live]
             made = made[live]
-    offsets = np.zeros(n + 1, np.int64)
-    np.cumsum(decisions, out=offsets[1:])
-    result = BatchResult(outcomes, decisions, offsets)
+    result = BatchResult(outcomes, decisions, np.zeros(n + 1, np.int64))
+    np.cumsum(decisions, out=result.offsets[1:])
     if keep_decisions:
-        if not log:  # no episode at all
-            log.append(tuple(np.zeros(0, dt_) for dt_ in (np.int64,) * 4 + (np.float64,)))
-        cols = [np.concatenate(c) for c in zip(*log, strict=True)]
-        order = np.argsort(cols[0], kind="stable")  # by episode, each in time order
-        result.states, result.actions, result.ticks, result.rewards = (c[order] for c in cols[1:])
-        if keep_readings:
-            ends = np.concatenate([*readings_log, np.zeros((0, READING_FIELDS))])[order]
-            rows = np.empty((n + len(ends), READING_FIELDS))
-            first = offsets[:-1] + np.arange(n)  # each episode's start row
-            rows[first] = first_readings
-            mask = np.ones(len(rows), bool)
-            mask[first] = False
-            rows[mask] = ends
-            result.readings = rows
+        _add_decisions(result, log, readings_log if keep_readings else None, first_readings)
     return result
+
+
+def _checked_policy(policy: Sequence[int] | np.ndarray, n_states: int) -> np.ndarray:
+    """``policy`` as an int64 array of one valid action per state, or a ValueError."""
+    pol = np.asarray(policy, np.int64)
+    if pol.shape != (n_states,):
+        raise ValueError(f"policy has shape {pol.shape}, expected ({n_states},)")
+    if len(pol) and (pol.min() < 0 or pol.max() >= len(ACTIONS)):
+        raise ValueError(f"policy actions must be 0..{len(ACTIONS) - 1}")
+    return pol
+
+
+def _start_poses(
+    world: World, starts: Sequence[tuple[float, float, float]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The robots' positions (2, N: x then y, metres) and headings (N, radians), placed as
+    NavigationEnv.reset places the robot; a ValueError for a start that is not free."""
+    n = len(starts)
+    pos, h = np.empty((2, n)), np.empty(n)
+    for i, pose in enumerate(starts):
+        px, py, ph = (float(v) for v in pose)
+        if not world.pose_is_free(px, py):
+            raise ValueError(
+                f"start pose ({px:.3f}, {py:.3f}) touches an object or leaves the field"
+            )
+        pos[0, i], pos[1, i], h[i] = px, py, math.remainder(ph, 2 * math.pi)
+    return pos, h
+
+
+class _PeriodNoise:
+    """The noise of each period of the running episodes, drawn block by block per episode
+    as NavigationEnv._noise_row draws it; none at all in a noiseless world."""
+
+    def __init__(self, world: World, seeds: Sequence[int], max_steps: int, n: int) -> None:
+        self.blocks = noise_stream(world.noise, seeds, max_steps) if world.noise.enabled else None
+        self.private: dict[int, np.random.Generator] = {}  # the generators past the kept blocks
+        self.wheel = self.sonar = self.camera = np.empty((BLOCK, n, 0))  # the block of period t
+
+    def senses(self, t: int, ids: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The sonar and camera noise of period t of the episodes ``ids`` (at the first
+        period of a block, the block is drawn)."""
+        if self.blocks is None:
+            return None, None
+        row = t % BLOCK
+        if row == 0:
+            self.wheel, self.sonar, self.camera = self.blocks.block(t // BLOCK, ids, self.private)
+        return self.sonar[row].take(ids, axis=0), self.camera[row].take(ids, axis=0)
+
+    def wheels(self, t: int, ids: np.ndarray) -> np.ndarray | None:
+        """The wheel-speed factors of the motion over period t (its block was drawn when
+        period t was sensed)."""
+        if self.blocks is None:
+            return None
+        return self.wheel[t % BLOCK].take(ids, axis=0)
+
+
+def _reading_rows(
+    s: Senses, state: np.ndarray, pos: np.ndarray, h: np.ndarray, time: float
+) -> np.ndarray:
+    """The readings of the robots at ``time`` as rows of a recording's readings matrix."""
+    r = np.empty((len(state), READING_FIELDS))
+    r[:, 0] = time
+    r[:, 1] = s.visible
+    r[:, 2] = s.side
+    r[:, 3] = state
+    r[:, 4] = s.g_x
+    r[:, 5] = s.g_h
+    r[:, 6:8] = pos.T
+    r[:, 8] = h
+    r[:, 9:] = s.ranges
+    return r
+
+
+_TURN = np.array([[-1.0], [1.0]])  # x gets c * fx - s * fy, y gets s * fx + c * fy
+
+
+def _move(
+    act: np.ndarray,
+    wheel_noise: np.ndarray | None,
+    pos: np.ndarray,
+    h: np.ndarray,
+    cs: np.ndarray,
+    dt: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The positions and headings after one period of the actions ``act``: robot.Robot.step,
+    then pymunk's position update (``cs``: room for the cosines and sines)."""
+    wheels = _V_WHEELS.take(act, axis=0)  # (N, 2): left, right, m/s
+    if wheel_noise is not None:
+        wheels = wheels * wheel_noise
+    v_l, v_r = wheels.T
+    v = 0.5 * (v_l + v_r)  # m/s forward
+    w = (v_r - v_l) / TREAD  # rad/s counter-clockwise
+    turning = np.abs(w) > 1e-12
+    q = v / np.where(turning, w, 1.0)
+    wdt = w * dt
+    fx = np.where(turning, q * np.sin(wdt) / dt, v)
+    fy = np.where(turning, q * (1.0 - np.cos(wdt)) / dt, 0.0)
+    k = len(act)
+    np.cos(h, out=cs[0, :k])
+    np.sin(h, out=cs[1, :k])
+    # (c * fx - s * fy, s * fx + c * fy) + 0.0 (pymunk adds the zero bias velocity);
+    # a - b is a + (-b) exactly, and (-1) * b is -b
+    step = cs[:, :k] * fx + cs[::-1, :k] * fy * _TURN + 0.0
+    return pos + step * dt, h + (w + 0.0) * dt
+
+
+# the outcomes as plain ints: an IntEnum written into an array costs a lookup a period
+_TIMEOUT, _OUT_OF_FIELD = int(Outcome.TIMEOUT), int(Outcome.OUT_OF_FIELD)
+_COLLIDED, _REACHED = int(Outcome.COLLIDED), int(Outcome.REACHED)
+
+
+def _contacts(
+    pos: np.ndarray, dxy: np.ndarray, touch2: np.ndarray, field: np.ndarray, last: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """The outcome of each robot at the end of a step (0: none yet; ``last``: the time
+    limit is reached) and whether it reached the target: pymunk's CircleToCircle against
+    the objects (``dxy``: their offsets from the robots), then the field."""
+    sq = dxy * dxy
+    hit = sq[0] + sq[1] < touch2
+    reached = hit[:, 0]
+    inside = ((0.0 <= pos) & (pos <= field)).all(axis=0)
+    # the later assignment wins: the target, then an obstacle, then the field
+    out = np.where(inside, _TIMEOUT if last else 0, _OUT_OF_FIELD)
+    out[hit[:, 1:].any(axis=1)] = _COLLIDED
+    out[reached] = _REACHED
+    return out, reached
+
+
+def _add_decisions(
+    result: BatchResult,
+    log: list[tuple[np.ndarray, ...]],
+    readings_log: list[np.ndarray] | None,
+    first_readings: np.ndarray | None,
+) -> None:
+    """Put the decisions (and with ``readings_log``, the readings) that ``simulate``
+    logged tick by tick into ``result``, by episode, each in time order."""
+    n = len(result)
+    if not log:  # no episode at all
+        log.append(tuple(np.zeros(0, dt_) for dt_ in (np.int64,) * 4 + (np.float64,)))
+    cols = [np.concatenate(c) for c in zip(*log, strict=True)]
+    order = np.argsort(cols[0], kind="stable")  # by episode, each in time order
+    result.states, result.actions, result.ticks, result.rewards = (c[order] for c in cols[1:])
+    if readings_log is not None:
+        ends = np.concatenate([*readings_log, np.zeros((0, READING_FIELDS))])[order]
+        rows = np.empty((n + len(ends), READING_FIELDS))
+        first = result.offsets[:-1] + np.arange(n)  # each episode's start row
+        rows[first] = first_readings
+        mask = np.ones(len(rows), bool)
+        mask[first] = False
+        rows[mask] = ends
+        result.readings = rows
