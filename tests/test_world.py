@@ -10,10 +10,12 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from conftest import cli, one_line_error
 from navlearn.cli.app import main
 from navlearn.sim.world import (
     BUILTIN_WORLDS,
     EARLIER_WORLDS,
+    NAMED_WORLDS,
     OBJECT_RADIUS,
     ROBOT_RADIUS,
     Circle,
@@ -240,7 +242,7 @@ def test_cli_lists_builtin_worlds(builtin_worlds: dict[str, World]) -> None:
     result = CliRunner().invoke(main, ["worlds"])
     assert result.exit_code == 0, result.output
     lines = result.output.strip().splitlines()
-    assert len(lines) == 1 + len(BUILTIN_WORLDS) + len(EARLIER_WORLDS)
+    assert len(lines) == 1 + len(NAMED_WORLDS)
     listed = {**builtin_worlds, **{n: load_world(n) for n in EARLIER_WORLDS}}
     for line, (name, w) in zip(lines[1:], listed.items(), strict=True):
         assert line.split()[:2] == [name, str(len(w.obstacles))]
@@ -303,8 +305,37 @@ def test_cli_bad_world_file_is_one_line(case: str, write_toml: Callable[..., Pat
 
 
 def test_cli_unknown_world() -> None:
-    result = CliRunner().invoke(main, ["worlds", "E9"])
+    result = CliRunner().invoke(main, ["worlds", "nowhere"])
     assert result.exit_code == 1
     assert result.stderr.strip() == (
-        "navlearn: error: E9: no such world (built-in worlds: E1, E2, E3, E4, E5)"
+        "navlearn: error: nowhere: no such world (built-in worlds: E1, E2, E3, E4, E5, "
+        "E2-near, E3-guarded, E4-guarded, E5-centred)"
     )
+
+
+@pytest.mark.parametrize(
+    ("typed", "meant"),
+    [("E6", "E5"), ("e2", "E2"), ("E22", "E2"), ("e3-gaurded", "E3-guarded")],
+)
+def test_a_mistyped_world_gets_a_suggestion(typed: str, meant: str) -> None:
+    line = one_line_error(cli("worlds", typed))
+    assert line.startswith(f"navlearn: error: {typed}: no such world, did you mean {meant}? ")
+    with pytest.raises(WorldError, match=f"did you mean {meant}\\?"):
+        load_world(typed)
+
+
+def test_the_listed_worlds_are_the_named_ones_the_errors_give_and_the_package_holds() -> None:
+    """One list: ``navlearn worlds``, the error for an unknown name and the files."""
+    listed = [d["name"] for d in json.loads(cli("worlds", "--json").stdout)]
+    assert listed == list(NAMED_WORLDS) == [*BUILTIN_WORLDS, *EARLIER_WORLDS]
+    line = one_line_error(cli("worlds", "nowhere"))
+    assert line.endswith(f"(built-in worlds: {', '.join(listed)})")
+    files = Path(__file__).parent.parent / "navlearn" / "worlds"
+    assert sorted(p.stem for p in files.glob("*.toml")) == sorted(NAMED_WORLDS)
+
+
+def test_an_unknown_command_names_navlearn_once() -> None:
+    line = one_line_error(cli("foo"))
+    assert line == "navlearn: error: No such command 'foo'. (see navlearn --help)"
+    line = one_line_error(cli("worlds", "--no-such-flag"))  # a command's error names it
+    assert line.startswith("navlearn: error: navlearn worlds: No such option")

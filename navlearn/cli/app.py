@@ -224,8 +224,11 @@ class Main(click.Group):
             where = " ".join(["navlearn", *(exc.ctx.command_path.split()[1:] if exc.ctx else [])])
             if not standalone:
                 raise
+            # "navlearn: error: navlearn train: ..." names the command; the group itself
+            # (an unknown command) is already named by the prefix
+            command = "" if where == "navlearn" else f"{printable_text(where)}: "
             click.echo(
-                f"navlearn: error: {printable_text(where)}: "
+                f"navlearn: error: {command}"
                 f"{printable_text(exc.format_message())} (see {where} --help)",
                 err=True,
             )

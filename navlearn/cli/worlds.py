@@ -7,7 +7,7 @@ import json
 import click
 
 from navlearn.cli.app import printable_text
-from navlearn.sim.world import BUILTIN_WORLDS, EARLIER_WORLDS, load_world
+from navlearn.sim.world import NAMED_WORLDS, load_world
 
 
 @click.command()
@@ -16,7 +16,7 @@ from navlearn.sim.world import BUILTIN_WORLDS, EARLIER_WORLDS, load_world
 def worlds(world: str | None, as_json: bool) -> None:
     """List the built-in worlds, or describe WORLD (a built-in name or a world file)."""
     if world is None:
-        rows = [load_world(n) for n in BUILTIN_WORLDS + EARLIER_WORLDS]
+        rows = [load_world(n) for n in NAMED_WORLDS]
         if as_json:
             click.echo(
                 json.dumps(

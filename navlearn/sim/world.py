@@ -1,7 +1,7 @@
 """Worlds as data: the field, the target, the obstacles, the start region and the time limit.
 
-A world is a TOML file. The five built-in worlds E1..E5 live in ``navlearn/worlds/``; a
-user's world is any file in the same format::
+A world is a TOML file. The five built-in worlds E1..E5 (and four earlier layouts of
+E2..E5, :data:`EARLIER_WORLDS`) live in ``navlearn/worlds/``; a user's world is any file in the same format::
 
     name = "E1"
     description = "one obstacle between the start strip and the target"
@@ -35,6 +35,7 @@ the field and the problem.
 
 from __future__ import annotations
 
+import difflib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -51,17 +52,10 @@ from navlearn.tomlfile import parse_toml, read_toml
 OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (SPEC 1)
 ROBOT_RADIUS = 0.2  # metres (SPEC 1)
 BUILTIN_WORLDS = ("E1", "E2", "E3", "E4", "E5")  # the paper's sequence
-# earlier layouts, by name too: E2..E5 of issue 7's first calibration (65ea649), and E2 to
-# E5 before it (E2-near and the three below it; docs/REPRODUCTION.md)
-EARLIER_WORLDS = (
-    "E2-near",
-    "E3-left-0.3",
-    "E4-right-wall",
-    "E5-split-left",
-    "E3-guarded",
-    "E4-guarded",
-    "E5-centred",
-)
+# earlier layouts of E2..E5, kept by name for the noise-free runs docs/REPRODUCTION.md
+# re-runs (docs/noise.md compares them)
+EARLIER_WORLDS = ("E2-near", "E3-guarded", "E4-guarded", "E5-centred")
+NAMED_WORLDS = BUILTIN_WORLDS + EARLIER_WORLDS  # every world loadable by name, listed so
 # Caps (docs/design.md, "Hostile input"): an episode of a looping policy lasts the whole
 # time limit, so an hour of simulated time (18,000 sensing periods) bounds every trial's
 # time and memory; a field and an obstacle count far beyond any layout we study bound
@@ -272,18 +266,28 @@ def parse_world(
 
 
 def load_world(name_or_path: str | Path) -> World:
-    """A built-in world by name (``"E1"``..``"E5"``, or an earlier layout of
-    ``EARLIER_WORLDS``) or a world file by path."""
+    """A built-in world by name (one of :data:`NAMED_WORLDS`: ``"E1"``..``"E5"`` and the
+    earlier layouts) or a world file by path."""
     text_name = str(name_or_path)
-    if text_name in BUILTIN_WORLDS + EARLIER_WORLDS:
+    if text_name in NAMED_WORLDS:
         ref = resources.files("navlearn") / "worlds" / f"{text_name}.toml"
         return _from_text(ref.read_text(encoding="utf-8"), f"{text_name}.toml")
     path = Path(name_or_path)
     if not path.exists():
+        hint = closest_world(text_name)
         raise WorldError(
-            f"{text_name}: no such world (built-in worlds: {', '.join(BUILTIN_WORLDS)})"
+            f"{text_name}: no such world{f', did you mean {hint}?' if hint else ''} "
+            f"(built-in worlds: {', '.join(NAMED_WORLDS)})"
         )
     return parse_world(read_toml(path, WorldError, "world file"), str(path))
+
+
+def closest_world(name: str) -> str | None:
+    """The built-in world a mistyped ``name`` most likely means (``e2``, ``E22``: E2), or
+    None when none is close."""
+    folded = {n.casefold(): n for n in NAMED_WORLDS}
+    close = difflib.get_close_matches(name.casefold(), folded, n=1, cutoff=0.5)
+    return folded[close[0]] if close else None
 
 
 def _from_text(text: str, source: str) -> World:
