@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-
 from conftest import cli, one_line_error
+
 from navlearn.cli.app import main
 from navlearn.sim.world import (
     BUILTIN_WORLDS,
