@@ -304,6 +304,88 @@ def test_rebuild_cli_writes_the_q_table(runs, tmp_path):
     assert np.max(np.abs(np.load(out) - attachments(runs["learning"])["q_final.npy"])) <= 1e-12
 
 
+@pytest.fixture(scope="module")
+def values_all(runs) -> Path:
+    """A --values all relearning of the lineage: it hands on another table than its
+    final Q (q_policy.npy, or an earlier one), made of policy_states.npy's rows."""
+    out = runs["dir"] / "r_all.mcap"
+    relearn(
+        runs["application"],
+        out,
+        RelearnConfig(max_trials=40, batch=20, values="all"),
+        learn=replace(RELEARN_CONFIG, eval_trials=20),
+    )
+    assert open_recording(out).policy_name != "q_final.npy"
+    return out
+
+
+def test_rebuild_says_it_wrote_the_final_q_and_what_a_relearning_hands_on(values_all, tmp_path):
+    out = tmp_path / "q.npy"
+    policy = open_recording(values_all).policy_name
+    r = ok(cli("rebuild", values_all, "-o", out, "--json"))
+    j = json.loads(r.stdout)
+    assert (j["which"], j["wrote"], j["hands_on"]) == ("final", "q_final.npy", policy)
+    assert np.max(np.abs(np.load(out) - attachments(values_all)["q_final.npy"])) <= 1e-12
+    line = ok(cli("rebuild", values_all, "-o", out, "--force")).stdout.splitlines()[-1]
+    assert line == (
+        f"  wrote {out}: the rebuilt q_final.npy of {values_all} "
+        f"(it hands on {policy}: --which policy rebuilds that)"
+    )
+
+
+def test_rebuild_which_policy_writes_the_policy_handed_on(values_all, tmp_path):
+    out = tmp_path / "p.npy"
+    att = attachments(values_all)
+    policy = open_recording(values_all).policy_name
+    j = json.loads(ok(cli("rebuild", values_all, "-o", out, "--which", "policy", "--json")).stdout)
+    assert (j["which"], j["wrote"]) == ("policy", policy) and j["files"][-1]["policy_matches"]
+    q = np.load(out)
+    assert np.max(np.abs(q - att[policy])) <= 1e-12
+    if policy == "q_policy.npy":  # the learned rows of its states, P's elsewhere
+        assert not np.array_equal(q, att["q_final.npy"])
+        states = att["policy_states.npy"]
+        assert np.array_equal(q[states], att[policy][states])
+    line = ok(cli("rebuild", values_all, "-o", out, "--which", "policy", "--force"))
+    assert line.stdout.splitlines()[-1] == (
+        f"  wrote {out}: the rebuilt {policy} of {values_all}, the policy it hands on"
+    )
+    # the same, from the recording's library call
+    r = rebuild_faithful([values_all])
+    assert r.policy == policy and np.array_equal(r.q_policy, q)
+
+
+def test_rebuild_which_policy_of_a_relearning_that_hands_on_q_final(runs, tmp_path):
+    rel = runs["relearning"]
+    if open_recording(rel).policy_name != "q_final.npy":
+        pytest.skip("this relearning handed on an earlier Q")
+    j = json.loads(
+        ok(cli("rebuild", rel, "-o", tmp_path / "p", "--which", "policy", "--json")).stdout
+    )
+    assert j["wrote"] == "q_final.npy" == j["hands_on"]
+
+
+@pytest.mark.parametrize("phase", ["learning", "application"])
+def test_rebuild_which_policy_of_a_recording_with_none_is_one_line(runs, phase, tmp_path):
+    out = tmp_path / "p.npy"
+    line = one_line_error(cli("rebuild", runs[phase], "-o", out, "--which", "policy"))
+    assert line == (
+        f"navlearn: error: {runs[phase]}: hands on no policy but its final Q (not a "
+        "relearning, or one cut off before its result): use --which final"
+    )
+    assert not out.exists()
+
+
+def test_rebuild_which_goes_with_a_faithful_rebuild(runs, tmp_path):
+    line = one_line_error(
+        cli("rebuild", runs["relearning"], "-o", tmp_path / "q", "--offline", "--which", "policy")
+    )
+    assert "--which goes with a faithful rebuild" in line
+    line = one_line_error(
+        cli("rebuild", runs["relearning"], "-o", tmp_path / "q", "--which", "best")
+    )
+    assert "Invalid value for '--which'" in line
+
+
 # -- offline batch mode ------------------------------------------------------------------------
 
 

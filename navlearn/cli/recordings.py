@@ -23,7 +23,13 @@ from navlearn.record.repack import repack
 from navlearn.replay.export import export_parquet
 from navlearn.replay.inspect import recording_summary
 from navlearn.replay.rebuild import rebuild_offline
-from navlearn.replay.rebuild_file import differs, faithful_to_file, npy_output, offline_to_file
+from navlearn.replay.rebuild_file import (
+    WHICH,
+    differs,
+    faithful_to_file,
+    npy_output,
+    offline_to_file,
+)
 from navlearn.sim.noise import NoiseSpec
 
 
@@ -95,7 +101,17 @@ def _relearning_lines(result: dict) -> list[str]:
 
 
 def _faithful_lines(summary: dict, n_recordings: int) -> list[str]:
-    """What a faithful rebuild did, a line per file's check against its q_final.npy."""
+    """What a faithful rebuild did, a line per file's check against its q_final.npy, and
+    which table it wrote (a relearning may hand on another than its final Q)."""
+    last = summary["files"][-1]["file"] if summary["files"] else "the last recording"
+    wrote = summary["wrote"]
+    if summary["which"] == "policy":
+        what = f"the rebuilt {wrote} of {last}, the policy it hands on"
+    else:
+        what = f"the rebuilt {wrote} of {last}"
+        other = summary.get("hands_on")
+        if other not in (None, "q_final.npy"):
+            what += f" (it hands on {other}: --which policy rebuilds that)"
     return [
         f"replayed {summary['updates']} learned transitions of {summary['decisions']} "
         f"decisions ({summary['episodes']} episodes) from {n_recordings} recording(s)",
@@ -113,7 +129,7 @@ def _faithful_lines(summary: dict, n_recordings: int) -> list[str]:
             )
             for f in summary["files"]
         ],
-        f"  wrote {summary['output']}",
+        f"  wrote {summary['output']}: {what}",
     ]
 
 
@@ -163,6 +179,14 @@ def _offline_lines(r: dict) -> list[str]:
 )
 @click.option("--evaluate", "eval_world",
               help="Batch mode: compare the greedy policies on this world's evaluation starts.")  # fmt: skip
+@click.option(
+    "--which",
+    type=click.Choice(WHICH),
+    default="final",
+    show_default=True,
+    help="Faithful mode: the last recording's final Q, or the policy a relearning hands on "
+    "(q_best, q_initial or, with --values all, q_policy.npy).",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @json_option
 def rebuild_cmd(
@@ -174,6 +198,7 @@ def rebuild_cmd(
     tol: float,
     spec_path: str | None,
     eval_world: str | None,
+    which: str,
     force: bool,
     as_json: bool,
 ) -> None:
@@ -182,12 +207,14 @@ def rebuild_cmd(
     if not offline:
         if spec_path or alpha is not None or gamma is not None:
             raise UserError("--spec, --alpha and --gamma go with --offline")
-        summary = faithful_to_file(recordings, out)
+        summary = faithful_to_file(recordings, out, which)
         emit(summary, as_json, _faithful_lines(summary, len(recordings)))
         error = differs(summary)
         if error is not None:
             raise error
         return
+    if which != "final":
+        raise UserError("--which goes with a faithful rebuild, not --offline")
     r = offline_to_file(
         recordings, out, alpha=alpha, gamma=gamma, tol=tol, spec_path=spec_path,
         evaluate_world=eval_world,

@@ -71,10 +71,17 @@ def _scheduled(
 
 @dataclass
 class RebuildResult:
-    """The rebuilt Q-table and visit counts, and how they compare with the recording."""
+    """The rebuilt Q-table and visit counts, and how they compare with the recording.
+
+    ``policy``: the attachment the last recording hands on when it is a relearning with a
+    result (None otherwise); ``q_policy``: that table rebuilt (``q`` when it is
+    q_final.npy; None when the result does not say after which episode it was taken).
+    """
 
     q: np.ndarray
     visits: np.ndarray
+    policy: str | None = None
+    q_policy: np.ndarray | None = None
     decisions: int = 0
     updates: int = 0
     episodes: int = 0
@@ -157,8 +164,8 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
         touched: dict[tuple[int, int], tuple[int, int]] = {}  # (s, a) -> first (episode, step)
         last_touch: dict[tuple[int, int], tuple[int, int]] = {}  # (s, a) -> last (episode, step)
         upd = 0
-        # a relearning that hands on an earlier Q (relearning.relearn): the lineage goes on
-        # from the Q after its first policy_episodes episodes
+        # a relearning that hands on an earlier Q: the lineage goes on from the Q after
+        # its first policy_episodes episodes
         handed_on = rec.policy_name != "q_final.npy"
         policy_at = int(rec.result.get("policy_episodes", -1)) if handed_on else -1
         # policy_episodes 0: P itself was handed on (q_initial.npy)
@@ -203,17 +210,11 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
             and rec.metadata.get("values") == "all"
             and rec.policy_name not in ("q_final.npy", "q_initial.npy")
         ):
-            # relearn --values all hands on its learned rows of the states it names and
-            # P's own rows (q_initial.npy) everywhere else
-            states = rec.attachment("policy_states.npy")
-            if states is None:
-                raise RecordingError(
-                    f"{rec.path}: a --values all relearning without policy_states.npy"
-                )
-            states = _states(states, len(q_rows), rec.path)
-            comp = np.array(q0, dtype=np.float64, copy=True)
-            comp[states] = to_array(snapshot)[states]
-            snapshot = to_rows(comp)
+            snapshot = _values_all_policy(rec, q0, snapshot)
+        if n_path == len(paths) and rec.phase == "relearning" and rec.result:
+            out.policy = rec.policy_name
+            if handed_on and snapshot is not None:
+                out.q_policy = to_array(snapshot)
         if handed_on:
             qp = rec.attachment(rec.policy_name)
             if snapshot is None or qp is None:
@@ -225,8 +226,24 @@ def rebuild_faithful(paths: Sequence[str | Path], tolerance: float = 1e-12) -> R
         out.files.append(info)
     assert q_rows is not None  # set by the first recording of the lineage
     out.q = to_array(q_rows)
+    if out.policy == "q_final.npy":
+        out.q_policy = out.q
     out.visits = np.array(visits, dtype=np.int64)
     return out
+
+
+def _values_all_policy(
+    rec: Recording, q0: np.ndarray, snapshot: list[list[float]]
+) -> list[list[float]]:
+    """The policy relearn --values all hands on: its learned rows (``snapshot``) of the
+    states policy_states.npy names, and P's own rows (q_initial.npy) everywhere else."""
+    states = rec.attachment("policy_states.npy")
+    if states is None:
+        raise RecordingError(f"{rec.path}: a --values all relearning without policy_states.npy")
+    states = _states(states, len(snapshot), rec.path)
+    comp = np.array(q0, dtype=np.float64, copy=True)
+    comp[states] = to_array(snapshot)[states]
+    return to_rows(comp)
 
 
 def _states(a: np.ndarray, n: int, where: Any) -> np.ndarray:

@@ -23,14 +23,39 @@ def npy_output(output: str, force: bool, inputs: Sequence[str | None]) -> Path:
     return output_path(out, force, input_files(*inputs))
 
 
-def faithful_to_file(recordings: Sequence[str], out: Path) -> dict[str, Any]:
-    """Replay the recordings' learning (``rebuild_faithful``), save its Q at ``out`` and
-    return the summary, with each file's check against its q_final.npy."""
+WHICH = ("final", "policy")  # the Q at the end of the last recording, or the one it hands on
+
+
+def faithful_to_file(recordings: Sequence[str], out: Path, which: str = "final") -> dict[str, Any]:
+    """Replay the recordings' learning (``rebuild_faithful``), save at ``out`` the last
+    recording's final Q (``which="final"``) or the policy a relearning hands on
+    (``"policy"``, which may be an earlier Q: q_best, q_policy ...) and return the summary,
+    with each file's check against its q_final.npy (and ``wrote``: which table it is)."""
+    if which not in WHICH:
+        raise ValueError(f"which must be one of {', '.join(WHICH)}, not {which!r}")
     r = rebuild_faithful(list(recordings))
-    np.save(out, r.q, allow_pickle=False)
+    last = recordings[-1]
+    if which == "final":
+        q, wrote = r.q, "q_final.npy"
+    elif r.policy is None:
+        raise RecordingError(
+            f"{last}: hands on no policy but its final Q (not a relearning, or one cut off "
+            "before its result): use --which final"
+        )
+    elif r.q_policy is None:
+        raise RecordingError(
+            f"{last}: its result does not say after which episode {r.policy} was taken: "
+            "it cannot be rebuilt"
+        )
+    else:
+        q, wrote = r.q_policy, r.policy
+    np.save(out, q, allow_pickle=False)
     return {
         "output": str(out),
         "mode": "faithful",
+        "which": which,
+        "wrote": wrote,
+        "hands_on": r.policy,
         "decisions": r.decisions,
         "updates": r.updates,
         "episodes": r.episodes,
@@ -41,14 +66,18 @@ def faithful_to_file(recordings: Sequence[str], out: Path) -> dict[str, Any]:
 
 
 def differs(summary: dict[str, Any]) -> RecordingError | None:
-    """The error of a faithful rebuild whose Q differs from a recording's q_final.npy."""
+    """The error of a faithful rebuild whose Q differs from a recording's q_final.npy (or,
+    when it wrote the handed-on policy, from that attachment)."""
     bad = [f for f in summary["files"] if f["matches"] is False]
-    if not bad:
-        return None
-    return RecordingError(
-        f"{bad[0]['file']}: rebuilt Q differs from q_final.npy, first at "
-        f"{bad[0].get('first_divergence')}"
-    )
+    if bad:
+        return RecordingError(
+            f"{bad[0]['file']}: rebuilt Q differs from q_final.npy, first at "
+            f"{bad[0].get('first_divergence')}"
+        )
+    last = summary["files"][-1] if summary["files"] else {}
+    if summary.get("which") == "policy" and last.get("policy_matches") is False:
+        return RecordingError(f"{last['file']}: rebuilt policy differs from {summary['wrote']}")
+    return None
 
 
 def offline_to_file(
