@@ -163,17 +163,18 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 # Node, Ray or sweeps, and every test that uses a fixture recording real runs. The rest
 # (the pure parts and single phases) is the subset a newcomer runs in seconds.
 SLOW_MODULES = {
-    "test_browser", "test_cli_runs", "test_demo", "test_experiments", "test_fuzz",
-    "test_js_readers", "test_sequence",
+    "test_browser", "test_cli_runs", "test_demo", "test_experiments", "test_export",
+    "test_foxglove_layout", "test_fuzz", "test_js_readers", "test_rehearse", "test_repack",
+    "test_scalar_agreement", "test_sequence",
 }  # fmt: skip
 SLOW_FIXTURES = {"changed", "exported", "lineage", "noisy_run", "recs", "runs", "small_runs"}
-# and single tests elsewhere that run the command line in a subprocess, kill processes or
-# simulate every start of a world (each takes about a second or more here)
+# Still marked one by one, until they move into slow modules: the tests of mixed modules
+# that use a fixture recording real runs, and single tests that run the command line in
+# a subprocess or kill processes
 SLOW_TESTS = {
     "test_cut_files_yield_the_complete_episodes", "test_inspect_says_a_file_was_cut",
     "test_inspect_rejects_what_is_not_a_recording", "test_rebuild_follows_one_lineage",
     "test_inspect_rejects_damaged_records_after_the_magic", "test_reader_agrees_with_plain_mcap",
-    "test_outcomes_and_decisions_equal_the_scalar_env", "test_sonar_matches_pymunk_ray_fan",
     "test_a_writer_process_that_stops_answering_is_killed_and_the_file_is_readable",
     "test_a_sigkilled_run_leaves_its_episodes_where_inspect_finds_them",
     "test_run_from_npy_breaks_ties_to_the_lowest_action",

@@ -43,7 +43,7 @@ from navlearn.sim.batch_sensors import py_hypot
 from navlearn.sim.env import NavigationEnv
 from navlearn.sim.noise import BLOCK, DEFAULT, OFF, NoiseSpec, draw_block, episode_generator
 from navlearn.sim.sensors import SensorGeometry, sense
-from navlearn.sim.world import BUILTIN_WORLDS, load_world
+from navlearn.sim.world import load_world
 from navlearn.state.quantizer import Quantizer, auto_spec, default_spec
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
@@ -229,31 +229,6 @@ def test_quantizer_equals_the_scalar_index(spec) -> None:
 
 
 # -- 2. whole episodes against the scalar env ---------------------------------------------
-def _cases() -> list:
-    cases = []
-    for world in BUILTIN_WORLDS:
-        for noise in NOISES:
-            n = 500 if FULL or (world, noise) == ("E1", "default") else 25
-            cases.append(pytest.param(world, noise, n, id=f"{world}-{noise}-{n}"))
-    return cases
-
-
-@pytest.mark.parametrize("world_name,noise,n", _cases())
-def test_outcomes_and_decisions_equal_the_scalar_env(world_name, noise, n) -> None:
-    world = load_world(world_name)
-    spec = default_spec()
-    config = LearnConfig(noise=NOISES[noise])
-    policy = rule_policy(spec)
-    starts = world.sample_starts(EVAL_SEED, n)
-    seeds = evaluation_seeds(EVAL_SEED, n)
-    res = batch.simulate(world, policy, starts, seeds, spec=spec, noise=config.noise)
-    want = scalar_episodes(world, policy, starts, seeds, spec, config)
-    for i, (outcome, decisions, _) in enumerate(want):
-        assert (res.outcomes[i], res.decisions[i]) == (outcome, decisions), f"start {i}"
-    if n == 500 and noise == "default":  # a test that can tell the outcomes apart
-        assert {Outcome.REACHED, Outcome.COLLIDED, Outcome.TIMEOUT} <= set(res.outcomes.tolist())
-
-
 @pytest.mark.parametrize("noise", ["off", "default"])
 @pytest.mark.parametrize("hold", [True, False])
 def test_sensed_values_at_every_step(noise, hold) -> None:

@@ -93,38 +93,6 @@ def _random_poses(
 
 
 @pytest.mark.parametrize("world_name", [*BUILTIN_WORLDS, "crowded"])
-def test_sonar_matches_pymunk_ray_fan(world_name: str, crowded_world: World) -> None:
-    world = crowded_world if world_name == "crowded" else load_world(world_name)
-    geom = SensorGeometry.of(world)
-    space = _space_of(world)
-    rng = np.random.default_rng(20240611 + len(world.obstacles))
-    errors, readings, edges = [], [], []
-    for x, y, h in _random_poses(world, rng, POSES_PER_WORLD):
-        exact = sonar(geom, x, y, h)
-        assert exact.shape == (N_SONAR,) and exact.dtype == np.float64
-        ref, at_edge = reference_sonar(space, x, y, h)
-        # the fan samples the cone, so it can never see nearer than the exact cone minimum
-        assert np.all(ref >= exact - 1e-9), f"sonar reads farther than a ray at {(x, y, h)}"
-        err = np.abs(ref - exact)
-        assert err.max() < TOLERANCE, (
-            f"pose {(x, y, h)}: sensor {int(err.argmax())} exact {exact[err.argmax()]:.5f} "
-            f"vs rays {ref[err.argmax()]:.5f}"
-        )
-        errors.append(err)
-        readings.append(exact)
-        edges.append(at_edge & (exact < SONAR_MAX_RANGE))
-    errors_a, readings_a = np.concatenate(errors), np.concatenate(readings)
-    assert TOLERANCE < 0.005 and errors_a.max() < 0.005
-    assert errors_a.max() < SECOND_ORDER_TOLERANCE
-    # not vacuous: many readings see something, some very near, some nearest points lie on
-    # a cone edge (the object's bearing outside the cone) and some inside the cone
-    assert np.mean(readings_a < SONAR_MAX_RANGE) > 0.15
-    assert readings_a.min() < 0.1
-    n_edge = int(np.concatenate(edges).sum())
-    assert 0 < n_edge < np.sum(readings_a < SONAR_MAX_RANGE)
-
-
-@pytest.mark.parametrize("world_name", [*BUILTIN_WORLDS, "crowded"])
 def test_geometry_arrays_are_the_worlds_circles(world_name: str, crowded_world: World) -> None:
     """The arrays the batched sensors read: target first, then the obstacles in order."""
     world = crowded_world if world_name == "crowded" else load_world(world_name)
