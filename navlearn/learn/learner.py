@@ -46,8 +46,8 @@ from navlearn.state.quantizer import QuantizerSpec, default_spec
 EVAL_SEED = 20240601  # the fixed seed of the evaluation starts (SPEC 3)
 TRAIN_TRIALS = 20_000  # the trial budget of learning in a world (SPEC 3)
 APPLY_TRIALS = 500  # trials a fixed policy is applied for (an evaluation's worth, SPEC 3)
-# the modes as plain ints for the per-decision path: on Python 3.11 reading an enum member
-# costs 150 ns against 12 for a module name, and np.array of members is 5x slower
+# the modes as plain ints for the per-decision path, which would otherwise pay an enum
+# member's lookup (and a slow np.array of members) at every decision
 _POLICY, _GREEDY, _EXPLORE = int(Mode.POLICY), int(Mode.GREEDY), int(Mode.EXPLORE)
 
 
@@ -62,8 +62,8 @@ class LearnConfig:
     epsilon_start: float = 0.3
     """exploration probability at the first trial"""
     epsilon_end: float = 0.0
-    """exploration probability after ``epsilon_decay_trials`` (0: measured to keep the greedy
-    rate steady where 0.02 let it collapse, docs/learning.md)"""
+    """exploration probability after ``epsilon_decay_trials`` (0: learning ends greedy, which
+    keeps the greedy success rate steady; docs/learning.md says why)"""
     epsilon_decay_trials: int = 4_000
     """trials over which epsilon falls linearly (0: constant epsilon_start)"""
     curriculum_trials: int = 3_000

@@ -1,4 +1,4 @@
-"""Rebuilding Q-tables from recordings alone (SPEC 5 invariant, issue 4).
+"""Rebuilding Q-tables from recordings alone (the SPEC 5 invariant).
 
 Faithful: from ``q_initial.npy``, replay every recorded ``learned`` transition in log
 order through :func:`navlearn.learn.qlearning.td_update`, the function learning itself calls;
@@ -29,7 +29,7 @@ REHEARSAL_SCHEDULE = "rehearsal_schedule.npy"  # (judge, trial) per rehearsal ep
 
 def rehearsal_streams(rec: Recording) -> tuple[list[tuple[int, int]], list[Iterator[Any]]]:
     """A rehearsed relearning's schedule and its rehearsal recordings' episodes
-    (``navlearn.adapt.rehearse``); ([], []) for any other recording. Checked: the
+    (``navlearn.adapt.extensions.rehearse``); ([], []) for any other recording. Checked: the
     recordings are files beside ``rec`` named in its metadata, and the schedule is
     (judge, trial) pairs in trial order whose counts are the recordings' episodes."""
     names = rec.metadata.get("rehearsal_files")

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from navlearn.replay.reader import Recording
 
 ROWS_PER_GROUP = 1 << 16  # decisions per record batch / Parquet row group
-BYTES_PER_DECISION = 450  # uncompressed decision-chunk bytes of a decision (recording.md)
+BYTES_PER_DECISION = 450  # uncompressed decision-chunk bytes of a decision (docs/recording.md)
 METADATA_KEY = b"navlearn"
 SCHEMA_VERSION = 1  # of the columns below; raised when a column changes
 

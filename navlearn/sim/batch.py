@@ -18,8 +18,8 @@ the recorded files to the scalar path on every built-in world, with noise off an
   ``p += (v + v_bias) * dt`` and ``angle += (w + w_bias) * dt`` with zero biases;
 - contacts: pymunk's circle-circle test at the end of the step, ``distsq < (r1 + r2)**2``;
   the target before the obstacles, then the field;
-- ``math.hypot`` is not libm's ``hypot`` (NumPy's ``np.hypot`` differs in the last bit
-  about once in 400 calls), so :func:`navlearn.sim.batch_sensors.py_hypot` redoes
+- ``math.hypot`` is not libm's ``hypot`` (NumPy's ``np.hypot`` differs from it in the last
+  bit now and then), so :func:`navlearn.sim.batch_sensors.py_hypot` redoes
   CPython's algorithm on arrays;
 - the noise comes from each episode's own generator (:func:`navlearn.sim.noise.episode_generator`),
   drawn block by block in :func:`navlearn.sim.noise.draw_block`'s order.
@@ -49,7 +49,7 @@ from navlearn.state.quantizer import LOST_STATES, Quantizer, QuantizerSpec, defa
 
 # wheel speeds of each action, m/s, as robot.Robot.step computes them (level * speed)
 _V_WHEELS = np.array([(lw * WHEEL_SPEED, rw * WHEEL_SPEED) for lw, rw in ACTIONS])
-# a row of a recording's readings matrix (recording.episode_rows): t, visible, side,
+# a row of a recording's readings matrix (navlearn.record.recorder.episode_rows): t, visible, side,
 # state, g_x, g_h, x, y, heading, 12 ranges
 READING_FIELDS = 9 + N_SONAR
 COLLECT = ("outcomes", "decisions", "readings")
