@@ -396,6 +396,64 @@ def test_world_and_pictures_are_static(runs: dict[str, Path], tmp_path: Path) ->
     assert any("SegmentationImage:buffer" in b.schema.names for b in img)
 
 
+def _points(batch: pa.RecordBatch) -> list[int]:
+    """The points of each row of a LineStrips2D chunk (a row: a list of strips of points)."""
+    return [sum(len(s) for s in row) for row in batch.column("LineStrips2D:strips").to_pylist()]
+
+
+def test_line_strips_are_sent_in_chunks_of_bounded_points(
+    runs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """rerun's verifier decodes a line-strip chunk's every point for each of its rows, so
+    the sonar rays and trajectories go out in chunks of about CHUNK_POINTS points (a row
+    longer than that alone); every other entity in chunks of at most CHUNK_ROWS rows. The
+    rows read back are the same, whatever the cuts."""
+    from navlearn.view import rerun_log
+
+    monkeypatch.setattr(rerun_log, "CHUNK_POINTS", 100)
+    monkeypatch.setattr(rerun_log, "CHUNK_ROWS", 50)
+    _, small = _view([runs["train"]], tmp_path / "small.rrd")
+    monkeypatch.setattr(rerun_log, "CHUNK_POINTS", 10**9)
+    monkeypatch.setattr(rerun_log, "CHUNK_ROWS", 10**9)
+    _, whole = _view([runs["train"]], tmp_path / "whole.rrd")
+    for e in ("/world/sonar", "/world/sonar_true", "/world/trajectory"):
+        assert len(small.temporal[e]) > len(whole.temporal[e]) == 1, e
+        for b in small.temporal[e]:  # the chunk's last row starts before its 100th point
+            assert sum(_points(b)[:-1]) < 100, e
+        assert small.column(e, "LineStrips2D:strips") == whole.column(e, "LineStrips2D:strips")
+        assert np.array_equal(small.times(e, "sim_time"), whole.times(e, "sim_time"))
+    for e in ("/world/robot", "/state", "/reward"):
+        assert all(b.num_rows <= 50 for b in small.temporal[e]), e
+        assert small.column(e, "step") == whole.column(e, "step")
+    assert rerun_log.chunk_cuts(0).tolist() == [0]
+    monkeypatch.setattr(rerun_log, "CHUNK_POINTS", 10)
+    cuts = rerun_log.chunk_cuts(6, np.array([4, 4, 4, 30, 1, 1]))
+    assert cuts.tolist() == [0, 3, 4, 6]
+
+
+def rerun_cli() -> str | None:
+    """The rerun CLI that rerun-sdk installs (on PATH or beside this Python)."""
+    return shutil.which("rerun") or shutil.which("rerun", path=str(Path(sys.executable).parent))
+
+
+@pytest.mark.skipif(rerun_cli() is None, reason="no rerun CLI installed beside rerun-sdk")
+def test_reruns_own_verify_accepts_a_view(runs: dict[str, Path], tmp_path: Path) -> None:
+    """`rerun rrd verify` (rerun's own loader and type checks) accepts the .rrd of two
+    recordings side by side, and quickly: it took time in the square of each chunk's rows
+    when a batch of 20,000 decisions was one chunk (docs/viewer.md)."""
+    out = tmp_path / "two.rrd"
+    viewer.view([runs["train"], runs["relearn"]], save=out, spawn=False)
+    res = subprocess.run(
+        [str(rerun_cli()), "rrd", "verify", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "RERUN_ANALYTICS": "0"},
+    )
+    assert res.returncode == 0, res.stderr
+    assert "verified without error" in res.stderr
+
+
 def test_view_with_episodes_and_stride(runs: dict[str, Path], tmp_path: Path) -> None:
     s, rrd = _view([runs["train"]], tmp_path / "s.rrd", episodes=slice(3, 9), stride=3)
     all_eps = list(open_recording(runs["train"]).episodes())

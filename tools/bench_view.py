@@ -15,6 +15,12 @@ the repeats. Wall time depends on what else the machine runs: the load average i
     python tools/bench_view.py                              # 1,000,000 decisions, 3 repeats
     python tools/bench_view.py --decisions 200000 --repeats 1 --json
     python tools/bench_view.py --input big.mcap             # an existing recording
+    python tools/bench_view.py --input rec.mcap --verify 25,50,100,500   # rerun rrd verify
+
+``--verify N,M,...`` views the first N, M, ... episodes of ``--input`` (all of them for
+``all``) into an ``.rrd`` each and times ``rerun rrd verify`` on it (the rerun CLI that
+rerun-sdk installs), at most ``--timeout`` seconds each: how the file's layout scales in
+rerun's own tools.
 """
 
 from __future__ import annotations
@@ -174,6 +180,52 @@ def run_once(recording: Path, out: Path, stride: int) -> dict[str, Any]:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+def rerun_cli() -> str:
+    """The ``rerun`` on PATH, else the one rerun-sdk installed beside this Python."""
+    import shutil
+
+    exe = shutil.which("rerun") or shutil.which("rerun", path=str(Path(sys.executable).parent))
+    if exe is None:
+        raise SystemExit("bench_view: no rerun CLI on PATH or beside this Python")
+    return exe
+
+
+def verify_times(recording: Path, counts: list[str], timeout: float) -> list[dict[str, Any]]:
+    """``rerun rrd verify`` on views of the first N episodes of ``recording``, for each N."""
+    exe = rerun_cli()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for c in counts:
+            out = Path(tmp) / f"first_{c}.rrd"
+            episodes = None if c == "all" else slice(0, int(c))
+            stats = view([recording], episodes=episodes, save=out, spawn=False)
+            t0 = time.perf_counter()
+            try:
+                res = subprocess.run(
+                    [exe, "rrd", "verify", str(out)],
+                    capture_output=True,
+                    text=True,
+                    timeout=timeout,
+                )
+                secs: float | None = time.perf_counter() - t0
+                ok = res.returncode == 0
+            except subprocess.TimeoutExpired:
+                secs, ok = None, False
+            rows.append(
+                {
+                    "episodes": stats["episodes"],
+                    "decisions": stats["decisions"],
+                    "rrd_mb": round(out.stat().st_size / 2**20, 2),
+                    "view_seconds": round(stats["seconds"], 2),
+                    "verify_seconds": None if secs is None else round(secs, 2),
+                    "verified": ok,
+                    "timeout": timeout,
+                }
+            )
+            out.unlink()
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--decisions", type=int, default=1_000_000, help="size of the synthetic file")
@@ -182,10 +234,36 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--stride", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument(
+        "--verify",
+        metavar="N,M,...",
+        help="time `rerun rrd verify` on views of the first N, M, ... episodes of --input",
+    )
+    ap.add_argument("--timeout", type=float, default=600.0, help="seconds per verify (--verify)")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         _child(args.child[0], args.child[1], args.stride)
+        return
+    if args.verify:
+        if args.input is None:
+            raise SystemExit("bench_view: --verify needs --input REC.mcap")
+        rows = verify_times(args.input, args.verify.split(","), args.timeout)
+        if args.json:
+            print(json.dumps(rows))
+            return
+        print("episodes  decisions  rrd MB  view s  verify s")
+        for r in rows:
+            v = (
+                f"{r['verify_seconds']:.2f}"
+                if r["verify_seconds"] is not None
+                else f"> {r['timeout']:.0f}"
+            )
+            print(
+                f"{r['episodes']:8}  {r['decisions']:9,}  {r['rrd_mb']:6.1f}  "
+                f"{r['view_seconds']:6.2f}  {v:>8}"
+                + ("" if r["verified"] or r["verify_seconds"] is None else "  FAILED")
+            )
         return
     with tempfile.TemporaryDirectory() as tmp:
         t_gen = None

@@ -12,6 +12,12 @@ schemas), several times faster than ``Recording.episodes(sensors=True)``; it is 
 equal to that reader by the tests, and hands over to it wherever a file does not look
 the way it expects. Line strips are built as one Arrow array of rerun's public
 ``LineStrip2D.arrow_type()``, not strip by strip.
+
+Every column is built once per batch and sent in chunks (:func:`send_chunked`): at most
+``CHUNK_ROWS`` rows, and for line strips at most about ``CHUNK_POINTS`` points. rerun's
+own tools check a line-strip cell by decoding every point of the chunk it sits in, so
+``rerun rrd verify`` on one chunk of n sonar rows took time in n squared (7.9 s on 25
+episodes, 115 s on 100); chunks of bounded points keep it linear in the file.
 """
 
 from __future__ import annotations
@@ -57,6 +63,76 @@ class RecordingStats:
     rows: int = 0  # decisions logged (after the stride)
     fast: bool = True  # whether the batch sensor decoder (replay_columns) served every episode
     truncated: bool = False
+
+
+# rerun's own chunk size in rows (its chunk store's default for time-sorted data)
+CHUNK_ROWS = 4096
+# points per chunk of a line-strip entity: rerun's verifier decodes every point of a chunk
+# for each of its rows, so a row costs in proportion to its chunk's points
+CHUNK_POINTS = 1024
+
+
+class _Arrow:
+    """A ready Arrow array as a component batch (rerun's ``ComponentBatchLike``)."""
+
+    def __init__(self, array: Any) -> None:
+        self.array = array
+
+    def as_arrow_array(self) -> Any:
+        return self.array
+
+
+class _TimeSlice:
+    """Rows ``a:b`` of a time column (rerun's ``TimeColumnLike``)."""
+
+    def __init__(self, column: Any, a: int, b: int) -> None:
+        self.name = column.timeline_name()
+        self.array = column.as_arrow_array().slice(a, b - a)
+
+    def timeline_name(self) -> str:
+        return str(self.name)
+
+    def as_arrow_array(self) -> Any:
+        return self.array
+
+
+def chunk_cuts(n: int, points: np.ndarray | None = None) -> np.ndarray:
+    """Row boundaries (0 ... n) of chunks of at most ``CHUNK_ROWS`` rows and, when the
+    rows' ``points`` are given, of about ``CHUNK_POINTS`` points at most (a chunk closes
+    at the first row that starts past a multiple of it; a longer row is a chunk alone)."""
+    if n == 0:
+        return np.zeros(1, np.int64)
+    key = np.arange(n) // CHUNK_ROWS
+    cuts = np.flatnonzero(np.diff(key)) + 1
+    if points is not None:
+        start = np.concatenate([[0], np.cumsum(points)[:-1]])
+        cuts = np.union1d(cuts, np.flatnonzero(np.diff(start // CHUNK_POINTS)) + 1)
+    return np.concatenate([[0], cuts, [n]]).astype(np.int64)
+
+
+def send_chunked(
+    rr: Any,
+    stream: Any,
+    path: str,
+    indexes: list,
+    columns: Any,
+    points: np.ndarray | None = None,
+) -> None:
+    """``send_columns`` of ``columns`` over ``indexes``, cut into chunks by
+    :func:`chunk_cuts`: zero-copy slices of the Arrow arrays built once (rerun writes
+    only a slice's own values: the file is the size it would be unsliced)."""
+    cols = [(c.component_descriptor(), c.as_arrow_array()) for c in columns]
+    n = len(cols[0][1])
+    cuts = chunk_cuts(n, points)
+    for a, b in zip(cuts[:-1].tolist(), cuts[1:].tolist(), strict=True):
+        part = []
+        for desc, full in cols:
+            offs = full.offsets.slice(a, b - a + 1).to_numpy()
+            values = full.values.slice(int(offs[0]), int(offs[-1] - offs[0]))
+            part.append(rr.ComponentColumn(desc, _Arrow(values), offsets=offs - offs[0]))
+        stream.send_columns(
+            path, indexes=[_TimeSlice(t, a, b) for t in indexes], columns=part, strict=True
+        )
 
 
 def _times(rr: Any, t_ns: np.ndarray, step: np.ndarray, episode: np.ndarray) -> list:
@@ -141,8 +217,13 @@ class _RecordingLogger:
             self._send_episodes(self.queue, np.array(self.g0, np.int64))
         self.queue, self.g0, self.queued = [], [], 0
 
+    def _send(
+        self, path: str, indexes: list, columns: Any, points: np.ndarray | None = None
+    ) -> None:
+        send_chunked(self.rr, self.stream, path, indexes, columns, points)
+
     def _send_decisions(self, eps: list[Episode], g0: np.ndarray) -> None:
-        rr, send, p = self.rr, self.stream.send_columns, self.prefix
+        rr, send, p = self.rr, self._send, self.prefix
         steps = np.array([e.steps for e in eps], np.int64)
         # global decision index and episode index of every decision
         step = np.repeat(g0 - np.concatenate([[0], np.cumsum(steps)[:-1]]), steps)
@@ -164,20 +245,19 @@ class _RecordingLogger:
             entity_path(p, "world/robot"),
             indexes=idx,
             columns=rr.Points2D.columns(positions=xy, colors=colors),
-            strict=True,
         )
         send(
             entity_path(p, "world/robot/heading"),
             indexes=idx,
             columns=rr.Arrows2D.columns(origins=xy, vectors=heading_vectors(pose)),
-            strict=True,
         )
         sensed = _concat(eps, "sonar")[keep]
+        rays = np.full(n, 2 * N_SONAR)  # points per row of the sonar strips
         send(
             entity_path(p, "world/sonar"),
             indexes=idx,
             columns=_sonar_column(rr, pose, sensed),
-            strict=True,
+            points=rays,
         )
         if self.geom is not None:
             # a damaged chunk's rows have no pose (NaN): nothing to draw there either
@@ -188,7 +268,7 @@ class _RecordingLogger:
                 entity_path(p, "world/sonar_true"),
                 indexes=idx,
                 columns=_sonar_column(rr, pose, true),
-                strict=True,
+                points=rays,
             )
             send(
                 entity_path(p, "sonar"),
@@ -196,7 +276,6 @@ class _RecordingLogger:
                 columns=rr.Scalars.columns(
                     scalars=np.stack([sensed.min(axis=1), true.min(axis=1)], axis=1)
                 ),
-                strict=True,
             )
         cam = _concat(eps, "camera")[keep]
         state = _concat(eps, "states")[keep]
@@ -217,11 +296,10 @@ class _RecordingLogger:
                 entity_path(p, name),
                 indexes=idx,
                 columns=rr.Scalars.columns(scalars=values),
-                strict=True,
             )
 
     def _send_episodes(self, eps: list[Episode], g0: np.ndarray) -> None:
-        rr, send, p = self.rr, self.stream.send_columns, self.prefix
+        rr, send, p = self.rr, self._send, self.prefix
         index = np.array([e.index for e in eps], np.int64)
         outcome = [e.outcome for e in eps]
         steps = np.array([e.steps for e in eps], np.int64)
@@ -243,13 +321,11 @@ class _RecordingLogger:
             columns=rr.Scalars.columns(
                 scalars=np.array([OUTCOME_CODES.get(o, 0) for o in outcome], np.float64)
             ),
-            strict=True,
         )
         send(
             entity_path(p, "episodes/success_rate"),
             indexes=at_end,
             columns=rr.Scalars.columns(scalars=np.stack([cum, win], axis=1)),
-            strict=True,
         )
         text = [
             f"episode {e.index}: {e.outcome} after {e.steps} decisions ({e.duration:.1f} s)"
@@ -261,7 +337,6 @@ class _RecordingLogger:
             columns=rr.TextLog.columns(
                 text=text, level=[OUTCOME_LEVELS.get(o, "INFO") for o in outcome]
             ),
-            strict=True,
         )
         # the trajectories, each at the start of its episode, coloured by outcome:
         # every stride-th pose and the end pose
@@ -269,14 +344,14 @@ class _RecordingLogger:
         colors = pack_colors(
             np.array([OUTCOME_COLORS.get(o, (255, 255, 255, 255)) for o in outcome])
         )
+        lengths = np.array([len(t) for t in trajs])
         send(
             entity_path(p, "world/trajectory"),
             indexes=_times(rr, t0, g0, index),
             columns=rr.LineStrips2D.columns(
-                strips=_strips(rr, np.vstack(trajs), np.array([len(t) for t in trajs])),
-                colors=colors,
+                strips=_strips(rr, np.vstack(trajs), lengths), colors=colors
             ),
-            strict=True,
+            points=lengths,
         )
         hit = np.flatnonzero([o == "COLLIDED" for o in outcome])
         if hit.size:
@@ -285,7 +360,6 @@ class _RecordingLogger:
                 entity_path(p, "world/collisions"),
                 indexes=_times(rr, t1[hit], g1[hit], index[hit]),
                 columns=rr.Points2D.columns(positions=ends),
-                strict=True,
             )
 
     def finish(self, stats: RecordingStats) -> None:
