@@ -10,6 +10,12 @@ repeat; wall time, CPU time and memory are medians over the repeats. ``--view`` 
 
     python tools/bench_export.py                              # 1,000,000 decisions, 3 repeats
     python tools/bench_export.py --input big.mcap --repeats 5 --view --json
+    python tools/bench_export.py --input p1.mcap --minari   # and a Minari dataset of it
+
+``--minari`` also times ``export_minari`` (:mod:`navlearn.replay.minari`, the states,
+then ``--raw``) into a temporary ``MINARI_DATASETS_PATH``, each repeat in a fresh
+process (the import of minari included), and its ratio to the Parquet export (the
+target: at most 2).
 """
 
 from __future__ import annotations
@@ -54,6 +60,28 @@ def _child(recording: str, out: str) -> None:
             }
         )
     )
+
+
+def _minari_child(recording: str, root: str, raw: bool) -> None:
+    """One timed Minari export in this process; prints JSON (seconds, cpu, episodes)."""
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = time.perf_counter()
+    os.environ["MINARI_DATASETS_PATH"] = root
+    from navlearn.replay.minari import export_minari
+
+    r = export_minari([recording], "bench/minari-v0", raw=raw, force=True)
+    dt = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    size = sum(f.stat().st_size for f in Path(r.path).rglob("*") if f.is_file())
+    row = {
+        "seconds": dt,
+        "cpu_seconds": (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime),
+        "decisions": r.decisions,
+        "episodes": r.episodes,
+        "dataset_bytes": size,
+        "peak_rss_mb": after.ru_maxrss / 1024,
+    }
+    print(json.dumps(row))
 
 
 def _split(recording: str, out: str) -> None:
@@ -108,7 +136,7 @@ def _chunk_floor(recording: str) -> dict[str, float]:
     plain = [decompress(c, b, u) for c, b, u in chunks]
     c1 = time.process_time()
     for b in plain:
-        zlib.crc32(b)
+        zlib.crc32(b or b"")
     c2 = time.process_time()
     return {"chunks": len(chunks), "decompress_cpu_s": c1 - c0, "crc_cpu_s": c2 - c1}
 
@@ -127,12 +155,17 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, help="write the synthetic recording here and keep it")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--view", action="store_true", help="time view --save on the same file too")
+    ap.add_argument("--minari", action="store_true", help="time a Minari export of it too")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--split-child", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--minari-child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         _child(*args.child)
+        return
+    if args.minari_child:
+        _minari_child(args.minari_child[0], args.minari_child[1], args.minari_child[2] == "raw")
         return
     if args.split_child:
         _split(*args.split_child)
@@ -172,6 +205,23 @@ def main() -> None:
                 f"floor: {r['chunks']} chunks decompressed in {r['decompress_cpu_s']:.2f} "
                 f"CPU-s, CRCs {r['crc_cpu_s']:.2f} CPU-s"
             )
+        minari_rows: dict[str, list[dict[str, Any]]] = {}
+        if args.minari:
+            for kind in ("state", "raw"):
+                minari_rows[kind] = []
+                for k in range(args.repeats):
+                    load = os.getloadavg()[0]
+                    cmd = [sys.executable, __file__, "--minari-child", str(rec), tmp, kind]
+                    res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+                    r = json.loads(res.stdout.strip().splitlines()[-1])
+                    r["load"] = load
+                    minari_rows[kind].append(r)
+                    say(
+                        f"  minari ({kind}) {k + 1}: {r['seconds']:.2f} s, {r['episodes']:,} "
+                        f"episodes, CPU {r['cpu_seconds']:.2f} s, "
+                        f"{r['dataset_bytes'] / 2**20:.1f} MB, peak {r['peak_rss_mb']:.0f} MB "
+                        f"(load {load:.1f})"
+                    )
         view_rows = []
         if args.view:
             for k in range(args.repeats):
@@ -201,7 +251,7 @@ def main() -> None:
             "repeats": rs,
         }
 
-    out = {
+    out: dict[str, Any] = {
         "machine": {
             "python": sys.version.split()[0],
             "platform": platform.platform(),
@@ -218,6 +268,15 @@ def main() -> None:
     }
     if view_rows:
         out["view_save"] = summary(view_rows)
+    for kind, rs in minari_rows.items():
+        out[f"minari_{kind}"] = summary(rs)
+        ratio = out[f"minari_{kind}"]["median_seconds"] / out["export"]["median_seconds"]
+        out[f"minari_{kind}"]["ratio_to_export"] = ratio
+        say(
+            f"minari ({kind}): {out[f'minari_{kind}']['median_seconds']:.2f} s median, "
+            f"{ratio:.2f} x the Parquet export's {out['export']['median_seconds']:.2f} s "
+            f"(target: at most 2)"
+        )
     e = out["export"]
     speed = "met" if e["decisions_per_s"] >= TARGET_DECISIONS_PER_S else "MISSED"
     memory = "met" if e["max_peak_rss_mb"] < TARGET_PEAK_MB else "MISSED"

@@ -40,6 +40,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "navlearn.cli.adapt:adapt_cmd",
         "The whole algorithm over a sequence of worlds; writes Table 2 into the run folder.",
     ),
+    "dataset": (
+        "navlearn.cli.dataset:dataset_cmd",
+        "Recordings of one world as a Minari dataset, for offline RL (minari, d3rlpy).",
+    ),
     "demo": (
         "navlearn.cli.simulate:demo_cmd",
         "The whole loop on the built-in worlds: learn, apply, relearn, view, plot.",
