@@ -534,6 +534,62 @@ def test_cli_view_save(runs: dict[str, Path], tmp_path: Path) -> None:
     assert again.exit_code == 1 and "exists" in again.output
 
 
+def test_a_long_run_is_bounded_and_says_what_it_left_out(
+    runs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Past ``detail`` decisions, the last episodes that fit are shown in full and the
+    earlier ones as trajectories and outcomes only, which the result, the info page and
+    the command's output say; --all (detail=None) and a selection show every decision."""
+    eps = list(open_recording(runs["train"]).episodes())
+    steps = [e.steps for e in eps]
+    budget = sum(steps[-4:])  # exactly the last four episodes fit
+    s, rrd = _view([runs["train"]], tmp_path / "bounded.rrd", detail=budget)
+    (r,) = s["recordings"]
+    assert r["summarised"] == len(eps) - 4
+    assert r["summarised_decisions"] == sum(steps[:-4])
+    assert r["rows"] == rrd.rows("/world/robot") == rrd.rows("/state") == budget
+    assert rrd.times("/world/robot", "episode").min() == eps[-4].index
+    first = sum(steps[:-4])  # the global index of the first decision shown in full
+    assert np.array_equal(rrd.times("/world/robot", "step"), first + np.arange(budget))
+    # every episode's trajectory, outcome and log line are there all the same
+    assert rrd.rows("/world/trajectory") == rrd.rows("/episodes/outcome") == len(eps)
+    assert f"episodes 0-{len(eps) - 5}" in r["left_out"] and "--all" in r["left_out"]
+    (info,) = rrd.static["/info"][0].column("TextDocument:text").to_pylist()[0]
+    assert "left out: episodes 0-" in info
+    s, rrd = _view([runs["train"]], tmp_path / "all.rrd", detail=None)
+    assert s["recordings"][0]["left_out"] is None
+    assert rrd.rows("/world/robot") == sum(steps)
+    s, _ = _view([runs["train"]], tmp_path / "sel.rrd", episodes=slice(0, 6), detail=1)
+    assert s["recordings"][0]["summarised"] == 0 and s["rows"] == sum(steps[:6])
+    assert detail_start_cases()
+    # the command: bounded by default (a tiny bound here), --all for everything
+    monkeypatch.setattr(viewer, "DETAIL_DECISIONS", budget)
+    from navlearn.cli import view as cli_view
+
+    monkeypatch.setattr(cli_view, "DETAIL_DECISIONS", budget)
+    out = tmp_path / "cli.rrd"
+    res = CliRunner().invoke(main, ["view", str(runs["train"]), "--save", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "left out: episodes 0-" in res.output
+    assert Rrd(out).rows("/world/robot") == budget
+    res = CliRunner().invoke(
+        main, ["view", str(runs["train"]), "--save", str(out), "--all", "--force"]
+    )
+    assert res.exit_code == 0 and "left out" not in res.output
+    assert Rrd(out).rows("/world/robot") == sum(steps)
+
+
+def detail_start_cases() -> bool:
+    from navlearn.view.rerun_log import detail_start
+
+    assert detail_start([5, 5, 5], 1, 100) == 0  # all fit
+    assert detail_start([5, 5, 5], 1, 10) == 1  # the last two
+    assert detail_start([5, 5, 5], 1, 9) == 2
+    assert detail_start([5, 5, 5], 1, 4) == 3  # none
+    assert detail_start([10, 10, 10], 5, 4) == 1  # two rows an episode at stride 5
+    return True
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -27,7 +27,7 @@ from navlearn.view.plots import (
     plot_table2,
     plot_trajectories,
 )
-from navlearn.view.viewer import WEB_PORT, parse_episodes, view
+from navlearn.view.viewer import DETAIL_DECISIONS, WEB_PORT, parse_episodes, view
 
 PORT = click.IntRange(1, 65535)  # a TCP port
 
@@ -70,6 +70,13 @@ def _episode_slice(value: str | None) -> Any:
     is_flag=True,
     help="With --web: do not ask the system to open the page (it does where there is a display).",
 )
+@click.option(
+    "--all",
+    "every",
+    is_flag=True,
+    help=f"Every decision in full detail; by default a view holds about {DETAIL_DECISIONS:,} "
+    "decisions (the last episodes), the earlier episodes as trajectories and outcomes only.",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing --save file.")
 @json_option
 def view_cmd(
@@ -81,6 +88,7 @@ def view_cmd(
     web_port: int,
     grpc_port: int,
     no_browser: bool,
+    every: bool,
     force: bool,
     as_json: bool,
 ) -> None:
@@ -102,15 +110,19 @@ def view_cmd(
         web_port=web_port,
         grpc_port=grpc_port,
         open_browser=not no_browser and can_open_browser(),
+        detail=None if every else DETAIL_DECISIONS,
     )
     stream = s.pop("stream")  # keeps a web viewer's server alive while we wait
     where = save or s["url"] or "the rerun viewer"
-    lines = [
-        f"{r['path']}: {r['episodes']} episodes, {r['decisions']} decisions "
-        f"({r['rows']} logged{', cut off' if r['truncated'] else ''})"
-        + (f" as {r['prefix']}/" if r["prefix"] else "")
-        for r in s["recordings"]
-    ]
+    lines = []
+    for r in s["recordings"]:
+        lines.append(
+            f"{r['path']}: {r['episodes']} episodes, {r['decisions']} decisions "
+            f"({r['rows']} logged{', cut off' if r['truncated'] else ''})"
+            + (f" as {r['prefix']}/" if r["prefix"] else "")
+        )
+        if r["left_out"]:
+            lines.append(f"  left out: {r['left_out']}")
     lines.append(f"  sent to {where} in {s['seconds']:.1f} s")
     emit(s, as_json, lines)
     if web:

@@ -63,6 +63,21 @@ class RecordingStats:
     rows: int = 0  # decisions logged (after the stride)
     fast: bool = True  # whether the batch sensor decoder (replay_columns) served every episode
     truncated: bool = False
+    # the first episodes, shown as trajectories and outcomes only (no per-decision rows):
+    # how many, and their decisions (0 with --all, --episodes, or a file within the budget)
+    summarised: int = 0
+    summarised_decisions: int = 0
+
+    def left_out(self) -> str | None:
+        """What the view left out of this recording, in a sentence (None: nothing)."""
+        if not self.summarised:
+            return None
+        last = self.episodes - self.summarised
+        return (
+            f"episodes 0-{self.summarised - 1} ({self.summarised_decisions:,} decisions) as "
+            f"trajectories and outcomes only; the last {last} in full detail (--all for every "
+            "decision)"
+        )
 
 
 # rerun's own chunk size in rows (its chunk store's default for time-sorted data)
@@ -196,6 +211,7 @@ class _RecordingLogger:
             self.in_sr[self.sr] = True
         self.queue: list[Episode] = []
         self.g0: list[int] = []  # global index of each queued episode's first decision
+        self.detail: list[bool] = []  # whether each queued episode gets its decisions' rows
         self.queued = 0  # decisions queued
         self.rows = 0  # decisions logged
         self.reached = 0
@@ -203,19 +219,24 @@ class _RecordingLogger:
         self.window: list[bool] = []
         self.counts: dict[str, int] = {}
 
-    def add(self, ep: Episode, g0: int) -> None:
-        """Queue one episode whose first decision has global index ``g0``."""
+    def add(self, ep: Episode, g0: int, detail: bool = True) -> None:
+        """Queue one episode whose first decision has global index ``g0``; without
+        ``detail``, only its per-episode rows (trajectory, outcome, log) are sent."""
         self.queue.append(ep)
         self.g0.append(g0)
+        self.detail.append(detail)
         self.queued += ep.steps
         self.counts[ep.outcome] = self.counts.get(ep.outcome, 0) + 1
 
     def flush(self) -> None:
         """Send the queued episodes' columns."""
         if self.queue:
-            self._send_decisions(self.queue, np.array(self.g0, np.int64))
-            self._send_episodes(self.queue, np.array(self.g0, np.int64))
-        self.queue, self.g0, self.queued = [], [], 0
+            g0 = np.array(self.g0, np.int64)
+            full = np.flatnonzero(self.detail)
+            if full.size:
+                self._send_decisions([self.queue[i] for i in full], g0[full])
+            self._send_episodes(self.queue, g0)
+        self.queue, self.g0, self.detail, self.queued = [], [], [], 0
 
     def _send(
         self, path: str, indexes: list, columns: Any, points: np.ndarray | None = None
@@ -384,12 +405,25 @@ class _RecordingLogger:
             entity_path(p, "info"),
             rr.TextDocument(
                 info_text(
-                    self.rec, self.sr, (stats.episodes, stats.decisions, stats.rows), self.counts
+                    self.rec,
+                    self.sr,
+                    (stats.episodes, stats.decisions, stats.rows),
+                    self.counts,
+                    stats.left_out(),
                 ),
                 media_type="text/markdown",
             ),
             static=True,
         )
+
+
+def detail_start(steps: list[int], stride: int, detail: int) -> int:
+    """The position of the first of the last episodes whose decisions, one in ``stride``,
+    fit in ``detail`` rows (len(steps): none fits; 0: all do)."""
+    rows = np.ceil(np.asarray(steps, np.float64) / stride)
+    from_end = np.cumsum(rows[::-1])  # rows of the last 1, 2, ... episodes
+    fits = int(np.searchsorted(from_end, detail, side="right"))
+    return len(steps) - fits
 
 
 def log_recording(
@@ -402,8 +436,13 @@ def log_recording(
     stride: int,
     batch: int,
     fast: bool,
+    detail: int | None = None,
 ) -> RecordingStats:
-    """Log one recording, whose world is ``world``, under ``prefix``; what was logged."""
+    """Log one recording, whose world is ``world``, under ``prefix``; what was logged.
+
+    ``detail`` (None: no bound) bounds the per-decision rows: the last episodes whose
+    rows (after the stride) fit in it are logged in full, the ones before as trajectories
+    and outcomes only. A selection (``episodes``) is logged in full."""
     stats = RecordingStats(str(rec.path), prefix)
     log_world(rr, stream, prefix, world)
     log = _RecordingLogger(rr, stream, prefix, rec, stride, world)
@@ -411,11 +450,18 @@ def log_recording(
     start = (episodes.start or 0) if episodes is not None else 0
     stop = episodes.stop if episodes is not None else None
     g = sum(ep.steps for ep in rec.episodes(stop=start)) if start else 0
-    for ep in rec.episodes(sensors=True, start=start, stop=stop, fast=fast):
-        log.add(ep, g)
+    first_full = 0  # the position of the first episode logged in full
+    if detail is not None and episodes is None:
+        first_full = detail_start([ep.steps for ep in rec.episodes()], stride, detail)
+    for k, ep in enumerate(rec.episodes(sensors=True, start=start, stop=stop, fast=fast)):
+        full = start + k >= first_full
+        log.add(ep, g, full)
         g += ep.steps
         stats.episodes += 1
         stats.decisions += ep.steps
+        if not full:
+            stats.summarised += 1
+            stats.summarised_decisions += ep.steps
         if log.queued >= batch:
             log.flush()
     log.flush()

@@ -249,9 +249,14 @@ def log_q(rr: Any, stream: Any, prefix: str, rec: Recording, sr: np.ndarray | No
 
 
 def info_text(
-    rec: Recording, sr: np.ndarray | None, shown: tuple[int, int, int], counts: dict[str, int]
+    rec: Recording,
+    sr: np.ndarray | None,
+    shown: tuple[int, int, int],
+    counts: dict[str, int],
+    left_out: str | None = None,
 ) -> str:
-    """A Markdown summary of a recording; ``shown``: the episodes, decisions and rows logged."""
+    """A Markdown summary of a recording; ``shown``: the episodes, decisions and rows
+    logged; ``left_out``: what the view left out, in a sentence."""
     episodes, decisions, rows = shown
     md = rec.metadata
     n = max(episodes, 1)
@@ -264,6 +269,8 @@ def info_text(
         f"(logged {rows}), success {counts.get('REACHED', 0) / n:.1%}",
         "- outcomes " + ", ".join(f"{k} {counts.get(k, 0)}" for k in OUTCOME_CODES),
     ]
+    if left_out:
+        lines.append(f"- left out: {left_out}")
     for k in ("rs_p", "rs_c", "rs_d"):
         if md.get(k) is not None:
             lines.append(f"- {k.upper()} {float(md[k]):.1%}")

@@ -30,6 +30,9 @@ from navlearn.view.rerun_log import log_recording
 
 APPLICATION_ID = "navlearn"
 BATCH_DECISIONS = 20_000  # decisions per send_columns batch (memory vs. per-call cost)
+# per-decision rows of a view, by default (about 780 bytes each in the .rrd with noise):
+# the last episodes that fit are shown in full, the ones before as trajectories only
+DETAIL_DECISIONS = 100_000
 
 
 def parse_episodes(text: str | None) -> slice | None:
@@ -111,6 +114,7 @@ def view(
     web_port: int = WEB_PORT,
     grpc_port: int | None = None,
     open_browser: bool = False,
+    detail: int | None = DETAIL_DECISIONS,
 ) -> dict[str, Any]:
     """Show recordings in rerun: into ``save`` (an .rrd), a web viewer, or a spawned viewer.
 
@@ -120,6 +124,12 @@ def view(
     web viewer or spawned viewer (a web viewer's server lives as long as it does). A web
     viewer's page is served on ``web_port`` and its data on ``grpc_port`` (None: rerun's
     default, 9876); ``open_browser`` asks the system to open the page.
+
+    ``detail`` bounds the per-decision rows of the view (shared evenly between the
+    recordings; None: every decision, the CLI's ``--all``): of a longer recording, the last
+    episodes that fit are logged in full and the earlier ones as trajectories and
+    outcomes only, which each recording's ``left_out`` says. A selection (``episodes``)
+    is logged in full.
     """
     if isinstance(paths, str | Path):
         paths = [paths]
@@ -127,6 +137,8 @@ def view(
         raise ValueError("view: no recording given")
     if stride < 1:
         raise ValueError(f"stride must be at least 1, got {stride}")
+    if detail is not None and detail < 0:
+        raise ValueError(f"detail must be at least 0, got {detail}")
     if episodes is not None and (episodes.step not in (None, 1) or (episodes.start or 0) < 0):
         raise ValueError("episodes: a slice START:STOP of non-negative positions, step 1")
     if save is None and not web and not spawn:
@@ -157,8 +169,9 @@ def view(
         spawn_viewer(rr, stream, bp)
     t0 = time.perf_counter()
     try:
+        share = None if detail is None else detail // len(recs)
         stats = [
-            log_recording(rr, stream, p, r, w, episodes, stride, batch, fast)
+            log_recording(rr, stream, p, r, w, episodes, stride, batch, fast, share)
             for p, r, w in zip(prefixes, recs, worlds, strict=True)
         ]
     finally:
@@ -175,7 +188,7 @@ def view(
             raise ViewerError(f"{save}: writing the .rrd failed ({first})")
         raise ViewerError(f"the rerun viewer stopped answering ({first}); {NO_VIEWER_HINT}")
     return {
-        "recordings": [s.__dict__ for s in stats],
+        "recordings": [{**s.__dict__, "left_out": s.left_out()} for s in stats],
         "prefixes": prefixes,
         "episodes": sum(s.episodes for s in stats),
         "decisions": sum(s.decisions for s in stats),
