@@ -113,14 +113,15 @@ STEPS: list[tuple[str, list[str]]] = [
     ),
     (
         "relearn",
-        ["relearn", "run.mcap", "-o", "relearn.mcap", "--max-trials", "200", "--seed", "2"]
-        + [*QUIET, "--writer", "inline", "--rs-prev", "0.9", "--json"],
+        ["relearn", "run.mcap", "-o", "relearn.mcap", "--relearn-trials", "200", "--seed", "2"]
+        + [*QUIET, "--writer", "inline", "--rs-prev", "0.9", "--preset", "paper-strict"]
+        + ["--json"],
     ),
     (
         "adapt",
         ["adapt", "--worlds", "E1,E2", "-o", "adapt", "--seed", "0", "--learn-trials", "200"]
         + ["--reference", "rs", "--relearn-trials", "100", "--eval-trials", "50", *QUIET]
-        + ["--json"],
+        + ["--preset", "paper-strict", "--json"],
     ),
     ("view", ["view", "relearn.mcap", "--save", "view.rrd", "--json"]),
 ]
@@ -237,6 +238,30 @@ def _feed(h: Any, value: Any) -> None:
 EXCLUDED = object()
 
 
+IGNORED: set[str] = set()  # metadata records left out as if never written (--ignore-record)
+
+
+def _without_ignored(records: list[Any]) -> list[Any]:
+    """The records as a file without the IGNORED metadata records would have them: those
+    records and their index entries gone, the counts and group lengths that include
+    them made smaller (an index entry is 29 bytes and its name)."""
+    out, metadata, index_bytes = [], 0, 0
+    for r in records:
+        kind = type(r).__name__
+        if kind in ("Metadata", "MetadataIndex") and r.name in IGNORED:
+            metadata += kind == "Metadata"
+            index_bytes += 29 + len(r.name.encode()) if kind == "MetadataIndex" else 0
+            continue
+        out.append(r)
+    for r in out:
+        kind = type(r).__name__
+        if kind == "Statistics":
+            r.metadata_count -= metadata
+        elif kind == "SummaryOffset" and r.group_opcode == 0x0D:  # the metadata indexes
+            r.group_length -= index_bytes
+    return out
+
+
 def mcap_records(path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
     """(record type, fields) for every record of an MCAP file, as the digest sees them:
     excluded fields are ``EXCLUDED``, metadata stripped of wall-clock keys, file hashes
@@ -245,7 +270,8 @@ def mcap_records(path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
 
     base = path.parent
     with open(path, "rb") as f:
-        for record in StreamReader(f, skip_magic=False).records:
+        records = list(StreamReader(f, skip_magic=False).records)
+        for record in _without_ignored(records) if IGNORED else records:
             name = type(record).__name__
             skip = MCAP_EXCLUDED.get(name, frozenset())
             out: dict[str, Any] = {}
@@ -442,7 +468,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--check", type=Path, help="compare with this stored golden.json")
     ap.add_argument("--write", type=Path, help="store the digests in this file")
     ap.add_argument("--force", action="store_true", help="let --write overwrite")
+    ap.add_argument(
+        "--ignore-record", action="append", default=[], metavar="NAME",
+        help="digest MCAP files as if this metadata record (e.g. navlearn.run) were not in "
+        "them: checks that a change which adds a record leaves every other byte alone",
+    )  # fmt: skip
     a = ap.parse_args(argv)
+    IGNORED.update(a.ignore_record)
     out: Path = a.out.resolve()
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         ap.error(f"--out {a.out} exists and is not an empty folder")

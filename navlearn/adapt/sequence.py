@@ -1,131 +1,36 @@
 """The whole algorithm over a sequence of worlds, and Table 2 (paper sections 4 and 5).
 
 ``adapt``: learn in the first world; in each next world apply P under the change
-monitor, and on a detected change relearn (``navlearn.adapt.relearn``). Every phase is its
-own recording in the run folder; at the end every P_i is applied to every world on the
-evaluation starts (recorded too) and Table 2 is written. ``table`` rebuilds Table 2 from
-the recordings alone. A phase whose recording is already complete is not run again, so
-an interrupted sequence resumes where it stopped.
+monitor, and on a detected change relearn (:mod:`navlearn.adapt.relearn`). Every phase is
+its own recording in the run folder; at the end every P_i is applied to every world on
+the evaluation starts (recorded too) and Table 2 is written. ``table`` rebuilds Table 2
+from the recordings alone. A phase whose recording is already complete is not run again,
+so an interrupted sequence resumes where it stopped.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
+from navlearn.adapt.config import AdaptConfig
+from navlearn.adapt.extensions.cycles import again_suffix, cycles_of
 from navlearn.adapt.monitor import ChangeMonitor
-from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn, relearn_config
+from navlearn.adapt.relearn import NothingToRelearn, relearn, relearn_config
 from navlearn.adapt.relearn_summary import RelearningSummary
+from navlearn.adapt.runfile import AdaptRun, RunFile, claim_folder, noise_name, preset
 from navlearn.errors import RecordingError
-from navlearn.learn.learner import TRAIN_TRIALS, LearnConfig, Progress, evaluate
+from navlearn.learn.learner import LearnConfig, Progress, evaluate
 from navlearn.learn.runs import load_policy, record_application, record_training
 from navlearn.learn.summaries import ApplicationSummary, PhaseSummary, TrainingSummary
+from navlearn.record.recorder import recording_run
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
 
-_R = RelearnConfig  # the relearning's defaults, written once there
 S = TypeVar("S", bound=PhaseSummary)  # the summary of the phase a run folder's file holds
-
-
-@dataclass(frozen=True)
-class AdaptConfig:
-    """The settings of one ``adapt`` run."""
-
-    rs: float = 0.9
-    """success rate that ends learning in the first world (paper: RS)"""
-    learn_trials: int = TRAIN_TRIALS
-    """trial budget of learning in the first world"""
-    learn_min_trials: int | None = None
-    """trials learned at least before RS may end learning (None: the epsilon decay, so that
-    P is the greedy policy of a learner that has stopped exploring; docs/design.md)"""
-    apply_trials: int = 400
-    """trials P is applied in a new world at most, under the monitor"""
-    min_apply: int = 200
-    """trials applied at least, so that RS_c is measured on enough trials"""
-    beta: float = _R.beta
-    """adaptability rate (paper: 0.5)"""
-    k: int = _R.k
-    """decisions before a collision whose states join S_r"""
-    relearn_trials: int = _R.max_trials
-    """trial budget of one relearning"""
-    eval_trials: int = LearnConfig.eval_trials
-    """trials of every evaluation of P_i on E_j"""
-    use_s_u: bool = _R.use_s_u
-    """relearn in S_u too (the paper's rule; off: measured to undo P here, docs/design.md)"""
-    relearn_on: tuple[str, ...] = _R.s_r_from
-    """the outcomes whose last ``k`` states make S_r (SPEC 4: collisions; the paper's
-    words, "the states where it fails to achieve the goal", also cover ``TIMEOUT`` and
-    ``OUT_OF_FIELD``: docs/REPRODUCTION.md measures both)"""
-    widen_on: tuple[str, ...] | None = _R.widen_on
-    """the outcomes of relearning episodes whose last ``k`` states widen S_r between
-    evaluations (None: those of ``relearn_on``)"""
-    values: str = _R.values
-    """where relearning updates Q (``relearning.relearn``'s ``values``): ``s_r`` (SPEC 4)
-    or ``all``"""
-    confirm: int = _R.confirm
-    """evaluations in a row at or above RS_d that stop a relearning (1: SPEC 4)"""
-    fallback_on: tuple[str, ...] = _R.fallback_on
-    """the outcomes S_r is made from when ``relearn_on``'s give none"""
-    widen_stuck: int = _R.widen_stuck
-    """evaluations without a new best after which a relearning widens S_r by its
-    time-outs too (``relearning.relearn``'s ``widen_stuck``; 0: never)"""
-    explore_again: int = _R.explore_again
-    """evaluations without a new best, once epsilon has decayed, after which a relearning
-    explores again (``relearning.relearn``'s ``explore_again``; 0: never)"""
-    cycles: int = 1
-    """apply-and-relearn cycles per world at most (1: one relearning per world). The
-    paper's step 6 goes back to step 3 with the new P, in the world it is in; from the
-    second cycle on the monitor compares P against the same RS_p, the rate in the world
-    before, and RS_d = RS_c + beta (RS_p - RS_c) with the new RS_c (docs/REPRODUCTION.md)"""
-    drop: float = 0.2
-    """the fall of the success rate the change monitor looks for (``ChangeMonitor.drop``)"""
-    reference: str = "previous"
-    """RS_p, the rate the monitor compares P against and eq. (2) relearns towards:
-    ``previous``, the rate P had in the world before (SPEC 4), or ``rs``, the
-    pre-specified rate RS of step 2 ("apply P ... unless RS decreases"), for every world"""
-    judge_drop: float | None = None
-    """judge each relearning on the earlier worlds too: a relearned policy must keep in
-    each of them the rate P had there before this world's first relearning, less this
-    much (``relearning.relearn``'s ``judges``; None: judged in its own world only, as
-    the paper's robot is)"""
-    consolidate: bool = _R.consolidate
-    """with ``judge_drop`` and ``values="all"``: give a candidate that reaches RS_d but
-    misses a floor P's actions back in the relearned states the earlier worlds fail
-    through (``relearning.relearn``'s ``consolidate``)"""
-    rehearse: int = _R.rehearse
-    """with ``judge_drop``: episodes in the earlier worlds before each relearning trial,
-    recorded beside the relearning (``RelearnConfig.rehearse``; 0: none)"""
-    rehearse_by: str = _R.rehearse_by
-    """which earlier world a rehearsal episode runs in (``RelearnConfig.rehearse_by``)"""
-
-    def __post_init__(self) -> None:
-        if self.consolidate and self.judge_drop is None:
-            raise ValueError("consolidate needs judge_drop")
-        if self.rehearse and self.judge_drop is None:
-            raise ValueError("rehearse needs judge_drop: the earlier worlds are its judges")
-        self.relearning()  # RelearnConfig checks the relearning's settings
-
-    def relearning(self) -> RelearnConfig:
-        """The settings of each relearning of the run."""
-        return RelearnConfig(
-            beta=self.beta,
-            k=self.k,
-            max_trials=self.relearn_trials,
-            use_s_u=self.use_s_u,
-            s_r_from=tuple(self.relearn_on),
-            widen_on=None if self.widen_on is None else tuple(self.widen_on),
-            values=self.values,
-            confirm=self.confirm,
-            fallback_on=tuple(self.fallback_on),
-            widen_stuck=self.widen_stuck,
-            explore_again=self.explore_again,
-            consolidate=self.consolidate,
-            rehearse=self.rehearse,
-            rehearse_by=self.rehearse_by,
-        )
 
 
 def _complete(path: Path, kind: type[S]) -> S | None:
@@ -146,21 +51,6 @@ Log = Callable[[str], None]
 ProgressFactory = Callable[[str, int], Progress]
 
 
-def _judges(
-    cfg: AdaptConfig, pol: Any, earlier: list[str], lcfg: LearnConfig
-) -> list[tuple[str, float]]:
-    """The earlier worlds a relearning is judged on, with the floor in each: P's rate
-    there less ``cfg.judge_drop`` (none without ``judge_drop``)."""
-    if cfg.judge_drop is None:
-        return []
-    config = relearn_config(lcfg, cfg.eval_trials)
-    out = []
-    for name in earlier:
-        rate = evaluate(pol.actions, load_world(name), pol.spec, config).success_rate
-        out.append((name, max(0.0, rate - cfg.judge_drop)))
-    return out
-
-
 def adapt(
     worlds: list[str],
     out_dir: str | Path,
@@ -172,196 +62,236 @@ def adapt(
     should_stop: Callable[[], bool] | None = None,
     writer: str = "inline",
     progress: ProgressFactory | None = None,
+    run_file: RunFile | None = None,
 ) -> dict[str, Any]:
     """Run the adaptation algorithm over ``worlds``; Table 2 as a dict (also written).
 
-    ``writer``: where every phase's recording is encoded and written (``Recorder``); the
-    recordings are the same either way. ``progress(label, trials)``, when given, makes the
-    progress callback of each learning, application and relearning phase.
+    ``config``: the method's settings (default: the ``paper`` preset's). ``writer``: where
+    every phase's recording is encoded and written (``Recorder``); the recordings are the
+    same either way. ``progress(label, trials)``, when given, makes the progress callback
+    of each learning, application and relearning phase. ``run_file``: the run as the
+    command line resolved it (default: one made of these arguments), kept in the folder
+    (``run.toml``) and in every recording; a folder made with other settings is refused.
     """
     if len(worlds) < 1:
         raise ValueError("adapt needs at least one world")
-    cfg = config or AdaptConfig()
+    config = config or preset("paper")
     lcfg = learn_config or LearnConfig()
+    if run_file is None:
+        run = AdaptRun(worlds=tuple(worlds), seed=seed, noise=noise_name(lcfg.noise))
+        run_file = RunFile("adapt", run, config)
     if lcfg.noise is None:  # one noise for the whole sequence: the first world's
         lcfg = replace(lcfg, noise=load_world(worlds[0]).noise)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    say = log or (lambda _msg: None)
-    steps: list[dict[str, Any]] = []
+    claim_folder(out, run_file)
+    seq = Sequence(worlds, out, seed, config, lcfg, log, should_stop, writer, progress)
+    with recording_run("adapt", run_file.toml()):
+        return seq.run()
 
-    def stopped() -> bool:
-        return bool(should_stop and should_stop())
 
-    def bar(label: str, trials: int) -> Progress | None:
-        return progress(label, trials) if progress else None
+@dataclass
+class Sequence:
+    """One ``adapt`` run: its worlds, its folder, its settings, and what it has made."""
 
-    # 1-2: learn in the first world until RS or the budget
-    first = out / f"01_learn_{world_slug(worlds[0])}.mcap"
-    res = _complete(first, TrainingSummary)
-    if res is None:
-        say(f"learning in {worlds[0]} until {cfg.rs:.0%} ...")
-        res = record_training(
-            worlds[0],
-            first,
-            seed=seed,
-            trials=cfg.learn_trials,
-            until=cfg.rs,
-            min_trials=(
-                lcfg.epsilon_decay_trials if cfg.learn_min_trials is None else cfg.learn_min_trials
-            ),
-            config=lcfg,
-            force=True,
-            writer=writer,
-            should_stop=should_stop,
-            progress=bar(f"learn {worlds[0]}", cfg.learn_trials),
-        )
-    say(f"P1 from {worlds[0]}: greedy {res.greedy_success_rate:.1%} after {res.trials} trials")
-    policies: list[dict[str, Any]] = [
-        {
-            "label": "P1",
-            "file": first.name,
-            "world": worlds[0],
-            "s_r": None,
-            "trials": res.trials,
-            "rate": res.greedy_success_rate,
-        }
-    ]
-    current = first
-    n = 2
-    for i, w in enumerate(worlds[1:], start=2):
-        if stopped():
-            break
+    worlds: list[str]
+    out: Path
+    seed: int
+    cfg: AdaptConfig
+    lcfg: LearnConfig
+    log: Log | None
+    should_stop: Callable[[], bool] | None
+    writer: str
+    progress: ProgressFactory | None
+    steps: list[dict[str, Any]] = field(default_factory=list)
+    policies: list[dict[str, Any]] = field(default_factory=list)
+    n: int = 2
+    """the number of the next phase's recording"""
+
+    def run(self) -> dict[str, Any]:
+        """SPEC 4: learn in the first world, then apply and relearn in each next; Table 2."""
+        current = self.learn_first()
+        for i, w in enumerate(self.worlds[1:], start=2):
+            if self.stopped():
+                break
+            current = self.world(i, w, current)
+        self.evaluate_all()
+        table = table_from_recordings(self.out)
+        table["steps"] = self.steps
+        table["seed"] = self.seed
+        write_table(table, self.out)
+        return table
+
+    def say(self, msg: str) -> None:
+        if self.log:
+            self.log(msg)
+
+    def stopped(self) -> bool:
+        return bool(self.should_stop and self.should_stop())
+
+    def bar(self, label: str, trials: int) -> Progress | None:
+        return self.progress(label, trials) if self.progress else None
+
+    def learn_first(self) -> Path:
+        """Steps 1-2: learn in the first world until RS or the budget."""
+        cfg, w = self.cfg.learn, self.worlds[0]
+        first = self.out / f"01_learn_{world_slug(w)}.mcap"
+        res = _complete(first, TrainingSummary)
+        if res is None:
+            self.say(f"learning in {w} until {cfg.rs:.0%} ...")
+            res = record_training(
+                w, first, seed=self.seed, trials=cfg.trials, until=cfg.rs,
+                min_trials=(
+                    self.lcfg.epsilon_decay_trials if cfg.min_trials is None else cfg.min_trials
+                ),
+                config=self.lcfg, force=True, writer=self.writer, should_stop=self.should_stop,
+                progress=self.bar(f"learn {w}", cfg.trials),
+            )  # fmt: skip
+        self.say(f"P1 from {w}: greedy {res.greedy_success_rate:.1%} after {res.trials} trials")
+        self.policies.append(
+            {"label": "P1", "file": first.name, "world": w, "s_r": None, "trials": res.trials,
+             "rate": res.greedy_success_rate}
+        )  # fmt: skip
+        return first
+
+    def world(self, i: int, w: str, current: Path) -> Path:
+        """Steps 3-6 in world ``i``: apply P, relearn on a change, again while P falls
+        short (``[cycles]``); the policy the world hands on."""
         step: dict[str, Any] = {"world": w, "relearn": None, "s_r": 0}
         relearned: list[tuple[Path, RelearningSummary]] = []  # (its file, its summary)
         judges: list[tuple[str, float]] | None = None  # made at the first relearning
         before = current  # the policy the world starts with, whose rates are the floors
-        for cycle in range(cfg.cycles):
-            again = "" if cycle == 0 else f"_again{cycle}"
+        for cycle in range(cycles_of(self.cfg.cycles)):
             label = f"P{i - 1}" if cycle == 0 else f"P{i}"
-            # 3: apply P under the monitor
-            app = out / f"{n:02d}_apply_{label}_{world_slug(w)}{again}.mcap"
-            n += 1
-            app_res = _complete(app, ApplicationSummary)
-            if app_res is None:
-                pol = load_policy(current)
-                if cfg.reference == "rs":
-                    ref = cfg.rs
-                elif cycle == 0:
-                    ref = cfg.rs if pol.success_rate is None else pol.success_rate
-                else:
-                    ref = relearned[0][1].rs_p  # the same world: the same previous rate
-                mon = ChangeMonitor(ref, drop=cfg.drop)
-                say(f"applying {label} in {w} under the change monitor ...")
-                app_res = record_application(
-                    w,
-                    pol,
-                    app,
-                    seed=seed + i + 1000 * cycle,
-                    trials=cfg.apply_trials,
-                    config=lcfg,
-                    force=True,
-                    writer=writer,
-                    monitor=mon,
-                    min_trials=cfg.min_apply,
-                    should_stop=should_stop,
-                    progress=bar(f"apply {label} in {w}", cfg.apply_trials),
-                    # what the relearning from this file aims at (its metadata's rs_p)
-                    rs_p=None if cycle == 0 and cfg.reference == "previous" else ref,
-                )
+            app, app_res = self.apply(i, w, cycle, label, current, relearned)
             if cycle == 0:
-                step.update(
-                    apply=app.name,
-                    rs_c=app_res.success_rate,
-                    change_detected=app_res.change_detected,
-                    detected_at=app_res.detected_at,
-                )
-            if stopped():
+                step.update(apply=app.name, rs_c=app_res.success_rate,
+                            change_detected=app_res.change_detected,
+                            detected_at=app_res.detected_at)  # fmt: skip
+            if self.stopped():
                 break
             if not app_res.change_detected:
                 if cycle == 0:
-                    say(f"no change detected in {w}: P{i - 1} carries over as P{i}")
+                    self.say(f"no change detected in {w}: P{i - 1} carries over as P{i}")
                 else:
-                    say(f"P{i} holds in {w}: no drop against RS_p after {cycle} relearning(s)")
+                    self.say(f"P{i} holds in {w}: no drop against RS_p after {cycle} relearning(s)")
                 break
-            # 4-6: relearn around the collisions
-            rel = out / f"{n:02d}_relearn_{world_slug(w)}{again}.mcap"
-            n += 1
+            rel = self.out / f"{self.n:02d}_relearn_{world_slug(w)}{again_suffix(cycle)}.mcap"
+            self.n += 1
             rres = _complete(rel, RelearningSummary)
             if rres is None:
-                say(f"change detected in {w} after {app_res.detected_at} trials; relearning ...")
+                self.say(
+                    f"change detected in {w} after {app_res.detected_at} trials; relearning ..."
+                )
                 if judges is None:
                     # from the world's first policy, also when a resumed run finds its
                     # first relearnings already done
-                    judges = _judges(cfg, load_policy(before), worlds[: i - 1], lcfg)
-                try:
-                    rres = relearn(
-                        app,
-                        rel,
-                        cfg.relearning(),
-                        judges=judges,
-                        seed=seed + 100 + i + 1000 * cycle,
-                        force=True,
-                        writer=writer,
-                        should_stop=should_stop,
-                        learn=relearn_config(lcfg, cfg.eval_trials),
-                        progress=bar(f"relearn {w}", cfg.relearn_trials),
-                    )
-                except NothingToRelearn:
-                    what = "/".join(cfg.relearn_on).lower()
-                    say(f"no {what} episode of {label} in {w}: nothing to relearn, "
-                        f"{label} carries over as P{i}")  # fmt: skip
-                    rres = None
+                    judges = self.judges(load_policy(before), self.worlds[: i - 1])
+                rres = self.relearn(i, w, cycle, label, app, rel, judges)
             if rres is None:
                 break
             current = rel
             relearned.append((rel, rres))
-            say(
+            self.say(
                 f"P{i}: RS_p {rres.rs_p:.1%} RS_c {rres.rs_c:.1%} RS_d {rres.rs_d:.1%}"
-                f" -> {rres.policy_success_rate:.1%} in {rres.trials} trials,"
-                f" |S_r| {rres.s_r}"
+                f" -> {rres.policy_success_rate:.1%} in {rres.trials} trials, |S_r| {rres.s_r}"
             )
             if rres.interrupted:
                 break
+        self.record_step(i, w, step, current, relearned)
+        return current
+
+    def apply(
+        self, i: int, w: str, cycle: int, label: str, current: Path,
+        relearned: list[tuple[Path, RelearningSummary]],
+    ) -> tuple[Path, ApplicationSummary]:  # fmt: skip
+        """Step 3: apply P under the change monitor (recorded)."""
+        mon_cfg = self.cfg.monitor
+        app = self.out / f"{self.n:02d}_apply_{label}_{world_slug(w)}{again_suffix(cycle)}.mcap"
+        self.n += 1
+        app_res = _complete(app, ApplicationSummary)
+        if app_res is not None:
+            return app, app_res
+        pol = load_policy(current)
+        if mon_cfg.reference == "rs":
+            ref = self.cfg.learn.rs
+        elif cycle == 0:
+            ref = self.cfg.learn.rs if pol.success_rate is None else pol.success_rate
+        else:
+            ref = relearned[0][1].rs_p  # the same world: the same previous rate
+        self.say(f"applying {label} in {w} under the change monitor ...")
+        return app, record_application(
+            w, pol, app, seed=self.seed + i + 1000 * cycle, trials=mon_cfg.apply_trials,
+            config=self.lcfg, force=True, writer=self.writer,
+            monitor=ChangeMonitor(ref, drop=mon_cfg.drop), min_trials=mon_cfg.min_apply,
+            should_stop=self.should_stop,
+            progress=self.bar(f"apply {label} in {w}", mon_cfg.apply_trials),
+            # what the relearning from this file aims at (its metadata's rs_p)
+            rs_p=None if cycle == 0 and mon_cfg.reference == "previous" else ref,
+        )  # fmt: skip
+
+    def relearn(
+        self, i: int, w: str, cycle: int, label: str, app: Path, rel: Path,
+        judges: list[tuple[str, float]],
+    ) -> RelearningSummary | None:  # fmt: skip
+        """Steps 4-6: relearn around the failures (None: nothing to relearn)."""
+        try:
+            return relearn(
+                app, rel, self.cfg.relearn, judges=judges,
+                seed=self.seed + 100 + i + 1000 * cycle, force=True, writer=self.writer,
+                should_stop=self.should_stop,
+                learn=relearn_config(self.lcfg, self.cfg.evaluation.trials),
+                progress=self.bar(f"relearn {w}", self.cfg.relearn.trials),
+            )  # fmt: skip
+        except NothingToRelearn:
+            what = "/".join(self.cfg.relearn.s_r_from).lower()
+            self.say(f"no {what} episode of {label} in {w}: nothing to relearn, "
+                     f"{label} carries over as P{i}")  # fmt: skip
+            return None
+
+    def judges(self, pol: Any, earlier: list[str]) -> list[tuple[str, float]]:
+        """The earlier worlds a relearning is judged in, with the floor in each: P's rate
+        there less ``[judges] drop`` (none without ``[judges]``)."""
+        if self.cfg.judges is None:
+            return []
+        config = relearn_config(self.lcfg, self.cfg.evaluation.trials)
+        out = []
+        for name in earlier:
+            rate = evaluate(pol.actions, load_world(name), pol.spec, config).success_rate
+            out.append((name, max(0.0, rate - self.cfg.judges.drop)))
+        return out
+
+    def record_step(
+        self, i: int, w: str, step: dict[str, Any], current: Path,
+        relearned: list[tuple[Path, RelearningSummary]],
+    ) -> None:  # fmt: skip
+        """What world ``i`` did, and the policy P_i it hands on."""
         if relearned:
             first_r = relearned[0][1]
             step.update(
-                relearn=current.name,
-                s_r=_s_r_union([f for f, _ in relearned]),
-                s_r_initial=first_r.s_r_initial,
-                rs_p=first_r.rs_p,
-                rs_d=first_r.rs_d,
+                relearn=current.name, s_r=_s_r_union([f for f, _ in relearned]),
+                s_r_initial=first_r.s_r_initial, rs_p=first_r.rs_p, rs_d=first_r.rs_d,
                 trials=sum(r.trials for _, r in relearned),
-                final=relearned[-1][1].policy_success_rate,
-                reached_rs_d=first_r.reached_rs_d,
+                final=relearned[-1][1].policy_success_rate, reached_rs_d=first_r.reached_rs_d,
                 cycles=len(relearned),
-            )
-        steps.append(step)
-        policies.append(
-            {
-                "label": f"P{i}",
-                "file": current.name,
-                "world": w,
-                "s_r": step.get("s_r"),
-                "trials": step.get("trials"),
-                "rate": step.get("final"),
-            }
-        )
-    # Table 2: every P_i on every E_j, on the evaluation starts, recorded
-    for p in policies:
-        for w in worlds:
-            if stopped():
-                break
-            ev = out / f"eval_{p['label']}_{world_slug(w)}.mcap"
-            if _complete(ev, ApplicationSummary) is None:
-                record_evaluation(
-                    w, out / p["file"], ev, p["label"], cfg.eval_trials, lcfg, writer=writer
-                )
-    table = table_from_recordings(out)
-    table["steps"] = steps
-    table["seed"] = seed
-    write_table(table, out)
-    return table
+            )  # fmt: skip
+        self.steps.append(step)
+        self.policies.append(
+            {"label": f"P{i}", "file": current.name, "world": w, "s_r": step.get("s_r"),
+             "trials": step.get("trials"), "rate": step.get("final")}
+        )  # fmt: skip
+
+    def evaluate_all(self) -> None:
+        """Table 2: every P_i on every E_j, on the evaluation starts, recorded."""
+        for p in self.policies:
+            for w in self.worlds:
+                if self.stopped():
+                    break
+                ev = self.out / f"eval_{p['label']}_{world_slug(w)}.mcap"
+                if _complete(ev, ApplicationSummary) is None:
+                    record_evaluation(
+                        w, self.out / p["file"], ev, p["label"], self.cfg.evaluation.trials,
+                        self.lcfg, writer=self.writer,
+                    )  # fmt: skip
 
 
 def _relearning_of(path: Path) -> str:

@@ -6,38 +6,28 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
 
 import click
 
-from navlearn.adapt.relearn import NothingToRelearn, RelearnConfig, relearn, relearn_config
+from navlearn.adapt.relearn import NothingToRelearn, relearn, relearn_config
 from navlearn.adapt.relearn_summary import RelearningSummary
+from navlearn.adapt.runfile import RunFile, RunFileError, preset_info, preset_names
 from navlearn.adapt.sequence import adapt, table_from_recordings, table_markdown
-from navlearn.cli.app import emit, interrupt_code
+from navlearn.cli.app import UserError, emit, interrupt_code
 from navlearn.cli.options import (
-    adapt_budgets,
-    adapt_config,
-    batch_option,
-    beta_option,
-    budget_option,
-    cycle_options,
+    batch_hidden,
     force_option,
     json_option,
-    noise_option,
-    noise_spec,
     output_option,
     quiet_option,
-    rate_option,
-    s_r_options,
-    seed_option,
-    sequence_option,
-    world_list,
-    writer_option,
+    writer_hidden,
 )
 from navlearn.cli.progress import PhaseBars, ProgressBar
+from navlearn.cli.settings import SETTINGS_EPILOG, settings_options
 from navlearn.cli.simulate import noise_label, stopped_note
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import graceful_stop, rate_text
+from navlearn.sim.noise import NoiseError, NoiseSpec, resolve_noise
 from navlearn.sim.world import load_world
 
 
@@ -62,75 +52,54 @@ def _relearn_lines(s: RelearningSummary, beta: float) -> list[str]:
     ]
 
 
-@click.command("relearn")
-@click.argument("recording", type=click.Path())
-@output_option(
-    "The relearning recording to write (.mcap) [default: beside RECORDING, named "
-    "after it: p1_e2.mcap -> p1_e2_relearned.mcap].",
-    default=None,
+def _noise(value: str | None) -> NoiseSpec | None:
+    """A run file's noise (checked where it is read: a bad file is one line)."""
+    try:
+        return resolve_noise(value)
+    except NoiseError as exc:
+        raise UserError(f"noise: {exc}") from None
+
+
+RECORDING_HELP = (
+    "The relearning recording to write (.mcap) [default: beside RECORDING, named after it: "
+    "p1_e2.mcap -> p1_e2_relearned.mcap]."
 )
-@beta_option("Adaptability rate: RS_d = RS_c + beta (RS_p - RS_c).")
-@budget_option("--k", RelearnConfig.k, "Decisions before a collision whose states join S_r.")
-@budget_option("--max-trials", RelearnConfig.max_trials)
-@click.option("--world", default=None, help="Relearn in this world (default: the recording's).")
-@rate_option("--rs-prev", "RS_p, when the lineage does not hold it.")
-@click.option(
-    "--s-u/--no-s-u",
-    "use_s_u",
-    default=RelearnConfig.use_s_u,
-    show_default=True,
-    help="Also learn in S_u, the never-experienced states (the paper's rule; off by "
-    "default, docs/design.md).",
-)
+
+
+@click.command("relearn", epilog=SETTINGS_EPILOG.format(kind="relearn"))
+@click.argument("recording", type=click.Path(), required=False)
+@output_option(RECORDING_HELP, default=None)
+@settings_options("relearn", shown=("--seed", "--noise"))
 @force_option
-@seed_option()
 @json_option
 @quiet_option
-@noise_option("that of RECORDING")
-@batch_option
-@s_r_options
-@writer_option
+@batch_hidden
+@writer_hidden
 def relearn_cmd(
-    recording: str,
+    recording: str | None,
     output: str | None,
-    beta: float,
-    k: int,
-    max_trials: int,
-    world: str | None,
-    rs_prev: float | None,
-    use_s_u: bool,
+    run_file: RunFile,
     force: bool,
-    seed: int,
     as_json: bool,
     quiet: bool,
-    noise: str | None,
     batch: str,
-    s_r: dict[str, Any],
     writer: str,
 ) -> None:
     """The adaptation step: relearn P around its collisions, from a recording of P in a world."""
+    if recording is None:
+        raise UserError("missing RECORDING: the recording of P applied in a world to relearn")
     if output is None:
         src = Path(recording)
         output = str(src.with_name(f"{src.stem}_relearned.mcap"))
-    s_r["s_r_from"] = s_r.pop("relearn_on")  # RelearnConfig's name for it
-    config = RelearnConfig(beta=beta, k=k, max_trials=max_trials, use_s_u=use_s_u, **s_r)
-    bar = ProgressBar(max_trials, "relearn", quiet)
+    run, config = run_file.run, run_file.config
+    bar = ProgressBar(config.trials, "relearn", quiet)
     try:
         with graceful_stop() as flag:
             s = relearn(
-                recording,
-                output,
-                config,
-                world=world,
-                rs_prev=rs_prev,
-                seed=seed,
-                force=force,
-                progress=bar,
-                should_stop=flag,
-                writer=writer,
-                noise=noise_spec(noise),
-                learn=relearn_config(LearnConfig(batch=batch == "on")),
-            )
+                recording, output, config, world=run.world, rs_prev=run.rs_prev, seed=run.seed,
+                force=force, progress=bar, should_stop=flag, writer=writer,
+                noise=_noise(run.noise), learn=relearn_config(LearnConfig(batch=batch == "on")),
+            )  # fmt: skip
     except NothingToRelearn as exc:
         bar.close()
         emit({"nothing_to_relearn": True, "reason": str(exc)}, as_json, [f"navlearn: {exc}"])
@@ -138,59 +107,47 @@ def relearn_cmd(
     finally:
         bar.close()
     stopped_note(s)
-    emit(s.to_dict(), as_json, _relearn_lines(s, beta))
+    emit(s.to_dict(), as_json, _relearn_lines(s, config.beta))
     if s.interrupted:
         sys.exit(interrupt_code(flag))
 
 
-@click.command("adapt")
-@sequence_option("The sequence of worlds, comma-separated.")
-@output_option("The run folder (resumed if it exists).", folder=True)
-@seed_option()
-@beta_option()
-@adapt_budgets("--learn-trials", "--relearn-trials", "--eval-trials")
-@s_r_options
-@cycle_options
+@click.command("adapt", epilog=SETTINGS_EPILOG.format(kind="adapt"))
+@output_option("The run folder (resumed if it exists).", folder=True, required=False)
+@settings_options("adapt", shown=("--worlds", "--seed", "--noise"))
 @click.option("--json", "as_json", is_flag=True, help="Print Table 2 as JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress messages.")
-@noise_option("the first world's own: its [noise] table, else default")
-@batch_option
-@writer_option
+@batch_hidden
+@writer_hidden
 def adapt_cmd(
-    worlds: str,
-    output: str,
-    seed: int,
-    beta: float,
-    budgets: dict[str, int],
-    s_r: dict[str, Any],
-    cycle: dict[str, Any],
+    output: str | None,
+    run_file: RunFile,
     as_json: bool,
     quiet: bool,
-    noise: str | None,
     batch: str,
     writer: str,
 ) -> None:
     """The whole algorithm over a sequence of worlds; writes Table 2 into the run folder."""
-    names = world_list(worlds)
+    if not output:
+        raise UserError("missing -o/--output: the run folder to write (or resume)")
+    run, cfg = run_file.run, run_file.config
+    names = list(run.worlds)
     for w in names:
         load_world(w)  # unknown worlds fail before any work
-    cfg = adapt_config(beta=beta, **budgets, **s_r, **cycle)
+    noise = _noise(run.noise)
     bars = PhaseBars(quiet)
     try:
         with graceful_stop() as flag:
             table = adapt(
-                names,
-                output,
-                seed=seed,
-                config=cfg,
+                names, output, seed=run.seed, config=cfg,
                 learn_config=LearnConfig(
-                    eval_trials=cfg.eval_trials, noise=noise_spec(noise), batch=batch == "on"
+                    eval_trials=cfg.evaluation.trials, noise=noise, batch=batch == "on"
                 ),
-                log=None if quiet else bars.echo,
-                should_stop=flag,
-                writer=writer,
-                progress=bars.progress,
-            )
+                log=None if quiet else bars.echo, should_stop=flag, writer=writer,
+                progress=bars.progress, run_file=run_file,
+            )  # fmt: skip
+    except RunFileError as exc:
+        raise UserError(str(exc)) from None
     finally:
         bars.close()
     if flag.requested:
@@ -198,6 +155,19 @@ def adapt_cmd(
     emit(table, as_json, [table_markdown(table), f"wrote {output}/table2.md and table2.json"])
     if flag.requested:
         sys.exit(interrupt_code(flag))
+
+
+@click.command("presets")
+@json_option
+def presets_cmd(as_json: bool) -> None:
+    """The named settings (--preset NAME): what each is and what it needs."""
+    rows = {name: preset_info(name) for name in preset_names()}
+    lines = []
+    for name, info in rows.items():
+        default = " (the default)" if name == "paper" else ""
+        lines += [f"{name}{default}: {info['about']}", f"  needs {info['needs']}"]
+    lines.append("navlearn adapt --preset NAME --print-config shows every setting of one")
+    emit(rows, as_json, lines)
 
 
 @click.command("table")

@@ -65,6 +65,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "navlearn.cli.view:plot_group",
         "Figures from recordings and tables, as PNG (matplotlib).",
     ),
+    "presets": (
+        "navlearn.cli.adapt:presets_cmd",
+        "The named settings (--preset NAME): what each is and what it needs.",
+    ),
     "rebuild": (
         "navlearn.cli.recordings:rebuild_cmd",
         "Rebuild the Q-table from recordings alone (faithful replay, or --offline batch).",

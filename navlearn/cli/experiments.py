@@ -15,25 +15,19 @@ from typing import Any
 import click
 from click.core import ParameterSource
 
-from navlearn.adapt.relearn import RelearnConfig
-from navlearn.adapt.sequence import AdaptConfig
+from navlearn.adapt.runfile import RunFile, RunFileError, claim_folder
 from navlearn.cli.app import UserError
 from navlearn.cli.options import (
-    adapt_budgets,
-    adapt_config,
+    batch_hidden,
     batch_option,
-    beta_option,
     budget_option,
     bundle,
-    cycle_options,
     default_of,
     noise_option,
     noise_spec,
     output_option,
-    s_r_options,
-    sequence_option,
-    world_list,
 )
+from navlearn.cli.settings import SETTINGS_EPILOG, settings_options
 from navlearn.experiments.baselines import run_baselines
 from navlearn.experiments.features import (
     DIRECTION_FEATURES,
@@ -112,25 +106,27 @@ class Sweep:
         click.echo(f"wrote {made} in {out}")
 
 
+workers_option = click.option(
+    "--workers",
+    type=click.IntRange(1, 1024),  # processes on this machine
+    default=None,
+    help="Local worker processes [default: the CPUs this process may use; 1 runs in this process].",
+)
+ray_option = click.option(
+    "--ray",
+    "ray_address",
+    default=None,
+    metavar="ADDRESS",
+    help="Run the jobs as Ray tasks on this cluster ('auto', 'ray://host:10001', or "
+    "'local' to start one here); needs navlearn[ray] and a folder the nodes share.",
+)
 sweep_options = bundle(
     "sweep",
     Sweep,
     output_option("The experiment folder (resumed if it exists).", folder=True),
     budget_option("--seeds", 5, "Seeds 0..N-1."),
-    click.option(
-        "--workers",
-        type=click.IntRange(1, 1024),  # processes on this machine
-        default=None,
-        help="Local worker processes [default: the CPUs this process may use; 1 runs in this process].",
-    ),
-    click.option(
-        "--ray",
-        "ray_address",
-        default=None,
-        metavar="ADDRESS",
-        help="Run the jobs as Ray tasks on this cluster ('auto', 'ray://host:10001', or "
-        "'local' to start one here); needs navlearn[ray] and a folder the nodes share.",
-    ),
+    workers_option,
+    ray_option,
     budget_option(
         "--eval-trials",
         LearnConfig.eval_trials,
@@ -165,61 +161,64 @@ def _command_line() -> str:
     return shlex.join(parts)
 
 
-@experiment_group.command("table2")
-@sweep_options
-@sequence_option("The sequence.")
-@adapt_budgets("--learn-trials", "--relearn-trials", "--apply-trials")
-@beta_option()
-@s_r_options
-@cycle_options
-def experiment_table2(
-    sweep: Sweep,
-    worlds: str,
-    budgets: dict[str, int],
-    beta: float,
-    s_r: dict[str, Any],
-    cycle: dict[str, Any],
-) -> None:
-    """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
-    cfg = adapt_config(
-        **budgets, eval_trials=sweep.eval_trials, beta=beta, **s_r, **cycle,
-        min_apply=min(AdaptConfig.min_apply, budgets["apply_trials"]),
+# the options of a sweep of the method, whose seeds, noise and evaluations are its run file's
+method_sweep_options = bundle(
+    "how",
+    dict,
+    output_option("The experiment folder (resumed if it exists).", folder=True, required=False),
+    workers_option,
+    ray_option,
+    click.option("--json", "as_json", is_flag=True, help="Print the aggregate as JSON."),
+    click.option("--quiet", "-q", is_flag=True, help="No line per finished job."),
+    batch_hidden,
+)
+
+
+def method_sweep(how: dict[str, Any], run_file: RunFile) -> Sweep:
+    """The sweep of a method's run file: its seeds, noise and evaluations."""
+    if not how["output"]:
+        raise UserError("missing -o/--output: the experiment folder to write (or resume)")
+    return Sweep(
+        seeds=run_file.run.seeds, eval_trials=run_file.config.evaluation.trials,
+        noise=run_file.run.noise, **how,
     )  # fmt: skip
+
+
+@experiment_group.command("table2", epilog=SETTINGS_EPILOG.format(kind="experiment table2"))
+@method_sweep_options
+@settings_options("table2", shown=("--seeds", "--worlds"))
+def experiment_table2(how: dict[str, Any], run_file: RunFile) -> None:
+    """Table 2: adapt over the worlds for every seed; mean and spread of every cell."""
+    sweep = method_sweep(how, run_file)
+    try:
+        claim_folder(Path(sweep.output), run_file)
+    except RunFileError as exc:
+        raise UserError(str(exc)) from None
     sweep.run(
-        "table2", run_table2, worlds=world_list(worlds), config=cfg,
+        "table2", run_table2, worlds=list(run_file.run.worlds), config=run_file.config,
         learn_config=sweep.learn_config(),
     )  # fmt: skip
 
 
-@experiment_group.command("transfer")
-@sweep_options
-@budget_option("--learn-trials", AdaptConfig.learn_trials, "Budget of P1's learning in E1.")
-@budget_option(
-    "--relearn-trials", AdaptConfig.relearn_trials, "Budget of the relearning in E2 (case 2)."
-)
+@experiment_group.command("transfer", epilog=SETTINGS_EPILOG.format(kind="experiment transfer"))
+@method_sweep_options
+@settings_options("table2", shown=("--seeds", "--learn-trials", "--relearn-trials"))
 @budget_option("--scratch-trials", TRAIN_TRIALS, "Budget of learning in E2 from scratch (case 1).")
 @budget_option(
-    "--eval-every",
-    RelearnConfig.batch,
-    "Trials between the evaluations of case 1 (as the relearning's batch).",
+    "--eval-every", 100, "Trials between the evaluations of case 1 (as the relearning's batch)."
 )
-@s_r_options
 def experiment_transfer(
-    sweep: Sweep,
-    learn_trials: int,
-    relearn_trials: int,
-    scratch_trials: int,
-    eval_every: int,
-    s_r: dict[str, Any],
+    how: dict[str, Any], run_file: RunFile, scratch_trials: int, eval_every: int
 ) -> None:
-    """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %)."""
-    cfg = adapt_config(
-        learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=sweep.eval_trials,
-        **s_r,
-    )  # fmt: skip
+    """Trials to the rate RS_d in E2: from scratch vs. P1 + relearning (paper: 35 %).
+    The pair of worlds is the first two of --worlds (E1, E2)."""
+    sweep = method_sweep(how, run_file)
+    worlds = list(run_file.run.worlds)
+    if len(worlds) < 2:
+        raise UserError("--worlds: transfer needs two worlds, the first and the second")
     sweep.run(
-        "transfer", run_transfer, config=cfg, scratch_trials=scratch_trials,
-        eval_every=eval_every, learn_config=sweep.learn_config(),
+        "transfer", run_transfer, config=run_file.config, scratch_trials=scratch_trials,
+        eval_every=eval_every, learn_config=sweep.learn_config(), worlds=worlds[:2],
     )  # fmt: skip
 
 
@@ -279,22 +278,14 @@ def experiment_features(
     )  # fmt: skip
 
 
-@experiment_group.command("baselines")
-@sweep_options
-@sequence_option("The sequence.")
-@budget_option("--learn-trials", AdaptConfig.learn_trials, "Budget of every learning from scratch.")
-@budget_option(
-    "--relearn-trials", AdaptConfig.relearn_trials, "Budget of naive transfer in every new world."
-)
+@experiment_group.command("baselines", epilog=SETTINGS_EPILOG.format(kind="experiment baselines"))
+@method_sweep_options
+@settings_options("table2", shown=("--seeds", "--worlds", "--learn-trials", "--relearn-trials"))
 @click.option("--no-record", is_flag=True, help="Do not record the evaluations.")
-def experiment_baselines(
-    sweep: Sweep, worlds: str, learn_trials: int, relearn_trials: int, no_record: bool
-) -> None:
+def experiment_baselines(how: dict[str, Any], run_file: RunFile, no_record: bool) -> None:
     """Naive transfer and one policy per world: retention on earlier worlds, memory."""
-    cfg = adapt_config(
-        learn_trials=learn_trials, relearn_trials=relearn_trials, eval_trials=sweep.eval_trials
-    )
+    sweep = method_sweep(how, run_file)
     sweep.run(
-        "baselines", run_baselines, worlds=world_list(worlds), config=cfg,
+        "baselines", run_baselines, worlds=list(run_file.run.worlds), config=run_file.config,
         record=not no_record, learn_config=sweep.learn_config(),
     )  # fmt: skip

@@ -1,9 +1,9 @@
 """The options several commands share, and :func:`bundle`, which hands a group of them to a
 command as one argument.
 
-Every default a library config holds is read from it (``LearnConfig``, ``RelearnConfig``,
-``AdaptConfig``, the budgets of ``navlearn.learn.learner``), so the help shows the
-library's own values and there is one place where each is written.
+Every default a library config holds is read from it (``LearnConfig``, the budgets of
+``navlearn.learn.learner``), so the help shows the library's own values and there is one
+place where each is written; the method's settings are :mod:`navlearn.cli.settings`'.
 """
 
 from __future__ import annotations
@@ -14,14 +14,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import click
-from click.core import ParameterSource
 
-from navlearn.adapt.presets import PRESETS
-from navlearn.adapt.rehearse import BY
-from navlearn.adapt.relearn import RelearnConfig
-from navlearn.adapt.sequence import AdaptConfig
 from navlearn.cli.app import COUNT, SEED, Finite, UserError
-from navlearn.codes import FAILURES
 from navlearn.learn.learner import LearnConfig
 from navlearn.sim.noise import NoiseError, NoiseSpec, resolve_noise
 from navlearn.sim.world import BUILTIN_WORLDS
@@ -64,16 +58,6 @@ def bundle(name: str, build: Callable[..., Any], *options: Callable) -> Callable
     return decorate
 
 
-def outcomes(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
-    """A comma-separated list of failures (collided, timeout, out_of_field), checked."""
-    names = tuple(dict.fromkeys(v.strip().upper() for v in value.split(",") if v.strip()))
-    bad = [n for n in names if n not in FAILURES]
-    if bad or not names:
-        what = ", ".join(b.lower() for b in bad) or repr(value)
-        raise click.BadParameter(f"{what}: choose from {', '.join(f.lower() for f in FAILURES)}")
-    return names
-
-
 def sequence_option(help: str) -> Callable:
     """--worlds: a sequence of worlds, comma-separated (read with :func:`world_list`)."""
     return click.option("--worlds", default=WORLDS, show_default=True, help=help)
@@ -90,25 +74,6 @@ def world_list(worlds: str) -> list[str]:
     if not names:
         raise UserError("--worlds needs at least one world")
     return names
-
-
-def adapt_config(**kw: Any) -> AdaptConfig:
-    """An AdaptConfig of the given options (None: the config's default), with
-    --consolidate's check said in the options' names. ``preset`` (a name of
-    ``adapt.presets.PRESETS``) sets the options the command line left at their
-    defaults."""
-    preset = kw.pop("preset", None)
-    if preset is not None:
-        ctx = click.get_current_context(silent=True)
-        for name, value in PRESETS[preset].items():
-            source = ctx.get_parameter_source(name) if ctx is not None else None
-            if source in (None, ParameterSource.DEFAULT, ParameterSource.DEFAULT_MAP):
-                kw[name] = value
-    if kw.get("consolidate") and (kw.get("judge_drop") is None or kw.get("values") != "all"):
-        raise UserError("--consolidate needs --judge-drop and --values all")
-    if kw.get("rehearse") and kw.get("judge_drop") is None:
-        raise UserError("--rehearse needs --judge-drop (the earlier worlds it rehearses)")
-    return AdaptConfig(**{k: v for k, v in kw.items() if v is not None})
 
 
 def _noise_value(_ctx: Any, _param: Any, value: str | None) -> str | None:
@@ -152,6 +117,15 @@ batch_option = shown(
     "Evaluate and apply fixed policies with the batched simulator (all starts at "
     "once, the same episodes) or, off, with the scalar pymunk env one episode at a time.",
 )
+# how a method's run runs (the same recordings either way), hidden from its short --help
+batch_hidden = shown(
+    "--batch", click.Choice(["on", "off"]), "on", "The batched simulator for evaluations.",
+    hidden=True,
+)  # fmt: skip
+writer_hidden = shown(
+    "--writer", click.Choice(["auto", "inline", "process"]), "auto",
+    "Where episodes are encoded and written.", hidden=True,
+)  # fmt: skip
 json_option = click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 force_option = click.option("--force", is_flag=True, help="Overwrite an existing recording.")
@@ -173,21 +147,6 @@ def output_option(help: str, folder: bool = False, **kw: Any) -> Callable:
     kw.setdefault("required", "default" not in kw)
     path = click.Path(file_okay=False) if folder else click.Path(dir_okay=False)
     return click.option("-o", "--output", "output", type=path, help=help, **kw)
-
-
-def adapt_budgets(*names: str) -> Callable:
-    """Budget options whose defaults are AdaptConfig's fields of the same names; as
-    ``budgets``, a dict of those names."""
-    fields = [name[2:].replace("-", "_") for name in names]
-    options = [
-        budget_option(n, getattr(AdaptConfig, f)) for n, f in zip(names, fields, strict=True)
-    ]
-    return bundle("budgets", dict, *options)
-
-
-def beta_option(help: str | None = None) -> Callable:
-    """--beta, the adaptability rate of eq. (2)."""
-    return shown("--beta", Finite(0, 1), RelearnConfig.beta, help)
 
 
 def seed_option(help: str | None = None) -> Callable:
@@ -228,138 +187,3 @@ def recorded_options(noise_default: str) -> Callable:
         quiet_option,
         writer_option,
     )
-
-
-def values_option(default: str) -> Callable:
-    """--values: where relearning updates Q (relearning.relearn's ``values``)."""
-    return shown(
-        "--values",
-        click.Choice(["s_r", "all"]),
-        default,
-        "Where relearning updates Q: s_r (SPEC 4: only in S_r and S_u) or all (also "
-        "Q(s, P(s)) elsewhere, so relearned states bootstrap from what P's actions are "
-        "worth in this world; the policy still changes only in S_r and S_u, and "
-        "q_policy.npy is handed on; docs/REPRODUCTION.md).",
-    )
-
-
-# --relearn-on and --widen-on: which failures make S_r, and which widen it; --values: where
-# the relearning updates Q; --confirm: when it stops; --fallback-on: S_r when there are no
-# collisions; as ``s_r``, a dict of AdaptConfig's names
-s_r_options = bundle(
-    "s_r",
-    dict,
-    click.option(
-        "--relearn-on",
-        default=",".join(RelearnConfig.s_r_from).lower(),
-        show_default=True,
-        callback=outcomes,
-        help="The failures whose last k states make S_r, comma-separated: collided "
-        "(SPEC 4), timeout, out_of_field (the paper's 'states where it fails').",
-    ),
-    click.option(
-        "--widen-on",
-        default=None,
-        callback=lambda c, p, v: None if v is None else outcomes(c, p, v),
-        help="The failures of relearning episodes whose last k states widen S_r between "
-        "evaluations [default: those of --relearn-on].",
-    ),
-    values_option(RelearnConfig.values),
-    budget_option(
-        "--confirm",
-        RelearnConfig.confirm,
-        "Stop relearning once this many evaluations in a row reach RS_d (1: the "
-        f"first, SPEC 4; an evaluation on {LearnConfig.eval_trials} starts is about +-2 "
-        "points).",
-    ),
-    click.option(
-        "--fallback-on",
-        default=None,
-        callback=lambda c, p, v: () if v is None else outcomes(c, p, v),
-        help="The failures whose last k states make S_r when those of --relearn-on give "
-        "none (e.g. timeout: a world P fails only by looping) [default: none].",
-    ),
-    shown(
-        "--widen-stuck",
-        click.IntRange(0, 10_000),
-        RelearnConfig.widen_stuck,
-        "After this many evaluations in a row without a new best, widen S_r by the "
-        "relearning's time-outs too (0: never).",
-    ),
-    shown(
-        "--explore-again",
-        click.IntRange(0, 10_000),
-        RelearnConfig.explore_again,
-        "Once epsilon has decayed, after this many evaluations in a row without a new "
-        "best, start the relearning's exploration schedule again (0: never).",
-    ),
-)
-
-# --preset: named settings; --cycles, --drop and --reference: how often a world is
-# relearned, the fall that is a change, and the rate it is a fall from; --judge-drop: what
-# it must keep elsewhere, and --consolidate and --rehearse: how; as ``cycle``, a dict of
-# AdaptConfig's names (and ``preset``, for adapt_config)
-cycle_options = bundle(
-    "cycle",
-    dict,
-    click.option(
-        "--preset",
-        type=click.Choice(list(PRESETS)),
-        default=None,
-        help="Named settings (navlearn/adapt/presets.py): paper (SPEC 4, the defaults) "
-        "or rehearsed (what meets Table 2's targets under noise; not the paper's method, "
-        "docs/REPRODUCTION.md). An option given beside it wins.",
-    ),
-    shown(
-        "--cycles",
-        click.IntRange(1, 100),
-        AdaptConfig.cycles,
-        "Apply-and-relearn cycles per world at most: after a relearning, P is applied "
-        "in the same world again under the monitor, against the same RS_p, and relearned "
-        "while it still falls short (the paper's step 6, 'go to 3').",
-    ),
-    shown(
-        "--drop",
-        Finite(0.01, 0.99),
-        AdaptConfig.drop,
-        "The fall of the success rate below RS_p that the change monitor looks for.",
-    ),
-    shown(
-        "--reference",
-        click.Choice(["previous", "rs"]),
-        AdaptConfig.reference,
-        "RS_p, the rate the monitor compares P against and relearning aims at: "
-        "previous (the rate P had in the world before, SPEC 4) or rs (the pre-specified "
-        "rate RS that ended learning in the first world, for every world).",
-    ),
-    rate_option(
-        "--judge-drop",
-        "Judge each relearning on the earlier worlds too: the relearned policy must "
-        "keep in each the rate P had there less this much, or rank below one that does "
-        "(not the paper's method; docs/REPRODUCTION.md) [default: its own world only].",
-    ),
-    click.option(
-        "--consolidate",
-        is_flag=True,
-        default=AdaptConfig.consolidate,
-        help="With --judge-drop and --values all: when a relearned policy reaches RS_d "
-        "but misses a floor, give P's action back, a few states at a time, to the "
-        "relearned states the earlier worlds fail through, while RS_d holds (not the "
-        "paper's method; docs/REPRODUCTION.md).",
-    ),
-    shown(
-        "--rehearse",
-        click.IntRange(0, 100),
-        AdaptConfig.rehearse,
-        "With --judge-drop: episodes in the earlier worlds before each relearning "
-        "trial, learned by the same agent and recorded beside the relearning, one "
-        "recording per world (not the paper's method; docs/REPRODUCTION.md).",
-    ),
-    shown(
-        "--rehearse-by",
-        click.Choice(list(BY)),
-        AdaptConfig.rehearse_by,
-        "Which earlier world a rehearsal episode runs in: drawn by how far each fell "
-        "below its floor at the last evaluation (in turn when none did), or in turn.",
-    ),
-)

@@ -23,7 +23,6 @@ from navlearn.cli.options import (
     recorded_options,
     seed_option,
     shown,
-    values_option,
 )
 from navlearn.cli.progress import PhaseBars, ProgressBar
 from navlearn.experiments import demo  # demo.run_demo looked up at each run: tests stub it
@@ -190,7 +189,13 @@ def run_cmd(world: str, policy: str, trials: int, run: Recorded) -> None:
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object at the end.")
 @click.option("--force", is_flag=True, help="Overwrite the files of an earlier demo.")
-@values_option(default_of(demo.run_demo, "values"))
+@click.option(
+    "--preset",
+    default="paper",
+    show_default=True,
+    metavar="NAME",
+    help="The relearning's settings, as navlearn relearn --preset (navlearn presets).",
+)
 @noise_option("E1's own: default")
 def demo_cmd(
     output: str,
@@ -198,7 +203,7 @@ def demo_cmd(
     quiet: bool,
     as_json: bool,
     force: bool,
-    values: str,
+    preset: str,
     noise: str | None,
 ) -> None:
     """The whole loop on the built-in worlds: learn, apply, relearn, view, plot."""
@@ -213,7 +218,7 @@ def demo_cmd(
                 should_stop=flag,
                 progress=bars.progress,
                 noise=noise_spec(noise),
-                values=values,
+                preset_name=preset,
             )
     finally:
         bars.close()

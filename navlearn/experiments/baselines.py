@@ -15,8 +15,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Unpack
 
+from navlearn.adapt.config import AdaptConfig
 from navlearn.adapt.relearn import RELEARN_CONFIG
-from navlearn.adapt.sequence import AdaptConfig, record_evaluation
+from navlearn.adapt.sequence import record_evaluation
 from navlearn.experiments.defaults import WORLDS, adapt_configs
 from navlearn.experiments.runner import (
     RESULT,
@@ -26,7 +27,7 @@ from navlearn.experiments.runner import (
     run_sweep,
     seed_jobs,
 )
-from navlearn.experiments.stats import pct, pm, report_head, stats, table, text
+from navlearn.experiments.stats import pct, pm, report_head, setting_of, stats, table, text
 from navlearn.learn.learner import LearnConfig, evaluate
 from navlearn.learn.runs import load_policy, record_training
 from navlearn.sim.world import load_world
@@ -68,11 +69,11 @@ def baselines_job(
         }
 
     # learning from scratch exactly as adapt learns P1 (the same floor under RS's stop)
-    floor = config.learn_min_trials
+    floor = config.learn.min_trials
     errors: dict[str, str] = {}  # policies that could not be made (reported, not retried)
     scratch = {
-        "trials": config.learn_trials,
-        "until": config.rs,
+        "trials": config.learn.trials,
+        "until": config.learn.rs,
         "config": learn_config,
         "min_trials": learn_config.epsilon_decay_trials if floor is None else floor,
     }
@@ -85,8 +86,8 @@ def baselines_job(
                 f"N{i + 1}",
                 f"naive_N{i + 1}_{names[i]}.mcap",
                 seed=seed + 101 + i,
-                trials=config.relearn_trials,
-                until=config.rs,
+                trials=config.relearn.trials,
+                until=config.learn.rs,
                 config=naive_config,
                 init=out_dir / naive[-1]["file"],
             )
@@ -118,13 +119,15 @@ def baselines_job(
                     out_dir / p["file"],
                     out_dir / f"eval_{p['label']}_{names[j]}.mcap",
                     p["label"],
-                    config.eval_trials,
+                    config.evaluation.trials,
                     learn_config,
                 )
                 rates[(p["file"], j)] = r.success_rate
             else:
                 pol = load_policy(out_dir / p["file"])
-                ev = evaluate(pol.actions, loaded[j], pol.spec, learn_config, config.eval_trials)
+                ev = evaluate(
+                    pol.actions, loaded[j], pol.spec, learn_config, config.evaluation.trials
+                )
                 rates[(p["file"], j)] = ev.success_rate
             if stop():
                 raise JobInterrupted(p["file"])
@@ -229,13 +232,13 @@ def baselines_markdown(agg: dict[str, Any], command: str = "") -> str:
         "Baselines: what each approach keeps of earlier worlds, and its memory",
         agg["seeds"],
         "; success rates [%] on the fixed evaluation starts "
-        f"({cfg.get('eval_trials')} trials per cell), mean ± sample std over seeds.",
+        f"({setting_of(cfg, 'evaluation.trials')} trials per cell), mean ± sample std over seeds.",
         command,
     )
     out += [
-        f"Budgets: learning from scratch until {pct(cfg.get('rs'), 0)} % or "
-        f"{cfg.get('learn_trials')} trials; naive transfer until {pct(cfg.get('rs'), 0)} % or "
-        f"{cfg.get('relearn_trials')} trials per world, with the relearning's exploration "
+        f"Budgets: learning from scratch until {pct(setting_of(cfg, 'learn.rs'), 0)} % or "
+        f"{setting_of(cfg, 'learn.trials')} trials; naive transfer until {pct(setting_of(cfg, 'learn.rs'), 0)} % or "
+        f"{setting_of(cfg, 'relearn.trials')} trials per world, with the relearning's exploration "
         "(no start curriculum, epsilon "
         f"{prm.get('naive_config', {}).get('epsilon_start')} -> "
         f"{prm.get('naive_config', {}).get('epsilon_end')}) but no restriction to S_r and S_u.",
@@ -301,7 +304,7 @@ def run_baselines(
     config, learn_config = adapt_configs(config, learn_config)
     # the relearning's exploration and evaluation cadence, without its restriction
     naive_config = naive_config or replace(
-        RELEARN_CONFIG, eval_every=250, eval_trials=config.eval_trials
+        RELEARN_CONFIG, eval_every=250, eval_trials=config.evaluation.trials
     )
     seeds = list(seeds)
     params = {

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from navlearn.adapt.sequence import AdaptConfig
+from navlearn.adapt.config import AdaptConfig
+from navlearn.adapt.runfile import preset
 from navlearn.learn.learner import LearnConfig
 from navlearn.sim.noise import DEFAULT as DEFAULT_NOISE
 
@@ -26,6 +27,7 @@ def adapt_configs(
     config: AdaptConfig | None, learn_config: LearnConfig | None
 ) -> tuple[AdaptConfig, LearnConfig]:
     """The adaptation and learning configurations, defaulted as ``navlearn adapt`` does
-    (learning evaluates on as many trials as adaptation)."""
-    config = config or AdaptConfig()
-    return config, with_sweep_noise(learn_config or LearnConfig(eval_trials=config.eval_trials))
+    (the ``paper`` preset; learning evaluates on as many trials as adaptation)."""
+    config = config or preset("paper")
+    eval_trials = config.evaluation.trials
+    return config, with_sweep_noise(learn_config or LearnConfig(eval_trials=eval_trials))

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from navlearn.adapt.relearn import RelearnConfig, relearn
+from navlearn.adapt.relearn import relearn
 from navlearn.adapt.relearn_summary import RelearningSummary
+from navlearn.adapt.runfile import preset
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import rate_text, record_application, record_training
 from navlearn.learn.summaries import ApplicationSummary, TrainingSummary
@@ -47,7 +49,7 @@ def run_demo(
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[str, int], Any] | None = None,
     noise: NoiseSpec | None = None,
-    values: str = "all",
+    preset_name: str = "paper",
 ) -> dict[str, Any]:
     """Run the demo; what it wrote, and the figures of each step.
 
@@ -56,9 +58,9 @@ def run_demo(
     has ``interrupted`` true and lists only the files written so far.
 
     ``noise``: the robot's noise in every step (None: E1's own, the default); the later
-    steps take it from the recordings they start from, as the commands do. ``values``:
-    where the relearning updates Q (``relearning.relearn``; ``all`` here, the change that
-    lets it work under noise, docs/REPRODUCTION.md)."""
+    steps take it from the recordings they start from, as the commands do.
+    ``preset_name``: the relearning's settings, those of ``navlearn relearn --preset``."""
+    config = replace(preset(preset_name).relearn, trials=relearn_trials)
     stop = should_stop or (lambda: False)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -100,11 +102,11 @@ def run_demo(
     say(f"    P1 in E2: {app.success_rate:.1%} (RS_c)")
     if ended("apply", app):
         return _stopped(files, done, t0)
-    say(f"3/5 navlearn relearn --values {values}: relearning around the collisions of P1 in E2 ...")
+    say("3/5 navlearn relearn: relearning around the collisions of P1 in E2 ...")
     rel = relearn(
         files["apply"],
         files["relearn"],
-        RelearnConfig(max_trials=relearn_trials, values=values),
+        config,
         seed=seed,
         force=True,
         progress=bar("relearn E2", relearn_trials),

@@ -123,22 +123,9 @@ def _holder(params: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any] | N
 
 
 # settings added after sweeps were run, at the value that gives the earlier behaviour:
-# a result.json without one was made with that value (path of keys -> value)
+# a result.json without one was made with that value (path of keys -> value). The
+# method's settings became sections in 0.2 (run files): a sweep made before does not resume
 ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
-    ("config", "relearn_on"): ["COLLIDED"],
-    ("config", "widen_on"): None,
-    ("config", "values"): "s_r",
-    ("config", "confirm"): 1,
-    ("config", "fallback_on"): [],
-    ("config", "widen_stuck"): 0,
-    ("config", "explore_again"): 0,
-    ("config", "cycles"): 1,
-    ("config", "drop"): 0.2,
-    ("config", "reference"): "previous",
-    ("config", "judge_drop"): None,
-    ("config", "consolidate"): False,
-    ("config", "rehearse"): 0,
-    ("config", "rehearse_by"): "shortfall",
     # sweeps from before noise (issue 7) ran the deterministic simulator
     ("learn_config", "noise"): OFF_NOISE.to_dict(),
 }

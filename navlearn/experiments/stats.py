@@ -85,3 +85,11 @@ def table(header: str, align: str, rows: Iterable[Sequence[object]]) -> list[str
 def text(lines: Iterable[str]) -> str:
     """A report's lines as its text, ending with a newline."""
     return "\n".join(lines) + "\n"
+
+
+def setting_of(config: dict[str, Any], key: str) -> Any:
+    """A setting of a stored config (``"relearn.trials"``: its [relearn] table's trials),
+    or ``"?"`` where it has none."""
+    section, _, name = key.partition(".")
+    table = config.get(section)
+    return table.get(name, "?") if isinstance(table, dict) else "?"

@@ -12,10 +12,11 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Unpack
 
-from navlearn.adapt.sequence import AdaptConfig, adapt
+from navlearn.adapt.config import AdaptConfig
+from navlearn.adapt.sequence import adapt
 from navlearn.experiments.defaults import WORLDS, adapt_configs
 from navlearn.experiments.runner import SweepOptions, run_sweep, seed_jobs
-from navlearn.experiments.stats import pct, pm, report_head, span, stats, table, text
+from navlearn.experiments.stats import pct, pm, report_head, setting_of, span, stats, table, text
 from navlearn.learn.learner import LearnConfig
 from navlearn.sim.world import load_world
 from navlearn.view.plots import plot_table2
@@ -169,14 +170,15 @@ def table2_markdown(agg: dict[str, Any], command: str = "") -> str:
         ". Each cell: our mean ± sample std over seeds, then the "
         "paper's value after the slash. Parentheses: a world P_i has not seen yet (j > i). "
         "Success rates on the fixed evaluation starts "
-        f"({cfg.get('eval_trials', '?')} trials per cell).",
+        f"({setting_of(cfg, 'evaluation.trials')} trials per cell).",
         command,
     )
     out += [
-        f"Budgets: learning in {wor[0]} until {pct(cfg.get('rs'), 0)} % or "
-        f"{cfg.get('learn_trials')} trials; application under the monitor "
-        f"{cfg.get('min_apply')}..{cfg.get('apply_trials')} trials; relearning until RS_d "
-        f"(beta {cfg.get('beta')}) or {cfg.get('relearn_trials')} trials.",
+        f"Budgets: learning in {wor[0]} until {pct(setting_of(cfg, 'learn.rs'), 0)} % or "
+        f"{setting_of(cfg, 'learn.trials')} trials; application under the monitor "
+        f"{setting_of(cfg, 'monitor.min_apply')}..{setting_of(cfg, 'monitor.apply_trials')} "
+        f"trials; relearning until RS_d (beta {setting_of(cfg, 'relearn.beta')}) or "
+        f"{setting_of(cfg, 'relearn.trials')} trials.",
         "",
     ]
     header, align = "policy | # of s in S_r | " + " | ".join(wor), "lr" + "r" * len(wor)

@@ -16,10 +16,11 @@ from typing import Any, Unpack
 
 import numpy as np
 
-from navlearn.adapt.sequence import AdaptConfig, adapt, world_slug
+from navlearn.adapt.config import AdaptConfig
+from navlearn.adapt.sequence import adapt, world_slug
 from navlearn.experiments.defaults import adapt_configs
 from navlearn.experiments.runner import SweepOptions, run_sweep, seed_jobs
-from navlearn.experiments.stats import pct, pm, pm_pct, report_head, stats, table, text
+from navlearn.experiments.stats import pct, pm, pm_pct, report_head, setting_of, stats, table, text
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import record_training
 from navlearn.replay.reader import open_recording
@@ -201,8 +202,9 @@ def transfer_markdown(agg: dict[str, Any], command: str = "") -> str:
     )
     cfg = prm.get("config", {})
     out += [
-        f"Budgets: P1 in E1 until {pct(cfg.get('rs'), 0)} % or {cfg.get('learn_trials')} "
-        f"trials; relearning at most {cfg.get('relearn_trials')} trials.",
+        f"Budgets: P1 in E1 until {pct(setting_of(cfg, 'learn.rs'), 0)} % or "
+        f"{setting_of(cfg, 'learn.trials')} trials; relearning at most "
+        f"{setting_of(cfg, 'relearn.trials')} trials.",
         "",
     ]
     out += table(

@@ -355,15 +355,22 @@ class EpisodeFile:
             os.fsync(self._file.fileno())
 
     def finish(
-        self, attachments: dict[str, bytes], result: dict[str, str] | None, log_time: int
+        self,
+        attachments: dict[str, bytes],
+        result: dict[str, str] | None,
+        log_time: int,
+        run: dict[str, str] | None = None,
     ) -> None:
-        """The final attachments (at ``log_time``: the last message's), the result metadata
-        and the summary; closes the file."""
+        """The final attachments (at ``log_time``: the last message's), the result
+        metadata, the run file's record (``navlearn.run``) and the summary; closes the
+        file."""
         w = self._writer
         for name, data in attachments.items():
             w.add_attachment(log_time, log_time, name, "application/x-npy", data)
         if result:
             w.add_metadata(m.METADATA_NAME + ".result", result)
+        if run:
+            w.add_metadata(m.METADATA_NAME + ".run", run)
         w.finish()
         self._file.flush()
         os.fsync(self._file.fileno())

@@ -20,6 +20,9 @@ from __future__ import annotations
 import json
 import os
 import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 from typing import Any, cast
 
@@ -60,6 +63,24 @@ __all__ = [
 ]  # fmt: skip
 
 WRITERS = ("auto", "inline", "process")
+
+# the run file of the run this process is making (``navlearn.run``: kind and TOML text),
+# written into every recording it makes; set by :func:`recording_run`
+RUN_RECORD: ContextVar[dict[str, str] | None] = ContextVar("RUN_RECORD", default=None)
+
+
+@contextmanager
+def recording_run(kind: str, toml: str) -> Iterator[None]:
+    """Every recording made inside carries this run file (unless an outer run set one:
+    a relearning inside ``adapt`` carries ``adapt``'s)."""
+    if RUN_RECORD.get() is not None:
+        yield
+        return
+    token = RUN_RECORD.set({"kind": kind, "toml": toml})
+    try:
+        yield
+    finally:
+        RUN_RECORD.reset(token)
 
 
 def usable_cpus() -> int:
@@ -136,6 +157,7 @@ class Recorder(gym.Wrapper):
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.durable = durable
         self.writer = writer
+        self._run = RUN_RECORD.get()
         meta = _strings(metadata)
         meta.setdefault("version", __version__)
         meta["layout"] = LAYOUT
@@ -291,6 +313,7 @@ class Recorder(gym.Wrapper):
             {k: npy_bytes(v) for k, v in (attachments or {}).items()},
             _strings(result) if result else None,
             self._clock_ns,
+            self._run,
         )
 
     def close(self) -> None:

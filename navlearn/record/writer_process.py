@@ -118,9 +118,14 @@ class WriterProcess:
         """Nothing to do here: the child flushes after every episode."""
 
     def finish(
-        self, attachments: dict[str, bytes], result: dict[str, str] | None, log_time: int
+        self,
+        attachments: dict[str, bytes],
+        result: dict[str, str] | None,
+        log_time: int,
+        run: dict[str, str] | None = None,
     ) -> None:
-        self._send(FINISH, {"attachments": attachments, "result": result, "log_time": log_time})
+        payload = {"attachments": attachments, "result": result, "log_time": log_time, "run": run}
+        self._send(FINISH, payload)
         self._pipe.close()
         try:
             rc = self._proc.wait(timeout=FINISH_WITHIN)

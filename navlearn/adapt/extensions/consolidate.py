@@ -1,42 +1,45 @@
-"""Consolidation: a relearned policy that reaches RS_d in its world but breaks an earlier
-world gives P's action back to a few of its relearned states (``relearn``'s
-``RelearnConfig.consolidate``; not the paper's method, docs/REPRODUCTION.md).
+"""Consolidation (``[consolidate]``, with ``[judges]`` and ``[values_everywhere]``; not
+the paper's method).
 
-The earlier worlds are the judges, each with the floor its rate must keep:
-:func:`judged_rank` orders candidates by the floors kept, then this world's rate;
-:func:`consolidate_policy` searches for the states to give back by evaluating.
+A relearned candidate that reaches RS_d in its world but misses an earlier world's floor
+gives P's action back to a few of its relearned states, those the earlier worlds fail
+through, while RS_d holds (:func:`consolidate_policy`). It is tried at evaluations that
+reach RS_d, rank above every earlier attempt's start and miss a floor, at most
+``attempts`` times a round, and once more on the last candidate when the budget runs out.
+A result that ranks above the best so far becomes it (``policy_states.npy`` without the
+states given back); one that reaches RS_d and keeps the floors ends the relearning.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from navlearn.adapt.extension import Extension
+from navlearn.adapt.loop import Candidate, floors_kept, judged_rank
 from navlearn.learn.learner import LearnConfig, evaluation_visits
+from navlearn.settings import Section, setting
 from navlearn.sim.world import World
 
-# consolidation (``relearn(consolidate=True)``): states given back P's action at a time,
-# batched evaluations (one world each) per attempt at most, and attempts per relearning
-# before its budget runs out (one more when it does)
-CONSOLIDATE_BLOCK = 3
-CONSOLIDATE_EVALUATIONS = 240
-CONSOLIDATE_ATTEMPTS = 3
+if TYPE_CHECKING:
+    from navlearn.adapt.loop import Evaluation, Relearning
+    from navlearn.learn.loop import TrialCounts
 
 
-def floors_kept(judge_rates: Sequence[float], floors: Sequence[float]) -> bool:
-    """Whether every judge's world keeps its floor."""
-    return all(r >= f for r, f in zip(judge_rates, floors, strict=True))
+@dataclass(frozen=True)
+class Consolidate(Section):
+    """Give P's action back where a relearned policy breaks an earlier world."""
 
-
-def judged_rank(rate: float, judge_rates: Sequence[float], floors: Sequence[float]) -> tuple:
-    """What "better" means in a judged relearning: the floors kept, then this world's rate
-    (or, with a floor missed, the smaller sum of shortfalls); without floors, the rate."""
-    if floors_kept(judge_rates, floors):
-        return (1, rate)
-    return (0, -sum(max(0.0, f - r) for r, f in zip(judge_rates, floors, strict=True)))
+    name = "consolidate"
+    attempts: int = setting(3, min=1, max=100)
+    """attempts per round of the relearning (one more when its budget runs out)"""
+    block: int = setting(3, min=1, max=1000)
+    """states given back P's action at a time"""
+    evaluations: int = setting(240, min=1, max=100_000)
+    """batched evaluations (one world each) per attempt at most"""
 
 
 @dataclass(frozen=True)
@@ -55,7 +58,7 @@ class Consolidation:
     """batched evaluations it took (one world each)"""
 
     def rank(self, floors: Sequence[float]) -> tuple:
-        return judged_rank(self.rate, self.judges, floors)
+        return judged_rank(self.rate, list(self.judges), list(floors))
 
 
 def consolidate_policy(
@@ -67,8 +70,8 @@ def consolidate_policy(
     spec: Any,
     config: LearnConfig,
     *,
-    block: int = CONSOLIDATE_BLOCK,
-    evaluations: int = CONSOLIDATE_EVALUATIONS,
+    block: int = Consolidate.block,
+    evaluations: int = Consolidate.evaluations,
 ) -> Consolidation | None:
     """Give P's action back to the candidate's relearned states that the judges' worlds
     fail through, a block at a time, where that keeps RS_d here and raises the rank.
@@ -141,3 +144,80 @@ def consolidate_policy(
         if not given:
             break
     return best
+
+
+class ConsolidateRule(Extension):
+    def __init__(self, config: Consolidate, judged: list[tuple[World, float]]) -> None:
+        self.config = config
+        self.judged = judged
+        self.attempts: list[dict[str, Any]] = []
+        self.reverted: tuple[int, ...] = ()  # the states the best so far gave back to P
+        self.round_from = 0  # attempts made before this round
+
+    def prepare(self, loop: Relearning) -> None:
+        loop.recorded["consolidate"] = True
+
+    def round_started(self, loop: Relearning) -> None:
+        self.round_from = len(self.attempts)
+
+    def wanted(self, loop: Relearning) -> bool:
+        """The candidate reaches RS_d but misses a floor."""
+        return loop.rate >= loop.rs_d and not floors_kept(loop.judge_rates, loop.floors)
+
+    def evaluated(self, loop: Relearning, ev: Evaluation) -> bool:
+        if ev.improved:
+            self.reverted = ()
+        this_round = self.attempts[self.round_from :]
+        started = max((a["from"] for a in this_round), default=-1.0)
+        return (
+            self.wanted(loop)
+            and len(this_round) < self.config.attempts
+            and ev.rate > started
+            and self.attempt(loop)
+        )
+
+    def budget_spent(self, loop: Relearning, ran: TrialCounts) -> None:
+        # the budget ran out: the relearning has converged where it has, so its last
+        # candidate is consolidated too unless one already reached RS_d and the floors
+        best = loop.best
+        assert best is not None
+        if (
+            not (ran.interrupted or ran.ended)
+            and self.wanted(loop)
+            and not (best.rate >= loop.rs_d and best.rank[0] == 1)
+            and not (self.attempts and self.attempts[-1]["trials"] == loop.trials)
+        ):
+            self.attempt(loop)
+
+    def attempt(self, loop: Relearning) -> bool:
+        """Consolidate the current candidate; whether that reached RS_d and kept the
+        floors. A result that ranks above the best so far becomes it."""
+        assert loop.best is not None and loop.recorder is not None
+        c = consolidate_policy(
+            loop.p_actions, loop.policy_actions(), loop.world, self.judged, loop.rs_d,
+            loop.spec, loop.learning, block=self.config.block,
+            evaluations=self.config.evaluations,
+        )  # fmt: skip
+        attempt: dict[str, Any] = {
+            "trials": loop.trials, "from": loop.rate, "from_judges": loop.judge_rates,
+        }  # fmt: skip
+        self.attempts.append(attempt)
+        if c is None:
+            return False
+        attempt.update(reverted=len(c.reverted), blocks=c.blocks, evaluations=c.evaluations,
+                       success_rate=c.rate, judges=list(c.judges))  # fmt: skip
+        rank = c.rank(loop.floors)
+        if rank > loop.best.rank:
+            rows = sorted(loop.learnable - set(c.reverted))
+            loop.best = Candidate(
+                c.rate, list(c.judges), rank, loop.trials, loop.recorder.episodes_written,
+                loop.handed_q(rows), rows,
+            )  # fmt: skip
+            self.reverted = c.reverted
+        return c.rate >= loop.rs_d and floors_kept(list(c.judges), loop.floors)
+
+    def summary(self, loop: Relearning, keep_best: bool) -> dict[str, Any]:
+        return {
+            "consolidations": self.attempts,
+            "policy_reverted": len(self.reverted) if keep_best else 0,
+        }

@@ -1,10 +1,11 @@
-"""Rehearsal: episodes in the earlier (judge) worlds while relearning, recorded beside it.
+"""Rehearsal (``[rehearse]``, with ``[judges]``): episodes in the earlier worlds while
+relearning, recorded beside it.
 
 Not the paper's method: its robot relearns in the one world it is in. Here each
-relearning trial may be preceded by ``per_trial`` episodes in the worlds of the
-relearning's judges, learned by the same agent under the same restriction (only S_r's
-greedy actions change), so that the relearned actions serve every world met so far
-(docs/REPRODUCTION.md, "Rehearsing the earlier worlds while relearning").
+relearning trial is preceded by ``episodes`` episodes in the worlds of the relearning's
+judges, learned by the same agent under the same restriction (only S_r's greedy actions
+change), so that the relearned actions serve every world met so far. It runs the
+simulators of worlds the robot has left: an oracle.
 
 Each judge world's episodes go to a recording of their own beside the relearning's,
 ``<relearning>.rehearsal<j>_<world>.mcap`` (phase ``rehearsal``), and the relearning's
@@ -18,18 +19,36 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from navlearn.adapt.extension import Extension
 from navlearn.learn.learner import Agent, LearnConfig, make_env, run_episode
 from navlearn.learn.loop import free_start
 from navlearn.learn.runs import Policy, check_output, run_metadata
 from navlearn.record.recorder import Recorder
+from navlearn.replay.rebuild import REHEARSAL_SCHEDULE
+from navlearn.settings import Section, setting
 from navlearn.sim.world import World
 from navlearn.state.quantizer import QuantizerSpec
 
+if TYPE_CHECKING:
+    from navlearn.adapt.loop import Relearning
+
 BY = ("shortfall", "turns")
+
+
+@dataclass(frozen=True)
+class Rehearse(Section):
+    """Rehearse the earlier worlds while relearning (an oracle: their simulators)."""
+
+    name = "rehearse"
+    episodes: int = setting(1, min=1, max=100, flag="--rehearse")
+    """episodes in the earlier worlds before each relearning trial, recorded beside it"""
+    by: str = setting("shortfall", choices=BY, flag="--rehearse-by")
+    """which earlier world an episode runs in: drawn by how far each fell below its floor
+    at the last evaluation (in turn when none did), or in turn"""
 
 
 def rehearsal_paths(out: Path, worlds: list[World]) -> list[Path]:
@@ -89,8 +108,7 @@ class Rehearsal:
             )
             for j, (w, p) in enumerate(zip(worlds, paths, strict=True), start=1)
         ]
-        # the generator the study drew from (tools/rehearsal_study.py), so that its
-        # figures are this option's
+        # a generator of its own, apart from the relearning's three
         rng = np.random.default_rng(seed + 7)
         return cls(worlds, [f for _, f in judged], per_trial, by, recorders, rng)
 
@@ -133,3 +151,42 @@ class Rehearsal:
         for rec in self.recorders:
             if not rec.finished:
                 rec.finish(result={"interrupted": True})
+
+
+class RehearseRule(Extension):
+    def __init__(
+        self, config: Rehearse, judged: list[tuple[World, float]], out: Path, parent: Policy,
+        force: bool, inputs: tuple[Any, ...],
+    ) -> None:  # fmt: skip
+        self.config, self.judged, self.out = config, judged, out
+        self.parent, self.force, self.inputs = parent, force, inputs
+        self.rehearsal: Rehearsal | None = None
+
+    def prepare(self, loop: Relearning) -> None:
+        loop.recorded["rehearse"] = self.config.episodes
+        loop.recorded["rehearse_by"] = self.config.by
+        paths = rehearsal_paths(self.out, [w for w, _ in self.judged])
+        loop.recorded["rehearsal_files"] = [p.name for p in paths]
+
+    def start(self, loop: Relearning) -> None:
+        self.rehearsal = Rehearsal.start(
+            self.out, self.judged, self.config.episodes, self.config.by, seed=loop.seed,
+            learning=loop.learning, spec=loop.spec, parent=self.parent, force=self.force,
+            inputs=self.inputs,
+        )  # fmt: skip
+
+    def before_trial(self, loop: Relearning, trial: int) -> None:
+        assert self.rehearsal is not None
+        self.rehearsal.run(loop.agent, trial, loop.judge_rates)
+
+    def summary(self, loop: Relearning, keep_best: bool) -> dict[str, Any]:
+        assert self.rehearsal is not None
+        return {"rehearsal": self.rehearsal.finish(loop.interrupted)}
+
+    def attachments(self, loop: Relearning, keep_best: bool) -> dict[str, np.ndarray]:
+        assert self.rehearsal is not None
+        return {REHEARSAL_SCHEDULE: self.rehearsal.schedule_array()}
+
+    def abort(self, loop: Relearning) -> None:
+        if self.rehearsal is not None:
+            self.rehearsal.close()

@@ -1,0 +1,1 @@
+"""The shipped presets: run files without ``kind`` or ``[run]`` (``navlearn presets``)."""
