@@ -63,13 +63,16 @@ def _child(recording: str, out: str) -> None:
 
 
 def _minari_child(recording: str, root: str, raw: bool) -> None:
-    """One timed Minari export in this process; prints JSON (seconds, cpu, episodes)."""
+    """One timed Minari export in this process into a new ``root``; prints JSON
+    (seconds, cpu, episodes). Each repeat writes a new dataset folder: replacing one is
+    9,000 files to delete first (5 s here, and the file system stays slow for seconds
+    after), where the Parquet export replaces one file."""
+    os.environ["MINARI_DATASETS_PATH"] = root
     before = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
-    os.environ["MINARI_DATASETS_PATH"] = root
     from navlearn.replay.minari import export_minari
 
-    r = export_minari([recording], "bench/minari-v0", raw=raw, force=True)
+    r = export_minari([recording], "bench/minari-v0", raw=raw)
     dt = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_SELF)
     size = sum(f.stat().st_size for f in Path(r.path).rglob("*") if f.is_file())
@@ -211,7 +214,8 @@ def main() -> None:
                 minari_rows[kind] = []
                 for k in range(args.repeats):
                     load = os.getloadavg()[0]
-                    cmd = [sys.executable, __file__, "--minari-child", str(rec), tmp, kind]
+                    root = str(work / f"minari-{kind}-{k}")
+                    cmd = [sys.executable, __file__, "--minari-child", str(rec), root, kind]
                     res = subprocess.run(cmd, capture_output=True, text=True, check=True)
                     r = json.loads(res.stdout.strip().splitlines()[-1])
                     r["load"] = load

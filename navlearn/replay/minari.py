@@ -42,6 +42,7 @@ import os
 import shutil
 import time
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -265,18 +266,24 @@ def _write(
     data.mkdir()
     episode_id = 0
     steps = 0
-    size = 0
-    for rec in recs:
-        src = MinariSource(rec.path.name, str(rec.path), sha256_file(rec.path), rec.phase)
-        result.sources.append(src)
-        for c in column_batches(rec):
-            written, nbytes = _write_batch(data, c, episode_id, rec, env, raw)
-            episode_id += written
-            size += nbytes
-            src.episodes += written
-            src.decisions += c.decisions
-            steps += c.decisions
-        src.truncated = rec.truncated
+    pending: list[Future[tuple[int, int]]] = []
+    # one thread writes a batch's files while the next batch is decoded: the file
+    # system's calls and pyarrow's writers let go of the GIL, so the two overlap
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        for rec in recs:
+            src = MinariSource(rec.path.name, str(rec.path), sha256_file(rec.path), rec.phase)
+            result.sources.append(src)
+            for c in column_batches(rec):
+                k = len(c.index)
+                pending.append(pool.submit(_write_batch, data, c, episode_id, rec, env, raw))
+                if len(pending) > 2:  # at most two batches in memory beside the one decoded
+                    pending[-3].result()
+                episode_id += k
+                src.episodes += k
+                src.decisions += c.decisions
+                steps += c.decisions
+            src.truncated = rec.truncated
+        size = sum(f.result()[1] for f in pending)
     phases = sorted({r.phase for r in recs})
     metadata = {
         "total_episodes": episode_id,
