@@ -264,12 +264,9 @@ def from_tables(cls: type[T], tables: dict[str, Any], base: T | None = None) -> 
             if not optional:
                 raise SettingError(f"{sub.name}: part of the method's loop, it cannot be off")
             kw[fname] = None
-        elif sub.name in tables:
+        elif sub.name in tables or not optional or was is not None:
+            # a section's own table, or a table of one it nests, may change it
             kw[fname] = from_tables(sub, tables, was)
-        elif base is not None:
-            kw[fname] = was
-        elif not optional:
-            kw[fname] = from_tables(sub, tables, None)
     if base is not None:
         return dataclasses.replace(base, **kw)  # type: ignore[type-var]
     return cls(**kw)

@@ -10,7 +10,7 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable, Iterable  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import TYPE_CHECKING  # noqa: E402
+from typing import TYPE_CHECKING, Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -19,6 +19,8 @@ from navlearn.sim.world import BUILTIN_WORLDS, Circle, StartRegion, World, load_
 
 if TYPE_CHECKING:
     from click.testing import Result
+
+    from navlearn.adapt.config import AdaptConfig
 
 # -- helpers the test files import (``from conftest import ...``) --------------------------
 
@@ -64,6 +66,37 @@ def one_line_error(r: Result | subprocess.CompletedProcess) -> str:
     assert len(lines) == 1, r.stderr
     assert lines[0].startswith("navlearn: error: "), lines[0]
     return lines[0]
+
+
+def budgets(
+    learn: int, apply: int, min_apply: int, relearn: int, evals: int, **relearn_kw: object
+) -> AdaptConfig:
+    """The paper's loop with no extension (``paper-strict``) on tiny budgets: learning,
+    application (at least ``min_apply``), relearning and evaluation trials."""
+    from dataclasses import replace
+
+    from navlearn.adapt.config import (
+        AdaptConfig,
+        Evaluations,
+        FirstWorld,
+        Monitoring,
+        RelearnConfig,
+    )
+
+    return AdaptConfig(
+        learn=FirstWorld(trials=learn),
+        monitor=Monitoring(apply_trials=apply, min_apply=min_apply),
+        evaluation=Evaluations(trials=evals),
+        relearn=replace(RelearnConfig(), trials=relearn, **relearn_kw),
+    )
+
+
+def tweak(config: Any, **tables: Any) -> Any:
+    """``config`` with run-file tables over it (``cycles={"max": 3}``; None turns an
+    extension off, ``{}`` on), as ``--config`` would give it."""
+    from navlearn.settings import from_tables
+
+    return from_tables(type(config), tables, config)
 
 
 def reference_replay(
@@ -150,7 +183,7 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     rel = d / "p2_e2.mcap"
     cfg = relearn_config(LearnConfig(eval_every=10, eval_trials=10))
     for seed in range(2, 12):  # a relearning that meets S_r, so it has both kinds of mode
-        relearn(app, rel, RelearnConfig(max_trials=20, batch=10), learn=cfg, seed=seed, force=True)
+        relearn(app, rel, RelearnConfig(trials=20, batch=10), learn=cfg, seed=seed, force=True)
         modes = {int(k) for e in open_recording(rel).episodes() for k in e.modes}
         if modes - {Mode.POLICY}:
             break

@@ -271,7 +271,21 @@ def test_damaged_recordings(tmp_path_factory, base, data):
          "--writer", "inline"], [rec])  # fmt: skip
     if LONG:
         run(["plot", "trajectories", rec, "-o", d / "t.png", "--force"], [rec])
-        run(["relearn", rec, "-o", d / "rl.mcap", "--max-trials", "1", "--force", "-q"], [rec])
+        run(
+            [
+                "relearn",
+                rec,
+                "-o",
+                d / "rl.mcap",
+                "--preset",
+                "paper-strict",
+                "--relearn-trials",
+                "1",
+                "--force",
+                "-q",
+            ],
+            [rec],
+        )
     seen = {v for v in counts.values() if v is not None}
     assert len(seen) <= 1, (change, counts)  # all commands agree on how many episodes
 
@@ -354,7 +368,9 @@ def commands(d: Path, inputs: dict[str, Path]) -> st.SearchStrategy:
                 b,
                 "--rs-prev",
                 r,
-                "--max-trials",
+                "--preset",
+                "paper-strict",
+                "--relearn-trials",
                 "0",
             ],
             p,

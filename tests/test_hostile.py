@@ -172,7 +172,9 @@ def test_a_q_table_of_the_wrong_dtype_shape_or_values_is_refused(recs, tmp_path,
     assert why in one_line_error(cli("train", "--init", pol, "-o", out, "--trials", "2"))
     assert not out.exists()
     swapped = rewrite(recs["app"], tmp_path / "s.mcap", attachments={"q_final.npy": npy(table)})
-    assert why in one_line_error(cli("relearn", swapped, "-o", out, "--max-trials", "2"))
+    assert why in one_line_error(
+        cli("relearn", swapped, "-o", out, "--preset", "paper-strict", "--relearn-trials", "2")
+    )
 
 
 def test_an_npy_header_claiming_terabytes_is_refused_before_numpy_allocates(recs, tmp_path):
@@ -223,7 +225,18 @@ def test_world_data_in_a_recording_is_held_to_the_world_caps(recs, tmp_path):
     meta = open_recording(recs["app"]).metadata["world_data"]
     meta["time_limit"] = 1e9
     bad = rewrite(recs["app"], tmp_path / "w.mcap", metadata={"world_data": json.dumps(meta)})
-    msg = one_line_error(cli("relearn", bad, "-o", tmp_path / "o.mcap", "--max-trials", "2"))
+    msg = one_line_error(
+        cli(
+            "relearn",
+            bad,
+            "-o",
+            tmp_path / "o.mcap",
+            "--preset",
+            "paper-strict",
+            "--relearn-trials",
+            "2",
+        )
+    )
     assert "time_limit: at most 3600 s" in msg
 
 
@@ -526,7 +539,17 @@ def test_a_damaged_attachment_is_lost_alone_and_named(recs, tmp_path, where):
     msg = one_line_error(cli("rebuild", bad, "-o", tmp_path / "q.npy", "--force"))
     assert "q_initial.npy" in msg and "damaged" in msg, msg
     # the policy (q_final.npy) is intact: a relearning from the file still runs
-    r = cli("relearn", bad, "-o", tmp_path / "r.mcap", "--max-trials", "1", "-q")
+    r = cli(
+        "relearn",
+        bad,
+        "-o",
+        tmp_path / "r.mcap",
+        "--preset",
+        "paper-strict",
+        "--relearn-trials",
+        "1",
+        "-q",
+    )
     assert r.exit_code == 0, r.output
 
 

@@ -21,8 +21,15 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
+from navlearn.adapt.extensions.confirm import Confirm
+from navlearn.adapt.extensions.consolidate import Consolidate
+from navlearn.adapt.extensions.explore_again import ExploreAgain
+from navlearn.adapt.extensions.fallback import Fallback
+from navlearn.adapt.extensions.values import ValuesEverywhere
+from navlearn.adapt.extensions.widen import Widen
 from navlearn.adapt.monitor import collision_states, desired_rate
 from navlearn.adapt.relearn import RELEARN_CONFIG, NothingToRelearn, RelearnConfig, relearn
+from navlearn.adapt.runfile import RunFileError, resolve
 from navlearn.learn.learner import Evaluation, LearnConfig
 from navlearn.learn.runs import load_policy, record_application, record_training
 from navlearn.replay.reader import open_recording
@@ -110,9 +117,7 @@ def lineage(tmp_path_factory) -> dict:
             break
     assert a.outcomes["COLLIDED"] >= 2, "no seed gave collisions of P1 in E2"
     # the paper's rule, S_u included (the default leaves S_u out: see the test below)
-    rs = relearn(
-        app, rel, RelearnConfig(max_trials=40, batch=20, use_s_u=True), learn=REL_CFG, seed=2
-    )
+    rs = relearn(app, rel, RelearnConfig(trials=40, batch=20, use_s_u=True), learn=REL_CFG, seed=2)
     dec, eps = plain_decisions(rel)
     return {
         "dir": d,
@@ -144,7 +149,7 @@ def test_a_writer_process_writes_the_same_relearning(lineage, tmp_path):
     relearn(
         lineage["app"],
         out,
-        RelearnConfig(max_trials=40, batch=20, use_s_u=True),
+        RelearnConfig(trials=40, batch=20, use_s_u=True),
         learn=REL_CFG,
         seed=2,
         writer="process",
@@ -212,7 +217,7 @@ def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(
     rs = relearn(
         lineage["app"],
         out,
-        RelearnConfig(max_trials=40, batch=20, values="all"),
+        RelearnConfig(trials=40, batch=20, values_everywhere=ValuesEverywhere()),
         learn=REL_CFG,
         seed=2,
     )
@@ -246,10 +251,10 @@ def test_values_everywhere_learns_outside_s_r_but_changes_the_policy_only_in_it(
     if rs.policy != "q_initial.npy":
         assert np.array_equal(att["q_policy.npy"][~mask], q1[~mask])
     assert plain_metadata(out)["navlearn"]["values"] == "all"
-    with pytest.raises(ValueError, match="values"):
-        relearn(lineage["app"], tmp_path / "x.mcap", RelearnConfig(values="everywhere"))
-    r = cli("relearn", lineage["app"], "-o", tmp_path / "cli.mcap", "--values", "all",
-            "--max-trials", 20, "-q")  # fmt: skip
+    with pytest.raises(RunFileError, match="values_everywhere.where: unknown setting"):
+        resolve("relearn", overrides={"values_everywhere.where": "everywhere"})
+    r = cli("relearn", lineage["app"], "-o", tmp_path / "cli.mcap", "--values-everywhere",
+            "--preset", "paper-strict", "--relearn-trials", 20, "-q")  # fmt: skip
     no_traceback(r)
     assert r.exit_code == 0, r.output
     assert plain_metadata(tmp_path / "cli.mcap")["navlearn"]["values"] == "all"
@@ -263,7 +268,7 @@ def test_a_confirmed_rs_d_stops_after_that_many_evaluations_in_a_row(lineage, tm
     rs = relearn(
         lineage["app"],
         out,
-        RelearnConfig(max_trials=100, batch=10, beta=1.0, confirm=confirm),
+        RelearnConfig(trials=100, batch=10, beta=1.0, confirm=Confirm(confirm)),
         learn=REL_CFG,
         seed=2,
         rs_prev=0.0,
@@ -272,7 +277,7 @@ def test_a_confirmed_rs_d_stops_after_that_many_evaluations_in_a_row(lineage, tm
     assert rs.trials == 10 * confirm and len(rs.curve) == confirm
     assert plain_metadata(out)["navlearn"]["confirm"] == confirm
     with pytest.raises(ValueError, match="confirm"):
-        relearn(lineage["app"], tmp_path / "x.mcap", RelearnConfig(confirm=0))
+        relearn(lineage["app"], tmp_path / "x.mcap", RelearnConfig(confirm=Confirm(0)))
 
 
 def test_s_r_falls_back_to_time_outs_where_p_never_collides(lineage, tmp_path):
@@ -287,10 +292,13 @@ def test_s_r_falls_back_to_time_outs_where_p_never_collides(lineage, tmp_path):
     a = record_application(short, lineage["train"], app, seed=1, trials=10)
     assert a.outcomes["TIMEOUT"] == 10
     with pytest.raises(NothingToRelearn):
-        relearn(app, tmp_path / "none.mcap", RelearnConfig(max_trials=20, batch=10), learn=REL_CFG)
+        relearn(app, tmp_path / "none.mcap", RelearnConfig(trials=20, batch=10), learn=REL_CFG)
     out = tmp_path / "fallback.mcap"
     rs = relearn(
-        app, out, RelearnConfig(max_trials=20, batch=10, fallback_on=("TIMEOUT",)), learn=REL_CFG
+        app,
+        out,
+        RelearnConfig(trials=20, batch=10, fallback=Fallback(on=("TIMEOUT",))),
+        learn=REL_CFG,
     )
     eps = list(open_recording(app).episodes())
     want = set(collision_states(eps, k=3, outcomes=("TIMEOUT",)))
@@ -359,7 +367,7 @@ def test_lineage_names_the_parent_and_its_sha256(lineage):
 
 def test_relearning_does_not_write_over_a_recording(lineage):
     with pytest.raises(FileExistsError):
-        relearn(lineage["app"], lineage["rel"], RelearnConfig(max_trials=1), learn=REL_CFG)
+        relearn(lineage["app"], lineage["rel"], RelearnConfig(trials=1), learn=REL_CFG)
 
 
 # -- honest cases: navlearn relearn ---------------------------------------------------------
@@ -372,23 +380,43 @@ def test_a_recording_without_collisions_has_nothing_to_relearn(lineage, tmp_path
     s = record_application(w, lineage["train"], src, seed=0, trials=3)
     assert s.outcomes["COLLIDED"] == 0
     with pytest.raises(NothingToRelearn):
-        relearn(src, tmp_path / "never.mcap", RelearnConfig(max_trials=5), learn=REL_CFG)
+        relearn(src, tmp_path / "never.mcap", RelearnConfig(trials=5), learn=REL_CFG)
     out = tmp_path / "p2.mcap"
-    r = cli("relearn", src, "-o", out, "--max-trials", 5, "--json", "--quiet")
+    r = cli(
+        "relearn",
+        src,
+        "-o",
+        out,
+        "--preset",
+        "paper-strict",
+        "--relearn-trials",
+        5,
+        "--json",
+        "--quiet",
+    )
     no_traceback(r)
     assert r.exit_code == 0, r.output + r.stderr
     j = json.loads(r.stdout)
     assert j["nothing_to_relearn"] is True
     assert "no collision" in j["reason"]
     assert not out.exists()
-    r = cli("relearn", src, "-o", out, "--max-trials", 5, "--quiet")
+    r = cli("relearn", src, "-o", out, "--preset", "paper-strict", "--relearn-trials", 5, "--quiet")
     no_traceback(r)
     assert r.exit_code == 0 and "no collision" in r.output
     assert not out.exists()
     # its other failures make an S_r when asked for (--relearn-on, the paper's wording)
     failed = s.outcomes["TIMEOUT"] + s.outcomes["OUT_OF_FIELD"]
     assert failed > 0, s.outcomes
-    args = ["--relearn-on", "timeout,out_of_field", "--max-trials", 5, "--json", "--quiet"]
+    args = [
+        "--relearn-on",
+        "timeout,out_of_field",
+        "--preset",
+        "paper-strict",
+        "--relearn-trials",
+        5,
+        "--json",
+        "--quiet",
+    ]
     r = cli("relearn", src, "-o", out, *args)
     no_traceback(r)
     assert r.exit_code == 0, r.output + r.stderr
@@ -453,7 +481,19 @@ def test_a_cut_off_application_recording_still_relearns(lineage, tmp_path):
     assert any(x.outcome == "COLLIDED" for x in eps), "the cut left no collision"
     out = tmp_path / "p2.mcap"
     r = cli(
-        "relearn", cut, "-o", out, "--max-trials", 10, "--seed", 3, "--s-u", "--json", "--quiet"
+        "relearn",
+        cut,
+        "-o",
+        out,
+        "--preset",
+        "paper-strict",
+        "--relearn-trials",
+        10,
+        "--seed",
+        3,
+        "--s-u",
+        "--json",
+        "--quiet",
     )
     no_traceback(r)
     assert r.exit_code == 0, r.output + r.stderr
@@ -481,17 +521,15 @@ def test_a_cut_off_application_recording_still_relearns(lineage, tmp_path):
 def _relearn_scripted(lineage, out, monkeypatch, rates, max_trials: int) -> dict:
     """relearn in batches of 20 with every greedy evaluation's rate taken from ``rates``
     (P's own first), RS_p 0.9 so that RS_d stays out of reach."""
-    import navlearn.adapt.relearn as relearning_module
+    import navlearn.adapt.loop as loop_module
 
     script = iter(rates)
-    monkeypatch.setattr(
-        relearning_module, "evaluate", lambda *_a, **_k: Evaluation(next(script), 0, {})
-    )
+    monkeypatch.setattr(loop_module, "evaluate", lambda *_a, **_k: Evaluation(next(script), 0, {}))
     try:
         return relearn(
             lineage["app"],
             out,
-            RelearnConfig(max_trials=max_trials, batch=20),
+            RelearnConfig(trials=max_trials, batch=20),
             learn=REL_CFG,
             seed=2,
             rs_prev=0.9,
@@ -565,7 +603,7 @@ def test_the_policy_handed_on_is_the_best_evaluation(lineage):
 
 def test_by_default_relearning_stays_inside_s_r(lineage, tmp_path):
     out = tmp_path / "no_su.mcap"
-    rs = relearn(lineage["app"], out, RelearnConfig(max_trials=40, batch=20), learn=REL_CFG, seed=2)
+    rs = relearn(lineage["app"], out, RelearnConfig(trials=40, batch=20), learn=REL_CFG, seed=2)
     att = plain_attachments(out)
     meta = plain_metadata(out)["navlearn"]
     assert rs.s_u == 0 and att["unexperienced_states.npy"].size == 0
@@ -591,7 +629,7 @@ def test_protected_states_are_never_relearned(lineage, tmp_path):
     rs = relearn(
         lineage["app"],
         out,
-        RelearnConfig(max_trials=60, batch=20, use_s_u=True),
+        RelearnConfig(trials=60, batch=20, use_s_u=True),
         learn=REL_CFG,
         seed=2,
         protect=protect,
@@ -617,7 +655,7 @@ def test_protecting_every_collision_state_leaves_nothing_to_relearn(lineage, tmp
         relearn(
             lineage["app"],
             tmp_path / "none.mcap",
-            RelearnConfig(max_trials=20, batch=20),
+            RelearnConfig(trials=20, batch=20),
             learn=REL_CFG,
             protect=set(collision_states(eps, k=3)),
         )
@@ -630,21 +668,23 @@ def test_relearn_without_an_output_writes_beside_its_recording(lineage, tmp_path
 
     src = tmp_path / "p1_e2.mcap"
     shutil.copy(lineage["app"], src)
-    r = cli("relearn", src, "--max-trials", 5, "--json", "--quiet")
+    r = cli("relearn", src, "--preset", "paper-strict", "--relearn-trials", 5, "--json", "--quiet")
     no_traceback(r)
     assert r.exit_code == 0, r.output
     out = tmp_path / "p1_e2_relearned.mcap"
     assert json.loads(r.stdout)["output"] == str(out)
     rec = open_recording(out)
     assert rec.phase == "relearning" and rec.metadata["parent"] == "p1_e2.mcap"
-    line = one_line_error(cli("relearn", src, "--max-trials", 5, "--quiet"))
+    line = one_line_error(
+        cli("relearn", src, "--preset", "paper-strict", "--relearn-trials", 5, "--quiet")
+    )
     assert "p1_e2_relearned.mcap exists" in line
 
 
 def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, monkeypatch):
     """widen_stuck=2: two evaluations in a row below the best (P's 0.3) make time-outs
     widen S_r from then on; without it, the same relearning never widens by them."""
-    import navlearn.adapt.relearn as relearning_module
+    import navlearn.adapt.loop as loop_module
     from navlearn.sim.world import world_from_dict
 
     d = load_world("E2").to_dict()
@@ -654,13 +694,13 @@ def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, m
     def run(out: Path, widen_stuck: int) -> dict:
         script = iter([0.3, 0.1, 0.2, 0.1, 0.1])
         monkeypatch.setattr(
-            relearning_module, "evaluate", lambda *_a, **_k: Evaluation(next(script), 0, {})
+            loop_module, "evaluate", lambda *_a, **_k: Evaluation(next(script), 0, {})
         )
         try:
             return relearn(
                 lineage["app"],
                 out,
-                RelearnConfig(max_trials=80, batch=20, widen_stuck=widen_stuck),
+                RelearnConfig(trials=80, batch=20, widen=Widen(stuck=widen_stuck)),
                 learn=REL_CFG,
                 seed=2,
                 rs_prev=0.9,
@@ -698,7 +738,7 @@ def test_a_stalled_relearning_explores_again(lineage, tmp_path, monkeypatch):
         try:
             return relearn(
                 lineage["app"], out,
-                RelearnConfig(max_trials=100, batch=20, explore_again=explore_again),
+                RelearnConfig(trials=100, batch=20, explore_again=ExploreAgain(explore_again) if explore_again else None),
                 learn=learn, seed=4, rs_prev=0.9,
             )  # fmt: skip
         finally:
@@ -731,18 +771,17 @@ def test_each_round_of_exploration_has_its_own_consolidations(lineage, tmp_path,
     consolidation fails: without restarts the first is tried, and the last candidate
     once more at the budget's end; with them (every 40 trials), the first candidate of
     every round is too."""
-    import navlearn.adapt.relearn as relearning_module
+    import navlearn.adapt.extensions.consolidate as consolidate_module
 
     learn = replace(REL_CFG, epsilon_decay_trials=20)
 
     def run(out: Path, explore_again: int):
         _scripted(monkeypatch, {"E2": [0.5] + [0.95] * 10, "E1": [0.95] + [0.1] * 10})
-        monkeypatch.setattr(relearning_module, "consolidate_policy", lambda *_a, **_k: None)
+        monkeypatch.setattr(consolidate_module, "consolidate_policy", lambda *_a, **_k: None)
         try:
             return relearn(
                 lineage["app"], out,
-                RelearnConfig(max_trials=200, batch=20, values="all", consolidate=True,
-                              explore_again=explore_again),
+                RelearnConfig(trials=200, batch=20, values_everywhere=ValuesEverywhere(), consolidate=Consolidate(), explore_again=ExploreAgain(explore_again) if explore_again else None),
                 learn=learn, seed=4, rs_prev=0.9, judges=[("E1", 0.9)],
             )  # fmt: skip
         finally:
@@ -758,14 +797,16 @@ def test_each_round_of_exploration_has_its_own_consolidations(lineage, tmp_path,
 
 def _scripted(monkeypatch, scripts: dict[str, list[float]]) -> None:
     """evaluate() answers from a script per world, in call order."""
-    import navlearn.adapt.relearn as relearning_module
+    import navlearn.adapt.extensions.judges as judges_module
+    import navlearn.adapt.loop as loop_module
 
     its = {name: iter(rates) for name, rates in scripts.items()}
-    monkeypatch.setattr(
-        relearning_module,
-        "evaluate",
-        lambda _actions, world, *_a, **_k: Evaluation(next(its[world.name]), 0, {}),
-    )
+
+    def scripted(_actions, world, *_a, **_k):
+        return Evaluation(next(its[world.name]), 0, {})
+
+    monkeypatch.setattr(loop_module, "evaluate", scripted)
+    monkeypatch.setattr(judges_module, "evaluate", scripted)
 
 
 def test_judges_stop_a_relearning_only_where_the_earlier_world_keeps_its_floor(
@@ -779,7 +820,7 @@ def test_judges_stop_a_relearning_only_where_the_earlier_world_keeps_its_floor(
     judged = relearn(
         lineage["app"],
         tmp_path / "judged.mcap",
-        RelearnConfig(max_trials=100, batch=20),
+        RelearnConfig(trials=100, batch=20),
         learn=REL_CFG,
         seed=2,
         rs_prev=0.9,
@@ -789,7 +830,7 @@ def test_judges_stop_a_relearning_only_where_the_earlier_world_keeps_its_floor(
     plain = relearn(
         lineage["app"],
         tmp_path / "plain.mcap",
-        RelearnConfig(max_trials=100, batch=20),
+        RelearnConfig(trials=100, batch=20),
         learn=REL_CFG,
         seed=2,
         rs_prev=0.9,
@@ -814,7 +855,7 @@ def test_judges_hand_on_the_best_policy_that_keeps_the_floors(lineage, tmp_path,
     r = relearn(
         lineage["app"],
         out,
-        RelearnConfig(max_trials=40, batch=20),
+        RelearnConfig(trials=40, batch=20),
         learn=REL_CFG,
         seed=2,
         rs_prev=0.9,
@@ -833,20 +874,20 @@ def test_a_judge_floor_outside_0_1_is_refused(lineage, tmp_path):
         relearn(
             lineage["app"],
             tmp_path / "x.mcap",
-            RelearnConfig(max_trials=20, batch=20),
+            RelearnConfig(trials=20, batch=20),
             learn=REL_CFG,
             judges=[("E1", 1.5)],
         )
     assert not (tmp_path / "x.mcap").exists()
 
 
-# -- consolidation (RelearnConfig(consolidate=True); not the paper's method) ----------
+# -- consolidation (RelearnConfig(consolidate=Consolidate()); not the paper's method) ----------
 
 
 def _fake_visits(monkeypatch, model) -> list[list[int]]:
     """evaluation_visits answered by ``model(actions, world_name)`` -> (rate, passed,
     failed); the actions of every call are kept, in order."""
-    import navlearn.adapt.consolidate as consolidate_module
+    import navlearn.adapt.extensions.consolidate as consolidate_module
 
     calls: list[list[int]] = []
 
@@ -872,7 +913,7 @@ def test_consolidation_gives_back_the_states_the_judges_fail_through(monkeypatch
     needs, stays relearned, and 2, which no failure passes through, is never tried."""
     from types import SimpleNamespace
 
-    from navlearn.adapt.consolidate import consolidate_policy
+    from navlearn.adapt.extensions.consolidate import consolidate_policy
 
     def model(acts, name):
         if name == "A":
@@ -902,7 +943,7 @@ def test_a_block_that_drops_rs_d_or_does_not_raise_the_rank_is_not_given_back(mo
     is tried twice; 4, which B's floor needs, does."""
     from types import SimpleNamespace
 
-    from navlearn.adapt.consolidate import consolidate_policy
+    from navlearn.adapt.extensions.consolidate import consolidate_policy
 
     def model(acts, name):
         if name == "A":
@@ -935,8 +976,8 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
     consolidation gives two relearned states back to P, keeps the floor, and ends the
     relearning. The policy handed on has P's rows there and the learned ones elsewhere
     in S_r, and rebuild and the next phase of the lineage read it so."""
-    import navlearn.adapt.relearn as relearning_module
-    from navlearn.adapt.consolidate import Consolidation
+    import navlearn.adapt.extensions.consolidate as consolidate_module
+    from navlearn.adapt.extensions.consolidate import Consolidation
     from navlearn.adapt.relearn import relearn_inputs
 
     _scripted(monkeypatch, {"E2": [0.3, 0.95], "E1": [0.9, 0.5]})
@@ -948,12 +989,14 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
         seen.append((world.name, [(j.name, f) for j, f in judges], rs_d))
         return Consolidation(back, 0.9, (0.85,), 2, 8)
 
-    monkeypatch.setattr(relearning_module, "consolidate_policy", fake)
+    monkeypatch.setattr(consolidate_module, "consolidate_policy", fake)
     out = tmp_path / "consolidated.mcap"
     r = relearn(
         lineage["app"],
         out,
-        RelearnConfig(max_trials=100, batch=20, values="all", consolidate=True),
+        RelearnConfig(
+            trials=100, batch=20, values_everywhere=ValuesEverywhere(), consolidate=Consolidate()
+        ),
         learn=REL_CFG,
         seed=2,
         rs_prev=0.9,
@@ -983,13 +1026,15 @@ def test_a_consolidated_policy_is_handed_on_and_rebuilds(lineage, tmp_path, monk
 
 
 def test_consolidation_needs_judges_and_values_all(lineage, tmp_path):
-    with pytest.raises(ValueError, match="consolidate needs values='all'"):
-        RelearnConfig(consolidate=True)
-    with pytest.raises(ValueError, match="consolidate needs judges"):
+    with pytest.raises(ValueError, match=r"consolidate: needs \[values_everywhere\]"):
+        RelearnConfig(consolidate=Consolidate())
+    with pytest.raises(ValueError, match="consolidate: needs judges"):
         relearn(
             lineage["app"],
             tmp_path / "x.mcap",
-            RelearnConfig(max_trials=20, batch=20, values="all", consolidate=True),
+            RelearnConfig(
+                trials=20, batch=20, values_everywhere=ValuesEverywhere(), consolidate=Consolidate()
+            ),
             learn=REL_CFG,
         )
     assert not (tmp_path / "x.mcap").exists()

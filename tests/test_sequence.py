@@ -15,21 +15,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import cli
+from conftest import budgets, cli, one_line_error, tweak
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from navlearn.adapt import sequence
+from navlearn.adapt.config import AdaptConfig
+from navlearn.adapt.extensions.consolidate import Consolidate
+from navlearn.adapt.extensions.values import ValuesEverywhere
 from navlearn.adapt.monitor import ChangeMonitor
-from navlearn.adapt.sequence import AdaptConfig, adapt, table_from_recordings
+from navlearn.adapt.sequence import adapt, table_from_recordings
 from navlearn.learn.learner import LearnConfig
 from navlearn.learn.runs import record_training
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
 
-ACFG = AdaptConfig(
-    learn_trials=40, apply_trials=30, min_apply=10, relearn_trials=40, eval_trials=20
-)
+ACFG = budgets(learn=40, apply=30, min_apply=10, relearn=40, evals=20)
 LCFG = LearnConfig(eval_every=20, eval_trials=20)
 
 
@@ -100,7 +101,7 @@ def test_the_run_folder_holds_every_phase(changed):
             want = "01_learn_E1.mcap" if label == "P1" else "03_relearn_E2.mcap"
             assert rec.metadata["policy_file"] == want
             assert rec.metadata["parent"] == want
-            assert len(plain_outcomes(rec.path)) == ACFG.eval_trials
+            assert len(plain_outcomes(rec.path)) == ACFG.evaluation.trials
 
 
 def test_evaluations_use_the_same_starts(changed):
@@ -109,7 +110,7 @@ def test_evaluations_use_the_same_starts(changed):
     for w in ("E1", "E2"):
         s1 = [e.start_pose for e in open_recording(d / f"eval_P1_{w}.mcap").episodes()]
         s2 = [e.start_pose for e in open_recording(d / f"eval_P2_{w}.mcap").episodes()]
-        expected = load_world(w).sample_starts(LCFG.eval_seed, ACFG.eval_trials)
+        expected = load_world(w).sample_starts(LCFG.eval_seed, ACFG.evaluation.trials)
         assert s1 == s2
         assert np.allclose(np.array(s1), np.array(expected), atol=1e-9)
 
@@ -144,7 +145,7 @@ def test_steps_record_the_detection_and_the_relearning(changed):
     assert step["rs_c"] == plain_rate(app)
     assert step["detected_at"] is not None
     # stopped once the change was declared and min_apply trials were run
-    assert n_app == max(step["detected_at"], ACFG.min_apply) <= ACFG.apply_trials
+    assert n_app == max(step["detected_at"], ACFG.monitor.min_apply) <= ACFG.monitor.apply_trials
     rel = open_recording(d / "03_relearn_E2.mcap")
     assert step["relearn"] == rel.path.name
     assert step["s_r"] == len(rel.attachment("relearn_states.npy"))
@@ -193,7 +194,7 @@ def test_a_monitor_that_never_raises_carries_p_over(tmp_path):
     assert step["change_detected"] is False and step["relearn"] is None
     assert any("P1 carries over as P2" in x for x in logs)
     assert not list(d.glob("*_relearn_*.mcap"))
-    assert len(plain_outcomes(d / "02_apply_P1_E2.mcap")) == ACFG.apply_trials
+    assert len(plain_outcomes(d / "02_apply_P1_E2.mcap")) == ACFG.monitor.apply_trials
     for w in ("E1", "E2"):
         assert open_recording(d / f"eval_P2_{w}.mcap").metadata["policy_file"] == (
             "01_learn_E1.mcap"
@@ -219,9 +220,7 @@ def zero_rate_p1(tmp_path) -> Path:
 
 def test_a_policy_that_never_succeeded_cannot_drop(zero_rate_p1):
     """With RS_p = 0 there is no rate to fall from: in the same world, no change."""
-    cfg = AdaptConfig(
-        learn_trials=40, apply_trials=30, min_apply=10, relearn_trials=20, eval_trials=10
-    )
+    cfg = budgets(learn=40, apply=30, min_apply=10, relearn=20, evals=10)
     table = adapt(
         ["E1", "E1"],
         zero_rate_p1,
@@ -240,8 +239,7 @@ def test_a_world_file_in_the_sequence_names_its_recordings_by_its_stem(changed, 
     world_file.write_text((Path(navlearn.__file__).parent / "worlds" / "E2.toml").read_text())
     assert world_slug(str(world_file)) == "my_e2" and world_slug("E3") == "E3"
     out = tmp_path / "run"
-    short = AdaptConfig(learn_trials=20, apply_trials=10, min_apply=5, relearn_trials=20,
-                        eval_trials=5)  # fmt: skip
+    short = budgets(learn=20, apply=10, min_apply=5, relearn=20, evals=5)
     table, _ = run_adapt(out, ["E1", str(world_file)], changed["sensitive"], config=short)
     names = {p.name for p in out.glob("*.mcap")}
     assert "02_apply_P1_my_e2.mcap" in names and "eval_P1_my_e2.mcap" in names
@@ -257,8 +255,7 @@ def test_table_2_keeps_the_order_of_the_sequence(changed, tmp_path):
     text = (Path(navlearn.__file__).parent / "worlds" / "E2.toml").read_text()
     world_file.write_text(text.replace('name = "E2"', 'name = "A2"'))
     out = tmp_path / "run"
-    short = AdaptConfig(learn_trials=20, apply_trials=10, min_apply=5, relearn_trials=20,
-                        eval_trials=5)  # fmt: skip
+    short = budgets(learn=20, apply=10, min_apply=5, relearn=20, evals=5)
     table, _ = run_adapt(out, ["E1", str(world_file)], changed["sensitive"], config=short)
     assert table["worlds"] == ["E1", "A2"]
     assert table_from_recordings(out)["worlds"] == ["E1", "A2"]
@@ -276,18 +273,17 @@ def test_table_2_keeps_the_order_of_the_sequence(changed, tmp_path):
 
 @pytest.mark.parametrize("widen_on", [None, ("COLLIDED",)])
 def test_relearn_on_time_outs_makes_s_r_of_their_last_states(changed, tmp_path, widen_on):
-    from dataclasses import replace
 
     from navlearn.adapt.monitor import collision_states
 
     out = tmp_path / "run"
-    cfg = replace(ACFG, relearn_on=("TIMEOUT",), widen_on=widen_on)
+    cfg = tweak(ACFG, relearn={"s_r_from": ["TIMEOUT"]}, widen=widen_on and {"on": widen_on})
     table, _ = run_adapt(out, ["E1", "E2"], changed["sensitive"], config=cfg)
     step = table["steps"][0]
     assert step["relearn"], step
     app = list(open_recording(out / step["apply"]).episodes())
-    timeouts = collision_states(app, ACFG.k, ("TIMEOUT",))
-    crashes = collision_states(app, ACFG.k, ("COLLIDED",))
+    timeouts = collision_states(app, ACFG.relearn.k, ("TIMEOUT",))
+    crashes = collision_states(app, ACFG.relearn.k, ("COLLIDED",))
     assert timeouts and set(timeouts) != set(crashes)  # the choice makes a difference here
     rel = open_recording(out / step["relearn"])
     assert rel.metadata["s_r_initial"] == len(timeouts)
@@ -297,7 +293,8 @@ def test_relearn_on_time_outs_makes_s_r_of_their_last_states(changed, tmp_path, 
 
 def test_relearn_on_takes_failures_only(tmp_path):
     r = cli("adapt", "--worlds", "E1", "-o", tmp_path / "x", "--relearn-on", "timeout,reached")
-    assert r.exit_code == 2 and "reached: choose from collided, timeout, out_of_field" in r.output
+    line = one_line_error(r)
+    assert '--relearn-on: one of collided, timeout, out_of_field, not "reached"' in line
     assert not (tmp_path / "x").exists()
 
 
@@ -316,9 +313,9 @@ def test_every_phase_reports_progress(changed, tmp_path):
         mp.setattr(sequence, "ChangeMonitor", changed["sensitive"])
         adapt(["E1", "E2"], tmp_path, config=ACFG, learn_config=LCFG, progress=factory)
     assert totals == {
-        "learn E1": ACFG.learn_trials,
-        "apply P1 in E2": ACFG.apply_trials,
-        "relearn E2": ACFG.relearn_trials,
+        "learn E1": ACFG.learn.trials,
+        "apply P1 in E2": ACFG.monitor.apply_trials,
+        "relearn E2": ACFG.relearn.trials,
     }
     files = {"learn E1": "01_learn_E1", "apply P1 in E2": "02_apply_P1_E2"}
     files["relearn E2"] = "03_relearn_E2"
@@ -342,7 +339,6 @@ def test_adapt_prints_progress_lines_in_a_log(tmp_path, monkeypatch):
 def test_cycles_relearn_a_world_again_against_the_same_rs_p(changed, tmp_path):
     """--cycles: after a relearning P is applied in the same world again, compared
     against the RS_p of the world before, and relearned while it still falls short."""
-    from dataclasses import replace
 
     refs: list[float] = []
 
@@ -351,7 +347,7 @@ def test_cycles_relearn_a_world_again_against_the_same_rs_p(changed, tmp_path):
         return changed["sensitive"](rs_p, **kw)
 
     out = tmp_path / "run"
-    table, logs = run_adapt(out, ["E1", "E2"], monitor, config=replace(ACFG, cycles=3))
+    table, logs = run_adapt(out, ["E1", "E2"], monitor, config=tweak(ACFG, cycles={"max": 3}))
     step = table["steps"][0]
     rels = sorted(out.glob("*_relearn_E2*.mcap"), key=lambda p: int(p.name.split("_")[0]))
     apps = sorted(out.glob("*_apply_*_E2*.mcap"), key=lambda p: int(p.name.split("_")[0]))
@@ -380,7 +376,6 @@ def test_cycles_relearn_a_world_again_against_the_same_rs_p(changed, tmp_path):
 
 
 def test_reference_rs_compares_and_relearns_against_the_prespecified_rate(changed, tmp_path):
-    from dataclasses import replace
 
     refs: list[float] = []
 
@@ -389,7 +384,7 @@ def test_reference_rs_compares_and_relearns_against_the_prespecified_rate(change
         return changed["sensitive"](rs_p, **kw)
 
     out = tmp_path / "run"
-    cfg = replace(ACFG, reference="rs", rs=0.85)
+    cfg = tweak(ACFG, monitor={"reference": "rs"}, learn={"rs": 0.85})
     table, _ = run_adapt(out, ["E1", "E2"], monitor, config=cfg)
     p1 = open_recording(out / "01_learn_E1.mcap").result["greedy_success_rate"]
     assert p1 != pytest.approx(0.85)  # tiny budgets: P1's own rate is far from RS
@@ -404,7 +399,6 @@ def test_judge_drop_judges_a_relearning_on_the_earlier_worlds(changed, tmp_path,
     """--judge-drop 0.1: E2's relearning is judged on E1, with P1's own E1 rate (on the
     evaluation starts) less 0.1 as the floor; without it, on nothing."""
     import shutil
-    from dataclasses import replace
 
     from navlearn.adapt.relearn import relearn_config
     from navlearn.learn.learner import evaluate
@@ -423,7 +417,7 @@ def test_judge_drop_judges_a_relearning_on_the_earlier_worlds(changed, tmp_path,
     for name in ("01_learn_E1.mcap", "02_apply_P1_E2.mcap"):  # resumed: the same P1 and RS_c
         shutil.copy(changed["dir"] / name, out / name)
     table, _ = run_adapt(out, ["E1", "E2"], changed["sensitive"],
-                         config=replace(ACFG, judge_drop=0.1))  # fmt: skip
+                         config=tweak(ACFG, judges={"drop": 0.1}))  # fmt: skip
     p1 = load_policy(out / "01_learn_E1.mcap")
     rate = evaluate(p1.actions, load_world("E1"), p1.spec, relearn_config(LCFG, 20))
     assert seen == [[("E1", pytest.approx(max(0.0, rate.success_rate - 0.1)))]]
@@ -436,8 +430,8 @@ def test_judge_drop_judges_a_relearning_on_the_earlier_worlds(changed, tmp_path,
 
 
 def test_judge_drop_out_of_range_is_a_one_line_error(tmp_path):
-    r = cli("adapt", "E1,E2", "-o", tmp_path / "run", "--judge-drop", "2")
-    assert r.exit_code != 0 and "--judge-drop" in r.output
+    r = cli("adapt", "--worlds", "E1,E2", "-o", tmp_path / "run", "--judge-drop", "2")
+    assert "--judge-drop: a number from 0 to 1, not 2.0" in one_line_error(r)
     assert not (tmp_path / "run").exists()
 
 
@@ -445,13 +439,12 @@ def test_consolidate_reaches_each_relearning(changed, tmp_path, monkeypatch):
     """--consolidate (with --judge-drop and --values all) is passed to every relearning
     and recorded in its metadata."""
     import shutil
-    from dataclasses import replace
 
     seen: list = []
     real = sequence.relearn
 
     def spy(*a, **kw):
-        seen.append((a[2].consolidate, a[2].values, bool(kw["judges"])))
+        seen.append((a[2].consolidate, a[2].values_everywhere, bool(kw["judges"])))
         return real(*a, **kw)
 
     monkeypatch.setattr(sequence, "relearn", spy)
@@ -459,48 +452,48 @@ def test_consolidate_reaches_each_relearning(changed, tmp_path, monkeypatch):
     out.mkdir()
     for name in ("01_learn_E1.mcap", "02_apply_P1_E2.mcap"):
         shutil.copy(changed["dir"] / name, out / name)
-    cfg = replace(ACFG, judge_drop=0.1, values="all", consolidate=True)
+    cfg = tweak(ACFG, judges={"drop": 0.1}, values_everywhere={}, consolidate={})
     run_adapt(out, ["E1", "E2"], changed["sensitive"], config=cfg)
-    assert seen == [(True, "all", True)]
+    assert seen == [(Consolidate(), ValuesEverywhere(), True)]
     assert open_recording(out / "03_relearn_E2.mcap").metadata["consolidate"] is True
     assert "consolidations" in open_recording(out / "03_relearn_E2.mcap").result
 
 
-@pytest.mark.parametrize("extra", [[], ["--judge-drop", "0.1"], ["--values", "all"]])
-def test_consolidate_without_judges_and_values_all_is_a_one_line_error(tmp_path, extra):
+@pytest.mark.parametrize("extra", [[], ["--judge-drop", "0.1"], ["--values-everywhere"]])
+def test_consolidate_without_judges_and_values_everywhere_is_a_one_line_error(tmp_path, extra):
     for cmd in (["adapt", "--worlds", "E1,E2"], ["experiment", "table2", "--seeds", "1"]):
-        r = cli(*cmd, "-o", tmp_path / "run", "--consolidate", *extra)
-        assert r.exit_code != 0
-        assert "--consolidate needs --judge-drop and --values all" in r.output
-        assert "Traceback" not in r.output and not (tmp_path / "run").exists()
+        r = cli(*cmd, "-o", tmp_path / "run", "--preset", "paper-strict", "--consolidate", *extra)
+        line = one_line_error(r)
+        assert "consolidate: needs" in line
+        assert not (tmp_path / "run").exists()
     # AdaptConfig checks the judges, RelearnConfig the values
-    why = "consolidate needs judge_drop" if not extra else "consolidate needs values='all'"
-    with pytest.raises(ValueError, match=why):
-        AdaptConfig(consolidate=True, judge_drop=None if not extra else 0.1, values="s_r")
+    with pytest.raises(ValueError, match=r"consolidate: needs \[judges\]"):
+        tweak(AdaptConfig(), values_everywhere={}, consolidate={})
+    with pytest.raises(ValueError, match=r"consolidate: needs \[values_everywhere\]"):
+        tweak(AdaptConfig(), judges={"drop": 0.1}, consolidate={})
 
 
 def test_judge_floors_come_from_the_worlds_first_policy_on_resume(changed, tmp_path, monkeypatch):
     """A resumed run whose first relearning of E2 is done still takes the floors of the
     next cycle from P1, not from the policy that relearning handed on."""
     import shutil
-    from dataclasses import replace
 
     from navlearn.learn.runs import load_policy
 
     used: list = []
-    real = sequence._judges
+    real = sequence.Sequence.judges
 
-    def spy(cfg, pol, earlier, lcfg):
+    def spy(self, pol, earlier):
         used.append(pol)
-        return real(cfg, pol, earlier, lcfg)
+        return real(self, pol, earlier)
 
-    monkeypatch.setattr(sequence, "_judges", spy)
+    monkeypatch.setattr(sequence.Sequence, "judges", spy)
     out = tmp_path / "run"
     out.mkdir()
     for name in ("01_learn_E1.mcap", "02_apply_P1_E2.mcap", "03_relearn_E2.mcap"):
         shutil.copy(changed["dir"] / name, out / name)
     run_adapt(out, ["E1", "E2"], changed["sensitive"],
-              config=replace(ACFG, judge_drop=0.1, cycles=2))  # fmt: skip
+              config=tweak(ACFG, judges={"drop": 0.1}, cycles={"max": 2}))  # fmt: skip
     if not used:
         pytest.skip("the monitor did not raise again after the relearning")
     p1, p2 = load_policy(out / "01_learn_E1.mcap"), load_policy(out / "03_relearn_E2.mcap")

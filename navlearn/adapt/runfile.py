@@ -349,8 +349,6 @@ def claim_folder(out: Path, run_file: RunFile) -> None:
                 f"--config {mine}, or give another -o to start anew"
             )
         return
-    if out.is_dir() and any(p.suffix == ".mcap" for p in out.iterdir()):
-        raise RunFileError(f"{out}: holds recordings but no {RUN_FILE} (made by another "
-                           "command or an earlier navlearn); give another -o to start anew")  # fmt: skip
+    # a folder without one (made before run files) is taken as it is, as it was before
     out.mkdir(parents=True, exist_ok=True)
     mine.write_text(run_file.toml())
