@@ -645,8 +645,6 @@ def test_unknown_command_suggests_one_not_yet_loaded():
 def test_option_defaults_are_the_library_s():
     """Every default a library config holds is the config's, as --help shows it."""
     from navlearn.adapt.monitor import K
-    from navlearn.adapt.relearn import RelearnConfig
-    from navlearn.adapt.sequence import AdaptConfig
     from navlearn.cli.app import main
     from navlearn.learn.learner import APPLY_TRIALS, TRAIN_TRIALS
 
@@ -658,47 +656,58 @@ def test_option_defaults_are_the_library_s():
         ("train", "eval_trials"): LearnConfig.eval_trials,
         ("run", "trials"): APPLY_TRIALS,
         ("states", "k"): K,
-        ("relearn", "beta"): RelearnConfig.beta,
-        ("relearn", "k"): RelearnConfig.k,
-        ("relearn", "max_trials"): RelearnConfig.max_trials,
-        ("relearn", "confirm"): RelearnConfig.confirm,
-        ("relearn", "values"): RelearnConfig.values,
-        ("relearn", "widen_stuck"): RelearnConfig.widen_stuck,
-        ("relearn", "explore_again"): RelearnConfig.explore_again,
-        ("adapt", "explore_again"): AdaptConfig.explore_again,
-        ("relearn", "use_s_u"): RelearnConfig.use_s_u,
-        ("adapt", "learn_trials"): AdaptConfig.learn_trials,
-        ("adapt", "relearn_trials"): AdaptConfig.relearn_trials,
-        ("adapt", "eval_trials"): AdaptConfig.eval_trials,
-        ("adapt", "beta"): AdaptConfig.beta,
-        ("adapt", "cycles"): AdaptConfig.cycles,
-        ("adapt", "drop"): AdaptConfig.drop,
-        ("adapt", "reference"): AdaptConfig.reference,
-        ("table2", "apply_trials"): AdaptConfig.apply_trials,
-        ("table2", "eval_trials"): LearnConfig.eval_trials,
         ("transfer", "scratch_trials"): TRAIN_TRIALS,
-        ("transfer", "eval_every"): RelearnConfig.batch,
     }
     for (name, param), value in expected.items():
         command = main.get_command(ctx, name) or experiment.get_command(ctx, name)
         (p,) = [p for p in command.params if p.name == param]
         assert p.default == value and (p.show_default or p.is_flag), (name, param)
-    (on,) = [p for p in main.get_command(ctx, "adapt").params if p.name == "relearn_on"]
-    assert on.default == ",".join(RelearnConfig.s_r_from).lower() == "collided"
     assert TRAIN_TRIALS == 20_000 and APPLY_TRIALS == 500 and K == 3  # the help's figures
 
 
-def test_a_preset_sets_the_options_left_at_their_defaults(monkeypatch, tmp_path):
-    """--preset rehearsed gives the config its options spelt out give; an option given
-    beside it wins; table2 takes it too; an unknown name is a one-line error."""
-    from dataclasses import replace
+def test_every_setting_has_its_option_and_its_default():
+    """The method's options are made from the settings' fields: each one's flag changes
+    that setting, and --print-config of the bare loop gives the dataclasses' defaults."""
+    import tomllib
 
+    from navlearn.adapt.config import AdaptConfig
+    from navlearn.adapt.runfile import preset
+    from navlearn.settings import all_sections, to_tables
+
+    def plain(table: dict) -> dict:
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in table.items() if v is not None
+        }
+
+    printed = tomllib.loads(cli("adapt", "--preset", "paper-strict", "--print-config").output)
+    defaults = {k: plain(t) for k, t in to_tables(AdaptConfig()).items() if k != "adapt"}
+    assert {k: v for k, v in printed.items() if k != "run" and isinstance(v, dict)} == defaults
+    oracle = {k: plain(t) for k, t in to_tables(preset("oracle")).items()}
+    for _, cls in all_sections(AdaptConfig):
+        for key, tp, rule, _help in cls.keys():
+            flag, now = cls.option(key), oracle.get(cls.name, {}).get(key)
+            if "bool" in str(tp):
+                args = [flag if not now else "--no-" + flag[2:]]
+            elif isinstance(now, list):
+                args = [flag, "out_of_field"]
+            elif isinstance(now, str):
+                args = [flag, next(c for c in rule.choices if c != now)]
+            else:
+                args = [flag, "0.37" if isinstance(now, float) else "7"]
+            r = cli("adapt", "--preset", "oracle", *args, "--print-config")
+            assert r.exit_code == 0, (args, r.output)
+            assert tomllib.loads(r.output)[cls.name].get(key) != now, args
+
+
+def test_a_preset_is_the_options_it_replaces(monkeypatch, tmp_path):
+    """--preset oracle gives the config its options spelt out over paper-strict give, and
+    paper (the default) those of the amended reading; an option given beside a preset
+    wins; table2 takes it too; an unknown name is a one-line error with a suggestion."""
     import navlearn.cli.adapt as adapt_cli
     import navlearn.cli.experiments as experiments_cli
-    from navlearn.adapt.presets import PRESETS
-    from navlearn.adapt.sequence import AdaptConfig
+    from navlearn.adapt.runfile import preset
 
-    got: list[AdaptConfig] = []
+    got: list = []
 
     class Captured(BaseException):
         pass
@@ -709,35 +718,33 @@ def test_a_preset_sets_the_options_left_at_their_defaults(monkeypatch, tmp_path)
 
     monkeypatch.setattr(adapt_cli, "adapt", capture)
     out = tmp_path / "run"
-    spelt = (
-        "--values all --confirm 2 --cycles 3 --reference rs --fallback-on timeout "
-        "--widen-on collided,timeout --judge-drop 0.05 --consolidate --rehearse 1 "
+    paper = "--values-everywhere --confirm 2 --cycles 3 --reference rs --fallback-on timeout"
+    oracle = paper + (
+        " --widen-on collided,timeout --judge-drop 0.05 --consolidate --rehearse 1 "
         "--rehearse-by shortfall --explore-again 10"
-    ).split()
+    )
 
-    def config_of(*args: object) -> AdaptConfig:
+    def config_of(*args: object):
         with pytest.raises(Captured):  # a BaseException: the command's handler lets it by
             cli("adapt", "-o", out, "-q", *args)
         return got[-1]
 
-    for args in (["--preset", "rehearsed"], spelt, ["--preset", "paper"], []):
-        config_of(*args)
-    preset, flags, paper, plain = got
-    assert preset == flags and paper == plain == AdaptConfig()
-    assert preset != plain and preset.explore_again == 10 and preset.judge_drop == 0.05
-    assert {k: getattr(preset, k) for k in PRESETS["rehearsed"]} == PRESETS["rehearsed"]
-    given = config_of("--preset", "rehearsed", "--judge-drop", "0.02", "--cycles", 1)
-    assert given == AdaptConfig(**{**PRESETS["rehearsed"], "judge_drop": 0.02, "cycles": 1})
+    strict = ["--preset", "paper-strict"]
+    assert (
+        config_of("--preset", "oracle") == config_of(*strict, *oracle.split()) == preset("oracle")
+    )
+    assert config_of() == config_of(*strict, *paper.split()) == preset("paper")
+    assert config_of(*strict) != preset("paper")
+    given = config_of("--preset", "oracle", "--judge-drop", "0.02", "--no-cycles")
+    assert given.judges.drop == 0.02 and given.cycles is None
+    assert given.relearn == preset("oracle").relearn
 
     def sweep_capture(_sweep, _name, _fn, config, **_k):
         got.append(config)
 
     monkeypatch.setattr(experiments_cli.Sweep, "run", sweep_capture)
-    r = cli("experiment", "table2", "-o", out, "--preset", "rehearsed")
+    r = cli("experiment", "table2", "-o", tmp_path / "t2", "--preset", "oracle")
     assert r.exit_code == 0, r.output
-    assert got[-1] == replace(
-        preset, min_apply=got[-1].min_apply, apply_trials=got[-1].apply_trials
-    )
-    assert got[-1].explore_again == 10
-    line = one_line_error(cli("adapt", "-o", out, "--preset", "best"))
-    assert "'best' is not one of 'paper', 'rehearsed'" in line
+    assert got[-1] == preset("oracle")
+    line = one_line_error(cli("adapt", "-o", out, "--preset", "papr"))
+    assert "'papr': no such preset" in line and "did you mean paper?" in line

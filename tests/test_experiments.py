@@ -13,11 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import budgets
 
-from navlearn.adapt.sequence import AdaptConfig
+from navlearn.adapt.config import AdaptConfig
 from navlearn.experiments import baselines, defaults, features, runner, stats, table2, transfer
 from navlearn.learn.learner import LearnConfig
 from navlearn.replay.reader import open_recording
+from navlearn.sim.noise import OFF as OFF_NOISE
 
 SEEDS = (0, 1)
 # two small world files (written below) where P1 learns fast and the second world breaks
@@ -43,9 +45,7 @@ NEAR2 = NEAR1.replace("near1", "near2") + "[[obstacles]]\nx = 1.75\ny = 1.3\n"
 # relative names: sequence.adapt names its recordings after the worlds as given
 WORLDS = ["near1.toml", "near2.toml"]
 LEARN = LearnConfig(curriculum_trials=0, epsilon_decay_trials=30, eval_every=10, eval_trials=20)
-ADAPT = AdaptConfig(
-    learn_trials=30, apply_trials=30, min_apply=10, relearn_trials=40, eval_trials=20
-)
+ADAPT = budgets(learn=30, apply=30, min_apply=10, relearn=40, evals=20)
 # two direction x two range features with both image features: theta_min and not
 SPACES = features.feature_spaces([("g_x", "g_h")], ["d_min", None], ["theta_min", None])
 FEATURES = dict(spaces=SPACES, trials=20, learn_config=LearnConfig(eval_every=10, eval_trials=10))
@@ -200,20 +200,21 @@ def test_the_default_workers_are_the_cpus_this_process_may_use(tmp_path, monkeyp
     assert in_here == [cpus == 1] * 2  # one CPU: in this process; two: a pool
 
 
-def echo_seed(out_dir: Path, *, seed: int, config: AdaptConfig, should_stop=None) -> dict:
-    return {"seed": seed, "k": config.k}
+def echo_seed(out_dir: Path, *, seed: int, config: AdaptConfig, learn_config=None,
+              should_stop=None) -> dict:  # fmt: skip
+    return {"seed": seed, "k": config.relearn.k}
 
 
 def test_a_sweep_made_before_a_setting_was_added_resumes(tmp_path: Path) -> None:
-    jobs = runner.seed_jobs("t", echo_seed, [0], {"config": AdaptConfig()})
+    params = {"config": AdaptConfig(), "learn_config": LearnConfig(noise=OFF_NOISE)}
+    jobs = runner.seed_jobs("t", echo_seed, [0], params)
     assert runner.run_jobs(jobs, tmp_path, workers=1, log=Log()).ran == ["t/seed_0"]
     path = tmp_path / "t" / "seed_0" / runner.RESULT
     rec = load(path)
-    for key in ("relearn_on", "widen_on"):  # as a result.json of an earlier navlearn
-        del rec["params"]["config"][key]
+    del rec["params"]["learn_config"]["noise"]  # as a result.json from before noise
     path.write_text(json.dumps(rec))
     assert runner.run_jobs(jobs, tmp_path, workers=1, log=Log()).skipped == ["t/seed_0"]
-    rec["params"]["config"]["relearn_on"] = ["TIMEOUT"]  # another setting: refused
+    rec["params"]["config"]["relearn"]["k"] = 4  # another setting: refused
     path.write_text(json.dumps(rec))
     with pytest.raises(runner.ExperimentError, match=r"other settings \(config\)"):
         runner.run_jobs(jobs, tmp_path, workers=1, log=Log())
@@ -358,7 +359,7 @@ def test_baselines_retention_and_memory(table2_dir: Path) -> None:
         # the evaluations are recorded, and their outcomes give the success rates
         ev = open_recording(d / "eval_N2_near1.mcap")
         eps = list(ev.episodes())
-        assert len(eps) == ADAPT.eval_trials
+        assert len(eps) == ADAPT.evaluation.trials
         assert sum(e.reached for e in eps) / len(eps) == r["naive"][1]["success"][0]
         # the same seed and settings as the method's P1: the same policy on the same starts
         t = next(t for t in tables if t["seed"] == r["seed"])

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from conftest import cli, one_line_error
 
-from navlearn.adapt.rehearse import rehearsal_paths
+from navlearn.adapt.config import AdaptConfig
+from navlearn.adapt.extensions.rehearse import Rehearse, rehearsal_paths
+from navlearn.adapt.extensions.values import ValuesEverywhere
 from navlearn.adapt.relearn import RELEARN_CONFIG, RelearnConfig, relearn
-from navlearn.adapt.sequence import AdaptConfig
 from navlearn.errors import RecordingError
 from navlearn.learn.qlearning import to_array, to_rows
 from navlearn.replay.reader import open_recording
@@ -23,7 +24,9 @@ LEARN = replace(RELEARN_CONFIG, eval_trials=10)
 
 
 def _relearn(small_runs, out, by="turns", floor=0.0, trials=20, force=False):
-    cfg = RelearnConfig(max_trials=trials, batch=10, values="all", rehearse=1, rehearse_by=by)
+    cfg = RelearnConfig(
+        trials=trials, batch=10, values_everywhere=ValuesEverywhere(), rehearse=Rehearse(1, by)
+    )
     return relearn(
         small_runs["app"], out, cfg, learn=LEARN, seed=4, rs_prev=0.99,
         judges=[("E1", floor), ("E3", floor)], force=force,
@@ -81,25 +84,30 @@ def test_a_rehearsal_recording_is_not_overwritten_without_force(small_runs, tmp_
     rehearsal_paths(out, [load_world("E1")])[0].write_bytes(b"kept")
     with pytest.raises(FileExistsError):
         relearn(
-            small_runs["app"], out, RelearnConfig(max_trials=10, batch=10, rehearse=1),
+            small_runs["app"], out, RelearnConfig(trials=10, batch=10, rehearse=Rehearse(1)),
             learn=LEARN, seed=4, judges=[("E1", 0.0)],
         )  # fmt: skip
     assert (tmp_path / "rel.rehearsal1_E1.mcap").read_bytes() == b"kept"
 
 
 def test_rehearsal_settings_are_checked(small_runs, tmp_path) -> None:
-    with pytest.raises(ValueError, match="rehearse must be 0 or more"):
-        RelearnConfig(rehearse=-1)
-    with pytest.raises(ValueError, match="rehearse_by"):
-        RelearnConfig(rehearse=1, rehearse_by="often")
-    with pytest.raises(ValueError, match="rehearse needs judges"):
-        relearn(small_runs["app"], tmp_path / "x.mcap", RelearnConfig(rehearse=1), learn=LEARN)
-    with pytest.raises(ValueError, match="rehearse needs judge_drop"):
-        AdaptConfig(rehearse=1)
+    with pytest.raises(ValueError, match="rehearse.episodes: an integer from 1 to 100, not -1"):
+        Rehearse(-1)
+    with pytest.raises(ValueError, match='rehearse.by: one of shortfall, turns, not "often"'):
+        Rehearse(1, "often")
+    with pytest.raises(ValueError, match="rehearse: needs judges"):
+        relearn(
+            small_runs["app"], tmp_path / "x.mcap", RelearnConfig(rehearse=Rehearse(1)), learn=LEARN
+        )
+    with pytest.raises(ValueError, match=r"rehearse: needs \[judges\]"):
+        AdaptConfig(relearn=RelearnConfig(rehearse=Rehearse(1)))
     for cmd in (["adapt", "--worlds", "E1,E2"], ["experiment", "table2", "--seeds", "1"]):
         r = cli(*cmd, "--rehearse", "1", "-o", tmp_path / "runs")
-        assert r.exit_code != 0 and "Traceback" not in r.output
-        assert "--rehearse needs --judge-drop" in one_line_error(r)
+        assert "rehearse: needs [judges]" in one_line_error(r)
         assert not (tmp_path / "runs").exists()
     r = cli("adapt", "--rehearse", "-1", "--judge-drop", "0.05", "-o", tmp_path / "runs")
-    assert r.exit_code == 2 and "--rehearse" in one_line_error(r)
+    assert "--rehearse: an integer from 1 to 100, not -1" in one_line_error(r)
+    r = cli("relearn", small_runs["app"], "--preset", "oracle", "-o", tmp_path / "r.mcap")
+    line = one_line_error(r)
+    assert "[consolidate]: needs [judges]" in line and "internal" not in line
+    assert not (tmp_path / "r.mcap").exists()

@@ -195,11 +195,24 @@ def _config(data: dict[str, Any], where: str, kind: str, base: Any) -> Any:
                 )
         tables = {k: v for k, v in tables.items() if k not in _ADAPT_ONLY}
     try:
-        return from_tables(method, tables, base)
+        config = from_tables(method, tables, base)
     except SettingError as exc:
         raise RunFileError(f"{where}: {exc}") from None
     except TypeError as exc:  # a table where a value was wanted, or the like
         raise RunFileError(f"{where}: {exc}") from None
+    if kind == "relearn":
+        _no_judges(config, where)
+    return config
+
+
+def _no_judges(config: RelearnConfig, where: str) -> None:
+    """One relearning has no earlier worlds: the rules that work in them are refused."""
+    for name in ("consolidate", "rehearse"):
+        if getattr(config, name) is not None:
+            raise RunFileError(
+                f"{where}: [{name}]: needs [judges], the earlier worlds, which one "
+                "relearning has not: run it with navlearn adapt or experiment table2"
+            )
 
 
 # the tables of an adapt run that one relearning does not take
@@ -236,7 +249,10 @@ def _base(name: str | None, kind: str) -> Any:
     if name is None:
         return None
     cfg = preset(name)
-    return cfg.relearn if kind == "relearn" else cfg
+    if kind != "relearn":
+        return cfg
+    _no_judges(cfg.relearn, f"preset {name}")
+    return cfg.relearn
 
 
 def _run_section(table: Any, kind: str, where: str, base: Any = None) -> Any:

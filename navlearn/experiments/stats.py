@@ -89,7 +89,7 @@ def text(lines: Iterable[str]) -> str:
 
 def setting_of(config: dict[str, Any], key: str) -> Any:
     """A setting of a stored config (``"relearn.trials"``: its [relearn] table's trials),
-    or ``"?"`` where it has none."""
+    or None where it has none."""
     section, _, name = key.partition(".")
     table = config.get(section)
-    return table.get(name, "?") if isinstance(table, dict) else "?"
+    return table.get(name) if isinstance(table, dict) else None

@@ -170,7 +170,7 @@ def table2_markdown(agg: dict[str, Any], command: str = "") -> str:
         ". Each cell: our mean ± sample std over seeds, then the "
         "paper's value after the slash. Parentheses: a world P_i has not seen yet (j > i). "
         "Success rates on the fixed evaluation starts "
-        f"({setting_of(cfg, 'evaluation.trials')} trials per cell).",
+        f"({setting_of(cfg, 'evaluation.trials') or '?'} trials per cell).",
         command,
     )
     out += [
