@@ -115,9 +115,8 @@ class RunFile:
 
     def toml(self) -> str:
         """The resolved run file's text."""
-        head = [f'kind = "{self.kind}"']
-        if self.preset:
-            head.insert(0, f"# made from the preset {self.preset}; every setting is here")
+        what = f"# a navlearn {_command(self.kind)} run file: every setting, with its help"
+        head = [what, f'kind = "{self.kind}"']
         docs = dict(all_sections(method_of(self.kind)))
         docs["run"] = RUNS[self.kind]
         return "\n".join(head) + "\n\n" + tables_toml(self.tables(), docs)
@@ -149,7 +148,7 @@ def preset_names() -> list[str]:
         p.name[:-5] for p in resources.files("navlearn.adapt.presets").iterdir()
         if p.name.endswith(".toml")
     )  # fmt: skip
-    return sorted(names, key=lambda n: (n != "paper", n))
+    return sorted(names, key=lambda n: (n != "paper", n != "paper-strict", n))
 
 
 def _unknown_preset(name: str) -> str:
@@ -232,13 +231,20 @@ def read_run_file(path: str | Path, kind: str) -> RunFile:
     if got not in KINDS:
         raise RunFileError(f"{where}: kind: one of {', '.join(KINDS)}, not {got!r}")
     if got != kind and not (got in ("adapt", "table2") and kind in ("adapt", "table2")):
-        raise RunFileError(f"{where}: a {got} run file; navlearn {_command(kind)} takes a "
-                           f"{kind} run file (navlearn {_command(kind)} --print-config)")  # fmt: skip
+        raise RunFileError(f"{where}: {_a(got)} run file; navlearn {_command(kind)} takes "
+                           f"{_a(kind)} run file (navlearn {_command(kind)} --print-config)")  # fmt: skip
     name = data.get("preset")
-    base = _base(name, kind)
+    try:
+        base = _base(name, kind)
+    except RunFileError as exc:
+        raise RunFileError(f"{where}: preset: {exc}") from None
     config = _config(data, where, kind, base)
     run = _run_section(data.get("run", {}), kind, where)
     return RunFile(kind, run, config, name)
+
+
+def _a(kind: str) -> str:
+    return f"an {kind}" if kind[0] in "aeiou" else f"a {kind}"
 
 
 def _command(kind: str) -> str:

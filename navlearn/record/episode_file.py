@@ -367,10 +367,11 @@ class EpisodeFile:
         w = self._writer
         for name, data in attachments.items():
             w.add_attachment(log_time, log_time, name, "application/x-npy", data)
-        if result:
-            w.add_metadata(m.METADATA_NAME + ".result", result)
+        # the run file before the result, whose length varies with its wall-clock text
         if run:
             w.add_metadata(m.METADATA_NAME + ".run", run)
+        if result:
+            w.add_metadata(m.METADATA_NAME + ".result", result)
         w.finish()
         self._file.flush()
         os.fsync(self._file.fileno())

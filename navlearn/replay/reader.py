@@ -66,6 +66,9 @@ class Recording:
     # the navlearn.repack metadata of a file written by `navlearn repack` (its source,
     # whether that was cut off), else empty
     repack: dict[str, Any] = field(default_factory=dict)
+    # the navlearn.run record: the run file (kind, TOML text) of the run that made it,
+    # empty for a recording made outside a method's run (train, run)
+    run: dict[str, str] = field(default_factory=dict)
     _spec: Any = field(default=None, repr=False, compare=False)
 
     @property
@@ -213,6 +216,7 @@ def open_recording(path: str | Path) -> Recording:
     truncated = False
     library = ""
     repack: dict[str, str] = {}
+    run: dict[str, str] = {}
     # a complete file lists its metadata and attachments in its summary: a few reads
     # instead of a walk over every record (with message indexes, nine an episode)
     for kind, payload in summary_items(p, size) or walk(p, lambda c: False, want_messages=False):
@@ -224,6 +228,8 @@ def open_recording(path: str | Path) -> Recording:
                 result = data
             elif name == m.METADATA_NAME + ".repack":
                 repack = data
+            elif name == m.METADATA_NAME + ".run":
+                run = data
         elif kind == "attachment":
             names.append(payload[0])
         elif kind == "truncated":
@@ -250,6 +256,9 @@ def open_recording(path: str | Path) -> Recording:
         )
     rec.spec()  # a bad quantiser spec fails here, named
     rec.repack = dict(repack)
+    if run and (set(run) != {"kind", "toml"} or len(run["toml"]) > MAX_METADATA_VALUE):
+        raise RecordingError(f"{p}: navlearn.run: not a run file's record (kind, toml)")
+    rec.run = dict(run)
     return rec
 
 
