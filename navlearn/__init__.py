@@ -6,6 +6,7 @@ so that ``import navlearn`` imports none of the simulator, recorder or viewer::
     import navlearn
     world = navlearn.load_world("E1")
     summary = navlearn.record_training(world, "p1.mcap", trials=2000)
+    table = navlearn.adapt_sequence(["E1", "E2"], "runs/seq", config=navlearn.preset("paper"))
 
 The Gymnasium environment ``navlearn/Navigation-v0`` (:data:`ENV_ID`) is registered as
 soon as Gymnasium is imported, before or after navlearn. Importing navlearn does nothing
@@ -23,9 +24,13 @@ __version__ = "0.1.0"
 
 ENV_ID = "navlearn/Navigation-v0"
 
-# name -> the module it lives in. The whole algorithm, navlearn.adapt.sequence.adapt, is not
-# here: ``navlearn.adapt`` is its package, which ``import navlearn.adapt.X`` needs to find
+# name -> the module it lives in. The whole algorithm, navlearn.adapt.sequence.adapt, is
+# ``adapt_sequence`` here: ``navlearn.adapt`` is its package, which ``import
+# navlearn.adapt.X`` needs to find
 _HOMES: dict[str, str] = {
+    "adapt_sequence": "navlearn.adapt.sequence:adapt",
+    "preset": "navlearn.adapt.runfile",
+    "read_run_file": "navlearn.adapt.runfile",
     "open_recording": "navlearn.replay.reader",
     "load_world": "navlearn.sim.world",
     "World": "navlearn.sim.world",
@@ -35,8 +40,8 @@ _HOMES: dict[str, str] = {
     "LearnConfig": "navlearn.learn.learner",
     "NoiseSpec": "navlearn.sim.noise",
     "relearn": "navlearn.adapt.relearn",
-    "RelearnConfig": "navlearn.adapt.relearn",
-    "AdaptConfig": "navlearn.adapt.sequence",
+    "RelearnConfig": "navlearn.adapt.config",
+    "AdaptConfig": "navlearn.adapt.config",
     "table_from_recordings": "navlearn.adapt.sequence",
 }
 
@@ -48,9 +53,12 @@ __all__ = [
     "RelearnConfig",
     "World",
     "__version__",
+    "adapt_sequence",
     "evaluate",
     "load_world",
     "open_recording",
+    "preset",
+    "read_run_file",
     "record_application",
     "record_training",
     "relearn",
@@ -58,8 +66,11 @@ __all__ = [
 ]  # ENV_ID, __version__ and the names of _HOMES (a test holds them equal)
 
 if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
-    from navlearn.adapt.relearn import RelearnConfig, relearn
-    from navlearn.adapt.sequence import AdaptConfig, table_from_recordings
+    from navlearn.adapt.config import AdaptConfig, RelearnConfig
+    from navlearn.adapt.relearn import relearn
+    from navlearn.adapt.runfile import preset, read_run_file
+    from navlearn.adapt.sequence import adapt as adapt_sequence
+    from navlearn.adapt.sequence import table_from_recordings
     from navlearn.learn.learner import LearnConfig, evaluate
     from navlearn.learn.runs import record_application, record_training
     from navlearn.replay.reader import open_recording
@@ -72,7 +83,8 @@ def __getattr__(name: str) -> Any:
     home = _HOMES.get(name)
     if home is None:
         raise AttributeError(f"module 'navlearn' has no attribute {name!r}")
-    value = getattr(_importlib.import_module(home), name)
+    module, _, attr = home.partition(":")
+    value = getattr(_importlib.import_module(module), attr or name)
     globals()[name] = value  # asked for once
     return value
 

@@ -22,9 +22,12 @@ HOMES = {
     "LearnConfig": "navlearn.learn.learner",
     "NoiseSpec": "navlearn.sim.noise",
     "relearn": "navlearn.adapt.relearn",
-    "RelearnConfig": "navlearn.adapt.relearn",
-    "AdaptConfig": "navlearn.adapt.sequence",
+    "RelearnConfig": "navlearn.adapt.config",
+    "AdaptConfig": "navlearn.adapt.config",
     "table_from_recordings": "navlearn.adapt.sequence",
+    "adapt_sequence": "navlearn.adapt.sequence:adapt",
+    "preset": "navlearn.adapt.runfile",
+    "read_run_file": "navlearn.adapt.runfile",
 }
 
 
@@ -35,7 +38,8 @@ def test_all_is_the_lazy_names_and_the_two_constants():
 
 @pytest.mark.parametrize("name", sorted(HOMES))
 def test_every_public_name_is_the_object_at_its_home(name):
-    assert getattr(navlearn, name) is getattr(importlib.import_module(HOMES[name]), name)
+    module, _, attr = HOMES[name].partition(":")
+    assert getattr(navlearn, name) is getattr(importlib.import_module(module), attr or name)
 
 
 def test_every_name_in_all_resolves_and_is_listed_by_dir():

@@ -99,8 +99,8 @@ def _value(tp: Any, rule: Rule, raw: Any, flag: str) -> Any:
         raw = [v.strip() for v in raw.split(",") if v.strip()]
     try:
         return check_value(tp, rule, raw, flag)
-    except SettingError as exc:
-        raise UserError(str(exc)) from None
+    except SettingError as exc:  # a bad value of an option: a usage error, as click's own
+        raise click.UsageError(str(exc)) from None
 
 
 def _set_pairs(pairs: tuple[str, ...], kind: str) -> dict[str, Any]:
