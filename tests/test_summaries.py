@@ -120,7 +120,7 @@ def test_training_and_application_return_what_their_recordings_hold(tmp_path: Pa
 def test_relearning_returns_what_its_recording_holds(small_runs, tmp_path: Path) -> None:
     out = tmp_path / "r.mcap"
     cfg = relearn_config(LearnConfig(eval_every=10, eval_trials=10))
-    r = relearn(small_runs["app"], out, RelearnConfig(max_trials=20, batch=10), learn=cfg)
+    r = relearn(small_runs["app"], out, RelearnConfig(trials=20, batch=10), learn=cfg)
     assert isinstance(r, RelearningSummary) and list(r.to_dict()) == RELEARNING_KEYS
     assert r.consolidations is r.policy_reverted is r.judges is None
     result = open_recording(out).result

@@ -28,7 +28,7 @@ from navlearn.settings import Section, SettingError, setting
 
 @dataclass(frozen=True)
 class RelearnConfig(Section):
-    """The relearning of SPEC 4 steps 4-6, and the extensions of it that are on."""
+    """The relearning of steps 4-6 of the method (docs/method.md), and the extensions of it that are on."""
 
     name = "relearn"
     beta: float = setting(0.5, min=0.0, max=1.0, flag="--beta")
@@ -42,7 +42,7 @@ class RelearnConfig(Section):
     s_r_from: tuple[str, ...] = setting(
         ("COLLIDED",), choices=FAILURES, upper=True, nonempty=True, flag="--relearn-on"
     )
-    """the failures whose last k states make S_r (SPEC 4: collisions)"""
+    """the failures whose last k states make S_r (the method (docs/method.md): collisions)"""
     radius: int = setting(0, min=0, max=20)
     """S_r grows by the states within this many quantisation steps (0: S_r as made)"""
     use_s_u: bool = setting(False, flag="--s-u")
@@ -63,7 +63,7 @@ class RelearnConfig(Section):
 
 @dataclass(frozen=True)
 class FirstWorld(Section):
-    """Learning in the first world (SPEC 4 steps 1-2)."""
+    """Learning in the first world (steps 1-2 of the method (docs/method.md))."""
 
     name = "learn"
     rs: float = setting(0.9, min=0.0, max=1.0, flag="--rs")
@@ -77,7 +77,7 @@ class FirstWorld(Section):
 
 @dataclass(frozen=True)
 class Monitoring(Section):
-    """Applying P in a new world under the change monitor (SPEC 4 step 3)."""
+    """Applying P in a new world under the change monitor (step 3 of the method (docs/method.md))."""
 
     name = "monitor"
     apply_trials: int = setting(400, min=1, max=10_000_000, flag="--apply-trials")

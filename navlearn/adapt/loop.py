@@ -1,4 +1,4 @@
-"""The paper's relearning loop (SPEC 4 steps 5-6) as an object: :class:`Relearning`.
+"""The paper's relearning loop (steps 5-6 of the method (docs/method.md)) as an object: :class:`Relearning`.
 
 Relearn in S_r and S_u (Q-learning's action selection there, P's action elsewhere),
 evaluate every ``batch`` trials, keep the best candidate, stop once RS_d holds, and else
@@ -79,7 +79,7 @@ class Evaluation:
 
 @dataclass(eq=False)
 class Relearning:
-    """SPEC 4 steps 5-6 in one world, from P (``q0``) and its S_r, S_u and RS_d."""
+    """steps 5-6 of the method (docs/method.md) in one world, from P (``q0``) and its S_r, S_u and RS_d."""
 
     world: World
     spec: QuantizerSpec

@@ -1,4 +1,4 @@
-"""Environmental change adaptation, the pure parts (paper section 4, SPEC 4).
+"""Environmental change adaptation, the pure parts (paper section 4, the method (docs/method.md)).
 
 - :func:`desired_rate`: RS_d = RS_c + beta (RS_p - RS_c), paper equation (2).
 - :func:`collision_states`: S_r, the states visited in the last k decisions before

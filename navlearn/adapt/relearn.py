@@ -1,4 +1,4 @@
-"""The adaptation step from a recording: ``navlearn relearn`` (paper section 4, SPEC 4 steps 4-6).
+"""The adaptation step from a recording: ``navlearn relearn`` (paper section 4, steps 4-6 of the method (docs/method.md)).
 
 From a recording of policy P applied in a world: RS_c from its episodes, RS_p from its
 lineage, RS_d by equation (2), S_r from its failures, S_u from its visit counts

@@ -13,7 +13,7 @@ from navlearn.learn.summaries import PhaseSummary
 
 @dataclass(frozen=True, kw_only=True)
 class RelearningSummary(PhaseSummary):
-    """A relearning from an application recording (SPEC 4 steps 4-6)."""
+    """A relearning from an application recording (steps 4-6 of the method (docs/method.md))."""
 
     phase: str = field(init=False, default="relearning")
     noise_note: str | None

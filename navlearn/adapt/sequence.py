@@ -108,7 +108,7 @@ class Sequence:
     """the number of the next phase's recording"""
 
     def run(self) -> dict[str, Any]:
-        """SPEC 4: learn in the first world, then apply and relearn in each next; Table 2."""
+        """the method (docs/method.md): learn in the first world, then apply and relearn in each next; Table 2."""
         current = self.learn_first()
         for i, w in enumerate(self.worlds[1:], start=2):
             if self.stopped():

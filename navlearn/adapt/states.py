@@ -1,4 +1,4 @@
-"""The state sets of a recording (SPEC 4): S_r, the states within k decisions of a
+"""The state sets of a recording (the method (docs/method.md)): S_r, the states within k decisions of a
 collision, with their counts, and S_u, the states never experienced
 (``navlearn states`` prints them)."""
 

@@ -9,7 +9,7 @@ rule for choosing actions and applying updates:
 | application | - | P (POLICY) | none |
 | relearning | epsilon-greedy | P (POLICY) | only from states in S_r or S_u |
 
-What SPEC 3 found to matter on this task is configurable here: the start curriculum
+What docs/learning.md found to matter on this task is configurable here: the start curriculum
 ("learning from easy missions"), holding an action until the state changes, and a
 decaying epsilon. ``docs/learning.md`` has the measurements behind the defaults.
 """
@@ -43,9 +43,9 @@ from navlearn.sim.world import World, load_world
 from navlearn.sim.wrappers import HoldAction
 from navlearn.state.quantizer import QuantizerSpec, default_spec
 
-EVAL_SEED = 20240601  # the fixed seed of the evaluation starts (SPEC 3)
-TRAIN_TRIALS = 20_000  # the trial budget of learning in a world (SPEC 3)
-APPLY_TRIALS = 500  # trials a fixed policy is applied for (an evaluation's worth, SPEC 3)
+EVAL_SEED = 20240601  # the fixed seed of the evaluation starts (docs/learning.md)
+TRAIN_TRIALS = 20_000  # the trial budget of learning in a world (docs/learning.md)
+APPLY_TRIALS = 500  # trials a fixed policy is applied for (an evaluation's worth, docs/learning.md)
 # the modes as plain ints for the per-decision path, which would otherwise pay an enum
 # member's lookup (and a slow np.array of members) at every decision
 _POLICY, _GREEDY, _EXPLORE = int(Mode.POLICY), int(Mode.GREEDY), int(Mode.EXPLORE)
@@ -79,7 +79,7 @@ class LearnConfig:
     eval_every: int = 500
     """trials between greedy evaluations"""
     eval_trials: int = APPLY_TRIALS
-    """trials per greedy evaluation (SPEC 3: 500)"""
+    """trials per greedy evaluation (docs/learning.md: 500)"""
     eval_seed: int = EVAL_SEED
     """seed of the fixed evaluation starts"""
     noise: NoiseSpec | None = None
@@ -209,7 +209,7 @@ def run_episode(
 
 
 def evaluation_seeds(seed: int, n: int) -> list[int]:
-    """The episode seeds of the ``n`` evaluation starts of ``seed`` (their noise, SPEC 3).
+    """The episode seeds of the ``n`` evaluation starts of ``seed`` (their noise, docs/learning.md).
 
     Two policies evaluated on the same starts meet the same noise too. The first ``k``
     of ``n`` seeds are those of ``evaluation_seeds(seed, k)``.

@@ -1,4 +1,4 @@
-"""Tabular Q-learning (paper section 2, SPEC 3): the update rule, action selection, policies.
+"""Tabular Q-learning (paper section 2, docs/learning.md): the update rule, action selection, policies.
 
 The update rule exists once, in :func:`td_update`. Online learning, relearning and the
 offline rebuild all call it, so a rebuilt Q-table equals the online one bit for bit.

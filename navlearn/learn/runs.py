@@ -1,6 +1,6 @@
 """Recorded run phases: learning (``train``) and application (``run``) in one world.
 
-Each function opens one recording (SPEC 5: one file = one phase in one world), runs the
+Each function opens one recording (docs/recording.md: one file = one phase in one world), runs the
 learner with the :class:`navlearn.record.recorder.Recorder` wrapped around its environment,
 and closes the file with the final Q-table, visit counts and the result, also when the
 run was stopped early (a signal handler's ``should_stop``).
@@ -139,7 +139,7 @@ def run_metadata(
     parent: Policy | None = None,
     **extra: Any,
 ) -> dict[str, Any]:
-    """The ``navlearn`` metadata record of a recording (SPEC 5)."""
+    """The ``navlearn`` metadata record of a recording (docs/recording.md)."""
     noise = world.noise if config.noise is None else config.noise
     meta: dict[str, Any] = {
         "version": __version__,

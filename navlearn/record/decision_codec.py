@@ -2,7 +2,7 @@
 the codecs that encode them.
 
 :class:`DecisionCodec` is the interface: (ints, floats) column matrices of an episode in,
-its six topics' message records (SPEC 5) and their record lengths out.
+its six topics' message records (docs/recording.md) and their record lengths out.
 :class:`ProtobufCodec` is the reference, the protobuf runtime's ``SerializeToString`` per
 message; :func:`decision_template` (``navlearn.record.pbcolumns``) writes the same bytes
 column-wise, for all of an episode's decisions at once, and is what recordings use
@@ -70,7 +70,7 @@ FLOAT_COLUMNS = ["g_x", "g_h", "x", "y", "qz", "qw", "reward", *SONAR_COLUMNS]
 
 
 def decision_template(channels: dict[str, int]) -> RowTemplate:
-    """One decision's six MCAP message records (SPEC 5), laid out for :mod:`pbcolumns`."""
+    """One decision's six MCAP message records (docs/recording.md), laid out for :mod:`pbcolumns`."""
     LaserScan, FrameTransform, _ = foxglove_classes()
 
     def number(cls: Any, name: str) -> int:

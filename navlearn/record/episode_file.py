@@ -220,7 +220,7 @@ class EpisodeEnd(NamedTuple):
 
 
 class EpisodeFile:
-    """The file side of a recording (SPEC 5): header, channels, metadata, the initial
+    """The file side of a recording (docs/recording.md): header, channels, metadata, the initial
     attachments and the world at the start; then a whole episode at a time; the final
     attachments, the result and the summary at :meth:`finish`.
 

@@ -1,4 +1,4 @@
-"""navlearn's own protobuf messages (SPEC 5), and the topic names of a recording.
+"""navlearn's own protobuf messages (docs/recording.md), and the topic names of a recording.
 
 The schema is built at import from a ``FileDescriptorProto`` written out below, so no
 ``protoc`` step is needed; the same descriptor is embedded in every recording, so any
@@ -17,7 +17,7 @@ from navlearn.codes import MODE_VALUE_NAMES, OUTCOME_VALUE_NAMES
 
 PACKAGE = "navlearn"
 
-# topics (SPEC 5)
+# topics (docs/recording.md)
 TOPIC_SONAR = "/sensor/sonar"
 TOPIC_CAMERA = "/sensor/camera"
 TOPIC_POSE = "/robot/pose"

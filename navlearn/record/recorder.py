@@ -1,4 +1,4 @@
-"""Recording: a Gymnasium wrapper that writes every decision to MCAP (SPEC 5).
+"""Recording: a Gymnasium wrapper that writes every decision to MCAP (docs/recording.md).
 
 Like Minari's DataCollector and Gymnasium's RecordVideo, :class:`Recorder` sees each
 ``reset`` and ``step`` of whatever acts on the environment. One ``step`` of the wrapped

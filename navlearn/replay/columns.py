@@ -6,7 +6,7 @@ Python (docs/viewer.md); this reader walks the file once and decodes whole batch
 decision chunks: their records are walked in lockstep, all chunks at once, and the three
 sensor messages (foxglove LaserScan and FrameTransform, navlearn Camera) are decoded by a
 vectorised scanner of the protobuf wire format. It uses the public format only (MCAP
-records, protobuf, the SPEC 5 schemas) and yields what the message-by-message reader
+records, protobuf, the docs/recording.md schemas) and yields what the message-by-message reader
 yields, with the same rules (sensor rows pending since the previous /episode message, the
 last ``steps`` of them attached; a cut or a damaged chunk ends the file and sets
 ``truncated``); tests hold the two equal. Where a file holds something it does not

@@ -1,7 +1,7 @@
 """A recorded episode: the :class:`Episode` record, the ``/episode`` message's decoding
 and the checks of its columns, shared by every reader of :mod:`navlearn.replay`.
 
-An episode's decision columns travel in its ``/episode`` message (SPEC 5); its sensor
+An episode's decision columns travel in its ``/episode`` message (docs/recording.md); its sensor
 columns, when a reader decodes them, come from the decision chunk before it. A leaf of
 the package: it imports NumPy, the schemas and the errors.
 """

@@ -1,4 +1,4 @@
-"""Reading recordings: episodes as NumPy columns, metadata, attachments (SPEC 5).
+"""Reading recordings: episodes as NumPy columns, metadata, attachments (docs/recording.md).
 
 :func:`open_recording` checks that a file is a navlearn recording and reads its
 metadata; :meth:`Recording.episodes` is a generator over its complete episodes, each

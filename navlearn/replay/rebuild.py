@@ -1,4 +1,4 @@
-"""Rebuilding Q-tables from recordings alone (the SPEC 5 invariant).
+"""Rebuilding Q-tables from recordings alone (the docs/recording.md invariant).
 
 Faithful: from ``q_initial.npy``, replay every recorded ``learned`` transition in log
 order through :func:`navlearn.learn.qlearning.td_update`, the function learning itself calls;

@@ -1,5 +1,5 @@
 """A minimal streaming MCAP record walker: every reader's way through a file it cannot
-trust to be whole (SPEC 5).
+trust to be whole (docs/recording.md).
 
 The mcap library's readers need a file's summary to seek, or parse every record of every
 chunk into objects as they stream; this walker reads record headers only, decodes just the

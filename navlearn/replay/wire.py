@@ -1,5 +1,5 @@
 """The protobuf wire format as the column readers scan it with NumPy: varints of many
-messages at once, and the field numbers of the SPEC 5 sensor schemas.
+messages at once, and the field numbers of the docs/recording.md sensor schemas.
 
 :mod:`navlearn.replay.columns` and :mod:`navlearn.replay.indexed` both decode sensor
 messages without the protobuf runtime; what they share is here. A leaf: NumPy only.
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 PAD = 16  # zero bytes after a batch, so varint reads never run off its end
-# protobuf field numbers of the SPEC 5 schemas (a test holds them to the descriptors)
+# protobuf field numbers of the docs/recording.md schemas (a test holds them to the descriptors)
 LASERSCAN_RANGES = 6  # foxglove.LaserScan.ranges, packed doubles
 FRAME_TRANSLATION, FRAME_ROTATION = 4, 5  # foxglove.FrameTransform
 VECTOR_X, VECTOR_Y = 1, 2  # foxglove.Vector3

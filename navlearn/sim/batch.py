@@ -9,7 +9,7 @@ for many episodes at once. The 12 sonars and the camera over arrays of robots ar
 :mod:`navlearn.sim.batch_sensors`; the noise, drawn block by block per episode,
 :mod:`navlearn.sim.batch_noise`.
 
-pymunk stays the reference (SPEC 1): every operation here is the float arithmetic the
+pymunk stays the reference (docs/design.md): every operation here is the float arithmetic the
 scalar path performs, in the same order, so that the results are not merely close but
 equal, bit for bit (``tests/test_batch.py`` holds the outcomes, the decision counts and
 the recorded files to the scalar path on every built-in world, with noise off and on):

@@ -23,7 +23,7 @@ class NoiseStream:
     :func:`navlearn.sim.noise.draw_block`'s order, and scaled by
     :func:`navlearn.sim.noise.scale_block`'s formulas, for all the episodes that reach it at
     once. The first ``keep`` blocks are kept: an evaluation runs the same starts with
-    the same seeds every time (SPEC 3), so a later evaluation of another policy reads the
+    the same seeds every time (docs/learning.md), so a later evaluation of another policy reads the
     noise its episodes meet instead of drawing it again (:func:`noise_stream` caches one
     such stream per seed set). Blocks past ``keep`` are drawn for one simulation only,
     from copies of the generators, so the kept stream stays where its blocks end.

@@ -67,7 +67,7 @@ from navlearn.sim.sensors import N_SONAR, SONAR_MAX_RANGE, SensorGeometry, sense
 from navlearn.sim.world import World, load_world
 from navlearn.state.quantizer import Quantizer, QuantizerSpec, default_spec
 
-DEFAULT_DT = 0.2  # seconds per sensing period (SPEC 1)
+DEFAULT_DT = 0.2  # seconds per sensing period (docs/design.md)
 
 
 @dataclass(frozen=True, slots=True)

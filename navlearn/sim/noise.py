@@ -1,4 +1,4 @@
-"""Noise as data: how the simulated robot's wheels slip and its senses err (SPEC 1b).
+"""Noise as data: how the simulated robot's wheels slip and its senses err (docs/noise.md).
 
 The paper's robot was a real one (Yamabico): its wheels slip and its sonars are noisy. A
 simulator without noise is a clock, and in it a greedy policy over aliased states loops

@@ -23,8 +23,8 @@ try:  # the hot path calls Chipmunk directly: pymunk's properties cost ~10 % of 
 except ImportError:  # another pymunk: the public properties, the same numbers
     _cp = None
 
-TREAD = 0.4  # metres between the wheels (SPEC 1)
-WHEEL_SPEED = 0.3  # metres per second at "forward" (SPEC 1)
+TREAD = 0.4  # metres between the wheels (docs/design.md)
+WHEEL_SPEED = 0.3  # metres per second at "forward" (docs/design.md)
 LEVELS = (1, 0, -1)  # forward, stop, backward
 # action index = 3 * left + right, over LEVELS: 0 = both forward, 4 = stop, 8 = both back
 ACTIONS: tuple[tuple[int, int], ...] = tuple((lw, rw) for lw in LEVELS for rw in LEVELS)

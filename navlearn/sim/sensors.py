@@ -1,4 +1,4 @@
-"""The robot's senses: a ring of 12 sonars and a forward camera (SPEC 1, paper 3.1).
+"""The robot's senses: a ring of 12 sonars and a forward camera (docs/design.md, paper 3.1).
 
 Both are pure functions of the robot pose and the world's circles, solved exactly rather
 than sampled: a test holds the sonar against a brute-force fan of pymunk segment queries.

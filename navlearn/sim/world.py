@@ -49,8 +49,8 @@ from navlearn.errors import NoiseError, WorldError
 from navlearn.sim.noise import DEFAULT, OFF, NoiseSpec
 from navlearn.tomlfile import parse_toml, read_toml
 
-OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (SPEC 1)
-ROBOT_RADIUS = 0.2  # metres (SPEC 1)
+OBJECT_RADIUS = 0.2  # metres, the paper's trash cans (docs/design.md)
+ROBOT_RADIUS = 0.2  # metres (docs/design.md)
 BUILTIN_WORLDS = ("E1", "E2", "E3", "E4", "E5")  # the paper's sequence
 # earlier layouts of E2..E5, kept by name for the noise-free runs docs/REPRODUCTION.md
 # re-runs (docs/noise.md compares them)
@@ -110,7 +110,7 @@ class World:
         return float(x), float(y), float(h)
 
     def sample_starts(self, seed: int, n: int) -> list[tuple[float, float, float]]:
-        """``n`` start poses from a fixed seed: the evaluation starts (SPEC 3)."""
+        """``n`` start poses from a fixed seed: the evaluation starts (docs/learning.md)."""
         rng = np.random.default_rng(seed)
         return [self.sample_start(rng) for _ in range(n)]
 

@@ -1,6 +1,6 @@
 """Environment wrappers that change what one decision is.
 
-:class:`HoldAction` holds an action until the discrete state changes (SPEC 3: the same
+:class:`HoldAction` holds an action until the discrete state changes (docs/learning.md: the same
 laboratory's remedy for "state-action deviation"), so one step of the wrapper is one MDP
 transition of the learner.
 """

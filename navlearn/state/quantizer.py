@@ -1,4 +1,4 @@
-"""The state quantiser as data: a spec names features and their bin edges (SPEC 2).
+"""The state quantiser as data: a spec names features and their bin edges (docs/design.md).
 
 A spec lists features of paper Table 1 with the edges of their bins (``n`` edges make
 ``n + 1`` bins; a value ``v`` falls in bin ``i`` when ``edges[i-1] <= v < edges[i]``).
@@ -206,7 +206,7 @@ DEFAULT_G_H_EDGES = (0.2, 0.3, 0.45, 0.7)
 
 
 def default_spec() -> QuantizerSpec:
-    """The paper's x = (g_x, g_h, theta_min, d_min), 3060 states (SPEC 2)."""
+    """The paper's x = (g_x, g_h, theta_min, d_min), 3060 states (docs/design.md)."""
     return QuantizerSpec(
         (
             FeatureBins("g_x", (-1.0 / 3.0, 1.0 / 3.0)),

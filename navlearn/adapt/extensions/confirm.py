@@ -1,7 +1,7 @@
 """A relearning ends once RS_d holds in several evaluations in a row (``[confirm]``).
 
 One evaluation on 500 starts is about +-2 points, so a candidate may reach RS_d by
-chance; SPEC 4 as amended asks for two in a row.
+chance; the method as amended (docs/method.md) asks for two in a row.
 """
 
 from __future__ import annotations

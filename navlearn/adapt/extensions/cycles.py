@@ -1,4 +1,4 @@
-"""Apply and relearn a world again while P still falls short (``[cycles]``; SPEC 4 as
+"""Apply and relearn a world again while P still falls short (``[cycles]``; the method (docs/method.md) as
 amended, the paper's step 6 "go to 3").
 
 After a relearning, the new P is applied in the same world again under the change

@@ -1,6 +1,6 @@
 """S_r from other failures when the paper's give none (``[fallback]``).
 
-SPEC 4 makes S_r from the states before P's collisions; where P fails a world only by
+the method (docs/method.md) makes S_r from the states before P's collisions; where P fails a world only by
 looping, it never collides and S_r would be empty. This rule makes S_r from the states
 before those other failures (time-outs by default) instead. It acts where S_r is made
 (:func:`navlearn.adapt.relearn.relearn_inputs`), before the loop starts.

@@ -1,6 +1,6 @@
-"""Values learned where the robot goes (``[values_everywhere]``; SPEC 4 as amended).
+"""Values learned where the robot goes (``[values_everywhere]``; the method as amended (docs/method.md)).
 
-The first reading of SPEC 4 step 5 updates Q only from transitions that start in S_r or
+The first reading of step 5 of the method (docs/method.md) updates Q only from transitions that start in S_r or
 S_u, so a relearned state bootstraps from what its neighbours were worth in earlier
 worlds. With this rule every transition updates Q (outside S_r and S_u only Q(s, P(s)),
 as P's action is taken there), so those values become what P's actions are worth in
