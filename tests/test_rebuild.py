@@ -20,6 +20,7 @@ from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
+from navlearn.adapt.extensions.values import ValuesEverywhere
 from navlearn.adapt.monitor import collision_states
 from navlearn.adapt.relearn import RELEARN_CONFIG, RelearnConfig, relearn
 from navlearn.errors import RecordingError
@@ -133,7 +134,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     relearn(
         app,
         rel,
-        RelearnConfig(max_trials=40, batch=20),
+        RelearnConfig(trials=40, batch=20),
         learn=replace(RELEARN_CONFIG, eval_trials=20),
     )
     ok(cli("train", "--world", "E1", "--init", train, "-o", second, "--seed", 5, *TRAIN))
@@ -312,7 +313,7 @@ def values_all(runs) -> Path:
     relearn(
         runs["application"],
         out,
-        RelearnConfig(max_trials=40, batch=20, values="all"),
+        RelearnConfig(trials=40, batch=20, values_everywhere=ValuesEverywhere()),
         learn=replace(RELEARN_CONFIG, eval_trials=20),
     )
     assert open_recording(out).policy_name != "q_final.npy"
