@@ -132,17 +132,7 @@ def test_the_demo_is_the_readme_loop(demo, tmp_path):
     steps = [
         ["train", "--world", "E1", "--until", 0.9, "--trials", TINY["learn_trials"], "-o", p1],
         ["run", "--world", "E2", "--policy", p1, "--trials", TINY["apply_trials"], "-o", app],
-        [
-            "relearn",
-            app,
-            "--values-everywhere",
-            "--preset",
-            "paper-strict",
-            "--relearn-trials",
-            TINY["relearn_trials"],
-            "-o",
-            p2,
-        ],
+        ["relearn", app, "--relearn-trials", TINY["relearn_trials"], "-o", p2],
     ]
     from click.testing import CliRunner
 
