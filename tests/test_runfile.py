@@ -166,3 +166,39 @@ def test_a_method_command_shows_at_most_twelve_options(command) -> None:
     assert 5 <= len(shown) + 1 <= 12, [p.name for p in shown]  # + 1: --help
     text = cli(*command, "--help").output
     assert all(max(p.opts, key=len) in text for p in shown)
+
+
+def test_an_interrupted_adapt_says_how_to_resume(tmp_path: Path, monkeypatch) -> None:
+    """SIGTERM during adapt (the flag set after the first trials): exit 143 with the
+    resume line, the finished recordings kept; the same command then finishes the run."""
+    from contextlib import contextmanager
+
+    import navlearn.cli.adapt as adapt_cli
+    from navlearn.learn.runs import StopFlag
+
+    class SoonTerminated(StopFlag):
+        """A SIGTERM after the first fifty looks at the flag."""
+
+        looks = 0
+
+        def __call__(self) -> bool:
+            self.looks += 1
+            if self.looks > 50:
+                self.requested, self.signal = True, 15
+            return self.requested
+
+    @contextmanager
+    def terminated_soon():
+        yield SoonTerminated()
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(adapt_cli, "graceful_stop", terminated_soon)
+    r = cli("adapt", *TINY, "-o", out)
+    assert r.exit_code == 143, r.output
+    assert r.stderr.strip().splitlines()[-1] == (
+        f"navlearn: stopped; run the same command again to resume {out}"
+    )
+    assert (out / RUN_FILE).exists() and not (out / "table2.json").exists()
+    monkeypatch.undo()
+    assert cli("adapt", *TINY, "-o", out).exit_code == 0
+    assert (out / "table2.json").exists()

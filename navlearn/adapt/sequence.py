@@ -115,6 +115,8 @@ class Sequence:
                 break
             current = self.world(i, w, current)
         self.evaluate_all()
+        if self.stopped():  # a signal: every finished phase is kept, the run resumes
+            return {"stopped": True}
         table = table_from_recordings(self.out)
         table["steps"] = self.steps
         table["seed"] = self.seed

@@ -152,9 +152,8 @@ def adapt_cmd(
         bars.close()
     if flag.requested:
         click.echo(f"navlearn: stopped; run the same command again to resume {output}", err=True)
-    emit(table, as_json, [table_markdown(table), f"wrote {output}/table2.md and table2.json"])
-    if flag.requested:
         sys.exit(interrupt_code(flag))
+    emit(table, as_json, [table_markdown(table), f"wrote {output}/table2.md and table2.json"])
 
 
 @click.command("presets")
