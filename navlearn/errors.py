@@ -22,6 +22,11 @@ class RecordingError(ValueError):
     """A recording that cannot be read or used (missing, empty, foreign, wrong phase...)."""
 
 
+class FieldError(RecordingError):
+    """A recording whose metadata holds a value navlearn never writes (a forged or damaged
+    field): refused, never taken for a run to make again."""
+
+
 class PolicyError(ValueError):
     """A policy file (recording or .npy Q-table) that cannot be used."""
 

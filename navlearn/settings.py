@@ -133,7 +133,9 @@ def check_value(tp: Any, rule: Rule, value: Any, key: str) -> Any:
             raise SettingError(
                 f"{key}: a list of {_choices_text(rule) or 'strings'}, not {_show(value)}"
             )
-        items = tuple(dict.fromkeys(_string(v, rule, key) for v in value))
+        items = tuple(_string(v, rule, key) for v in value)
+        if rule.choices:  # a set of names: each once, in the order given
+            items = tuple(dict.fromkeys(items))
         if rule.nonempty and not items:
             raise SettingError(f"{key}: at least one of {_choices_text(rule)}")
         return items

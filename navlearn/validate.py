@@ -15,6 +15,7 @@ import ast
 import io
 import math
 import os
+import re
 import struct
 from collections.abc import Iterable
 from pathlib import Path
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from navlearn.codes import N_ACTIONS
-from navlearn.errors import OutputError, RecordingError
+from navlearn.errors import FieldError, OutputError, RecordingError
 
 # -- .npy bytes ----------------------------------------------------------------------
 
@@ -184,6 +185,9 @@ METADATA_TYPES: dict[str, tuple[type, ...]] = {
     "rs_p": (*_NUMBER, type(None)),
     "rs_c": (*_NUMBER, type(None)),
     "rs_d": (*_NUMBER, type(None)),
+    "purpose": (str,),
+    "policy_label": (str,),
+    "policy_file": (str,),
 }
 RESULT_TYPES: dict[str, tuple[type, ...]] = {
     "policy": (str,),
@@ -197,6 +201,10 @@ RESULT_TYPES: dict[str, tuple[type, ...]] = {
     "explore_restarts": (list,),
 }
 POLICY_NAMES = ("q_final.npy", "q_best.npy", "q_initial.npy", "q_policy.npy")
+# the rates a recording states: each a fraction of trials
+RATES = ("rs_p", "rs_c", "rs_d", "policy_success_rate", "final_success_rate", "greedy_success_rate")
+# the label an evaluation of Table 2 gives its policy (sequence.record_evaluation): P1, P2, ...
+POLICY_LABEL = re.compile(r"P[1-9][0-9]{0,5}")
 
 
 def _kind(t: tuple[type, ...]) -> str:
@@ -218,19 +226,29 @@ def metadata(values: dict[str, Any], types: dict[str, tuple[type, ...]], where: 
         if not ok:
             text = repr(v)
             text = text if len(text) <= 40 else text[:37] + "..."
-            raise RecordingError(f"{where}: {key} must be {_kind(want)}, got {text}")
+            raise FieldError(f"{where}: {key} must be {_kind(want)}, got {text}")
+    for key in RATES:
+        v = values.get(key)
+        if key in types and isinstance(v, int | float) and not 0.0 <= v <= 1.0:
+            raise FieldError(f"{where}: {key} must be a rate from 0 to 1, got {v!r}")
+    label = values.get("policy_label")
+    if types is METADATA_TYPES and label is not None and not POLICY_LABEL.fullmatch(label):
+        shown = printable(label[:40])
+        raise FieldError(
+            f"{where}: policy_label must be P and a number (P1, P2, ...), got {shown!r}"
+        )
     if types is RESULT_TYPES:
         for i, t in enumerate(values.get("explore_restarts", [])):
             if not isinstance(t, int) or isinstance(t, bool):
-                raise RecordingError(f"{where}: explore_restarts[{i}] must be an integer")
+                raise FieldError(f"{where}: explore_restarts[{i}] must be an integer")
     if types is METADATA_TYPES:
         for i, item in enumerate(values.get("lineage", [])):
             if not isinstance(item, dict):
-                raise RecordingError(f"{where}: lineage[{i}] must be a JSON object")
+                raise FieldError(f"{where}: lineage[{i}] must be a JSON object")
         for k in ("config", "epsilon"):
             for name, v in values.get(k, {}).items():
                 if isinstance(v, float) and not math.isfinite(v):
-                    raise RecordingError(f"{where}: {k}.{name} must be finite, got {v}")
+                    raise FieldError(f"{where}: {k}.{name} must be finite, got {v}")
 
 
 # -- outputs -------------------------------------------------------------------------

@@ -22,13 +22,14 @@ from navlearn.adapt.monitor import ChangeMonitor
 from navlearn.adapt.relearn import NothingToRelearn, relearn, relearn_config
 from navlearn.adapt.relearn_summary import RelearningSummary
 from navlearn.adapt.runfile import AdaptRun, RunFile, claim_folder, noise_name, preset
-from navlearn.errors import RecordingError
+from navlearn.errors import FieldError, RecordingError
 from navlearn.learn.learner import LearnConfig, Progress, evaluate
 from navlearn.learn.runs import load_policy, record_application, record_training
 from navlearn.learn.summaries import ApplicationSummary, PhaseSummary, TrainingSummary
 from navlearn.record.recorder import recording_run
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
+from navlearn.validate import printable
 
 S = TypeVar("S", bound=PhaseSummary)  # the summary of the phase a run folder's file holds
 
@@ -40,7 +41,9 @@ def _complete(path: Path, kind: type[S]) -> S | None:
         return None
     try:
         rec = open_recording(path)
-    except RecordingError:
+    except FieldError:  # forged or damaged values: said, not made again over
+        raise
+    except RecordingError:  # not written whole (a crash before its header): made again
         return None
     if rec.truncated or not rec.result or rec.result.get("interrupted"):
         return None
@@ -75,6 +78,7 @@ def adapt(
     """
     if len(worlds) < 1:
         raise ValueError("adapt needs at least one world")
+    _distinct_names(worlds)
     config = config or preset("paper")
     lcfg = learn_config or LearnConfig()
     if run_file is None:
@@ -315,6 +319,20 @@ def _s_r_union(paths: list[Path]) -> int | None:
     return len(states) if found else None
 
 
+def _distinct_names(worlds: list[str]) -> None:
+    """Two worlds whose recordings would have one name (``E2`` and ``maps/E2.toml``) or
+    one world twice would share their columns of Table 2: refused."""
+    seen: dict[str, str] = {}
+    for w in worlds:
+        slug = world_slug(w)
+        if slug in seen:
+            raise RecordingError(
+                f"--worlds: {seen[slug]} and {w} both name their recordings {slug!r} (a world "
+                "is met once in a sequence; copy a world file under another name)"
+            )
+        seen[slug] = w
+
+
 def world_slug(world: str) -> str:
     """The part of a file name that names a world: a built-in name as it is, a world
     file by its stem (``adapt --worlds E1,maps/x.toml`` writes ``..._x.mcap``)."""
@@ -347,59 +365,80 @@ def record_evaluation(
 
 
 def table_from_recordings(run_dir: str | Path) -> dict[str, Any]:
-    """Table 2 from a run folder's recordings alone: success of each P_i on each E_j."""
+    """Table 2 from a run folder's recordings alone: success of each P_i on each E_j. An
+    evaluation that cannot be read, is cut off or holds no episode leaves its cell empty
+    and says why in ``notes`` (absent when there is nothing to say)."""
     d = Path(run_dir)
     if not d.is_dir():
         raise RecordingError(f"{d}: not a run folder")
     cells: dict[tuple[str, str], float] = {}
     s_r: dict[str, int | None] = {}
     worlds: list[str] = []
+    notes: list[str] = []
+    files: dict[str, str] = {}  # a policy file -> its label
     for path in sorted(d.glob("eval_*.mcap")):
-        rec = open_recording(path)
+        try:
+            rec = open_recording(path)
+        except FieldError:  # a value navlearn never writes: refused, not a cell left empty
+            raise
+        except RecordingError as exc:
+            notes.append(f"{path.name}: not read: {exc}")
+            continue
         label = rec.metadata.get("policy_label")
         if rec.metadata.get("purpose") != "evaluation" or not label:
+            notes.append(f"{path.name}: not an evaluation of a policy of the run")
             continue
+        files[str(rec.metadata.get("policy_file"))] = label
         eps = list(rec.episodes())
-        if not eps:
+        if rec.truncated or not eps:
+            what = "cut off" if rec.truncated else "holds no episode"
+            notes.append(f"{path.name}: {what}: its cell ({label} on {rec.world}) is left empty")
             continue
         cells[(label, rec.world)] = sum(e.reached for e in eps) / len(eps)
         if rec.world not in worlds:
             worlds.append(rec.world)
     relearnings = sorted(d.glob("*_relearn_*.mcap"))
     for path in relearnings:
-        label = None
-        # the policy a relearning makes is named after its position in the sequence
-        for p in sorted(d.glob("eval_*.mcap")):
-            r = open_recording(p)
-            if r.metadata.get("policy_file") == path.name:
-                label = r.metadata.get("policy_label")
-                break
+        label = files.get(path.name)  # a relearning's policy is named by its place
         if label:  # with cycles, S_r is that of all of this world's relearnings
             same = [q for q in relearnings if _relearning_of(q) == _relearning_of(path)]
             s_r[label] = _s_r_union(same)
     if not cells:
-        raise RecordingError(f"{d}: no evaluation recordings (eval_*.mcap) found")
-    labels = sorted({p for p, _ in cells}, key=lambda s: int(s[1:]))
+        why = f" ({notes[0]})" if notes else ""
+        raise RecordingError(f"{d}: no evaluation recordings (eval_*.mcap) found{why}")
+    labels = sorted({p for p, _ in cells} | set(files.values()), key=lambda s: int(s[1:]))
     order = _sequence_order(d, worlds)
-    return {
+    said = {n.split(":", 1)[0] for n in notes}
+    for p in labels:
+        for w in order:
+            name = f"eval_{p}_{world_slug(w)}.mcap"
+            if (p, w) not in cells and name not in said:
+                notes.append(f"{name}: missing: its cell ({p} on {w}) is left empty")
+    table: dict[str, Any] = {
         "policies": labels,
         "worlds": order,
         "success": [[cells.get((p, w)) for w in order] for p in labels],
         "s_r": [s_r.get(p) for p in labels],
     }
+    if notes:
+        table["notes"] = notes
+    return table
 
 
 def _sequence_order(run_dir: Path, worlds: list[str]) -> list[str]:
-    """``worlds`` in the order the run met them: that of its numbered phase recordings
-    (``01_learn_E1``, ``02_apply_P1_E2``, ...); a world no phase names goes last."""
+    """The worlds of a run in the order it met them: those of its numbered phase
+    recordings (``01_learn_E1``, ``02_apply_P1_E2``, ...), then those of ``worlds`` (the
+    evaluations') that no phase names."""
     met: list[str] = []
     numbered = [p for p in run_dir.glob("[0-9]*_*.mcap") if p.name.split("_", 1)[0].isdigit()]
     for path in sorted(numbered, key=lambda p: int(p.name.split("_", 1)[0])):
         try:
             name = open_recording(path).world
+        except FieldError:
+            raise
         except RecordingError:
             continue
-        if name in worlds and name not in met:
+        if name not in met:
             met.append(name)
     return met + sorted(w for w in worlds if w not in met)
 
@@ -418,4 +457,5 @@ def table_markdown(table: dict[str, Any]) -> str:
     for p, srow, nsr in zip(table["policies"], table["success"], table["s_r"], strict=True):
         cells = " | ".join("-" if v is None else f"{100 * v:.1f}" for v in srow)
         rows.append(f"| {p} | {'-' if nsr is None else nsr} | {cells} |")
-    return "\n".join(rows) + "\n"
+    notes = [f"- {printable(n)}" for n in table.get("notes", [])]
+    return "\n".join(rows + ([""] + notes if notes else [])) + "\n"

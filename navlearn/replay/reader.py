@@ -27,7 +27,7 @@ import numpy as np
 
 from navlearn import validate
 from navlearn.codes import N_ACTIONS
-from navlearn.errors import RecordingError
+from navlearn.errors import FieldError, RecordingError
 from navlearn.record import messages as m
 from navlearn.replay.columns import episodes_with_sensors
 from navlearn.replay.episode import (
@@ -250,14 +250,14 @@ def open_recording(path: str | Path) -> Recording:
     validate.metadata(res, validate.RESULT_TYPES, f"{p}: result")
     rec = Recording(p, meta, res, names, truncated, library=library)
     if rec.policy_name not in validate.POLICY_NAMES:
-        raise RecordingError(
+        raise FieldError(
             f"{p}: result: policy must be one of {', '.join(validate.POLICY_NAMES)}, "
             f"got {rec.policy_name!r}"
         )
     rec.spec()  # a bad quantiser spec fails here, named
     rec.repack = dict(repack)
     if run and (set(run) != {"kind", "toml"} or len(run["toml"]) > MAX_METADATA_VALUE):
-        raise RecordingError(f"{p}: navlearn.run: not a run file's record (kind, toml)")
+        raise FieldError(f"{p}: navlearn.run: not a run file's record (kind, toml)")
     rec.run = dict(run)
     return rec
 

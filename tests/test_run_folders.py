@@ -1,0 +1,116 @@
+"""A run folder read back: forged values refused in one line naming the file and the
+field, damaged or foreign evaluations said below Table 2, worlds that would share a
+column refused."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from conftest import cli, one_line_error
+from mcap.stream_reader import StreamReader
+
+from navlearn.adapt.sequence import table_from_recordings
+
+TINY = (
+    "--worlds E1,E2 --seed 3 --noise off --learn-trials 40 --apply-trials 30 --min-apply 10 "
+    "--relearn-trials 40 --eval-trials 10 --reference rs -q --preset paper-strict"
+).split()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("folder") / "run"
+    r = cli("adapt", *TINY, "-o", out)
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def forged(src: Path, dst: Path, record: str, key: str, value: object) -> Path:
+    """``src`` written again with one value of one metadata record replaced."""
+    from mcap.records import Metadata
+
+    from navlearn.record.repack import repack  # noqa: F401  (the writer of record copies)
+
+    with open(src, "rb") as f:
+        records = list(StreamReader(f, skip_magic=False).records)
+    from mcap.writer import Writer
+
+    with open(dst, "wb") as out:
+        w = Writer(out)
+        w.start(profile="", library="forger")
+        for r in records:
+            kind = type(r).__name__
+            if kind == "Metadata" and r.name == record:
+                w.add_metadata(r.name, {**r.metadata, key: json.dumps(value)})
+            elif kind == "Metadata":
+                w.add_metadata(r.name, dict(r.metadata))
+            elif kind == "Schema":
+                w.register_schema(r.name, r.encoding, r.data)
+            elif kind == "Channel":
+                w.register_channel(r.topic, r.message_encoding, r.schema_id, dict(r.metadata))
+            elif kind == "Message":
+                w.add_message(r.channel_id, r.log_time, r.data, r.publish_time, r.sequence)
+            elif kind == "Attachment":
+                w.add_attachment(r.log_time, r.create_time, r.name, r.media_type, r.data)
+        w.finish()
+    assert Metadata  # the record type the forger rewrote
+    return dst
+
+
+@pytest.mark.parametrize(
+    ("name", "record", "key", "value", "why"),
+    [
+        ("01_learn_E1.mcap", "navlearn.result", "greedy_success_rate", 2.5,
+         "greedy_success_rate must be a rate from 0 to 1, got 2.5"),
+        ("01_learn_E1.mcap", "navlearn.result", "greedy_success_rate", -1,
+         "greedy_success_rate must be a rate from 0 to 1, got -1"),
+        ("eval_P1_E1.mcap", "navlearn", "policy_label", "PX",
+         "policy_label must be P and a number (P1, P2, ...), got 'PX'"),
+        ("eval_P1_E1.mcap", "navlearn", "policy_label", "P99999999999999999999",
+         "policy_label must be P and a number"),
+        ("eval_P1_E1.mcap", "navlearn", "policy_label", "P\x1b[31m",
+         "policy_label must be P and a number"),
+    ],
+)  # fmt: skip
+def test_a_forged_value_in_a_run_folder_is_one_line(run, tmp_path, name, record, key, value, why):
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    forged(run / name, copy / name, record, key, value)
+    before = (copy / name).read_bytes()
+    for args in (["adapt", *TINY, "-o", copy], ["table", copy]):
+        line = one_line_error(cli(*args))
+        assert name in line and why in line, line
+        assert "internal error" not in line
+    assert (copy / name).read_bytes() == before  # refused, not made again over
+
+
+def test_a_damaged_or_foreign_evaluation_is_said_below_the_table(run, tmp_path):
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    data = (copy / "eval_P2_E2.mcap").read_bytes()
+    (copy / "eval_P2_E2.mcap").write_bytes(data[: len(data) // 3])  # cut off
+    (copy / "eval_P1_E2.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\0" * 64)  # not a recording
+    t = table_from_recordings(copy)
+    assert t["success"][1][1] is None and t["success"][0][1] is None
+    notes = "\n".join(t["notes"])
+    assert "eval_P2_E2.mcap: cut off" in notes and "eval_P1_E2.mcap: not read" in notes
+    r = cli("table", copy)
+    assert r.exit_code == 0 and "- eval_P2_E2.mcap: cut off" in r.output
+    assert json.loads(cli("table", copy, "--json").output)["notes"] == t["notes"]
+    assert "notes" not in table_from_recordings(run)  # nothing to say of a whole folder
+
+
+def test_two_worlds_that_would_share_their_recordings_are_refused(tmp_path, monkeypatch):
+    import navlearn
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "other").mkdir()
+    e2 = Path(navlearn.__file__).parent / "worlds" / "E2.toml"
+    (tmp_path / "other" / "E2.toml").write_text(e2.read_text())
+    for worlds in ("E1,E2,other/E2.toml", "E1,E2,E2"):
+        line = one_line_error(cli("adapt", "--worlds", worlds, "-o", tmp_path / "x"))
+        assert "both name their recordings 'E2'" in line
+    assert not (tmp_path / "x").exists()
