@@ -198,7 +198,7 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 SLOW_MODULES = {
     "test_browser", "test_cli_runs", "test_demo", "test_experiments", "test_export",
     "test_foxglove_layout", "test_fuzz", "test_js_readers", "test_rehearse", "test_repack",
-    "test_scalar_agreement", "test_sequence",
+    "test_run_folders", "test_runfile", "test_scalar_agreement", "test_sequence",
 }  # fmt: skip
 SLOW_FIXTURES = {"changed", "exported", "lineage", "noisy_run", "recs", "runs", "small_runs"}
 # Still marked one by one, until they move into slow modules: the tests of mixed modules

@@ -202,3 +202,11 @@ def test_an_interrupted_adapt_says_how_to_resume(tmp_path: Path, monkeypatch) ->
     monkeypatch.undo()
     assert cli("adapt", *TINY, "-o", out).exit_code == 0
     assert (out / "table2.json").exists()
+
+
+def test_a_rule_the_user_did_not_give_is_named_with_its_origin() -> None:
+    line = one_line_error(cli("adapt", "--preset", "oracle", "--no-values-everywhere", "-o", "x"))
+    assert "consolidate: needs [values_everywhere]" in line
+    assert "([consolidate] is the preset oracle's: --no-consolidate turns it off)" in line
+    line = one_line_error(cli("adapt", "--preset", "paper-strict", "--consolidate", "-o", "x"))
+    assert "is the preset" not in line  # the user gave it

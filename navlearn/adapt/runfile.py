@@ -309,8 +309,21 @@ def resolve(
                 t = tables[section] = {}
             t[field] = value
     run = _run_section(tables.pop("run", {}), kind, where, rf.run)
-    config = _config(tables, where, kind, rf.config)
+    try:
+        config = _config(tables, where, kind, rf.config)
+    except RunFileError as exc:
+        raise RunFileError(_whose(str(exc), tables, rf, config_file)) from None
     return dataclasses.replace(rf, run=run, config=config)
+
+
+def _whose(message: str, given: dict[str, Any], rf: RunFile, file: str | Path | None) -> str:
+    """A message about a rule the user did not give (``consolidate: needs ...``) says
+    where it came from and how to turn it off."""
+    rule = message.split(": ")[1] if message.count(": ") >= 2 else ""
+    if not rule.isidentifier() or rule in given:
+        return message
+    origin = f"the run file {file}" if file is not None else f"the preset {rf.preset}"
+    return f"{message} ([{rule}] is {origin}'s: --no-{rule.replace('_', '-')} turns it off)"
 
 
 def differences(a: dict[str, dict[str, Any]], b: dict[str, dict[str, Any]]) -> list[str]:
