@@ -203,8 +203,9 @@ RESULT_TYPES: dict[str, tuple[type, ...]] = {
 POLICY_NAMES = ("q_final.npy", "q_best.npy", "q_initial.npy", "q_policy.npy")
 # the rates a recording states: each a fraction of trials
 RATES = ("rs_p", "rs_c", "rs_d", "policy_success_rate", "final_success_rate", "greedy_success_rate")
-# the label an evaluation of Table 2 gives its policy (sequence.record_evaluation): P1, P2, ...
-POLICY_LABEL = re.compile(r"P[1-9][0-9]{0,5}")
+# the labels evaluations give their policies: P1, P2... (Table 2), N1... and M_<world>
+# (the baselines' naive transfer and modules)
+POLICY_LABEL = re.compile(r"[PN][1-9][0-9]{0,5}|M_[A-Za-z0-9._-]{1,64}")
 
 
 def _kind(t: tuple[type, ...]) -> str:
@@ -235,7 +236,8 @@ def metadata(values: dict[str, Any], types: dict[str, tuple[type, ...]], where: 
     if types is METADATA_TYPES and label is not None and not POLICY_LABEL.fullmatch(label):
         shown = printable(label[:40])
         raise FieldError(
-            f"{where}: policy_label must be P and a number (P1, P2, ...), got {shown!r}"
+            f"{where}: policy_label must be a label navlearn writes (P1, P2, ..., N1, ..., "
+            f"M_<world>), got {shown!r}"
         )
     if types is RESULT_TYPES:
         for i, t in enumerate(values.get("explore_restarts", [])):

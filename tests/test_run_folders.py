@@ -12,7 +12,7 @@ import pytest
 from conftest import cli, one_line_error
 from mcap.stream_reader import StreamReader
 
-from navlearn.adapt.sequence import table_from_recordings
+from navlearn.adapt.sequence import _distinct_names, table_from_recordings
 
 TINY = (
     "--worlds E1,E2 --seed 3 --noise off --learn-trials 40 --apply-trials 30 --min-apply 10 "
@@ -68,11 +68,11 @@ def forged(src: Path, dst: Path, record: str, key: str, value: object) -> Path:
         ("01_learn_E1.mcap", "navlearn.result", "greedy_success_rate", -1,
          "greedy_success_rate must be a rate from 0 to 1, got -1"),
         ("eval_P1_E1.mcap", "navlearn", "policy_label", "PX",
-         "policy_label must be P and a number (P1, P2, ...), got 'PX'"),
+         "policy_label must be a label navlearn writes (P1, P2, ..., N1, ..., M_<world>), got 'PX'"),
         ("eval_P1_E1.mcap", "navlearn", "policy_label", "P99999999999999999999",
-         "policy_label must be P and a number"),
+         "policy_label must be a label navlearn writes"),
         ("eval_P1_E1.mcap", "navlearn", "policy_label", "P\x1b[31m",
-         "policy_label must be P and a number"),
+         "policy_label must be a label navlearn writes"),
     ],
 )  # fmt: skip
 def test_a_forged_value_in_a_run_folder_is_one_line(run, tmp_path, name, record, key, value, why):
@@ -110,7 +110,8 @@ def test_two_worlds_that_would_share_their_recordings_are_refused(tmp_path, monk
     (tmp_path / "other").mkdir()
     e2 = Path(navlearn.__file__).parent / "worlds" / "E2.toml"
     (tmp_path / "other" / "E2.toml").write_text(e2.read_text())
-    for worlds in ("E1,E2,other/E2.toml", "E1,E2,E2"):
-        line = one_line_error(cli("adapt", "--worlds", worlds, "-o", tmp_path / "x"))
-        assert "both name their recordings 'E2'" in line
+    _distinct_names(["E1", "E2", "other/E2.toml", "E1"])  # one world met again: one column
+    (tmp_path / "other" / "E2.toml").write_text(e2.read_text().replace("y = 3.0", "y = 3.1", 1))
+    line = one_line_error(cli("adapt", "--worlds", "E1,E2,other/E2.toml", "-o", tmp_path / "x"))
+    assert "are different worlds whose recordings would both be named 'E2'" in line
     assert not (tmp_path / "x").exists()

@@ -320,17 +320,18 @@ def _s_r_union(paths: list[Path]) -> int | None:
 
 
 def _distinct_names(worlds: list[str]) -> None:
-    """Two worlds whose recordings would have one name (``E2`` and ``maps/E2.toml``) or
-    one world twice would share their columns of Table 2: refused."""
+    """Two different worlds whose recordings would have one name (``E2`` and
+    ``maps/E2.toml``) would share their column of Table 2: refused. The same world met
+    again (``E1,E1``) is one column, as it is one world."""
     seen: dict[str, str] = {}
     for w in worlds:
         slug = world_slug(w)
-        if slug in seen:
+        if slug in seen and load_world(seen[slug]).to_dict() != load_world(w).to_dict():
             raise RecordingError(
-                f"--worlds: {seen[slug]} and {w} both name their recordings {slug!r} (a world "
-                "is met once in a sequence; copy a world file under another name)"
+                f"--worlds: {seen[slug]} and {w} are different worlds whose recordings would "
+                f"both be named {slug!r}; copy one world file under another name"
             )
-        seen[slug] = w
+        seen.setdefault(slug, w)
 
 
 def world_slug(world: str) -> str:
@@ -385,7 +386,7 @@ def table_from_recordings(run_dir: str | Path) -> dict[str, Any]:
             notes.append(f"{path.name}: not read: {exc}")
             continue
         label = rec.metadata.get("policy_label")
-        if rec.metadata.get("purpose") != "evaluation" or not label:
+        if rec.metadata.get("purpose") != "evaluation" or not label or label[0] != "P":
             notes.append(f"{path.name}: not an evaluation of a policy of the run")
             continue
         files[str(rec.metadata.get("policy_file"))] = label
