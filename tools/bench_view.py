@@ -7,10 +7,11 @@ and over, through the real :class:`navlearn.record.recorder.Recorder`. The file 
 other (it opens with ``navlearn.replay.reader`` and ``navlearn inspect``); only the physics was
 skipped for the copies.
 
-Each repeat runs ``view`` end to end in a fresh process (importing rerun, reading the
-MCAP, building the columns, writing the ``.rrd``), so peak memory (``ru_maxrss``) is per
-repeat; wall time, CPU time (rerun's encoder threads included) and memory are medians over
-the repeats. Wall time depends on what else the machine runs: the load average is printed.
+Each repeat runs ``view`` (every decision: ``detail=None``, the CLI's ``--all``) end to
+end in a fresh process (importing rerun, reading the MCAP, building the columns, writing
+the ``.rrd``), so peak memory (``ru_maxrss``) is per repeat; wall time, CPU time (rerun's
+encoder threads included) and memory are medians over the repeats. Wall time depends on
+what else the machine runs: the load average is printed.
 
     python tools/bench_view.py                              # 1,000,000 decisions, 3 repeats
     python tools/bench_view.py --decisions 200000 --repeats 1 --json
@@ -159,7 +160,8 @@ def _child(recording: str, out: str, stride: int) -> None:
     """One timed ``view`` in this process; prints JSON (seconds, cpu, decisions, peak RSS)."""
     before = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
-    stats = view([recording], stride=stride, save=out, spawn=False)
+    # every decision (--all): the throughput of a full view, not of the default bound
+    stats = view([recording], stride=stride, save=out, spawn=False, detail=None)
     dt = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_SELF)
     row = {

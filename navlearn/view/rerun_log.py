@@ -83,8 +83,9 @@ class RecordingStats:
 # rerun's own chunk size in rows (its chunk store's default for time-sorted data)
 CHUNK_ROWS = 4096
 # points per chunk of a line-strip entity: rerun's verifier decodes every point of a chunk
-# for each of its rows, so a row costs in proportion to its chunk's points
-CHUNK_POINTS = 1024
+# for each of its rows, so a row costs in proportion to its chunk's points; and each
+# chunk costs the view 150-300 us in rerun-sdk: 2,048 (85 sonar rows) weighs the two
+CHUNK_POINTS = 2048
 
 
 class _Arrow:
