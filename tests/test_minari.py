@@ -173,7 +173,10 @@ def test_refusals_are_one_line_and_write_nothing(
     text = tmp_path / "not.mcap"
     text.write_text("not a recording")
     one_line_error(cli("dataset", text, "--id", "t-v0"))
-    assert _files(root) == []
+    cut = tmp_path / "cut.mcap"  # cut before its first episode ended
+    cut.write_bytes(train.read_bytes()[:3000])
+    assert "no complete episode" in one_line_error(cli("dataset", cut, "--id", "ns/cut-v0"))
+    assert not root.exists()  # not even the folders
     assert cli("dataset", train, "--id", "once-v0").exit_code == 0
     before = [(p, p.stat().st_mtime_ns) for p in _files(root)]
     assert "--force" in one_line_error(cli("dataset", train, "--id", "once-v0"))

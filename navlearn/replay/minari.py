@@ -37,6 +37,7 @@ written into a hidden folder beside its place and renamed into it at the end.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -230,7 +231,9 @@ def export_minari(
     observation = "raw" if raw else "state"
     result = MinariExport(dataset_id, str(final), observation, env["world"])
     tmp = final.with_name(f".{final.name}.export-{os.getpid()}")
+    made = [d for d in [final.parent, *final.parent.parents] if not d.exists()]
     final.parent.mkdir(parents=True, exist_ok=True)
+    done = False
     try:
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -239,9 +242,14 @@ def export_minari(
         if final.exists():
             shutil.rmtree(final)
         tmp.rename(final)
+        done = True
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+        if not done:  # nothing written: the folders this export made go too
+            for d in made:
+                with contextlib.suppress(OSError):
+                    d.rmdir()
     result.seconds = time.perf_counter() - t0
     return result
 
@@ -284,6 +292,10 @@ def _write(
                 steps += c.decisions
             src.truncated = rec.truncated
         size = sum(f.result()[1] for f in pending)
+    if episode_id == 0:
+        raise RecordingError(
+            f"{', '.join(r.path.name for r in recs)}: no complete episode to make a dataset of"
+        )
     phases = sorted({r.phase for r in recs})
     metadata = {
         "total_episodes": episode_id,
