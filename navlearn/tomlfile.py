@@ -10,13 +10,14 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from navlearn.validate import regular_file
+
 MAX_TOML_BYTES = 1 << 20  # a world or noise file; the built-in worlds are under 1 kB
 
 
 def read_toml(path: Path, error: type[Exception], what: str) -> dict[str, Any]:
     """The parsed TOML of ``path``; any problem is ``error("PATH: problem")``."""
-    if path.is_dir():
-        raise error(f"{path}: a folder, not a {what}")
+    regular_file(path, what, error)
     try:
         with open(path, "rb") as f:
             raw = f.read(MAX_TOML_BYTES + 1)

@@ -16,6 +16,7 @@ import io
 import math
 import os
 import re
+import stat
 import struct
 from collections.abc import Iterable
 from pathlib import Path
@@ -74,6 +75,7 @@ def load_npy_file(
 ) -> np.ndarray:
     """The array in an ``.npy`` file, checked as :func:`load_npy` checks bytes, before
     more than its header is read."""
+    regular_file(path, ".npy table", error)
     with open(path, "rb") as f:
         head = f.read(12 + (1 << 16))
         size = os.fstat(f.fileno()).st_size
@@ -253,6 +255,34 @@ def metadata(values: dict[str, Any], types: dict[str, tuple[type, ...]], where: 
                     raise FieldError(f"{where}: {k}.{name} must be finite, got {v}")
 
 
+# -- files ---------------------------------------------------------------------------
+
+_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))  # fmt: skip
+
+
+def file_kind(mode: int) -> str:
+    """What a path that is not a regular file is, in words."""
+    return next((name for test, name in _KINDS if test(mode)), "not a regular file")
+
+
+def regular_file(path: str | Path, what: str, error: type[Exception] = RecordingError) -> Path:
+    """``path`` if it is a regular file (links followed); anything else is refused at
+    once, before an open that would block (a FIFO) or read for ever (a device)."""
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise error(f"{p}: no such file") from None
+    except (OSError, ValueError) as exc:
+        raise error(f"{p}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise error(f"{p}: a folder, not a {what}")
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{p}: {file_kind(st.st_mode)}, not a {what}; navlearn reads regular files")
+    return p
+
+
 # -- outputs -------------------------------------------------------------------------
 
 
@@ -276,9 +306,23 @@ def output_path(out: str | Path, force: bool, inputs: Iterable[str | Path | None
             raise OutputError(f"{p}: is an input of this command ({i}); write somewhere else")
     if p.is_dir():
         raise IsADirectoryError(f"{p} is a directory")
+    writable_path(p)
     if p.exists() and not force:
         raise FileExistsError(f"{p} exists (use --force to overwrite)")
     return p
+
+
+def writable_path(p: Path) -> None:
+    """Refuse to write onto anything but a regular file or a new path (a device node, a
+    FIFO or a socket would be replaced, or block the writer)."""
+    try:
+        st = os.stat(p)
+    except (OSError, ValueError):
+        return
+    if not stat.S_ISREG(st.st_mode) and not stat.S_ISDIR(st.st_mode):
+        raise OutputError(
+            f"{p}: {file_kind(st.st_mode)}; navlearn writes only regular files or new paths"
+        )
 
 
 def input_files(*values: str | Path | None) -> list[Path]:

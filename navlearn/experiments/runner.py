@@ -37,6 +37,7 @@ from navlearn.jsonvalues import jsonable
 from navlearn.learn.runs import graceful_stop
 from navlearn.record import recorder
 from navlearn.sim.noise import OFF as OFF_NOISE
+from navlearn.validate import printable
 
 RESULT = "result.json"
 
@@ -255,7 +256,14 @@ def _check_ray_address(address: str, timeout: float = 5.0) -> None:
     hostport = address.removeprefix("ray://")
     host, sep, port = hostport.rpartition(":")
     if not sep or not port.isdigit():
-        return  # "auto", a cluster name...: Ray's own lookup
+        if address == "auto":
+            return  # Ray's own lookup of a cluster on this machine
+        raise ExperimentError(
+            f"--ray {printable(address)}: an address is auto, local, HOST:PORT or "
+            f"ray://HOST:PORT {_RAY_HINT}"
+        )
+    if not 0 < int(port) < 65536 or not all(c.isalnum() or c in ".-[]:" for c in host):
+        raise ExperimentError(f"--ray {printable(address)}: not a host and port {_RAY_HINT}")
     try:
         socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout).close()
     except OSError as exc:

@@ -54,6 +54,7 @@ from navlearn.record.episode_file import (  # the file side; its public names ar
     sha256_file,
 )
 from navlearn.record.writer_process import WriterProcess
+from navlearn.validate import writable_path
 
 __all__ = [
     "DECISION_FIELDS", "DECISION_TOPICS", "FLOAT_COLUMNS", "INT_COLUMNS", "LAYOUT", "NS",
@@ -152,6 +153,7 @@ class Recorder(gym.Wrapper):
         if writer == "process" and os.name != "posix":
             raise ValueError("a writer process needs a POSIX system (writer='inline')")
         self.path = Path(path)
+        writable_path(self.path)  # never onto a device, a FIFO or a socket
         if self.path.exists() and not force:
             raise FileExistsError(f"{self.path} exists (use --force to overwrite)")
         self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -52,6 +52,7 @@ from navlearn.record import messages as m
 from navlearn.record.recorder import sha256_file
 from navlearn.replay.layout import INDEX_RECORD_HEAD, MAGIC, MSG, REC, decompress
 from navlearn.replay.reader import open_recording
+from navlearn.validate import writable_path
 
 METADATA_REPACK = m.METADATA_NAME + ".repack"
 _COPIED = {Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.ATTACHMENT, Opcode.METADATA}
@@ -150,6 +151,7 @@ def repack(
     message indexes after every chunk (or none), whole episodes only (module docstring)."""
     src, out = Path(source), Path(output)
     open_recording(src)  # a navlearn recording, or one line saying why not
+    writable_path(out)  # never onto a device, a FIFO or a socket
     if out.exists():
         if out.resolve() == src.resolve() or os.path.samefile(out, src):
             raise RecordingError(f"{out}: is the input; write the repacked file elsewhere")

@@ -28,6 +28,7 @@ from navlearn.replay.tables import (
     file_metadata,
     recording_metadata,
 )
+from navlearn.validate import writable_path
 
 
 @dataclass
@@ -86,6 +87,7 @@ def export_parquet(
         for r in recs:
             if o.resolve() == r.path.resolve() or _same_file(o, r.path):
                 raise RecordingError(f"{o}: is an input recording; write the export elsewhere")
+        writable_path(o)  # never onto a device, a FIFO or a socket
         if o.exists() and not force:
             raise FileExistsError(f"{o} exists (use --force to overwrite)")
         if o.is_dir():

@@ -198,11 +198,7 @@ class Recording:
 
 def open_recording(path: str | Path) -> Recording:
     """Open a navlearn recording; :class:`RecordingError` if it is not one."""
-    p = Path(path)
-    if not p.exists():
-        raise RecordingError(f"{p}: no such file")
-    if p.is_dir():
-        raise RecordingError(f"{p}: is a directory, not a recording")
+    p = validate.regular_file(path, "recording")
     size = p.stat().st_size
     if size == 0:
         raise RecordingError(f"{p}: empty file, not an MCAP recording")
