@@ -21,6 +21,7 @@ LAZY_ALLOWED = {
     "matplotlib",  # the figures only
     "ray",  # optional, the cluster runner
     "pyarrow",  # the Parquet export only
+    "minari",  # optional, navlearn dataset only
     "fcntl",  # POSIX-only file locks
     "zstandard",  # optional chunk compression
     "lz4",  # optional chunk compression

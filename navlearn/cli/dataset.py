@@ -7,6 +7,7 @@ import click
 
 from navlearn.cli.app import emit
 from navlearn.cli.options import json_option
+from navlearn.replay.minari import export_minari
 
 
 @click.command("dataset")
@@ -37,8 +38,6 @@ def dataset_cmd(
 
     The dataset goes into MINARI_DATASETS_PATH (else ~/.minari/datasets), where
     minari.load_dataset(ID) opens it; docs/offline-rl.md."""
-    from navlearn.replay.minari import export_minari  # lazy: minari and gymnasium
-
     r = export_minari(list(recordings), dataset_id, raw=raw, force=force, description=description)
     summary = {
         "dataset_id": r.dataset_id,

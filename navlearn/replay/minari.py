@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+import navlearn
 from navlearn import __version__
 from navlearn.codes import N_ACTIONS
 from navlearn.errors import RecordingError
@@ -59,7 +60,7 @@ from navlearn.replay.indexed import ColumnBatch
 from navlearn.replay.reader import Recording, open_recording
 from navlearn.replay.tables import MODE_NAMES, column_batches
 from navlearn.sim.noise import episode_noise
-from navlearn.sim.sensors import N_SONAR, SensorGeometry, sense
+from navlearn.sim.sensors import N_SONAR, SONAR_MAX_RANGE, SensorGeometry, sense
 from navlearn.sim.world import World, load_world, world_from_dict
 from navlearn.state.quantizer import default_spec
 
@@ -109,6 +110,7 @@ def datasets_root() -> Path:
 
 
 def _check_id(dataset_id: str) -> None:
+    # lazy: minari is the optional extra this command needs
     from minari.dataset.minari_dataset import parse_dataset_id  # type: ignore[import-untyped]
 
     try:
@@ -155,9 +157,7 @@ def _environment(rec: Recording) -> dict[str, Any]:
 
 
 def _env_spec(env: dict[str, Any], observation: str) -> Any:
-    from gymnasium.envs.registration import EnvSpec, WrapperSpec
-
-    import navlearn
+    from gymnasium.envs.registration import EnvSpec, WrapperSpec  # lazy: heavy import
 
     wrappers: tuple[WrapperSpec, ...] = ()
     if env["hold"]:
@@ -176,9 +176,7 @@ def _env_spec(env: dict[str, Any], observation: str) -> Any:
 
 
 def _spaces(n_states: int, raw: bool) -> tuple[Any, Any]:
-    from gymnasium import spaces
-
-    from navlearn.sim.sensors import SONAR_MAX_RANGE
+    from gymnasium import spaces  # lazy: heavy import
 
     action = spaces.Discrete(N_ACTIONS)
     if not raw:
@@ -265,6 +263,7 @@ def _write(
     """The dataset's files under ``data``: the episodes, then the metadata file (the keys
     ``MinariStorage.new`` and ``create_dataset_from_buffers`` write, the spaces
     serialised by Minari's own ``serialize_space``)."""
+    # lazy: minari is the optional extra this command needs
     import minari  # type: ignore[import-untyped]
     from minari.serialization import serialize_space  # type: ignore[import-untyped]
 
@@ -355,7 +354,7 @@ def _write_batch(
 ) -> tuple[int, int]:
     """The episodes of one batch, each as Minari's arrow storage holds one; their count
     and the bytes written."""
-    import pyarrow as pa
+    import pyarrow as pa  # lazy: heavy import
 
     k = len(c.index)
     if k == 0:
