@@ -192,32 +192,14 @@ def small_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 # -- the fast subset: ``python -m pytest -m "not slow"`` ------------------------------------
-# Integration tests are marked slow: whole modules that drive the command line, a browser,
-# Node, Ray or sweeps, and every test that uses a fixture recording real runs. The rest
-# (the pure parts and single phases) is the subset a newcomer runs in seconds.
-SLOW_MODULES = {
-    "test_browser", "test_cli_runs", "test_demo", "test_experiments", "test_export",
-    "test_foxglove_layout", "test_fuzz", "test_js_readers", "test_rehearse", "test_repack",
-    "test_run_folders", "test_runfile", "test_scalar_agreement", "test_sequence",
-}  # fmt: skip
+# Integration tests are marked slow where they are written: a whole module with
+# ``pytestmark = pytest.mark.slow`` (those that drive the command line, a browser, Node,
+# Ray or sweeps), a single test with ``@pytest.mark.slow``. One rule stays here: a test
+# that uses a fixture recording real runs is slow too, wherever it is.
 SLOW_FIXTURES = {"changed", "exported", "lineage", "noisy_run", "recs", "runs", "small_runs"}
-# Still marked one by one, until they move into slow modules: the tests of mixed modules
-# that use a fixture recording real runs, and single tests that run the command line in
-# a subprocess or kill processes
-SLOW_TESTS = {
-    "test_cut_files_yield_the_complete_episodes", "test_inspect_says_a_file_was_cut",
-    "test_inspect_rejects_what_is_not_a_recording", "test_rebuild_follows_one_lineage",
-    "test_inspect_rejects_damaged_records_after_the_magic", "test_reader_agrees_with_plain_mcap",
-    "test_a_writer_process_that_stops_answering_is_killed_and_the_file_is_readable",
-    "test_a_sigkilled_run_leaves_its_episodes_where_inspect_finds_them",
-    "test_run_from_npy_breaks_ties_to_the_lowest_action",
-}  # fmt: skip
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
-        module = item.module.__name__ if item.module else ""
-        name = getattr(item, "originalname", item.name)
-        fixtures = set(getattr(item, "fixturenames", ()))
-        if module in SLOW_MODULES or name in SLOW_TESTS or SLOW_FIXTURES & fixtures:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)

@@ -33,9 +33,12 @@ import browser_shot  # noqa: E402
 from navlearn.view.scene import OUTCOME_COLORS, START_COLOR  # noqa: E402
 
 CHROMIUM = browser_shot.find_chromium()
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None, reason="no chromium on PATH (.ci/run installs Debian's chromium)"
-)
+pytestmark = [
+    pytest.mark.slow,  # an integration module: the fast subset leaves it out
+    pytest.mark.skipif(
+        CHROMIUM is None, reason="no chromium on PATH (.ci/run installs Debian's chromium)"
+    ),
+]
 SIZE = (1280, 800)
 TIMEOUT = 120  # s: WebAssembly compiled and the data drawn by a software rasterizer
 MIN_PIXELS = 40

@@ -30,6 +30,8 @@ from navlearn.replay.reader import open_recording
 from navlearn.replay.rebuild import rebuild_faithful
 from navlearn.sim.world import load_world
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 CLI = [sys.executable, "-m", "navlearn.cli"]
 BUDGET = ["--trials", "40", "--eval-every", "20", "--eval-trials", "20"]

@@ -13,6 +13,8 @@ from navlearn.experiments.demo import run_demo
 from navlearn.learn.runs import load_policy
 from navlearn.replay.reader import open_recording
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 TINY = {"learn_trials": 40, "apply_trials": 20, "relearn_trials": 40}
 STEPS = ["demo_1_learn_E1", "demo_2_apply_P1_E2", "demo_3_relearn_E2", "demo_4_apply_P2_E2"]
 

@@ -21,6 +21,8 @@ from navlearn.learn.learner import LearnConfig
 from navlearn.replay.reader import open_recording
 from navlearn.sim.noise import OFF as OFF_NOISE
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 SEEDS = (0, 1)
 # two small world files (written below) where P1 learns fast and the second world breaks
 # it: the whole adaptation path (change detected, S_r, relearning) runs on tiny budgets

@@ -17,6 +17,8 @@ from navlearn.record import messages as m
 from navlearn.replay import export, tables
 from navlearn.replay.reader import open_recording
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 pd = pytest.importorskip("pandas")
 
 

@@ -5,8 +5,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from navlearn.record import messages as m
 from navlearn.replay.reader import open_recording
+
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
 
 LAYOUT = Path(__file__).resolve().parent.parent / "docs" / "foxglove-layout.json"
 SCHEMAS = {

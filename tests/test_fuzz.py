@@ -39,6 +39,8 @@ from navlearn.errors import EXPECTED
 from navlearn.learn.runs import record_application, record_training
 from navlearn.sim.world import MAX_OBSTACLES, MAX_TIME_LIMIT, load_world
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 LONG = os.environ.get("NAVLEARN_FUZZ", "") == "long"
 CASE_SECONDS = 30.0  # one command on one hostile input, on a loaded 2-core machine
 

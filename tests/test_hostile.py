@@ -349,6 +349,7 @@ def test_a_second_writer_is_refused_before_it_truncates_the_first(recs, tmp_path
     assert digest(out) == before
 
 
+@pytest.mark.slow
 def test_a_sigkilled_run_leaves_its_episodes_where_inspect_finds_them(tmp_path):
     out = tmp_path / "k.mcap"
     p = subprocess.Popen(
@@ -404,6 +405,7 @@ def test_ctrl_c_while_the_command_imports_is_one_line():
         assert p.returncode == 130 and err.strip().splitlines()[-1] == "navlearn: stopped", err
 
 
+@pytest.mark.slow
 def test_a_writer_process_that_stops_answering_is_killed_and_the_file_is_readable(
     tmp_path, monkeypatch
 ):

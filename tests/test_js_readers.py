@@ -29,9 +29,12 @@ from navlearn.replay.reader import open_recording
 
 JS = Path(__file__).parent / "js"
 NODE = shutil.which("node")
-pytestmark = pytest.mark.skipif(
-    NODE is None, reason="Node.js is not installed (.ci/run installs it and runs these tests)"
-)
+pytestmark = [
+    pytest.mark.slow,  # an integration module: the fast subset leaves it out
+    pytest.mark.skipif(
+        NODE is None, reason="Node.js is not installed (.ci/run installs it and runs these tests)"
+    ),
+]
 PER_DECISION = ["/sensor/sonar", "/sensor/camera", "/robot/pose", "/state", "/action", "/reward"]
 
 

@@ -531,6 +531,7 @@ def test_run_recording_follows_the_policy(train, run):
     assert np.array_equal(plain.npy("q_initial.npy"), train[0].npy("q_final.npy"))
 
 
+@pytest.mark.slow
 def test_run_from_npy_breaks_ties_to_the_lowest_action(tmp_path):
     # a Q-table full of ties, so the lowest-index rule decides most actions
     rng = np.random.default_rng(11)

@@ -20,6 +20,8 @@ from navlearn.replay.reader import open_recording
 from navlearn.replay.rebuild import REHEARSAL_SCHEDULE, rebuild_faithful, replay_episode
 from navlearn.sim.world import load_world
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 LEARN = replace(RELEARN_CONFIG, eval_trials=10)
 
 

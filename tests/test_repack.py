@@ -19,6 +19,8 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from navlearn.cli.app import main
 from navlearn.replay.reader import open_recording
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 
 def messages(path: Path) -> list[tuple[int, int, bytes]]:
     """(channel, log time, data) of every message, read with the seeking reader."""

@@ -132,6 +132,7 @@ def full(recording):
 # -- 3. navlearn's reader agrees with the plain reader ------------------------------------------
 
 
+@pytest.mark.slow
 def test_reader_agrees_with_plain_mcap(recording, full):
     path, summary = recording
     rec = open_recording(path)
@@ -259,6 +260,7 @@ def _cut_points(path: Path) -> tuple[list[int], int]:
     return sorted(p for p in points if meta_end <= p < size - 8), size
 
 
+@pytest.mark.slow
 def test_cut_files_yield_the_complete_episodes(recording, full, tmp_path):
     path, _ = recording
     fast, with_sensors = full
@@ -292,6 +294,7 @@ def test_cut_files_yield_the_complete_episodes(recording, full, tmp_path):
     assert {0, 1, 2, 3, 40} <= seen_k
 
 
+@pytest.mark.slow
 def test_inspect_says_a_file_was_cut(recording, tmp_path):
     path, _ = recording
     data = path.read_bytes()
@@ -348,6 +351,7 @@ def _foreign_mcap(path: Path) -> None:
         w.finish()
 
 
+@pytest.mark.slow
 def test_inspect_rejects_what_is_not_a_recording(recording, tmp_path):
     path, _ = recording
     data = path.read_bytes()
@@ -383,6 +387,7 @@ def _garbage_after_magic() -> list[bytes]:
     return out
 
 
+@pytest.mark.slow
 def test_inspect_rejects_damaged_records_after_the_magic(tmp_path):
     for i, content in enumerate(_garbage_after_magic()):
         f = tmp_path / f"garbage{i}.mcap"
@@ -390,6 +395,7 @@ def test_inspect_rejects_damaged_records_after_the_magic(tmp_path):
         one_line_error(cli_process("inspect", f))
 
 
+@pytest.mark.slow
 def test_rebuild_follows_one_lineage(recording, tmp_path):
     path, _ = recording
     run = tmp_path / "run.mcap"

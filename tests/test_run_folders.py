@@ -19,6 +19,8 @@ TINY = (
     "--relearn-trials 40 --eval-trials 10 --reference rs -q --preset paper-strict"
 ).split()
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:

@@ -22,6 +22,8 @@ TINY = (
     "--relearn-trials 40 --eval-trials 10 --reference rs -q"
 ).split()
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 
 def test_a_run_folder_s_run_file_runs_the_same_run_again(tmp_path: Path, monkeypatch) -> None:
     """adapt with options writes run.toml; adapt --config that file, in another folder,

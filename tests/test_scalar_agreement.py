@@ -24,6 +24,8 @@ from navlearn.sim.sensors import N_SONAR, SONAR_MAX_RANGE, SensorGeometry, sonar
 from navlearn.sim.world import BUILTIN_WORLDS, World, load_world
 from navlearn.state.quantizer import default_spec
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 
 def _cases() -> list:
     cases = []

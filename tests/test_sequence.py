@@ -30,6 +30,8 @@ from navlearn.learn.runs import record_training
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
 
+pytestmark = pytest.mark.slow  # an integration module: the fast subset leaves it out
+
 ACFG = budgets(learn=40, apply=30, min_apply=10, relearn=40, evals=20)
 LCFG = LearnConfig(eval_every=20, eval_trials=20)
 
