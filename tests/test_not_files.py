@@ -84,5 +84,7 @@ def test_a_ray_address_that_is_not_one_is_one_line(tmp_path):
     pytest.importorskip("ray")
     r = cli("experiment", "table2", "--seeds", "1", "--ray", "!!", "-o", tmp_path / "t")
     line = one_line_error(r)
-    assert "--ray !!: an address is auto, local, HOST:PORT or ray://HOST:PORT" in line
+    assert (
+        "--ray !!: an address is auto, local, a cluster name, HOST:PORT or ray://HOST:PORT" in line
+    )
     assert "internal error" not in line

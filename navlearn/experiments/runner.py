@@ -256,11 +256,11 @@ def _check_ray_address(address: str, timeout: float = 5.0) -> None:
     hostport = address.removeprefix("ray://")
     host, sep, port = hostport.rpartition(":")
     if not sep or not port.isdigit():
-        if address == "auto":
-            return  # Ray's own lookup of a cluster on this machine
+        if address and all(c.isalnum() or c in "._-" for c in address):
+            return  # "auto", "local", a cluster name...: Ray's own lookup
         raise ExperimentError(
-            f"--ray {printable(address)}: an address is auto, local, HOST:PORT or "
-            f"ray://HOST:PORT {_RAY_HINT}"
+            f"--ray {printable(address)}: an address is auto, local, a cluster name, "
+            f"HOST:PORT or ray://HOST:PORT {_RAY_HINT}"
         )
     if not 0 < int(port) < 65536 or not all(c.isalnum() or c in ".-[]:" for c in host):
         raise ExperimentError(f"--ray {printable(address)}: not a host and port {_RAY_HINT}")
