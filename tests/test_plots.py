@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import cli, one_line_error
 
 from navlearn.cli.app import main
 from navlearn.learn.learner import LearnConfig
@@ -173,3 +174,27 @@ def test_cli_plot_errors_are_one_line(
     assert res.exit_code == 1
     assert message in res.output and len(res.output.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_inputs_a_figure_cannot_take_are_refused_in_one_line(tmp_path):
+    """Bounded inputs: a huge Table 2 (it once grew to 24 GB) and curves with NaN,
+    infinite, negative or out-of-range figures are refused, nothing is drawn."""
+    import json
+
+    from navlearn.view.plots import MAX_TABLE_SIDE, PlotError, plot_learning_curves, table_matrix
+
+    n = MAX_TABLE_SIDE + 1
+    big = {"policies": [f"P{i}" for i in range(n)], "worlds": ["E1"], "success": [[0.5]] * n}
+    with pytest.raises(PlotError, match=f"{n} policies x 1 worlds"):
+        table_matrix(big)
+    f = tmp_path / "big.json"
+    f.write_text(json.dumps(big))
+    assert "a figure takes 1 to" in one_line_error(
+        cli("plot", "table2", f, "-o", tmp_path / "b.png")
+    )
+    for bad in (float("nan"), float("inf"), -0.1, 1.5):
+        with pytest.raises(PlotError, match="not trials >= 0 and a rate in 0..1"):
+            plot_learning_curves({"a": [{"trials": 1, "success_rate": bad}]}, tmp_path / "c.png")
+    with pytest.raises(PlotError, match="not trials >= 0"):
+        plot_learning_curves({"a": [{"trials": -5, "success_rate": 0.5}]}, tmp_path / "c.png")
+    assert not list(tmp_path.glob("*.png"))

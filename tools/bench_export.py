@@ -62,6 +62,23 @@ def _child(recording: str, out: str) -> None:
     )
 
 
+def _mcap_child(recording: str) -> None:
+    """Decode every message of the recording with mcap's own Python reader and protobuf
+    decoder, as a user without navlearn would; prints JSON (seconds, messages, decisions)."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    t0 = time.perf_counter()
+    messages = decisions = 0
+    with open(recording, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _schema, channel, _message, _decoded in reader.iter_decoded_messages():
+            messages += 1
+            decisions += channel.topic == "/state"
+    print(json.dumps({"seconds": time.perf_counter() - t0, "messages": messages,
+                      "decisions": decisions}))  # fmt: skip
+
+
 def _minari_child(recording: str, root: str, raw: bool) -> None:
     """One timed Minari export in this process into a new ``root``; prints JSON
     (seconds, cpu, episodes). Each repeat writes a new dataset folder: replacing one is
@@ -159,13 +176,22 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--view", action="store_true", help="time view --save on the same file too")
     ap.add_argument("--minari", action="store_true", help="time a Minari export of it too")
+    ap.add_argument(
+        "--mcap-reader", action="store_true",
+        help="time decoding it with mcap's own reader and protobuf decoder too (export's "
+        "target: at least 10x that rate)",
+    )  # fmt: skip
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--split-child", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--minari-child", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--mcap-child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         _child(*args.child)
+        return
+    if args.mcap_child:
+        _mcap_child(args.mcap_child)
         return
     if args.minari_child:
         _minari_child(args.minari_child[0], args.minari_child[1], args.minari_child[2] == "raw")
@@ -226,6 +252,18 @@ def main() -> None:
                         f"{r['dataset_bytes'] / 2**20:.1f} MB, peak {r['peak_rss_mb']:.0f} MB "
                         f"(load {load:.1f})"
                     )
+        mcap_rows = []
+        if args.mcap_reader:
+            for k in range(args.repeats):
+                cmd = [sys.executable, __file__, "--mcap-child", str(rec)]
+                res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+                r = json.loads(res.stdout.strip().splitlines()[-1])
+                mcap_rows.append(r)
+                say(
+                    f"  mcap reader {k + 1}: {r['seconds']:.2f} s, "
+                    f"{r['messages'] / r['seconds']:,.0f} messages/s, "
+                    f"{r['decisions'] / r['seconds']:,.0f} decisions/s"
+                )
         view_rows = []
         if args.view:
             for k in range(args.repeats):
@@ -272,6 +310,20 @@ def main() -> None:
     }
     if view_rows:
         out["view_save"] = summary(view_rows)
+    if mcap_rows:
+        sec = statistics.median(r["seconds"] for r in mcap_rows)
+        rate = mcap_rows[0]["decisions"] / sec
+        out["mcap_reader"] = {
+            "median_seconds": sec,
+            "messages_per_s": mcap_rows[0]["messages"] / sec,
+            "decisions_per_s": rate,
+            "export_ratio": out["export"]["decisions_per_s"] / rate,
+            "repeats": mcap_rows,
+        }
+        say(
+            f"mcap's reader: {rate:,.0f} decisions/s; export is "
+            f"{out['mcap_reader']['export_ratio']:.1f} x that (target: at least 10)"
+        )
     for kind, rs in minari_rows.items():
         out[f"minari_{kind}"] = summary(rs)
         ratio = out[f"minari_{kind}"]["median_seconds"] / out["export"]["median_seconds"]

@@ -30,6 +30,7 @@ from navlearn.errors import (
 )
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import world_from_dict
+from navlearn.validate import regular_file
 
 PANEL_INCHES = 4.0  # width and height of one trajectory panel
 DPI = 100
@@ -40,6 +41,13 @@ OUTCOME_COLORS = {  # as navlearn.view.scene.OUTCOME_COLORS, as matplotlib colou
     "TIMEOUT": "#969696",
     "OUT_OF_FIELD": "#f58c14",
 }
+
+
+# bounds of what a figure takes, so that no input makes it take gigabytes: Table 2 has a
+# handful of policies and worlds, a learning curve a point per evaluation
+MAX_TABLE_SIDE = 50
+MAX_TABLE_BYTES = 1 << 20
+MAX_CURVE_POINTS = 100_000
 
 
 def _figure(width: float, height: float, dpi: int = DPI) -> Any:
@@ -153,6 +161,8 @@ def plot_learning_curves(
     fig = _figure(7.0, 4.0)
     ax = fig.add_subplot(1, 1, 1)
     for label, points in curves.items():
+        if len(points) > MAX_CURVE_POINTS:
+            raise PlotError(f"curve {label!r}: {len(points)} points, at most {MAX_CURVE_POINTS}")
         try:
             trials = np.array([float(p["trials"]) for p in points])
             rate = np.array([float(p["success_rate"]) for p in points])
@@ -160,6 +170,13 @@ def plot_learning_curves(
             raise PlotError(
                 f"curve {label!r}: points need 'trials' and 'success_rate' ({exc})"
             ) from None
+        bad = ~np.isfinite(trials) | (trials < 0) | ~np.isfinite(rate) | (rate < 0) | (rate > 1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise PlotError(
+                f"curve {label!r}: point {i} (trials {trials[i]}, success_rate {rate[i]}) is "
+                "not trials >= 0 and a rate in 0..1"
+            )
         ax.plot(trials, 100 * rate, marker="o", ms=3, lw=1.2, label=label)
     if target is not None:
         ax.axhline(100 * target, color="0.4", ls="--", lw=0.8, label=f"RS = {target:.0%}")
@@ -175,9 +192,9 @@ def plot_learning_curves(
 
 def load_table(path: str | Path) -> dict[str, Any]:
     """A Table 2 JSON file: {"policies": [...], "worlds": [...], "success": [[...]]}."""
-    p = Path(path)
-    if not p.exists():
-        raise PlotError(f"{p}: no such file")
+    p = regular_file(path, "Table 2 (JSON)", PlotError)
+    if p.stat().st_size > MAX_TABLE_BYTES:
+        raise PlotError(f"{p}: over {MAX_TABLE_BYTES} bytes; not a Table 2")
     try:
         return json.loads(p.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -207,6 +224,11 @@ def table_matrix(table: Mapping[str, Any]) -> tuple[list[str], list[str], np.nda
             raise PlotError(f"table2: missing {key!r}")
     policies = [str(x) for x in table["policies"]]
     worlds = [str(x) for x in table["worlds"]]
+    if not 0 < len(policies) <= MAX_TABLE_SIDE or not 0 < len(worlds) <= MAX_TABLE_SIDE:
+        raise PlotError(
+            f"table2: {len(policies)} policies x {len(worlds)} worlds; a figure takes 1 to "
+            f"{MAX_TABLE_SIDE} of each"
+        )
     rows = table["success"]
     if not isinstance(rows, list) or len(rows) != len(policies):
         raise PlotError(f"table2: success needs {len(policies)} rows, one per policy")
