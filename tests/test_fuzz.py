@@ -496,3 +496,83 @@ def test_memory_is_bounded_for_large_hostile_inputs(tmp_path, base):
     ):
         rc, mb, err = _peak_mb(args)
         assert "Traceback" not in err and mb < 1000, (args, rc, mb, err)
+
+
+# -- run files (issue 29): generated tables, keys and values --------------------------------
+
+
+def _run_file_values() -> st.SearchStrategy:
+    scalars = st.one_of(
+        st.none(), st.booleans(), st.integers(-(2**70), 2**70),
+        st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12),
+    )  # fmt: skip
+    return st.one_of(
+        scalars,
+        st.lists(scalars, max_size=4),
+        st.dictionaries(st.text(max_size=6), scalars, max_size=3),
+    )
+
+
+def _run_files() -> st.SearchStrategy:
+    from navlearn.adapt.config import AdaptConfig
+    from navlearn.settings import all_sections
+
+    tables = ["run", *(name for name, _ in all_sections(AdaptConfig)), "judgs", "kind"]
+    keys = ["seed", "worlds", "noise", "beta", "k", "trials", "batch", "s_r_from", "radius",
+            "use_s_u", "on", "stuck", "evaluations", "max", "drop", "after", "episodes", "by",
+            "rs", "reference", "min_trials", "attempts", "x"]  # fmt: skip
+    return st.dictionaries(
+        st.sampled_from(tables),
+        st.one_of(
+            _run_file_values(),
+            st.dictionaries(st.sampled_from(keys), _run_file_values(), max_size=4),
+        ),
+        max_size=5,
+    )
+
+
+def _toml(data: dict) -> str:
+    """A TOML text of generated tables (values JSON-encoded; what cannot be TOML, as
+    None, is left out, as a user's file could not hold it either)."""
+    out = []
+    for name, value in data.items():
+        if isinstance(value, dict):
+            out.append(f"[{json.dumps(name)}]")
+            out += [f"{json.dumps(k)} = {_value(v)}" for k, v in value.items() if _value(v)]
+        elif _value(value):
+            out.insert(0, f"{json.dumps(name)} = {_value(value)}")
+    return "\n".join(out) + "\n"
+
+
+def _value(v) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, list):
+        items = [_value(x) for x in v]
+        return "[" + ", ".join(items) + "]" if all(items) else ""
+    if isinstance(v, dict):
+        items = [f"{json.dumps(k)} = {_value(x)}" for k, x in v.items()]
+        return "{" + ", ".join(items) + "}" if all(_value(x) for x in v.values()) else ""
+    return json.dumps(v)
+
+
+@examples(60)
+@given(_run_files())
+def test_generated_run_files(tmp_path_factory, data):
+    """Any run file is a resolved run or one line naming the file; never a traceback."""
+    from navlearn.adapt.runfile import RunFileError, read_run_file
+
+    path = tmp_path_factory.mktemp("rf") / "run.toml"
+    path.write_text(_toml(data))
+    try:
+        rf = read_run_file(path, "adapt")
+    except RunFileError as exc:
+        assert str(exc).startswith(str(path)) and "\n" not in str(exc), str(exc)
+        return
+    assert read_run_file(path, "adapt") == rf  # the same file, the same run
+    text = rf.toml()
+    again = path.with_name("again.toml")
+    again.write_text(text)
+    assert read_run_file(again, "adapt").config == rf.config  # printed, it reads back
