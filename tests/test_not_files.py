@@ -88,3 +88,40 @@ def test_a_ray_address_that_is_not_one_is_one_line(tmp_path):
         "--ray !!: an address is auto, local, a cluster name, HOST:PORT or ray://HOST:PORT" in line
     )
     assert "internal error" not in line
+
+
+def test_a_damaged_chunk_is_never_exported_as_rows(tmp_path, small_runs):
+    """A compact recording with 32 bytes flipped where inspect finds a damaged decision
+    chunk: export refuses it, or exports only whole rows (no lost sensor value as NaN)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from navlearn.replay.reader import open_recording
+
+    compact = tmp_path / "compact.mcap"
+    assert cli("repack", small_runs["train"], "-o", compact, "--compact").exit_code == 0
+    data = compact.read_bytes()
+    tried = 0
+    for percent in range(5, 96, 3):
+        d = bytearray(data)
+        at = len(d) * percent // 100
+        d[at : at + 32] = bytes(b ^ 0xFF for b in d[at : at + 32])
+        bad = tmp_path / f"bad{percent}.mcap"
+        bad.write_bytes(bytes(d))
+        try:
+            if not open_recording(bad).scan()["damaged_chunks"]:
+                continue
+        except Exception:  # noqa: BLE001 - damage the opening already refuses
+            continue
+        tried += 1
+        out = tmp_path / f"x{percent}.parquet"
+        r = cli("export", bad, "-o", out)
+        if r.exit_code != 0:
+            assert "damaged" in one_line_error(r) and not out.exists()
+            continue
+        t = pq.read_table(out)
+        sonar = np.array([t.column(f"sonar_{i}").to_numpy(zero_copy_only=False)
+                          for i in range(12)])  # fmt: skip
+        assert not np.isnan(sonar).any(), f"lost values exported as data ({percent} %)"
+    if not tried:
+        pytest.skip("no flip damaged a decision chunk of this recording")

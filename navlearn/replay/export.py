@@ -143,6 +143,14 @@ def _write_parquet(
                 result.recordings.append(stats)
         if ep_writer is not None:
             ep_writer.close()
+        damaged = [r for r in recs if r.damaged]
+        if damaged:  # lost values are never exported as data
+            r = damaged[0]
+            raise RecordingError(
+                f"{r.path}: {r.damaged} damaged chunk(s) (navlearn inspect shows them): not "
+                "exported, since their decisions' values are lost; `navlearn repack` writes "
+                "a file of the episodes that are whole"
+            )
         for tmp, o in zip(tmps, outputs, strict=True):
             os.replace(tmp, o)
     finally:
