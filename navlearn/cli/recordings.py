@@ -185,7 +185,7 @@ def _offline_lines(r: dict) -> list[str]:
     default="final",
     show_default=True,
     help="Faithful mode: the last recording's final Q, or the policy a relearning hands on "
-    "(q_best, q_initial or, with --values all, q_policy.npy).",
+    "(q_best, q_initial or, with values learned everywhere, q_policy.npy).",
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @json_option

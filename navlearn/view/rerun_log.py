@@ -7,7 +7,7 @@ files of any size; the static parts come from :mod:`navlearn.view.scene`. Timeli
 global decision index in the file) and ``episode`` (the episode index).
 
 Sensor columns are read by the batch decoder of the public format
-(:mod:`navlearn.replay.columns`: MCAP records, the protobuf wire format and the SPEC 5
+(:mod:`navlearn.replay.columns`: MCAP records, the protobuf wire format and the recording contract
 schemas), several times faster than ``Recording.episodes(sensors=True)``; it is held
 equal to that reader by the tests, and hands over to it wherever a file does not look
 the way it expects. Line strips are built as one Arrow array of rerun's public

@@ -1,7 +1,7 @@
 """The rerun view of recordings, the command's flow: a reader of MCAP files, never a
 passenger in the learner.
 
-:func:`view` reads one or more recordings (SPEC 5) episode by episode and logs them to a
+:func:`view` reads one or more recordings (docs/recording.md) episode by episode and logs them to a
 rerun stream: a viewer it spawns, a web viewer, or an ``.rrd`` file. With several
 recordings each goes under its own entity prefix (the file stem), so two policies in one
 world can be watched side by side. This module checks the arguments and every file,
