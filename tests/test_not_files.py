@@ -125,3 +125,23 @@ def test_a_damaged_chunk_is_never_exported_as_rows(tmp_path, small_runs):
         assert not np.isnan(sonar).any(), f"lost values exported as data ({percent} %)"
     if not tried:
         pytest.skip("no flip damaged a decision chunk of this recording")
+
+
+def test_an_mcap_file_of_another_program_is_said_for_what_it_is(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        schema = w.register_schema("x", "jsonschema", b"{}")
+        channel = w.register_channel("/odom", "json", schema)
+        for t in range(3):
+            w.add_message(channel, t, b"{}", t)
+        w.finish()
+    for args in (["inspect", path], ["export", path, "-o", tmp_path / "o.parquet"],
+                 ["view", path, "--save", tmp_path / "o.rrd"]):  # fmt: skip
+        line = one_line_error(cli(*args))
+        assert "not a navlearn recording (no 'navlearn' metadata)" in line
+        assert "it holds 1 channel(s): /odom (3)" in line
+    assert not list(tmp_path.glob("o.*"))

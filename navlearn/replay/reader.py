@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.reader import make_reader
 
 from navlearn import validate
 from navlearn.codes import N_ACTIONS
@@ -235,6 +236,7 @@ def open_recording(path: str | Path) -> Recording:
     if not metas:
         raise RecordingError(
             f"{p}: an MCAP file but not a navlearn recording (no 'navlearn' metadata)"
+            + _what_it_holds(p)
         )
     if len(metas) > 1:  # e.g. `mcap merge` of two recordings: their episodes interleave
         raise RecordingError(
@@ -256,6 +258,25 @@ def open_recording(path: str | Path) -> Recording:
         raise FieldError(f"{p}: navlearn.run: not a run file's record (kind, toml)")
     rec.run = dict(run)
     return rec
+
+
+def _what_it_holds(p: Path) -> str:
+    """What a foreign MCAP file holds, from its summary: its channels and message counts
+    (nothing when it has no readable summary)."""
+    try:
+        with open(p, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - a foreign file's summary may be anything
+        return ""
+    if summary is None or summary.statistics is None:
+        return ""
+    counts = summary.statistics.channel_message_counts
+    channels = [
+        f"{validate.printable(c.topic)[:40]} ({counts.get(i, 0)})"
+        for i, c in summary.channels.items()
+    ][:8]
+    more = " ..." if len(summary.channels) > 8 else ""
+    return f"; it holds {len(summary.channels)} channel(s): {', '.join(channels)}{more}"
 
 
 MAX_METADATA_VALUE = 1 << 20  # bytes of one metadata value's JSON; ours are a few KB
