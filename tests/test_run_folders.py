@@ -117,3 +117,17 @@ def test_two_worlds_that_would_share_their_recordings_are_refused(tmp_path, monk
     line = one_line_error(cli("adapt", "--worlds", "E1,E2,other/E2.toml", "-o", tmp_path / "x"))
     assert "are different worlds whose recordings would both be named 'E2'" in line
     assert not (tmp_path / "x").exists()
+
+
+def test_a_policy_carried_over_keeps_its_s_r_with_the_first_label(run, tmp_path):
+    """Where a world is not relearned, P_i+1 is P_i's file evaluated again: |S_r| stays in
+    P_i's row (the later label shows '-'), as Table 2 has always read."""
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    for world in ("E1", "E2"):
+        forged(run / f"eval_P2_{world}.mcap", copy / f"eval_P3_{world}.mcap",
+               "navlearn", "policy_label", "P3")  # fmt: skip
+    t = table_from_recordings(copy)
+    assert t["policies"] == ["P1", "P2", "P3"]
+    assert t["s_r"][1] is not None and t["s_r"][2] is None
+    assert t["success"][2] == t["success"][1]

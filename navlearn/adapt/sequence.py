@@ -389,7 +389,10 @@ def table_from_recordings(run_dir: str | Path) -> dict[str, Any]:
         if rec.metadata.get("purpose") != "evaluation" or not label or label[0] != "P":
             notes.append(f"{path.name}: not an evaluation of a policy of the run")
             continue
-        files[str(rec.metadata.get("policy_file"))] = label
+        # a policy carried over is evaluated under each label: its file is the first's
+        file = str(rec.metadata.get("policy_file"))
+        if file not in files or int(label[1:]) < int(files[file][1:]):
+            files[file] = label
         eps = list(rec.episodes())
         if rec.truncated or not eps:
             what = "cut off" if rec.truncated else "holds no episode"
