@@ -113,7 +113,7 @@ def load_policy(path: str | Path) -> Policy:
     except RecordingError as exc:
         raise PolicyError(f"unusable policy: {exc}") from None
     spec = rec.spec()
-    # a relearning may hand on an earlier, better evaluated Q (relearning.relearn)
+    # a relearning may hand on an earlier, better evaluated Q (navlearn.adapt.relearn)
     q_rec: np.ndarray | None = rec.attachment(rec.policy_name)
     visits: np.ndarray | None = rec.attachment("visits_final.npy")
     if q_rec is None:  # cut off before it was closed: rebuild from what it holds

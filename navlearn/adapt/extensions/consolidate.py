@@ -87,7 +87,7 @@ def consolidate_policy(
     evaluations. It stops once the floors are kept, when no block with a score is left,
     or after ``evaluations`` batched evaluations (one world each, on the evaluation
     starts). Returns the last policy given back to (None if none was). Not the paper's
-    method (docs/REPRODUCTION.md).
+    method (docs/method.md).
     """
     if block < 1 or evaluations < 1:
         raise ValueError(f"block and evaluations must be at least 1, got {block}, {evaluations}")
