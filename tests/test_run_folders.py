@@ -131,3 +131,21 @@ def test_a_policy_carried_over_keeps_its_s_r_with_the_first_label(run, tmp_path)
     assert t["policies"] == ["P1", "P2", "P3"]
     assert t["s_r"][1] is not None and t["s_r"][2] is None
     assert t["success"][2] == t["success"][1]
+
+
+@pytest.mark.parametrize("noise", [[1, 2], {"wheel": -1}, {"sonar": "x"}])
+def test_a_forged_noise_is_refused_alike_by_every_reader(run, tmp_path, noise):
+    """One check of a recording's values for every command (inspect refused these while
+    export, repack and plot took them)."""
+    bad = forged(run / "01_learn_E1.mcap", tmp_path / "bad.mcap", "navlearn", "noise", noise)
+    lines = []
+    for args in (["inspect", bad], ["export", bad, "-o", tmp_path / "o.parquet"],
+                 ["repack", bad, "-o", tmp_path / "o.mcap"],
+                 ["plot", "curve", bad, "-o", tmp_path / "o.png"],
+                 ["view", bad, "--save", tmp_path / "o.rrd"],
+                 ["rebuild", bad, "-o", tmp_path / "q.npy"]):  # fmt: skip
+        line = one_line_error(cli(*args))
+        assert f"{bad}: metadata: noise" in line, line
+        lines.append(line.split(": error: ", 1)[1].split(f"{bad}: ", 1)[-1])
+    assert len(set(lines)) == 1, lines  # the same words from every command
+    assert not list(tmp_path.glob("o.*")) and not list(tmp_path.glob("q*"))

@@ -28,7 +28,7 @@ from mcap.reader import make_reader
 
 from navlearn import validate
 from navlearn.codes import N_ACTIONS
-from navlearn.errors import FieldError, RecordingError
+from navlearn.errors import FieldError, NoiseError, RecordingError
 from navlearn.record import messages as m
 from navlearn.replay.columns import episodes_with_sensors
 from navlearn.replay.episode import (
@@ -41,6 +41,7 @@ from navlearn.replay.episode import (
 )
 from navlearn.replay.layout import MAGIC
 from navlearn.replay.walk import scan_attachments, summary_items, walk
+from navlearn.sim.noise import NoiseSpec
 from navlearn.state.quantizer import QuantizerSpec, SpecError, default_spec
 
 
@@ -253,6 +254,11 @@ def open_recording(path: str | Path) -> Recording:
             f"got {rec.policy_name!r}"
         )
     rec.spec()  # a bad quantiser spec fails here, named
+    if "noise" in meta:  # one check of the recorded noise for every command that reads
+        try:
+            NoiseSpec.from_dict(meta["noise"], "noise")
+        except NoiseError as exc:
+            raise FieldError(f"{p}: metadata: {exc}") from None
     rec.repack = dict(repack)
     if run and (set(run) != {"kind", "toml"} or len(run["toml"]) > MAX_METADATA_VALUE):
         raise FieldError(f"{p}: navlearn.run: not a run file's record (kind, toml)")
