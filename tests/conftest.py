@@ -91,6 +91,38 @@ def budgets(
     )
 
 
+def forged(src: Path, dst: Path, record: str, key: str, value: object) -> Path:
+    """``src`` written again by another MCAP writer with one value of one metadata record
+    replaced (JSON-encoded, as navlearn writes its values)."""
+    import json
+
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f:
+        records = list(StreamReader(f, skip_magic=False).records)
+    with open(dst, "wb") as out:
+        w = Writer(out)
+        w.start(profile="", library="forger")
+        for r in records:
+            kind = type(r).__name__
+            if kind == "Metadata":
+                meta = dict(r.metadata)
+                if r.name == record:
+                    meta[key] = json.dumps(value)
+                w.add_metadata(r.name, meta)
+            elif kind == "Schema":
+                w.register_schema(r.name, r.encoding, r.data)
+            elif kind == "Channel":
+                w.register_channel(r.topic, r.message_encoding, r.schema_id, dict(r.metadata))
+            elif kind == "Message":
+                w.add_message(r.channel_id, r.log_time, r.data, r.publish_time, r.sequence)
+            elif kind == "Attachment":
+                w.add_attachment(r.log_time, r.create_time, r.name, r.media_type, r.data)
+        w.finish()
+    return dst
+
+
 def tweak(config: Any, **tables: Any) -> Any:
     """``config`` with run-file tables over it (``cycles={"max": 3}``; None turns an
     extension off, ``{}`` on), as ``--config`` would give it."""

@@ -576,3 +576,136 @@ def test_generated_run_files(tmp_path_factory, data):
     again = path.with_name("again.toml")
     again.write_text(text)
     assert read_run_file(again, "adapt").config == rf.config  # printed, it reads back
+
+
+# -- paths that are not files, forged values, resumed runs (issue 29) -----------------------
+
+NOT_FILES = ["fifo", "dir", "socket", "device"]
+NOT_FILE_USES = [
+    ["worlds", "{p}"],
+    ["train", "--world", "{p}", "--trials", "1", "-o", "{d}/o.mcap"],
+    ["train", "--world", "E1", "--noise", "{p}", "--trials", "1", "-o", "{d}/o.mcap"],
+    ["adapt", "--worlds", "E1,{p}", "-o", "{d}/run"],
+    ["adapt", "--config", "{p}", "-o", "{d}/run"],
+    ["relearn", "{p}", "-o", "{d}/o.mcap"],
+    ["inspect", "{p}"],
+    ["export", "{p}", "-o", "{d}/o.parquet"],
+    ["repack", "{p}", "-o", "{d}/o.mcap"],
+    ["rebuild", "{p}", "-o", "{d}/q.npy"],
+    ["run", "--world", "E2", "--policy", "{p}", "--trials", "1", "-o", "{d}/o.mcap"],
+    ["plot", "table2", "{p}", "-o", "{d}/o.png"],
+    ["table", "{d}"],
+    ["export", "{base}", "-o", "{p}", "--force"],
+    ["repack", "{base}", "-o", "{p}", "--force"],
+]
+
+
+def _not_a_file(kind: str, path: Path) -> object:
+    import socket
+    import stat
+
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "dir":
+        path.mkdir()
+    elif kind == "socket":
+        s = socket.socket(socket.AF_UNIX)
+        s.bind(str(path))
+        return s
+    else:
+        try:
+            os.mknod(path, stat.S_IFCHR | 0o666, os.makedev(1, 3))  # a private /dev/null
+        except PermissionError:
+            pytest.skip("mknod needs root")
+    return None
+
+
+@examples(30)
+@given(
+    st.sampled_from(NOT_FILES),
+    st.sampled_from(NOT_FILE_USES),
+    st.sampled_from(["x.toml", "eval_P1_E1.mcap"]),
+)
+def test_paths_that_are_not_files(tmp_path_factory, base, kind, use, name):
+    """Any use of a FIFO, folder, socket or device where a file is read or written: one
+    line or a correct result, at once, and the path is what it was."""
+    d = tmp_path_factory.mktemp("nf")
+    path = d / name
+    held = _not_a_file(kind, path)
+    try:
+        mode = os.stat(path).st_mode
+        args = [a.format(p=path, d=d, base=base["app"]) for a in use]
+        r = run(args, [base["app"]])
+        if "-o" in use and use[use.index("-o") + 1] == "{p}":
+            assert r.exit_code != 0, args  # never written onto
+        assert os.stat(path).st_mode == mode, args
+    finally:
+        if held is not None:
+            held.close()
+
+
+FORGED_KEYS = [
+    ("navlearn", "rs_p"), ("navlearn", "rs_c"), ("navlearn", "policy_label"),
+    ("navlearn", "purpose"), ("navlearn", "noise"), ("navlearn", "world"),
+    ("navlearn.result", "greedy_success_rate"), ("navlearn.result", "policy_success_rate"),
+    ("navlearn.result", "final_success_rate"), ("navlearn.result", "policy"),
+    ("navlearn.run", "toml"), ("navlearn.run", "kind"),
+]  # fmt: skip
+forged_values = st.one_of(
+    hostile_numbers, st.booleans(), st.none(), st.text(max_size=24),
+    st.lists(hostile_numbers, max_size=3), st.dictionaries(st.text(max_size=6), hostile_numbers, max_size=2),
+)  # fmt: skip
+
+
+@examples(40)
+@given(st.sampled_from(FORGED_KEYS), forged_values, st.sampled_from(["p1", "app"]))
+def test_forged_values_read_back(tmp_path_factory, base, where, value, which):
+    """A recording with one forged metadata value: every reader gives one line or a
+    correct result, never an internal error, and no input changes."""
+    from conftest import forged
+
+    d = tmp_path_factory.mktemp("fv")
+    bad = forged(base[which], d / "bad.mcap", where[0], where[1], value)
+    for args in (["inspect", bad], ["export", bad, "-o", d / "o.parquet", "--force"],
+                 ["rebuild", bad, "-o", d / "q.npy", "--force"],
+                 ["run", "--world", "E2", "--policy", bad, "--trials", "1", "-o", d / "r.mcap",
+                  "--force"],
+                 ["relearn", bad, "-o", d / "rl.mcap", "--relearn-trials", "1", "--force", "-q"]):  # fmt: skip
+        run(args, [bad])
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("resume") / "run"
+    r = CliRunner().invoke(main, [str(a) for a in ["adapt", *RESUME_TINY, "-o", out]])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+RESUME_TINY = (
+    "--worlds E1,E2 --seed 3 --noise off --learn-trials 30 --apply-trials 20 --min-apply 10 "
+    "--relearn-trials 20 --eval-trials 10 --reference rs -q --preset paper-strict"
+).split()
+
+
+@examples(25)
+@given(st.data())
+def test_a_finished_run_resumed_with_a_setting_changed(finished_run, data):
+    """Any one setting given anew: the same value resumes (nothing to do), another is
+    refused in one line naming it; the folder's files never change."""
+    import tomllib
+
+    from navlearn.adapt.runfile import resolve
+
+    tables = resolve("adapt", preset_name="paper-strict").tables()
+    keys = [(t, k) for t, table in tables.items() if t != "run" for k in table]
+    section, key = data.draw(st.sampled_from(keys))
+    value = data.draw(forged_values)
+    text = json.dumps(value) if not isinstance(value, float) or math.isfinite(value) else "nan"
+    files = sorted(p for p in finished_run.iterdir())
+    r = run(["adapt", *RESUME_TINY, "-o", finished_run, "--set", f"{section}.{key}={text}"], files)
+    printed = tomllib.loads((finished_run / "run.toml").read_text())
+    if r.exit_code == 1 and "differs" in r.stderr:
+        assert f"{section}.{key} differs" in r.stderr or f"[{section}]" in r.stderr, r.stderr
+    elif r.exit_code == 0:
+        assert printed[section].get(key) is not None  # the same value: the run stands

@@ -9,8 +9,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from conftest import cli, one_line_error
-from mcap.stream_reader import StreamReader
+from conftest import cli, forged, one_line_error
 
 from navlearn.adapt.sequence import _distinct_names, table_from_recordings
 
@@ -28,38 +27,6 @@ def run(tmp_path_factory) -> Path:
     r = cli("adapt", *TINY, "-o", out)
     assert r.exit_code == 0, r.output
     return out
-
-
-def forged(src: Path, dst: Path, record: str, key: str, value: object) -> Path:
-    """``src`` written again with one value of one metadata record replaced."""
-    from mcap.records import Metadata
-
-    from navlearn.record.repack import repack  # noqa: F401  (the writer of record copies)
-
-    with open(src, "rb") as f:
-        records = list(StreamReader(f, skip_magic=False).records)
-    from mcap.writer import Writer
-
-    with open(dst, "wb") as out:
-        w = Writer(out)
-        w.start(profile="", library="forger")
-        for r in records:
-            kind = type(r).__name__
-            if kind == "Metadata" and r.name == record:
-                w.add_metadata(r.name, {**r.metadata, key: json.dumps(value)})
-            elif kind == "Metadata":
-                w.add_metadata(r.name, dict(r.metadata))
-            elif kind == "Schema":
-                w.register_schema(r.name, r.encoding, r.data)
-            elif kind == "Channel":
-                w.register_channel(r.topic, r.message_encoding, r.schema_id, dict(r.metadata))
-            elif kind == "Message":
-                w.add_message(r.channel_id, r.log_time, r.data, r.publish_time, r.sequence)
-            elif kind == "Attachment":
-                w.add_attachment(r.log_time, r.create_time, r.name, r.media_type, r.data)
-        w.finish()
-    assert Metadata  # the record type the forger rewrote
-    return dst
 
 
 @pytest.mark.parametrize(
