@@ -114,6 +114,8 @@ def test_a_damaged_chunk_is_never_exported_as_rows(tmp_path, small_runs):
         except Exception:  # noqa: BLE001 - damage the opening already refuses
             continue
         tried += 1
+        r = cli("view", bad, "--save", tmp_path / f"v{percent}.rrd")
+        assert r.exit_code == 0 and "DAMAGED: 1 decision chunk(s)" in r.output, r.output
         out = tmp_path / f"x{percent}.parquet"
         r = cli("export", bad, "-o", out)
         if r.exit_code != 0:

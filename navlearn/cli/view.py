@@ -121,6 +121,11 @@ def view_cmd(
             f"({r['rows']} logged{', cut off' if r['truncated'] else ''})"
             + (f" as {r['prefix']}/" if r["prefix"] else "")
         )
+        if r.get("damaged"):
+            lines.append(
+                f"  DAMAGED: {r['damaged']} decision chunk(s) failed their check; their "
+                "sensor rows are lost and not shown"
+            )
         if r["left_out"]:
             lines.append(f"  left out: {r['left_out']}")
     lines.append(f"  sent to {where} in {s['seconds']:.1f} s")

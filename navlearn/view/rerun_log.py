@@ -63,6 +63,7 @@ class RecordingStats:
     rows: int = 0  # decisions logged (after the stride)
     fast: bool = True  # whether the batch sensor decoder (replay_columns) served every episode
     truncated: bool = False
+    damaged: int = 0  # decision chunks that failed their check: their sensor rows are not shown
     # the first episodes, shown as trajectories and outcomes only (no per-decision rows):
     # how many, and their decisions (0 with --all, --episodes, or a file within the budget)
     summarised: int = 0
@@ -468,6 +469,7 @@ def log_recording(
     log.flush()
     stats.rows = log.rows
     stats.truncated = rec.truncated
+    stats.damaged = rec.damaged
     stats.fast = fast and rec.fast_sensors
     log.finish(stats)
     return stats
