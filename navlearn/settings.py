@@ -77,7 +77,7 @@ def field_docs(cls: type) -> dict[str, str]:
                 and isinstance(after.value, ast.Constant)
                 and isinstance(after.value.value, str)
             ):
-                docs[node.target.id] = " ".join(after.value.value.split())
+                docs[node.target.id] = " ".join(after.value.value.split()).replace("``", "`")
     return docs
 
 
@@ -222,7 +222,7 @@ class Section:
     @classmethod
     def about(cls) -> str:
         """The first line of the section's docstring."""
-        return (inspect.getdoc(cls) or "").split("\n\n")[0].replace("\n", " ")
+        return (inspect.getdoc(cls) or "").split("\n\n")[0].replace("\n", " ").replace("``", "`")
 
 
 def all_sections(cls: type[Section]) -> Iterator[tuple[str, type[Section]]]:

@@ -15,12 +15,9 @@ from typing import Any
 
 import click
 
-from navlearn.cli.app import COUNT, SEED, Finite, UserError
+from navlearn.cli.app import COUNT, SEED, Finite
 from navlearn.learn.learner import LearnConfig
 from navlearn.sim.noise import NoiseError, NoiseSpec, resolve_noise
-from navlearn.sim.world import BUILTIN_WORLDS
-
-WORLDS = ",".join(BUILTIN_WORLDS)  # the default sequence of worlds
 
 
 def default_of(fn: Callable, name: str) -> Any:
@@ -58,22 +55,9 @@ def bundle(name: str, build: Callable[..., Any], *options: Callable) -> Callable
     return decorate
 
 
-def sequence_option(help: str) -> Callable:
-    """--worlds: a sequence of worlds, comma-separated (read with :func:`world_list`)."""
-    return click.option("--worlds", default=WORLDS, show_default=True, help=help)
-
-
 def file_option(name: str, dest: str, help: str, **kw: Any) -> Callable:
     """An optional file to read or write, none by default."""
     return click.option(name, dest, type=click.Path(dir_okay=False, **kw), default=None, help=help)
-
-
-def world_list(worlds: str) -> list[str]:
-    """--worlds: the names, comma-separated."""
-    names = [w.strip() for w in worlds.split(",") if w.strip()]
-    if not names:
-        raise UserError("--worlds needs at least one world")
-    return names
 
 
 def _noise_value(_ctx: Any, _param: Any, value: str | None) -> str | None:
