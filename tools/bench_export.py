@@ -161,11 +161,16 @@ def _chunk_floor(recording: str) -> dict[str, float]:
     return {"chunks": len(chunks), "decompress_cpu_s": c1 - c0, "crc_cpu_s": c2 - c1}
 
 
-def run_once(recording: Path, out: Path, kind: str = "--child") -> dict[str, Any]:
-    """Time one export in a fresh interpreter (the import of navlearn.replay.export included)."""
-    cmd = [sys.executable, __file__, kind, str(recording), str(out)]
+def child(kind: str, *args: object) -> dict[str, Any]:
+    """Run this script's ``kind`` child in a fresh interpreter; the JSON it printed last."""
+    cmd = [sys.executable, __file__, kind, *map(str, args)]
     res = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def run_once(recording: Path, out: Path, kind: str = "--child") -> dict[str, Any]:
+    """Time one export in a fresh interpreter (the import of navlearn.replay.export included)."""
+    return child(kind, recording, out)
 
 
 def main() -> None:
@@ -241,9 +246,7 @@ def main() -> None:
                 for k in range(args.repeats):
                     load = os.getloadavg()[0]
                     root = str(work / f"minari-{kind}-{k}")
-                    cmd = [sys.executable, __file__, "--minari-child", str(rec), root, kind]
-                    res = subprocess.run(cmd, capture_output=True, text=True, check=True)
-                    r = json.loads(res.stdout.strip().splitlines()[-1])
+                    r = child("--minari-child", rec, root, kind)
                     r["load"] = load
                     minari_rows[kind].append(r)
                     say(
@@ -255,9 +258,7 @@ def main() -> None:
         mcap_rows = []
         if args.mcap_reader:
             for k in range(args.repeats):
-                cmd = [sys.executable, __file__, "--mcap-child", str(rec)]
-                res = subprocess.run(cmd, capture_output=True, text=True, check=True)
-                r = json.loads(res.stdout.strip().splitlines()[-1])
+                r = child("--mcap-child", rec)
                 mcap_rows.append(r)
                 say(
                     f"  mcap reader {k + 1}: {r['seconds']:.2f} s, "

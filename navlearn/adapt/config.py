@@ -25,6 +25,8 @@ from navlearn.codes import FAILURES
 from navlearn.learn.learner import TRAIN_TRIALS, LearnConfig
 from navlearn.settings import Section, SettingError, setting
 
+JUDGED_RULES = ("consolidate", "rehearse")  # the sections that need [judges]
+
 
 @dataclass(frozen=True)
 class RelearnConfig(Section):
@@ -55,6 +57,10 @@ class RelearnConfig(Section):
     consolidate: Consolidate | None = None
     rehearse: Rehearse | None = None
     explore_again: ExploreAgain | None = None
+
+    def judged_rules(self) -> list[str]:
+        """The rules that are on and work in the earlier worlds, so need [judges]."""
+        return [n for n in JUDGED_RULES if getattr(self, n) is not None]
 
     def check(self) -> None:
         if self.consolidate is not None and self.values_everywhere is None:
@@ -113,6 +119,5 @@ class AdaptConfig(Section):
     judges: Judges | None = None
 
     def check(self) -> None:
-        for name in ("consolidate", "rehearse"):
-            if getattr(self.relearn, name) is not None and self.judges is None:
-                raise SettingError(f"{name}: needs [judges], the earlier worlds it works in")
+        for name in self.relearn.judged_rules() if self.judges is None else []:
+            raise SettingError(f"{name}: needs [judges], the earlier worlds it works in")

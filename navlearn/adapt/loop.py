@@ -28,7 +28,7 @@ from navlearn.learn.learner import (
     run_episode,
 )
 from navlearn.learn.loop import TrialCounts, free_start, run_trials
-from navlearn.learn.qlearning import greedy_action, to_array, to_rows
+from navlearn.learn.qlearning import greedy_action, greedy_policy, to_array, to_rows
 from navlearn.record.recorder import Recorder
 from navlearn.sim.world import World
 from navlearn.state.quantizer import QuantizerSpec
@@ -122,7 +122,7 @@ class Relearning:
     initial_rate: float = float("nan")
 
     def __post_init__(self) -> None:
-        self.p_actions = [int(a) for a in np.argmax(self.q0, axis=1)]
+        self.p_actions = [int(a) for a in greedy_policy(self.q0)]
         self.q = to_rows(self.q0)
         self.visits = np.asarray(self.visits0).tolist()
         self.learnable = self.s_r | self.s_u

@@ -136,8 +136,7 @@ def extensions(
 ) -> list[Extension]:
     """The rules the config turns on, in the order the loop calls them (the order their
     metadata is recorded in, too)."""
-    if (cfg.consolidate or cfg.rehearse) and not judged:
-        what = "consolidate" if cfg.consolidate else "rehearse"
+    for what in cfg.judged_rules() if not judged else []:
         raise SettingError(f"{what}: needs judges, the earlier worlds ([judges], adapt only)")
     rules: list[Extension | None] = [
         None if cfg.values_everywhere is None else ValuesEverywhereRule(cfg.values_everywhere),

@@ -206,12 +206,11 @@ def _config(data: dict[str, Any], where: str, kind: str, base: Any) -> Any:
 
 def _no_judges(config: RelearnConfig, where: str) -> None:
     """One relearning has no earlier worlds: the rules that work in them are refused."""
-    for name in ("consolidate", "rehearse"):
-        if getattr(config, name) is not None:
-            raise RunFileError(
-                f"{where}: [{name}]: needs [judges], the earlier worlds, which one "
-                "relearning has not: run it with navlearn adapt or experiment table2"
-            )
+    for name in config.judged_rules():
+        raise RunFileError(
+            f"{where}: [{name}]: needs [judges], the earlier worlds, which one "
+            "relearning has not: run it with navlearn adapt or experiment table2"
+        )
 
 
 # the tables of an adapt run that one relearning does not take
