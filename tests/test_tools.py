@@ -16,7 +16,7 @@ import pytest
 
 TOOLS = Path(__file__).resolve().parent.parent / "tools"
 SCRIPTS = sorted(TOOLS.glob("*.py"))
-MAX_SCRIPTS = 10
+MAX_SCRIPTS = 11  # ten before issue 30, and its offline-evaluation benchmark
 TIMEOUT = 120  # s: an import of navlearn (and of rerun or pyarrow) on a loaded machine
 
 

@@ -17,6 +17,7 @@ from navlearn.adapt.extensions.cycles import Cycles
 from navlearn.adapt.extensions.explore_again import ExploreAgain
 from navlearn.adapt.extensions.fallback import Fallback
 from navlearn.adapt.extensions.judges import Judges
+from navlearn.adapt.extensions.memory import Memory
 from navlearn.adapt.extensions.rehearse import Rehearse
 from navlearn.adapt.extensions.values import ValuesEverywhere
 from navlearn.adapt.extensions.widen import Widen
@@ -117,7 +118,10 @@ class AdaptConfig(Section):
     relearn: RelearnConfig = field(default_factory=RelearnConfig)
     cycles: Cycles | None = None
     judges: Judges | None = None
+    memory: Memory | None = None
 
     def check(self) -> None:
+        if self.memory is not None and self.judges is None:
+            raise SettingError("memory: needs [judges], the earlier worlds it remembers")
         for name in self.relearn.judged_rules() if self.judges is None else []:
             raise SettingError(f"{name}: needs [judges], the earlier worlds it works in")

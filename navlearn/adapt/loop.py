@@ -110,6 +110,8 @@ class Relearning:
     hands_on: str = "q_final.npy"
     """the attachment that holds the Q at the end, handed on unless an earlier
     evaluation was better"""
+    judging: LearnConfig | None = None
+    """the evaluations in the worlds that judge it (None: ``learning``'s)"""
     interrupted: bool = False
     recorder: Recorder | None = None
     trials: int = 0
@@ -260,6 +262,11 @@ class Relearning:
         if rows:
             out[rows] = to_array(self.q)[rows]
         return out
+
+    @property
+    def judge_learning(self) -> LearnConfig:
+        """The config of the evaluations in the judges' worlds."""
+        return self.learning if self.judging is None else self.judging
 
     def wall_time(self) -> float:
         """Seconds since the first evaluation began."""

@@ -163,6 +163,8 @@ def relearn(
     seed: int = 0,
     protect: Iterable[int] = (),
     judges: Sequence[tuple[str | World, float]] = (),
+    memory: Sequence[dict[str, Any]] = (),
+    judge_seed: int | None = None,
     noise: NoiseSpec | None = None,
     force: bool = False,
     progress: Progress | None = None,
@@ -178,6 +180,10 @@ def relearn(
     ``protect``: states never relearned, neither in S_r nor by its widening. ``judges``:
     (world, floor) pairs, earlier worlds whose rates the relearned policy must keep
     (:mod:`navlearn.adapt.extensions.judges`; empty: judged in its own world only).
+    ``memory``: what each judge's world was mapped from, when the judges are maps of
+    the earlier worlds (:mod:`navlearn.adapt.extensions.memory`), recorded as metadata;
+    ``judge_seed``: the seed of the evaluation starts in the judges' worlds (None: the
+    evaluation's own).
     """
     cfg = config or preset("paper").relearn
     out = check_output(out, force, (source, world))
@@ -192,6 +198,10 @@ def relearn(
     judged = _judged(judges)
     loop = _loop(cfg, inp, pol, w, learning, judged, protected, seed, out=out, force=force,
                  inputs=(source, world))  # fmt: skip
+    if judge_seed is not None:
+        loop.judging = replace(learning, eval_seed=judge_seed)
+    if memory:
+        loop.recorded["memory"] = list(memory)
     meta = run_metadata("relearning", w, seed, learning, pol.spec, pol, **loop.recorded)
     # S_u at the start travels with the file from the first byte on
     s_u_file = {"unexperienced_states.npy": np.array(sorted(loop.s_u), np.int64)}

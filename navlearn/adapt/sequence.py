@@ -108,6 +108,10 @@ class Sequence:
     progress: ProgressFactory | None
     steps: list[dict[str, Any]] = field(default_factory=list)
     policies: list[dict[str, Any]] = field(default_factory=list)
+    made: dict[str, list[Path]] = field(default_factory=dict)
+    """the recordings the robot made in each world so far (its memory, with [memory])"""
+    memories: dict[str, Any] = field(default_factory=dict)
+    """each earlier world's memory, once made (:mod:`navlearn.memory`)"""
     n: int = 2
     """the number of the next phase's recording"""
 
@@ -152,6 +156,7 @@ class Sequence:
                 config=self.lcfg, force=True, writer=self.writer, should_stop=self.should_stop,
                 progress=self.bar(f"learn {w}", cfg.trials),
             )  # fmt: skip
+        self.made.setdefault(w, []).append(first)
         self.say(f"P1 from {w}: greedy {res.greedy_success_rate:.1%} after {res.trials} trials")
         self.policies.append(
             {"label": "P1", "file": first.name, "world": w, "s_r": None, "trials": res.trials,
@@ -169,6 +174,7 @@ class Sequence:
         for cycle in range(cycles_of(self.cfg.cycles)):
             label = f"P{i - 1}" if cycle == 0 else f"P{i}"
             app, app_res = self.apply(i, w, cycle, label, current, relearned)
+            self.made.setdefault(w, []).append(app)
             if cycle == 0:
                 step.update(apply=app.name, rs_c=app_res.success_rate,
                             change_detected=app_res.change_detected,
@@ -195,6 +201,7 @@ class Sequence:
                 rres = self.relearn(i, w, cycle, label, app, rel, judges)
             if rres is None:
                 break
+            self.made[w].append(rel)
             current = rel
             relearned.append((rel, rres))
             self.say(
@@ -237,12 +244,15 @@ class Sequence:
 
     def relearn(
         self, i: int, w: str, cycle: int, label: str, app: Path, rel: Path,
-        judges: list[tuple[str, float]],
+        judges: list[tuple[Any, float]],
     ) -> RelearningSummary | None:  # fmt: skip
         """Steps 4-6: relearn around the failures (None: nothing to relearn)."""
+        mem = self.cfg.memory
+        remembered = [self.memories[self._named(j)].summary() for j, _ in judges] if mem else []
         try:
             return relearn(
-                app, rel, self.cfg.relearn, judges=judges,
+                app, rel, self.cfg.relearn, judges=judges, memory=remembered,
+                judge_seed=None if mem is None else mem.seed,
                 seed=self.seed + 100 + i + 1000 * cycle, force=True, writer=self.writer,
                 should_stop=self.should_stop,
                 learn=relearn_config(self.lcfg, self.cfg.evaluation.trials),
@@ -254,17 +264,34 @@ class Sequence:
                      f"{label} carries over as P{i}")  # fmt: skip
             return None
 
-    def judges(self, pol: Any, earlier: list[str]) -> list[tuple[str, float]]:
+    def judges(self, pol: Any, earlier: list[str]) -> list[tuple[Any, float]]:
         """The earlier worlds a relearning is judged in, with the floor in each: P's rate
-        there less ``[judges] drop`` (none without ``[judges]``)."""
+        there less ``[judges] drop`` (none without ``[judges]``). With ``[memory]`` each
+        is the map of the recordings made there, once per world."""
         if self.cfg.judges is None:
             return []
         config = relearn_config(self.lcfg, self.cfg.evaluation.trials)
-        out = []
-        for name in earlier:
-            rate = evaluate(pol.actions, load_world(name), pol.spec, config).success_rate
-            out.append((name, max(0.0, rate - self.cfg.judges.drop)))
+        if self.cfg.memory is not None:
+            config = replace(config, eval_seed=self.cfg.memory.seed)
+        out: list[tuple[Any, float]] = []
+        for name in list(dict.fromkeys(earlier)) if self.cfg.memory else earlier:
+            world = self.remembered(name) if self.cfg.memory else load_world(name)
+            rate = evaluate(pol.actions, world, pol.spec, config).success_rate
+            out.append((world if self.cfg.memory else name, max(0.0, rate - self.cfg.judges.drop)))
         return out
+
+    def remembered(self, name: str) -> Any:
+        """The map of world ``name`` from the recordings made there (made once)."""
+        if name not in self.memories:
+            from navlearn.memory import remember
+
+            self.say(f"remembering {name} from {len(self.made[name])} recording(s) ...")
+            self.memories[name] = remember(name, self.made[name], f"{name} (memory)")
+        return self.memories[name].map
+
+    def _named(self, world: Any) -> str:
+        """The world a judge's map remembers."""
+        return next(n for n, m in self.memories.items() if m.map is world)
 
     def record_step(
         self, i: int, w: str, step: dict[str, Any], current: Path,
@@ -437,10 +464,13 @@ def _sequence_order(run_dir: Path, worlds: list[str]) -> list[str]:
     numbered = [p for p in run_dir.glob("[0-9]*_*.mcap") if p.name.split("_", 1)[0].isdigit()]
     for path in sorted(numbered, key=lambda p: int(p.name.split("_", 1)[0])):
         try:
-            name = open_recording(path).world
+            rec = open_recording(path)
         except FieldError:
             raise
         except RecordingError:
+            continue
+        name = rec.world
+        if rec.phase == "rehearsal":  # in an earlier world, or in a map of one
             continue
         if name not in met:
             met.append(name)

@@ -48,6 +48,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "navlearn.cli.simulate:demo_cmd",
         "The whole loop on the built-in worlds: learn, apply, relearn, view, plot.",
     ),
+    "evaluate": (
+        "navlearn.cli.memory:evaluate_cmd",
+        "A policy's success rate in each recorded world, estimated from its recordings.",
+    ),
     "experiment": (
         "navlearn.cli.experiments:experiment_group",
         "The paper's experiments (section 5) as resumable sweeps over seeds.",

@@ -72,6 +72,7 @@ def consolidate_policy(
     *,
     block: int = Consolidate.block,
     evaluations: int = Consolidate.evaluations,
+    judge_config: LearnConfig | None = None,
 ) -> Consolidation | None:
     """Give P's action back to the candidate's relearned states that the judges' worlds
     fail through, a block at a time, where that keeps RS_d here and raises the rank.
@@ -86,7 +87,7 @@ def consolidate_policy(
     tried again; after one that is, the scores are made again from the new policy's
     evaluations. It stops once the floors are kept, when no block with a score is left,
     or after ``evaluations`` batched evaluations (one world each, on the evaluation
-    starts). Returns the last policy given back to (None if none was). Not the paper's
+    starts; ``judge_config``'s in the judges' worlds, ``config``'s by default). Returns the last policy given back to (None if none was). Not the paper's
     method (docs/method.md).
     """
     if block < 1 or evaluations < 1:
@@ -102,7 +103,7 @@ def consolidate_policy(
         nonlocal used
         rates, failed = [], np.zeros(p.size, np.int64)
         for jw, _ in judges:
-            r, _, f = evaluation_visits(actions, jw, spec, config)
+            r, _, f = evaluation_visits(actions, jw, spec, judge_config or config)
             rates.append(r)
             failed += f
         used += len(judges)
@@ -196,7 +197,7 @@ class ConsolidateRule(Extension):
         c = consolidate_policy(
             loop.p_actions, loop.policy_actions(), loop.world, self.judged, loop.rs_d,
             loop.spec, loop.learning, block=self.config.block,
-            evaluations=self.config.evaluations,
+            evaluations=self.config.evaluations, judge_config=loop.judge_learning,
         )  # fmt: skip
         attempt: dict[str, Any] = {
             "trials": loop.trials, "from": loop.rate, "from_judges": loop.judge_rates,

@@ -41,7 +41,8 @@ class JudgesRule(Extension):
         loop.recorded["judges"] = [[w.name, floor] for w, floor in self.judged]
 
     def judge(self, loop: Relearning, actions: list[int]) -> list[float]:
-        return [evaluate(actions, w, loop.spec, loop.learning).success_rate for w, _ in self.judged]
+        cfg = loop.judge_learning
+        return [evaluate(actions, w, loop.spec, cfg).success_rate for w, _ in self.judged]
 
     def summary(self, loop: Relearning, keep_best: bool) -> dict[str, Any]:
         assert loop.best is not None
