@@ -120,22 +120,22 @@ def test_evaluate_command_estimates_from_recordings(e2: dict[str, Path]) -> None
     assert "nothing" in one_line_error(bad)
 
 
-def test_recorded_preset_simulates_only_the_world_it_is_in(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """While adapting in E_k: every simulator is E_k's or a map; every recording read
-    was made in E_1..E_k and is not an evaluation; no stored world of an earlier world
-    is read. The evaluations of Table 2 come after, apart."""
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    """A tiny ``recorded`` adapt over E1, E2, E3, watched: every simulator it made, every
+    recording it read episodes of and every stored world it read, with the world the
+    method was in at the time (None: the harness's evaluations, after the method)."""
     import navlearn.adapt.sequence as sequence
     from navlearn.adapt.runfile import preset
     from navlearn.sim.sensors import SensorGeometry
 
-    where: list[str | None] = [None]  # the world the method is in (None: the harness)
+    where: list[str | None] = [None]
     simulated: list[tuple[str | None, str]] = []
     read: list[tuple[str | None, str, str]] = []
     stored: list[tuple[str | None, str]] = []
     geometry_of = SensorGeometry.of.__func__  # type: ignore[attr-defined]
     episodes, world_data = Recording.episodes, Recording.world_data
+    world_step = sequence.Sequence.world
 
     def of(cls: type, world: object) -> SensorGeometry:
         simulated.append((where[0], world.name))  # type: ignore[attr-defined]
@@ -149,8 +149,6 @@ def test_recorded_preset_simulates_only_the_world_it_is_in(
         stored.append((where[0], self.world))
         return world_data(self)
 
-    world_step, evaluate_all = sequence.Sequence.world, sequence.Sequence.evaluate_all
-
     def in_world(self: sequence.Sequence, i: int, w: str, current: Path) -> Path:
         where[0] = w
         try:
@@ -158,18 +156,9 @@ def test_recorded_preset_simulates_only_the_world_it_is_in(
         finally:
             where[0] = None
 
-    def harness(self: sequence.Sequence) -> None:
-        where[0] = None
-        evaluate_all(self)
-
-    monkeypatch.setattr(SensorGeometry, "of", classmethod(of))
-    monkeypatch.setattr(Recording, "episodes", reading)
-    monkeypatch.setattr(Recording, "world_data", stored_world)
-    monkeypatch.setattr(sequence.Sequence, "world", in_world)
-    monkeypatch.setattr(sequence.Sequence, "evaluate_all", harness)
-    cfg = preset("recorded")
     from dataclasses import replace
 
+    cfg = preset("recorded")
     cfg = replace(
         cfg,
         learn=replace(cfg.learn, trials=300),
@@ -177,9 +166,26 @@ def test_recorded_preset_simulates_only_the_world_it_is_in(
         evaluation=replace(cfg.evaluation, trials=40),
         relearn=replace(cfg.relearn, trials=100),
     )
-    worlds = ["E1", "E2", "E3"]
-    sequence.adapt(worlds, tmp_path / "run", config=cfg, seed=1)
-    order = {w: i for i, w in enumerate(worlds)}
+    out = tmp_path_factory.mktemp("recorded") / "run"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(SensorGeometry, "of", classmethod(of))
+        mp.setattr(Recording, "episodes", reading)
+        mp.setattr(Recording, "world_data", stored_world)
+        mp.setattr(sequence.Sequence, "world", in_world)
+        sequence.adapt(["E1", "E2", "E3"], out, config=cfg, seed=1)
+    return {"out": out, "simulated": simulated, "read": read, "stored": stored}
+
+
+def test_recorded_preset_simulates_only_the_world_it_is_in(recorded_run: dict) -> None:
+    """While adapting in E_k: every simulator is E_k's or a map of an earlier world;
+    every recording read was made in E_1..E_k and is not an evaluation; no stored world
+    but E_k's is read. The evaluations of Table 2 come after, apart."""
+    simulated, read, stored = (
+        recorded_run["simulated"],
+        recorded_run["read"],
+        recorded_run["stored"],
+    )
+    order = {"E1": 0, "E2": 1, "E3": 2}
     in_e = [(w, s) for w, s in simulated if w is not None]
     assert {w for w, _ in in_e} >= {"E2", "E3"}, "no relearning ran"
     assert any(s.endswith("(memory)") for _, s in in_e), "no map was judged in"
@@ -192,12 +198,36 @@ def test_recorded_preset_simulates_only_the_world_it_is_in(
         if w is None:
             continue
         assert not name.startswith("eval_"), (w, name)
-        base = rec_world.removesuffix(" (memory)")
-        assert order[base] <= order[w], (w, rec_world, name)
+        assert order[rec_world.removesuffix(" (memory)")] <= order[w], (w, rec_world, name)
+    assert any(w == "E2" and rw == "E1" for w, rw, _ in read), "E1 was not remembered in E2"
+    assert any(w == "E3" and rw == "E2" for w, rw, _ in read), "E2 was not remembered in E3"
     assert all(rw == w for w, rw in stored if w is not None), stored
     # the harness, apart, measured every P_i on every true world
-    assert {s for w, s in simulated if w is None} >= set(worlds)
-    rel = open_recording(tmp_path / "run" / "03_relearn_E2.mcap")
-    (mem,) = rel.metadata["memory"]
+    assert {s for w, s in simulated if w is None} >= {"E1", "E2", "E3"}
+
+
+def test_a_recorded_relearning_says_what_it_remembered(recorded_run: dict, tmp_path: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    run = recorded_run["out"]
+    # the relearning whose policy is P2, so that Table 2's evaluations of it lie beside it
+    rel = run / open_recording(run / "eval_P2_E1.mcap").metadata["policy_file"]
+    assert "_relearn_E2" in rel.name
+    rec = open_recording(rel)
+    (mem,) = rec.metadata["memory"]
     assert mem["remembered"] == "E1" and mem["files"] == ["01_learn_E1.mcap"]
-    assert rel.metadata["judges"][0][0] == "E1 (memory)"
+    assert len(mem["obstacles"]) == 1 and mem["agreement"] > 0.97
+    assert rec.metadata["judges"][0][0] == "E1 (memory)"
+    assert [j["world"] for j in rec.result["judges"]] == ["E1 (memory)"]
+    r = cli("inspect", rel)
+    assert r.exit_code == 0, r.output
+    assert "memory       E1 (memory): from 01_learn_E1.mcap" in r.stdout
+    assert "judged in    E1 (memory) " in r.stdout
+    out = tmp_path / "v.rrd"
+    r = cli("view", rel, "--save", out)
+    assert r.exit_code == 0, r.output
+    entities = {c.entity_path for c in RrdReader(out).stream() if not c.is_empty}
+    judged = [e for e in entities if "/judges/E1__memory_/" in e]
+    # the estimates at every evaluation, and the handed-on policy's Table 2 rate in E1
+    assert any(e.endswith("/estimated") for e in judged), sorted(entities)
+    assert any(e.endswith("/simulated") for e in judged), sorted(entities)

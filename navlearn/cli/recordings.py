@@ -76,7 +76,37 @@ def inspect_cmd(recording: str, as_json: bool) -> None:
         if k in summary and summary[k] is not None:
             lines.append(f"  {k.upper():<12} {float(summary[k]):.1%}")
     lines += _relearning_lines(summary["result"])
+    lines += _memory_lines(summary.get("memory") or [], summary["result"])
     emit(summary, as_json, lines)
+
+
+def _memory_lines(memory: list, result: dict) -> list[str]:
+    """The worlds a relearning was judged in and what it remembered of them: each map's
+    recordings and objects, the estimates judged by, and the states given back to P."""
+    lines = []
+    for m in memory if isinstance(memory, list) else []:
+        if not isinstance(m, dict):
+            continue
+        files = ", ".join(str(f) for f in m.get("files", []))
+        lines.append(
+            f"  memory       {m.get('world')}: from {files}; target {m.get('target')}, "
+            f"{len(m.get('obstacles') or [])} obstacle(s), {float(m.get('agreement', 0)):.1%} "
+            "of the sonar readings agree"
+        )
+    judged = result.get("judges") or []
+    if judged:
+        lines.append(
+            "  judged in    "
+            + ", ".join(
+                f"{j.get('world')} {float(j.get('success_rate', 0)):.1%} (floor "
+                f"{float(j.get('floor', 0)):.1%})"
+                for j in judged
+                if isinstance(j, dict)
+            )
+        )
+    if result.get("policy_reverted"):
+        lines.append(f"  protected    {result['policy_reverted']} state(s) given back P's action")
+    return lines
 
 
 def _relearning_lines(result: dict) -> list[str]:

@@ -39,7 +39,7 @@ def recording_summary(path: str | Path) -> dict[str, Any]:
         "result": rec.result,
         "repack": rec.repack or None,
     }
-    for k in ("rs_p", "rs_c", "rs_d", "beta"):
+    for k in ("rs_p", "rs_c", "rs_d", "beta", "memory"):
         if k in rec.metadata:
             summary[k] = rec.metadata[k]
     return summary

@@ -23,6 +23,7 @@ episodes, 115 s on 100); chunks of bounded points keep it linear in the file.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -403,6 +404,7 @@ class _RecordingLogger:
                 columns=rr.Scalars.columns(scalars=[r for _, r in pts]),
                 strict=True,
             )
+        self.judged(curve)
         self.stream.log(
             entity_path(p, "info"),
             rr.TextDocument(
@@ -417,6 +419,65 @@ class _RecordingLogger:
             ),
             static=True,
         )
+
+    def judged(self, curve: list[dict[str, Any]]) -> None:
+        """A judged relearning: its candidates' estimated rate in each judge's world
+        against the simulated rate of the policy it handed on there (Table 2's
+        evaluation in the same folder, when there is one)."""
+        rr, p = self.rr, self.prefix
+        judges = self.rec.result.get("judges") or []
+        pts = [c for c in curve if isinstance(c.get("judges"), list)]
+        if not judges or not pts:
+            return
+        simulated = simulated_rates(self.rec)
+        steps = [max(int(c["trials"]) - 1, 0) for c in pts]
+        for j, judge in enumerate(judges):
+            name = str(judge.get("world"))
+            path = entity_path(p, f"judges/{_slug_of(name)}")
+            rates = [float(c["judges"][j]) for c in pts if len(c["judges"]) > j]
+            self.stream.log(f"{path}/estimated", rr.SeriesLines(names=[f"{name}: estimated"]),
+                            static=True)  # fmt: skip
+            self.stream.send_columns(
+                f"{path}/estimated",
+                indexes=[rr.TimeColumn("episode", sequence=steps[: len(rates)])],
+                columns=rr.Scalars.columns(scalars=rates),
+                strict=True,
+            )
+            true = simulated.get(name.removesuffix(" (memory)"))
+            if true is not None:
+                self.stream.log(f"{path}/simulated",
+                                rr.SeriesLines(names=[f"{name}: simulated (handed on)"]),
+                                static=True)  # fmt: skip
+                self.stream.send_columns(
+                    f"{path}/simulated",
+                    indexes=[rr.TimeColumn("episode", sequence=[steps[0], steps[-1]])],
+                    columns=rr.Scalars.columns(scalars=[true, true]),
+                    strict=True,
+                )
+
+
+def _slug_of(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+
+
+def simulated_rates(rec: Any) -> dict[str, float]:
+    """The success rate in each world of the policy ``rec`` handed on, from the Table 2
+    evaluations beside it (``eval_*.mcap`` whose ``policy_file`` is this file)."""
+    from navlearn.errors import RecordingError
+    from navlearn.replay.reader import open_recording
+
+    out: dict[str, float] = {}
+    for path in sorted(Path(rec.path).parent.glob("eval_*.mcap")):
+        try:
+            ev = open_recording(path)
+            if ev.metadata.get("policy_file") != Path(rec.path).name:
+                continue
+            scan = ev.scan()
+        except RecordingError:
+            continue
+        if scan["episodes"]:
+            out.setdefault(ev.world, scan["outcomes"].get("REACHED", 0) / scan["episodes"])
+    return out
 
 
 def detail_start(steps: list[int], stride: int, detail: int) -> int:

@@ -217,6 +217,12 @@ class ConsolidateRule(Extension):
             self.reverted = c.reverted
         return c.rate >= loop.rs_d and floors_kept(list(c.judges), loop.floors)
 
+    def attachments(self, loop: Relearning, keep_best: bool) -> dict[str, np.ndarray]:
+        # the states the policy handed on keeps P's action in, though relearned
+        if keep_best and self.reverted:
+            return {"protected_states.npy": np.array(sorted(self.reverted), np.int64)}
+        return {}
+
     def summary(self, loop: Relearning, keep_best: bool) -> dict[str, Any]:
         return {
             "consolidations": self.attempts,
