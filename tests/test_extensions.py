@@ -114,3 +114,27 @@ def test_a_setting_is_checked_by_one_rule_wherever_it_comes_from(tmp_path: Path)
     assert str(python.value) == f"confirm.evaluations: {why}"
     assert str(file.value) == f"{f}: confirm.evaluations: {why}"
     assert line.endswith(f"--confirm: {why} (see navlearn adapt --help)"), line
+
+
+@pytest.mark.slow
+def test_restart_learns_again_while_p1_falls_short_and_keeps_the_best(tmp_path: Path) -> None:
+    """[restart]: a learning short of RS is followed by another from a fresh Q-table, of
+    its own seed, up to max; P1 is the best of them, and a resumed run makes none again."""
+    from conftest import budgets, tweak
+
+    from navlearn.adapt.sequence import adapt
+    from navlearn.replay.reader import open_recording
+
+    cfg = tweak(budgets(120, 40, 20, 40, 30), restart={"max": 2})
+    out = tmp_path / "run"
+    adapt(["E1", "E2"], out, config=cfg, seed=2)
+    files = ["01_learn_E1.mcap", "01_learn_E1_restart1.mcap", "01_learn_E1_restart2.mcap"]
+    rates = [open_recording(out / f).result["greedy_success_rate"] for f in files]
+    assert all(r < 0.9 for r in rates)  # RS out of reach in 120 trials: every restart ran
+    seeds = {open_recording(out / f).metadata["seed"] for f in files}
+    assert len(seeds) == 3
+    p1 = open_recording(out / "eval_P1_E1.mcap").metadata["policy_file"]
+    assert p1 == files[max(range(3), key=lambda i: (rates[i], -i))]
+    stamp = {f: (out / f).stat().st_mtime_ns for f in files}
+    adapt(["E1", "E2"], out, config=cfg, seed=2)
+    assert {f: (out / f).stat().st_mtime_ns for f in files} == stamp

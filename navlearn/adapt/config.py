@@ -69,6 +69,17 @@ class RelearnConfig(Section):
 
 
 @dataclass(frozen=True)
+class Restart(Section):
+    """Learn in the first world again while P1 falls short of RS (not the paper's: it
+    learns once)."""
+
+    name = "restart"
+    max: int = setting(2, min=1, max=20, flag="--learn-restarts")
+    """learnings again from a fresh Q-table (each of its own seed) while P1 falls short of
+    RS at the end of the budget; the best P1 is kept"""
+
+
+@dataclass(frozen=True)
 class FirstWorld(Section):
     """Learning in the first world (steps 1-2 of the method (docs/method.md))."""
 
@@ -80,6 +91,7 @@ class FirstWorld(Section):
     min_trials: int | None = setting(None, min=0, max=10_000_000, flag="--learn-min-trials")
     """trials learned at least before RS may end learning (not set: the epsilon decay, so
     that P is the greedy policy of a learner that has stopped exploring)"""
+    restart: Restart | None = None
 
 
 @dataclass(frozen=True)

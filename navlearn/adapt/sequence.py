@@ -31,6 +31,7 @@ from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
 from navlearn.validate import printable
 
+RESTART_SEED = 1_000_003  # a restarted learning's seed: the run's plus this times the restart
 S = TypeVar("S", bound=PhaseSummary)  # the summary of the phase a run folder's file holds
 
 
@@ -142,27 +143,47 @@ class Sequence:
         return self.progress(label, trials) if self.progress else None
 
     def learn_first(self) -> Path:
-        """Steps 1-2: learn in the first world until RS or the budget."""
+        """Steps 1-2: learn in the first world until RS or the budget; with
+        ``[restart]``, again from a fresh Q while P1 falls short of RS."""
         cfg, w = self.cfg.learn, self.worlds[0]
-        first = self.out / f"01_learn_{world_slug(w)}.mcap"
-        res = _complete(first, TrainingSummary)
-        if res is None:
-            self.say(f"learning in {w} until {cfg.rs:.0%} ...")
-            res = record_training(
-                w, first, seed=self.seed, trials=cfg.trials, until=cfg.rs,
-                min_trials=(
-                    self.lcfg.epsilon_decay_trials if cfg.min_trials is None else cfg.min_trials
-                ),
-                config=self.lcfg, force=True, writer=self.writer, should_stop=self.should_stop,
-                progress=self.bar(f"learn {w}", cfg.trials),
-            )  # fmt: skip
-        self.made.setdefault(w, []).append(first)
+        restarts = 0 if cfg.restart is None else cfg.restart.max
+        best: tuple[Path, TrainingSummary] | None = None
+        for attempt in range(restarts + 1):
+            suffix = f"_restart{attempt}" if attempt else ""
+            path = self.out / f"01_learn_{world_slug(w)}{suffix}.mcap"
+            res = self.learn_once(path, self.seed + RESTART_SEED * attempt)
+            self.made.setdefault(w, []).append(path)
+            if best is None or res.greedy_success_rate > best[1].greedy_success_rate:
+                best = (path, res)
+            if res.greedy_success_rate >= cfg.rs or self.stopped():
+                break
+            if attempt < restarts:
+                self.say(f"P1 at {res.greedy_success_rate:.1%} after {res.trials} trials, short "
+                         f"of RS {cfg.rs:.0%}: learning again from a fresh Q-table")  # fmt: skip
+        assert best is not None
+        first, res = best
         self.say(f"P1 from {w}: greedy {res.greedy_success_rate:.1%} after {res.trials} trials")
         self.policies.append(
             {"label": "P1", "file": first.name, "world": w, "s_r": None, "trials": res.trials,
              "rate": res.greedy_success_rate}
         )  # fmt: skip
         return first
+
+    def learn_once(self, path: Path, seed: int) -> TrainingSummary:
+        """One learning in the first world, recorded to ``path`` (kept if complete)."""
+        cfg, w = self.cfg.learn, self.worlds[0]
+        res = _complete(path, TrainingSummary)
+        if res is None:
+            self.say(f"learning in {w} until {cfg.rs:.0%} ...")
+            res = record_training(
+                w, path, seed=seed, trials=cfg.trials, until=cfg.rs,
+                min_trials=(
+                    self.lcfg.epsilon_decay_trials if cfg.min_trials is None else cfg.min_trials
+                ),
+                config=self.lcfg, force=True, writer=self.writer, should_stop=self.should_stop,
+                progress=self.bar(f"learn {w}", cfg.trials),
+            )  # fmt: skip
+        return res
 
     def world(self, i: int, w: str, current: Path) -> Path:
         """Steps 3-6 in world ``i``: apply P, relearn on a change, again while P falls
