@@ -26,6 +26,7 @@ from navlearn.errors import FieldError, RecordingError
 from navlearn.learn.learner import LearnConfig, Progress, evaluate
 from navlearn.learn.runs import load_policy, record_application, record_training
 from navlearn.learn.summaries import ApplicationSummary, PhaseSummary, TrainingSummary
+from navlearn.memory import WorldMemory, remember
 from navlearn.record.recorder import recording_run
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
@@ -111,7 +112,7 @@ class Sequence:
     policies: list[dict[str, Any]] = field(default_factory=list)
     made: dict[str, list[Path]] = field(default_factory=dict)
     """the recordings the robot made in each world so far (its memory, with [memory])"""
-    memories: dict[str, Any] = field(default_factory=dict)
+    memories: dict[str, WorldMemory] = field(default_factory=dict)
     """each earlier world's memory, once made (:mod:`navlearn.memory`)"""
     n: int = 2
     """the number of the next phase's recording"""
@@ -304,8 +305,6 @@ class Sequence:
     def remembered(self, name: str) -> Any:
         """The map of world ``name`` from the recordings made there (made once)."""
         if name not in self.memories:
-            from navlearn.memory import remember
-
             self.say(f"remembering {name} from {len(self.made[name])} recording(s) ...")
             self.memories[name] = remember(name, self.made[name], f"{name} (memory)")
         return self.memories[name].map

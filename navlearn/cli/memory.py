@@ -10,6 +10,8 @@ import click
 from navlearn.cli.app import SEED, UserError, emit
 from navlearn.cli.options import budget_option, json_option
 from navlearn.learn.runs import load_policy
+from navlearn.memory import group_by_world, remember
+from navlearn.memory.mapping import world_toml
 
 
 @click.command("evaluate")
@@ -37,9 +39,6 @@ def evaluate_cmd(
     count model, a state-action never recorded counting as a failure; and weighted
     importance sampling of the recorded episodes.
     """
-    from navlearn.memory import group_by_world, remember
-    from navlearn.memory.mapping import world_toml
-
     for r in recordings:
         if not Path(r).exists():
             raise UserError(f"--recordings: {r}: no such file or folder")

@@ -28,6 +28,8 @@ from typing import Any
 import numpy as np
 
 from navlearn.errors import RecordingError
+from navlearn.learn.learner import LearnConfig, evaluate
+from navlearn.learn.runs import sha256_file
 from navlearn.memory.mapping import Sensed, WorldMap, map_world, sensed_from
 from navlearn.memory.model import (
     _ENDS,
@@ -91,16 +93,10 @@ class WorldMemory:
         self, actions: Sequence[int] | np.ndarray, trials: int = 1000, seed: int = 0,
         spec: Any = None, config: Any = None,
     ) -> Estimate:  # fmt: skip
-        """The policy's success rate here by the three estimators (module docstring)."""
-        from navlearn.adapt.relearn import relearn_config
-        from navlearn.learn.learner import evaluate
-
+        """The policy's success rate here by the three estimators (module docstring);
+        ``config``: sensing and holding (default: the learner's, with the recorded noise)."""
         act = np.asarray(actions, np.int64)
-        cfg = config or relearn_config(None, trials)
-        if cfg.noise is None and self.noise is not None:
-            from dataclasses import replace
-
-            cfg = replace(cfg, noise=self.noise)
+        cfg = config or LearnConfig(noise=self.noise)
         rate = evaluate(act, self.map, spec, cfg, trials=trials, seed=MEMORY_EVAL_SEED).success_rate
         rng = np.random.default_rng(seed)
         return Estimate(
@@ -216,8 +212,6 @@ def _merge(parts: list[Sensed]) -> Sensed:
 
 
 def _sha(path: Path) -> str:
-    from navlearn.learn.runs import sha256_file
-
     return sha256_file(path)
 
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from navlearn.errors import RecordingError
+from navlearn.settings import toml_value
 from navlearn.sim.batch_sensors import sonar_ranges_batch
 from navlearn.sim.noise import NoiseSpec
 from navlearn.sim.sensors import (
@@ -293,8 +294,6 @@ def sensed_from(episodes: Iterable, curriculum: int = 0, every: int = 1) -> Sens
 
 def world_toml(world: World) -> str:
     """A world as a world file (``load_world`` reads it back)."""
-    from navlearn.settings import toml_value
-
     d = world.to_dict()
     lines = [f"name = {toml_value(d['name'])}", f"description = {toml_value(d['description'])}",
              f"time_limit = {toml_value(d['time_limit'])}", ""]  # fmt: skip

@@ -28,7 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from navlearn.replay.reader import Episode, Recording
+from navlearn.errors import RecordingError
+from navlearn.replay.reader import Episode, Recording, open_recording
 from navlearn.sim.batch_sensors import sonar_ranges_batch
 from navlearn.sim.sensors import N_SONAR, SensorGeometry
 from navlearn.sim.world import World
@@ -463,9 +464,6 @@ def _slug_of(name: str) -> str:
 def simulated_rates(rec: Any) -> dict[str, float]:
     """The success rate in each world of the policy ``rec`` handed on, from the Table 2
     evaluations beside it (``eval_*.mcap`` whose ``policy_file`` is this file)."""
-    from navlearn.errors import RecordingError
-    from navlearn.replay.reader import open_recording
-
     out: dict[str, float] = {}
     for path in sorted(Path(rec.path).parent.glob("eval_*.mcap")):
         try:
