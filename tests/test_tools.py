@@ -16,7 +16,7 @@ import pytest
 
 TOOLS = Path(__file__).resolve().parent.parent / "tools"
 SCRIPTS = sorted(TOOLS.glob("*.py"))
-MAX_SCRIPTS = 11  # ten before issue 30, and its offline-evaluation benchmark
+MAX_SCRIPTS = 12  # ten before issue 30, then its two benchmarks (memory, presets side by side)
 TIMEOUT = 120  # s: an import of navlearn (and of rerun or pyarrow) on a loaded machine
 
 
