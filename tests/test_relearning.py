@@ -681,9 +681,9 @@ def test_relearn_without_an_output_writes_beside_its_recording(lineage, tmp_path
     assert "p1_e2_relearned.mcap exists" in line
 
 
-def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, monkeypatch):
+def test_a_stuck_relearning_widens_s_r_by_every_failure(lineage, tmp_path, monkeypatch):
     """widen_stuck=2: two evaluations in a row below the best (P's 0.3) make time-outs
-    widen S_r from then on; without it, the same relearning never widens by them."""
+    (and every other failure) widen S_r from then on; without it, the same relearning never widens by them."""
     import navlearn.adapt.loop as loop_module
     from navlearn.sim.world import world_from_dict
 
@@ -719,6 +719,8 @@ def test_a_stuck_relearning_widens_s_r_by_its_time_outs_too(lineage, tmp_path, m
     assert timeouts, "no time-out in the batch: the test shows nothing"
     s_r = set(plain_attachments(tmp_path / "stuck.mcap")["relearn_states.npy"].tolist())
     assert set(timeouts) <= s_r
+    # every failure widens once stuck: leaving the field too (a room's walls)
+    assert set(collision_states(eps[40:60], 3, ("TIMEOUT", "OUT_OF_FIELD"))) <= s_r
     # before it was stuck, time-outs did not widen: the same first 40 episodes, same S_r
     # growth as the relearning that never widens by them
     assert stuck.curve[:2] == plain.curve[:2]

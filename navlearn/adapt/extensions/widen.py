@@ -3,8 +3,10 @@
 
 The paper widens S_r by the states around the new failures of each batch; the loop
 takes those of relearn.s_r_from (collisions). This rule widens by other outcomes too, and
-once ``stuck`` evaluations in a row have not beaten the best so far, by time-outs: a
-relearning stuck in loops gets the states the loops pass through.
+once ``stuck`` evaluations in a row have not beaten the best so far, by every failure:
+a relearning that does not move gets the states where P actually fails, the loops of
+its time-outs and the ways out of the field (which a room's walls would have made
+collisions).
 """
 
 from __future__ import annotations
@@ -29,8 +31,8 @@ class Widen(Section):
     """the failures of relearning episodes whose last k states widen S_r (empty: those of
     relearn.s_r_from)"""
     stuck: int = setting(0, min=0, max=10_000, flag="--widen-stuck")
-    """after this many evaluations in a row without a new best, widen by time-outs too
-    (0: never)"""
+    """after this many evaluations in a row without a new best, widen by every failure
+    (time-outs and leaving the field too; 0: never)"""
 
 
 class WidenRule(Extension):
@@ -50,8 +52,7 @@ class WidenRule(Extension):
         stuck = self.config.stuck
         if stuck and self.stuck_at is None and self.since_best >= stuck:
             self.stuck_at = ev.trials
-            if "TIMEOUT" not in loop.widen_on:
-                loop.widen_on = (*loop.widen_on, "TIMEOUT")
+            loop.widen_on = (*loop.widen_on, *(f for f in FAILURES if f not in loop.widen_on))
         return False
 
     def summary(self, loop: Relearning, keep_best: bool) -> dict[str, Any]:
