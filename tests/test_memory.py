@@ -118,6 +118,17 @@ def test_evaluate_command_estimates_from_recordings(e2: dict[str, Path]) -> None
     assert len(row["memory"]["obstacles"]) == 2
     bad = cli("evaluate", "--policy", e2["learn"], "--recordings", e2["dir"] / "nothing")
     assert "nothing" in one_line_error(bad)
+    other = cli("evaluate", "--policy", e2["learn"], "--recordings", e2["apply"], "--world", "E4")
+    assert "no recording of E4 (the recordings hold E2)" in one_line_error(other)
+    # --save writes a world file navlearn reads back, and never over a file
+    save = e2["dir"] / "maps"
+    args = ("evaluate", "--policy", e2["learn"], "--recordings", e2["apply"], "--trials", 50)
+    assert cli(*args, "--save", save).exit_code == 0
+    assert load_world(save / "E2.toml").obstacles
+    assert TransitionModel.load(save / "E2.model.npz").decisions > 0
+    before = (save / "E2.toml").read_bytes()
+    assert "exists" in one_line_error(cli(*args, "--save", save))
+    assert (save / "E2.toml").read_bytes() == before
 
 
 @pytest.fixture(scope="module")

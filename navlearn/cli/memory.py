@@ -10,7 +10,7 @@ import click
 from navlearn.cli.app import SEED, UserError, emit
 from navlearn.cli.options import budget_option, json_option
 from navlearn.learn.runs import load_policy
-from navlearn.memory import group_by_world, remember
+from navlearn.memory import WorldMemory, group_by_world, remember
 from navlearn.memory.mapping import world_toml
 
 
@@ -52,6 +52,11 @@ def evaluate_cmd(
     if not groups:
         raise UserError("--recordings: no recording made in a world (learning, application "
                         "or relearning)")  # fmt: skip
+    for world in groups if save is not None else []:  # refused before any work
+        for f in _saved(Path(save), world):  # type: ignore[arg-type]
+            if f.exists() or f.is_symlink():
+                raise UserError(f"--save: {f} exists; navlearn writes over no file "
+                                "(choose another folder)")  # fmt: skip
     rows, lines = [], [f"{policy}: estimated from recordings alone ({trials} episodes each)"]
     for world, files in groups.items():
         if not as_json:
@@ -61,11 +66,7 @@ def evaluate_cmd(
         row = {**est.as_dict(), "memory": mem.summary()}
         rows.append(row)
         if save is not None:
-            out = Path(save)
-            out.mkdir(parents=True, exist_ok=True)
-            stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in world)
-            (out / f"{stem}.toml").write_text(world_toml(mem.map))
-            mem.model.save(out / f"{stem}.model.npz")
+            _save(Path(save), world, mem)
         imp = "-" if est.importance.success_rate is None else f"{est.importance.success_rate:.1%}"
         lines += [
             f"  {world}: map {est.map:.1%}  model {est.model.success_rate:.1%} "
@@ -77,3 +78,17 @@ def evaluate_cmd(
             f"{len(files)} recording(s)",
         ]
     emit({"policy": policy, "trials": trials, "worlds": rows}, as_json, lines)
+
+
+def _saved(out: Path, world: str) -> list[Path]:
+    """Where --save writes a world's map (a world file) and its model."""
+    stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in world)
+    return [out / f"{stem}.toml", out / f"{stem}.model.npz"]
+
+
+def _save(out: Path, world: str, mem: WorldMemory) -> None:
+    """The map as a world file and the model as .npz (checked absent beforehand)."""
+    toml_path, model_path = _saved(out, world)
+    out.mkdir(parents=True, exist_ok=True)
+    toml_path.write_text(world_toml(mem.map))
+    mem.model.save(model_path)
