@@ -33,6 +33,7 @@ def fifo(tmp_path: Path) -> Path:
         ["adapt", "--config", "{f}", "-o", "{d}/run"],
         ["inspect", "{f}"],
         ["rebuild", "{f}", "-o", "{d}/q.npy"],
+        ["evaluate", "--policy", "{f}", "--recordings", "{d}"],
     ],
 )
 def test_a_fifo_given_as_an_input_is_refused_at_once(fifo, tmp_path, args):
