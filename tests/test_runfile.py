@@ -110,7 +110,7 @@ def test_resuming_with_other_settings_is_refused(tmp_path: Path) -> None:
     assert cli("adapt", *TINY, "-o", out).exit_code == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     for other, what in ((["--seed", "4"], "run.seed"), (["--beta", "0.3"], "relearn.beta"),
-                        (["--preset", "paper-strict"], "[fallback]")):  # fmt: skip
+                        (["--preset", "paper-strict"], "[restart]")):  # fmt: skip
         line = one_line_error(cli("adapt", *TINY, *other, "-o", out))
         assert f"({what} differs" in line and "--config" in line and "another -o" in line
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before

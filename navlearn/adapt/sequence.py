@@ -154,16 +154,21 @@ class Sequence:
             path = self.out / f"01_learn_{world_slug(w)}{suffix}.mcap"
             res = self.learn_once(path, self.seed + RESTART_SEED * attempt)
             self.made.setdefault(w, []).append(path)
-            if best is None or res.greedy_success_rate > best[1].greedy_success_rate:
+            if self.stopped():  # a signal: this learning is kept (cut off) and resumed
+                best = best or (path, res)
+                break
+            rate = res.greedy_success_rate or 0.0
+            if best is None or rate > (best[1].greedy_success_rate or 0.0):
                 best = (path, res)
-            if res.greedy_success_rate >= cfg.rs or self.stopped():
+            if rate >= cfg.rs:
                 break
             if attempt < restarts:
                 self.say(f"P1 at {res.greedy_success_rate:.1%} after {res.trials} trials, short "
                          f"of RS {cfg.rs:.0%}: learning again from a fresh Q-table")  # fmt: skip
         assert best is not None
         first, res = best
-        self.say(f"P1 from {w}: greedy {res.greedy_success_rate:.1%} after {res.trials} trials")
+        rate = "-" if res.greedy_success_rate is None else f"{res.greedy_success_rate:.1%}"
+        self.say(f"P1 from {w}: greedy {rate} after {res.trials} trials")
         self.policies.append(
             {"label": "P1", "file": first.name, "world": w, "s_r": None, "trials": res.trials,
              "rate": res.greedy_success_rate}
