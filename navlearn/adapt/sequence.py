@@ -167,8 +167,8 @@ class Sequence:
                          f"of RS {cfg.rs:.0%}: learning again from a fresh Q-table")  # fmt: skip
         assert best is not None
         first, res = best
-        rate = "-" if res.greedy_success_rate is None else f"{res.greedy_success_rate:.1%}"
-        self.say(f"P1 from {w}: greedy {rate} after {res.trials} trials")
+        got = "-" if res.greedy_success_rate is None else f"{res.greedy_success_rate:.1%}"
+        self.say(f"P1 from {w}: greedy {got} after {res.trials} trials")
         self.policies.append(
             {"label": "P1", "file": first.name, "world": w, "s_r": None, "trials": res.trials,
              "rate": res.greedy_success_rate}

@@ -161,11 +161,10 @@ def _peaks(
     if not grid.any():
         return []
     pad = np.pad(grid, 2)
-    box = sum(
-        pad[2 + dx : pad.shape[0] - 2 + dx, 2 + dy : pad.shape[1] - 2 + dy]
-        for dx in range(-2, 3)
-        for dy in range(-2, 3)
-    )
+    box = np.zeros_like(grid)
+    for dx in range(-2, 3):
+        for dy in range(-2, 3):
+            box += pad[2 + dx : pad.shape[0] - 2 + dx, 2 + dy : pad.shape[1] - 2 + dy]
     order = np.argsort(-box, axis=None, kind="stable")
     top = box.flat[order[0]]
     found: list[tuple[float, float]] = []
