@@ -721,7 +721,7 @@ def test_a_preset_is_the_options_it_replaces(monkeypatch, tmp_path):
     monkeypatch.setattr(adapt_cli, "adapt", capture)
     out = tmp_path / "run"
     amended = "--values-everywhere --confirm 2 --cycles 3 --reference rs --fallback-on timeout"
-    paper = amended + " --learn-restarts 2 --widen-stuck 3"
+    paper = amended + " --learn-restarts 2"
     oracle = amended + (
         " --widen-on collided,timeout --judge-drop 0.05 --consolidate --rehearse 1 "
         "--rehearse-by shortfall --explore-again 10"

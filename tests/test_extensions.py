@@ -118,8 +118,9 @@ def test_a_setting_is_checked_by_one_rule_wherever_it_comes_from(tmp_path: Path)
 
 @pytest.mark.slow
 def test_restart_learns_again_while_p1_falls_short_and_keeps_the_best(tmp_path: Path) -> None:
-    """[restart]: a learning short of RS is followed by another from a fresh Q-table, of
-    its own seed, up to max; P1 is the best of them, and a resumed run makes none again."""
+    """[restart]: a learning short of RS is followed by another, of its own seed, from
+    the best P1 so far (its exploration anew), up to max; P1 is the best of them, and a
+    resumed run makes none again."""
     from conftest import budgets, tweak
 
     from navlearn.adapt.sequence import adapt
@@ -133,6 +134,9 @@ def test_restart_learns_again_while_p1_falls_short_and_keeps_the_best(tmp_path: 
     assert all(r < 0.9 for r in rates)  # RS out of reach in 120 trials: every restart ran
     seeds = {open_recording(out / f).metadata["seed"] for f in files}
     assert len(seeds) == 3
+    assert open_recording(out / files[1]).metadata["parent"] == files[0]
+    best_of_two = files[0] if rates[0] >= rates[1] else files[1]
+    assert open_recording(out / files[2]).metadata["parent"] == best_of_two
     p1 = open_recording(out / "eval_P1_E1.mcap").metadata["policy_file"]
     assert p1 == files[max(range(3), key=lambda i: (rates[i], -i))]
     stamp = {f: (out / f).stat().st_mtime_ns for f in files}

@@ -75,8 +75,9 @@ class Restart(Section):
 
     name = "restart"
     max: int = setting(2, min=1, max=20, flag="--learn-restarts")
-    """learnings again from a fresh Q-table (each of its own seed) while P1 falls short of
-    RS at the end of the budget; the best P1 is kept"""
+    """learnings again, from the best P1 so far with its exploration started anew (each
+    of its own seed), while P1 falls short of RS at the end of the budget; the best P1
+    is kept"""
 
 
 @dataclass(frozen=True)

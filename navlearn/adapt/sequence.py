@@ -145,14 +145,16 @@ class Sequence:
 
     def learn_first(self) -> Path:
         """Steps 1-2: learn in the first world until RS or the budget; with
-        ``[restart]``, again from a fresh Q while P1 falls short of RS."""
+        ``[restart]``, on from the best P1 so far, exploring anew, while P1 falls short of
+        RS (a fresh Q-table learns the same plateau again: docs/learning.md)."""
         cfg, w = self.cfg.learn, self.worlds[0]
         restarts = 0 if cfg.restart is None else cfg.restart.max
         best: tuple[Path, TrainingSummary] | None = None
         for attempt in range(restarts + 1):
             suffix = f"_restart{attempt}" if attempt else ""
             path = self.out / f"01_learn_{world_slug(w)}{suffix}.mcap"
-            res = self.learn_once(path, self.seed + RESTART_SEED * attempt)
+            res = self.learn_once(path, self.seed + RESTART_SEED * attempt,
+                                  None if best is None else best[0])  # fmt: skip
             self.made.setdefault(w, []).append(path)
             if self.stopped():  # a signal: this learning is kept (cut off) and resumed
                 best = best or (path, res)
@@ -163,8 +165,8 @@ class Sequence:
             if rate >= cfg.rs:
                 break
             if attempt < restarts:
-                self.say(f"P1 at {res.greedy_success_rate:.1%} after {res.trials} trials, short "
-                         f"of RS {cfg.rs:.0%}: learning again from a fresh Q-table")  # fmt: skip
+                self.say(f"P1 at {rate:.1%} after {res.trials} trials, short of RS "
+                         f"{cfg.rs:.0%}: learning on from the best P1, exploring anew")  # fmt: skip
         assert best is not None
         first, res = best
         got = "-" if res.greedy_success_rate is None else f"{res.greedy_success_rate:.1%}"
@@ -175,8 +177,9 @@ class Sequence:
         )  # fmt: skip
         return first
 
-    def learn_once(self, path: Path, seed: int) -> TrainingSummary:
-        """One learning in the first world, recorded to ``path`` (kept if complete)."""
+    def learn_once(self, path: Path, seed: int, init: Path | None = None) -> TrainingSummary:
+        """One learning in the first world, recorded to ``path`` (kept if complete), from
+        a fresh Q-table or from the policy ``init``."""
         cfg, w = self.cfg.learn, self.worlds[0]
         res = _complete(path, TrainingSummary)
         if res is None:
@@ -187,7 +190,7 @@ class Sequence:
                     self.lcfg.epsilon_decay_trials if cfg.min_trials is None else cfg.min_trials
                 ),
                 config=self.lcfg, force=True, writer=self.writer, should_stop=self.should_stop,
-                progress=self.bar(f"learn {w}", cfg.trials),
+                progress=self.bar(f"learn {w}", cfg.trials), init=init,
             )  # fmt: skip
         return res
 
