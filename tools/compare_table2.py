@@ -61,7 +61,11 @@ def preset_row(folder: Path) -> dict:
         "mean": np.nanmean(cells, axis=0).round(1).tolist(),
         "sd": np.nanstd(cells, axis=0, ddof=1).round(1).tolist() if len(figs) > 1 else None,
         "lowest": float(np.nanmin(cells)),
-        "s_r": {w: float(np.mean([f["s_r"][w] or 0 for f in figs])) for w in worlds[1:]},
+        # over the seeds that relearned the world (a world not relearned has no S_r)
+        "s_r": {
+            w: float(np.mean([f["s_r"][w] for f in figs if f["s_r"].get(w)] or [0]))
+            for w in worlds[1:]
+        },
         "p1_reached_rs": sum((f["p1"] or 0) >= RS for f in figs),
         "relearnings": len(rel),
         "reached_rs_d": sum(r["reached"] for r in rel),
