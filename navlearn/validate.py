@@ -333,6 +333,12 @@ def input_files(*values: str | Path | None) -> list[Path]:
 # -- text ----------------------------------------------------------------------------
 
 
+def file_part(text: str) -> str:
+    """``text`` as a part of a file name or an entity path: letters, digits, - and _
+    kept, every other character _."""
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in text)
+
+
 def printable(text: Any) -> str:
     """``text`` with control characters escaped, safe to print to a terminal."""
     s = str(text)

@@ -80,6 +80,21 @@ def test_the_model_counts_every_recorded_transition(e2: dict[str, Path], tmp_pat
     assert r.unseen == 0.0
 
 
+def test_a_forged_schedule_or_model_is_one_line(e2: dict[str, Path], tmp_path: Path) -> None:
+    from conftest import forged
+
+    for key, value in (("epsilon", {"start": "abc"}), ("epsilon", {"decay_trials": 1e30}),
+                       ("config", {"curriculum_trials": -5})):  # fmt: skip
+        bad = forged(e2["learn"], tmp_path / f"{key}.mcap", "navlearn", key, value)
+        r = cli("evaluate", "--policy", e2["learn"], "--recordings", bad, "--trials", 20, "--json")
+        assert "must be a number from" in one_line_error(r)
+    mem = remember("E2", [e2["apply"]])
+    np.savez(tmp_path / "m.npz", n_states=np.array([3060, 1]), keys=mem.model.keys,
+             counts=mem.model.counts, starts=mem.model.starts, max_steps=10)  # fmt: skip
+    with pytest.raises(RecordingError, match="not integers"):
+        TransitionModel.load(tmp_path / "m.npz")
+
+
 def test_importance_sampling_of_the_policy_itself_is_its_recorded_rate(e2: dict[str, Path]) -> None:
     mem = remember("E2", [e2["apply"]])
     pol = load_policy(e2["learn"]).actions

@@ -27,7 +27,7 @@ from navlearn.adapt.relearn import relearn_config
 from navlearn.learn.learner import LearnConfig, evaluate
 from navlearn.learn.qlearning import greedy_policy
 from navlearn.learn.runs import load_policy
-from navlearn.memory import ESTIMATORS, remember
+from navlearn.memory import ESTIMATORS, group_by_world, remember
 from navlearn.replay.reader import open_recording
 from navlearn.sim.world import load_world
 
@@ -36,24 +36,15 @@ def folder_pairs(
     run: Path,
 ) -> tuple[dict[str, list[Path]], list[tuple[str, np.ndarray, list[str]]]]:
     """(each world's memory files in order, [(label, actions, worlds)])."""
-    numbered = sorted(
-        (p for p in run.glob("[0-9]*_*.mcap") if ".rehearsal" not in p.name),
-        key=lambda p: int(p.name.split("_", 1)[0]),
-    )
-    files: dict[str, list[Path]] = {}
-    order: list[str] = []
-    for p in numbered:
-        w = open_recording(p).world
-        files.setdefault(w, []).append(p)
-        if w not in order:
-            order.append(w)
+    files = group_by_world([run])  # the folder's memory: neither evaluations nor rehearsals
+    order = list(files)
     pairs = []
     table = json.loads((run / "table2.json").read_text())
     for label in table["policies"]:
         ev = open_recording(run / f"eval_{label}_{order[0]}.mcap")
         pol = load_policy(run / ev.metadata["policy_file"])
         pairs.append((label, pol.actions, list(order)))
-    for p in numbered:
+    for p in (f for fs in files.values() for f in fs):
         rec = open_recording(p)
         if rec.phase != "relearning":
             continue

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from navlearn.adapt.sequence import relearning_world
 from navlearn.replay.reader import open_recording
 
 RS = 0.9
@@ -35,7 +36,7 @@ def seed_figures(seed_dir: Path) -> dict:
             continue
         res = open_recording(path).result
         relearnings.append(
-            {"world": path.stem.split("_relearn_", 1)[1].split("_again")[0],
+            {"world": relearning_world(path),
              "reached": bool(res.get("reached_rs_d")), "trials": int(res.get("trials") or 0),
              "still": res.get("policy") == "q_initial.npy"}
         )  # fmt: skip

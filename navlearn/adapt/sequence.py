@@ -355,7 +355,7 @@ class Sequence:
                     )  # fmt: skip
 
 
-def _relearning_of(path: Path) -> str:
+def relearning_world(path: Path) -> str:
     """The world a relearning file is of: ``07_relearn_E4_again1.mcap`` -> ``E4``."""
     name = path.stem.split("_relearn_", 1)[1]
     head, sep, tail = name.rpartition("_again")
@@ -460,7 +460,7 @@ def table_from_recordings(run_dir: str | Path) -> dict[str, Any]:
     for path in relearnings:
         label = files.get(path.name)  # a relearning's policy is named by its place
         if label:  # with cycles, S_r is that of all of this world's relearnings
-            same = [q for q in relearnings if _relearning_of(q) == _relearning_of(path)]
+            same = [q for q in relearnings if relearning_world(q) == relearning_world(path)]
             s_r[label] = _s_r_union(same)
     if not cells:
         why = f" ({notes[0]})" if notes else ""

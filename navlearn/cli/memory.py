@@ -12,6 +12,7 @@ from navlearn.cli.options import budget_option, json_option
 from navlearn.learn.runs import load_policy
 from navlearn.memory import WorldMemory, group_by_world, remember
 from navlearn.memory.mapping import world_toml
+from navlearn.validate import file_part
 
 
 @click.command("evaluate")
@@ -82,7 +83,7 @@ def evaluate_cmd(
 
 def _saved(out: Path, world: str) -> list[Path]:
     """Where --save writes a world's map (a world file) and its model."""
-    stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in world)
+    stem = file_part(world)
     return [out / f"{stem}.toml", out / f"{stem}.model.npz"]
 
 

@@ -20,14 +20,14 @@ refused, and the world the harness stored in each file is never read.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from navlearn.errors import RecordingError
+from navlearn.errors import FieldError, RecordingError
 from navlearn.learn.learner import LearnConfig, evaluate
 from navlearn.learn.runs import sha256_file
 from navlearn.memory.mapping import Sensed, WorldMap, map_world, sensed_from
@@ -43,7 +43,7 @@ from navlearn.replay.reader import Recording, open_recording
 from navlearn.sim.noise import NoiseSpec
 
 MEMORY_PHASES = ("learning", "application", "relearning")
-KEEP_DECISIONS = 400_000  # sensed decisions kept for the map (a learning's every k-th)
+MAX_TRIALS = 10_000_000  # a recorded schedule's trials at most (the budgets' bound)
 ESTIMATORS = ("map", "model", "importance")
 # the map's evaluation starts: their own seed, not Table 2's (EVAL_SEED), so that an
 # estimate shares no start or noise draw with the harness's measurement it is held to
@@ -129,7 +129,7 @@ def remember(world: str, paths: Iterable[str | Path], name: str | None = None) -
     n_states = None
     for path in files:
         rec = _memory_recording(path, world)
-        shas.append(_sha(path))
+        shas.append(sha256_file(path))
         n_states = rec.spec().n_states if n_states is None else n_states
         if rec.spec().n_states != n_states:
             raise RecordingError(f"{path}: another state space than the others of {world}")
@@ -164,35 +164,49 @@ def _each(
         yield e
 
 
+def _is_memory(rec: Recording) -> bool:
+    """Whether the robot made ``rec`` in its world: a learning, an application or a
+    relearning, and not an evaluation of Table 2."""
+    return rec.phase in MEMORY_PHASES and rec.metadata.get("purpose") != "evaluation"
+
+
 def _memory_recording(path: Path, world: str) -> Recording:
     rec = open_recording(path)
-    if rec.phase not in MEMORY_PHASES:
+    if not _is_memory(rec):
+        if rec.phase in MEMORY_PHASES:
+            raise RecordingError(f"{path}: an evaluation of Table 2 (the harness's), not memory")
         raise RecordingError(
             f"{path}: a {rec.phase or 'unknown'}-phase recording is not memory (it was not "
             "made in the world itself)"
         )
-    if rec.metadata.get("purpose") == "evaluation":
-        raise RecordingError(f"{path}: an evaluation of Table 2 (the harness's), not memory")
     if rec.world != world:
         raise RecordingError(f"{path}: made in {rec.world}, not {world}")
     return rec
 
 
-def _schedule(rec: Recording) -> tuple[int, Any]:
-    """(the episodes before the start region is reached, trial -> epsilon) of a recording."""
+def _schedule(rec: Recording) -> tuple[int, Callable[[int], float]]:
+    """(the episodes before the start region is reached, trial -> epsilon) of a
+    recording: its recorded schedule, checked, as the learner computes it."""
     eps = rec.metadata.get("epsilon") or {}
-    start, end = float(eps.get("start", 0.0)), float(eps.get("end", 0.0))
-    decay = int(eps.get("decay_trials", 0))
-    curriculum = 0
-    if rec.phase == "learning":
-        curriculum = int((rec.metadata.get("config") or {}).get("curriculum_trials", 0))
-
-    def epsilon(trial: int) -> float:
-        if decay <= 0:
-            return start
-        return start + (end - start) * min(1.0, trial / decay)
-
-    return curriculum, epsilon
+    config = (rec.metadata.get("config") or {}) if rec.phase == "learning" else {}
+    got = {}
+    for key, value, low, high in (
+        ("epsilon.start", eps.get("start", 0.0), 0.0, 1.0),
+        ("epsilon.end", eps.get("end", 0.0), 0.0, 1.0),
+        ("epsilon.decay_trials", eps.get("decay_trials", 0), 0, MAX_TRIALS),
+        ("config.curriculum_trials", config.get("curriculum_trials", 0), 0, MAX_TRIALS),
+    ):
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        whole = key.endswith("_trials")
+        if not number or (whole and not isinstance(value, int)) or not low <= value <= high:
+            raise FieldError(f"{rec.path}: {key} must be a number from {low} to {high}, got "
+                             f"{str(value)[:40]!r}")  # fmt: skip
+        got[key] = value
+    schedule = LearnConfig(
+        epsilon_start=float(got["epsilon.start"]), epsilon_end=float(got["epsilon.end"]),
+        epsilon_decay_trials=int(got["epsilon.decay_trials"]),
+    )  # fmt: skip
+    return int(got["config.curriculum_trials"]), schedule.epsilon
 
 
 def _merge(parts: list[Sensed]) -> Sensed:
@@ -211,10 +225,6 @@ def _merge(parts: list[Sensed]) -> Sensed:
     )  # fmt: skip
 
 
-def _sha(path: Path) -> str:
-    return sha256_file(path)
-
-
 def group_by_world(paths: Iterable[str | Path]) -> dict[str, list[Path]]:
     """Recordings that are memory, by the world they were made in, in the order given
     (a folder: its ``*.mcap`` files but the evaluations and rehearsals, in name order)."""
@@ -225,7 +235,7 @@ def group_by_world(paths: Iterable[str | Path]) -> dict[str, list[Path]]:
             found = sorted(path.glob("*.mcap"))
             for f in found:
                 rec = open_recording(f)
-                if rec.phase in MEMORY_PHASES and rec.metadata.get("purpose") != "evaluation":
+                if _is_memory(rec):
                     out.setdefault(rec.world, []).append(f)
             continue
         out.setdefault(open_recording(path).world, []).append(path)

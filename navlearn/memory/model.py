@@ -87,10 +87,14 @@ class TransitionModel:
                 got = {k: z[k] for k in ("n_states", "keys", "counts", "starts", "max_steps")}
         except (OSError, ValueError, KeyError) as exc:
             raise RecordingError(f"{path}: not a navlearn model ({exc})") from None
+        scalars = (got["n_states"], got["max_steps"])
+        if not all(v.shape == () and v.dtype.kind in "iu" for v in scalars):
+            raise RecordingError(f"{path}: a model whose n_states and max_steps are not integers")
         n = int(got["n_states"])
         keys, counts, starts = got["keys"], got["counts"], got["starts"]
         ok = (
             0 < n <= 1_000_000 and keys.dtype == np.int64 and counts.dtype == np.int64
+            and starts.dtype.kind in "iu"
             and keys.shape == counts.shape and keys.ndim == 1 and starts.shape == (n,)
             and (keys.size == 0 or (keys.min() >= 0 and keys.max() < n * N_ACTIONS * n * 5))
             and bool(np.all(counts > 0)) and bool(np.all(starts >= 0))

@@ -33,6 +33,7 @@ from navlearn.replay.reader import Episode, Recording, open_recording
 from navlearn.sim.batch_sensors import sonar_ranges_batch
 from navlearn.sim.sensors import N_SONAR, SensorGeometry
 from navlearn.sim.world import World
+from navlearn.validate import file_part
 from navlearn.view.drawing import (
     SUCCESS_WINDOW,
     heading_vectors,
@@ -434,7 +435,7 @@ class _RecordingLogger:
         steps = [max(int(c["trials"]) - 1, 0) for c in pts]
         for j, judge in enumerate(judges):
             name = str(judge.get("world"))
-            path = entity_path(p, f"judges/{_slug_of(name)}")
+            path = entity_path(p, f"judges/{file_part(name)}")
             rates = [float(c["judges"][j]) for c in pts if len(c["judges"]) > j]
             self.stream.log(f"{path}/estimated", rr.SeriesLines(names=[f"{name}: estimated"]),
                             static=True)  # fmt: skip
@@ -455,10 +456,6 @@ class _RecordingLogger:
                     columns=rr.Scalars.columns(scalars=[true, true]),
                     strict=True,
                 )
-
-
-def _slug_of(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
 
 
 def simulated_rates(rec: Any) -> dict[str, float]:

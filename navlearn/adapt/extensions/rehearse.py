@@ -32,6 +32,7 @@ from navlearn.replay.rebuild import REHEARSAL_SCHEDULE
 from navlearn.settings import Section, setting
 from navlearn.sim.world import World
 from navlearn.state.quantizer import QuantizerSpec
+from navlearn.validate import file_part
 
 if TYPE_CHECKING:
     from navlearn.adapt.loop import Relearning
@@ -62,7 +63,7 @@ def rehearsal_paths(out: Path, worlds: list[World]) -> list[Path]:
 def _slug(name: str) -> str:
     """A world's name as a file name part: a world file by its stem, odd characters as _."""
     stem = Path(name).stem if name.endswith(".toml") else name
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in stem) or "world"
+    return file_part(stem) or "world"
 
 
 @dataclass
